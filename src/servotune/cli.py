@@ -1,0 +1,75 @@
+"""The ``servotune`` command: parse, call the library, print or write. Nothing else.
+
+Each capability registers its sub-command from ``servotune.commands.<name>``; a user
+error (bad flag, missing file, malformed JSON, invalid value) prints one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from servotune import __version__
+
+#: sub-command modules, in the order ``--help`` lists them
+COMMANDS = ("identify", "tune", "robust", "rig", "hil", "reproduce")
+
+#: exceptions that mean "the user asked for something wrong", not a bug
+USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, PermissionError,
+               json.JSONDecodeError, KeyError)
+
+
+class UsageError(Exception):
+    """Raised by the parser instead of printing usage and exiting."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="servotune",
+        description="Identify, tune, verify and run servo controllers (see README.md).",
+    )
+    parser.add_argument("--version", action="version", version=f"servotune {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"servotune.commands.{name}")
+        except ModuleNotFoundError as e:  # a capability not installed in this build
+            if e.name != f"servotune.commands.{name}":
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
+        rc = args.func(args)
+        return int(rc or 0)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except USER_ERRORS as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if isinstance(e, KeyError):
+            msg = f"missing key {e}"
+        print(f"servotune: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("servotune: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
