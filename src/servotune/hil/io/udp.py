@@ -1,0 +1,194 @@
+"""IOBackend on top of the UDP rig server (:mod:`servotune.hil.rig_server`).
+
+``read()`` asks the server for its latest sample and returns the position in cm through
+the potentiometer calibration; ``write(u)`` sends the valve volts (5 V = closed centre).
+A single lost answer is bridged with the previous sample and counted; only when no
+answer has come for ``link_timeout`` does ``read()`` raise :class:`LinkLost`, which the
+HIL runner treats like a broken DAQ cable: safe state and stop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from servotune._checks import check_positive_float
+from servotune.hil.io.base import Calibration, LinkLost
+
+__all__ = ["UDPRig", "UDPRigStats", "parse_udp_url"]
+
+
+def parse_udp_url(url: str) -> tuple[str, int]:
+    """``"udp://host:port"`` -> ``(host, port)``; IPv6 hosts in brackets."""
+    if not isinstance(url, str):
+        raise TypeError(f"url: expected a string like udp://127.0.0.1:5555, got {url!r}")
+    parts = urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme != "udp" or not parts.hostname or port is None:
+        raise ValueError(f"url: expected udp://HOST:PORT (e.g. udp://127.0.0.1:5555), "
+                         f"got {url!r}")
+    return parts.hostname, port
+
+
+@dataclass(frozen=True)
+class UDPRigStats:
+    """Link figures of one session: the client's counters plus bridged samples."""
+
+    sent: int
+    answered: int
+    lost: int
+    held: int
+    acks: int
+    stale: int
+    rtt_mean: float
+    rtt_max: float
+    last_sample: int
+
+    def summary(self) -> str:
+        n = self.answered + self.lost
+        rate = self.lost / n if n else 0.0
+        return (f"udp link: {self.answered} answered, {self.lost} lost ({100 * rate:.3f} %), "
+                f"{self.held} samples held, rtt mean {1e6 * self.rtt_mean:.0f} us, "
+                f"max {1e6 * self.rtt_max:.0f} us")
+
+
+class UDPRig:
+    """The rig server as an I/O backend of the HIL runner.
+
+    Parameters
+    ----------
+    host : str
+        Server host, or a ``udp://host:port`` URL (then ``port`` is ignored).
+    port : int
+        Server UDP port.
+    calibration : Calibration, optional
+        Sensor volts -> engineering units; default the virtual rig's
+        :data:`~servotune.models.pneumatic.RIG_CALIBRATION` (cm).
+    reply_timeout : float
+        Wait for one answer (s); a miss is bridged with the last sample. Default 2 ms.
+    link_timeout : float
+        No answer for this long (s) raises :class:`LinkLost`. Default 50 ms.
+    safe_volts : float
+        Valve command of the safe state (5 V, closed centre).
+    u_min, u_max : float
+        Commands are clipped to this range (the valve's 0-10 V).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 5555, *,
+                 calibration: Calibration | None = None, reply_timeout: float = 0.002,
+                 link_timeout: float = 0.05, safe_volts: float = 5.0, u_min: float = 0.0,
+                 u_max: float = 10.0) -> None:
+        if host.startswith("udp://"):
+            host, port = parse_udp_url(host)
+        self.host = host
+        self.port = int(port)
+        if calibration is None:
+            from servotune.models.pneumatic import RIG_CALIBRATION
+
+            calibration = RIG_CALIBRATION
+        self.calibration = calibration
+        self.reply_timeout = check_positive_float("reply_timeout", reply_timeout)
+        self.link_timeout = check_positive_float("link_timeout", link_timeout)
+        if self.link_timeout < self.reply_timeout:
+            raise ValueError(f"link_timeout: expected >= reply_timeout "
+                             f"({self.reply_timeout}), got {self.link_timeout}")
+        self.safe_volts = float(safe_volts)
+        if not u_min < u_max:
+            raise ValueError(f"u_min: expected < u_max ({u_max}), got {u_min}")
+        self.u_min, self.u_max = float(u_min), float(u_max)
+        self._client = None
+        self._t_ok = -math.inf
+        self._y_volts = math.nan
+        self._held = 0
+        self._link_stats = None
+        self.last_reply = None
+
+    def open(self) -> None:
+        """Connect and check that the server answers within ``link_timeout``."""
+        from servotune.hil.rig_server import RigClient
+
+        if self._client is not None:
+            return
+        self._client = RigClient(self.host, self.port, timeout=self.reply_timeout)
+        self._link_stats = self._client.stats
+        try:
+            reply = self._client.read(timeout=self.link_timeout)
+        except LinkLost as e:
+            self._client.close()
+            self._client = None
+            raise LinkLost(f"{e}; is `servotune rig serve --port {self.port}` running?") \
+                from None
+        self._accept(reply)
+
+    def _accept(self, reply) -> None:
+        self.last_reply = reply
+        self._y_volts = reply.sensor_volts
+        self._t_ok = time.perf_counter()
+
+    def _need_client(self):
+        if self._client is None:
+            raise RuntimeError("UDPRig: call open() first (or use it as a context manager)")
+        return self._client
+
+    def read_volts(self) -> float:
+        """Latest sensor volts (bridging single losses, see the class doc)."""
+        client = self._need_client()
+        try:
+            self._accept(client.read())
+        except LinkLost as e:
+            if time.perf_counter() - self._t_ok > self.link_timeout:
+                raise LinkLost(f"{e}; no answer for {1e3 * self.link_timeout:.0f} ms") \
+                    from None
+            self._held += 1
+        return self._y_volts
+
+    def read(self) -> np.ndarray:
+        """Position in engineering units (cm by default), shape ``(1,)``."""
+        return np.atleast_1d(self.calibration.to_units(self.read_volts()))
+
+    def write(self, u: float | np.ndarray) -> None:
+        """Send the valve command (V, absolute; clipped to ``[u_min, u_max]``)."""
+        v = float(np.asarray(u, dtype=float).reshape(-1)[0])
+        if not math.isfinite(v):
+            raise ValueError(f"u: expected a finite valve command, got {u!r}")
+        self._need_client().command(min(max(v, self.u_min), self.u_max))
+
+    def safe_state(self) -> None:
+        """Valve to the closed centre; never raises (the server's watchdog backs this up)."""
+        if self._client is None:
+            return
+        try:
+            for _ in range(3):  # UDP: say it more than once
+                self._client.command(self.safe_volts)
+        except Exception:  # noqa: BLE001 - a safe-state path must not raise
+            pass
+
+    def close(self) -> None:
+        if self._client is not None:
+            self.safe_state()
+            self._client.close()
+            self._client = None
+
+    @property
+    def stats(self) -> UDPRigStats:
+        """Loss and timing figures so far."""
+        s = self._link_stats
+        if s is None:
+            return UDPRigStats(0, 0, 0, 0, 0, 0, math.nan, math.nan, -1)
+        return UDPRigStats(s.sent, s.received, s.lost, self._held, s.acks, s.stale,
+                           s.rtt_mean, s.rtt_max,
+                           self.last_reply.sample if self.last_reply else -1)
+
+    def __enter__(self) -> UDPRig:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

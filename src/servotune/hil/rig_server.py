@@ -1,0 +1,480 @@
+"""The virtual rig as a separate real-time process on UDP, and the client that talks to it.
+
+Seed 001 chapters 3.5-3.6: in HIL the controller is a swappable software component and
+the rig may be real or virtual. :class:`RigServer` plays the real target: it steps a
+:class:`~servotune.models.pneumatic.PneumaticRig` on its own clock (1 kHz default),
+whether or not anybody listens, so a late client sees the plant move on without it. A
+drive-style watchdog puts the valve in its safe centre when commands stop arriving.
+
+Protocol (all little-endian, one datagram per message; see ``readme_rig.md``)::
+
+    header   "<2sBBI"  magic b"ST", version 1, type, sequence number (uint32)
+    CMD  1   header + "<d" valve volts            client -> server (feeds the watchdog)
+    READ 3   header                               client -> server
+    RESET 4  header                               client -> server (rig back to rest)
+    STATE 2  header + "<QdddII"                   server -> client, echoes the sequence
+             sample index, server time (s since start), sensor volts, applied valve volts,
+             flags (bit 0: watchdog safe state, bit 1: deadline missed since last STATE),
+             count of malformed packets received so far
+
+Every request is answered by one STATE carrying the latest sample. A CMD takes effect at
+the next tick of the server clock (like a D/A write before the next conversion).
+Anything else (wrong size, magic, version or type, non-finite volts) is counted and
+dropped.
+
+Run it with ``python -m servotune.hil.rig_server --port 5555`` or ``servotune rig serve``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import sys
+import time
+from dataclasses import dataclass
+
+from servotune._checks import check_positive_float
+from servotune.hil.io.base import LinkLost
+
+__all__ = ["RigServer", "RigClient", "RigReply", "LinkStats", "serve", "main", "MAGIC",
+           "VERSION", "CMD", "STATE", "READ", "RESET", "HEADER", "STATE_FMT",
+           "FLAG_WATCHDOG", "FLAG_OVERRUN"]
+
+MAGIC = b"ST"
+VERSION = 1
+CMD, STATE, READ, RESET = 1, 2, 3, 4
+HEADER = struct.Struct("<2sBBI")
+CMD_FMT = struct.Struct("<2sBBId")
+STATE_FMT = struct.Struct("<2sBBIQdddII")
+FLAG_WATCHDOG = 1
+FLAG_OVERRUN = 2
+#: receive buffer: anything longer than the longest valid message is malformed anyway
+_RX_BUF = 2048
+
+
+@dataclass(frozen=True)
+class RigReply:
+    """One STATE message: the server's latest sample."""
+
+    seq: int
+    sample: int
+    server_time: float
+    sensor_volts: float
+    valve_volts: float
+    flags: int
+    bad_packets: int
+
+    @property
+    def watchdog(self) -> bool:
+        """True when the server holds the valve in its safe centre (no recent CMD)."""
+        return bool(self.flags & FLAG_WATCHDOG)
+
+
+@dataclass
+class ServerStats:
+    """Counters of a running server (printed on shutdown)."""
+
+    ticks: int = 0
+    packets: int = 0
+    bad_packets: int = 0
+    commands: int = 0
+    watchdog_trips: int = 0
+    late_ticks: int = 0
+    max_lateness: float = 0.0
+
+    def summary(self) -> str:
+        return (f"ticks {self.ticks}, packets {self.packets}, commands {self.commands}, "
+                f"malformed {self.bad_packets}, watchdog trips {self.watchdog_trips}, "
+                f"late ticks {self.late_ticks}, max lateness {1e3 * self.max_lateness:.3f} ms")
+
+
+class RigServer:
+    """Real-time UDP front end of a virtual rig.
+
+    Parameters
+    ----------
+    rig : PneumaticRig, optional
+        The plant (default ``PneumaticRig(seed=seed)``).
+    host, port : str, int
+        Address to bind; loopback by default. ``port=0`` picks a free port
+        (see :attr:`address` after :meth:`bind`).
+    rate : float
+        Clock frequency (Hz), 1000 by default (seed 001: Ts = 1 ms).
+    watchdog : float
+        Seconds without a CMD after which the valve goes to ``safe_volts`` (0.05).
+    safe_volts : float
+        Valve command of the safe state (5 V, closed centre).
+    """
+
+    def __init__(self, rig=None, *, host: str = "127.0.0.1", port: int = 5555,
+                 rate: float = 1000.0, watchdog: float = 0.05, safe_volts: float = 5.0,
+                 seed: int | None = None) -> None:
+        if rig is None:
+            from servotune.models.pneumatic import PneumaticRig
+
+            rig = PneumaticRig(seed=seed)
+        self.rig = rig
+        self.host = host
+        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+            raise ValueError(f"port: expected an integer in [0, 65535], got {port!r}")
+        self.port = port
+        self.rate = check_positive_float("rate", rate)
+        self.watchdog = check_positive_float("watchdog", watchdog)
+        self.safe_volts = float(safe_volts)
+        self.stats = ServerStats()
+        self._sock: socket.socket | None = None
+        self._running = False
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound ``(host, port)``."""
+        if self._sock is None:
+            raise RuntimeError("server not bound")
+        return self._sock.getsockname()[:2]
+
+    def bind(self) -> tuple[str, int]:
+        """Open and bind the socket; returns the address."""
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        sock.setblocking(False)
+        sock.bind((self.host, self.port))
+        self._sock = sock
+        return self.address
+
+    def stop(self) -> None:
+        """Ask :meth:`serve_forever` to return after the current tick (signal-safe)."""
+        self._running = False
+
+    def serve_forever(self, *, duration: float | None = None, log=None) -> ServerStats:
+        """Run the clock and answer requests until :meth:`stop` (or ``duration`` s)."""
+        if self._sock is None:
+            self.bind()
+        sock = self._sock
+        dt = 1.0 / self.rate
+        rig = self.rig
+        u_cmd = self.safe_volts
+        t_last_cmd = -math.inf
+        safe = True
+        overrun = False
+        sample = 0
+        y = rig.y
+        t0 = time.perf_counter()
+        t_end = math.inf if duration is None else t0 + duration
+        next_tick = t0 + dt
+        self._running = True
+        st = self.stats
+        try:
+            while self._running:
+                now = time.perf_counter()
+                if now >= t_end:
+                    break
+                if now >= next_tick:
+                    # watchdog first: a silent client must not keep the valve open
+                    if now - t_last_cmd > self.watchdog:
+                        if not safe:
+                            st.watchdog_trips += 1
+                            if log:
+                                log(f"watchdog: no command for {1e3 * self.watchdog:.0f} ms,"
+                                    f" valve to safe {self.safe_volts} V")
+                        safe = True
+                    u = self.safe_volts if safe else u_cmd
+                    y = rig.step(u, dt)
+                    sample += 1
+                    st.ticks += 1
+                    late = now - next_tick
+                    if late > dt:
+                        st.late_ticks += 1
+                        overrun = True
+                    st.max_lateness = max(st.max_lateness, late)
+                    next_tick += dt
+                    if now - next_tick > 0.1:
+                        # more than 100 ms behind (suspended process): drop the backlog
+                        # instead of running the plant at full speed to catch up
+                        next_tick = now + dt
+                    continue
+                ready, _, _ = select.select([sock], [], [], max(0.0, next_tick - now))
+                if not ready:
+                    continue
+                while True:
+                    try:
+                        data, addr = sock.recvfrom(_RX_BUF)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:  # e.g. ICMP error from a vanished client
+                        break
+                    st.packets += 1
+                    kind, seq, volts = self._parse(data)
+                    if kind is None:
+                        st.bad_packets += 1
+                        continue
+                    if kind == CMD:
+                        u_cmd = volts
+                        t_last_cmd = time.perf_counter()
+                        safe = False
+                        st.commands += 1
+                    elif kind == RESET:
+                        y = rig.reset()
+                    flags = (FLAG_WATCHDOG if safe else 0) | (FLAG_OVERRUN if overrun else 0)
+                    overrun = False
+                    msg = STATE_FMT.pack(MAGIC, VERSION, STATE, seq, sample,
+                                         time.perf_counter() - t0, y, rig.state.valve_volts,
+                                         flags, st.bad_packets)
+                    try:
+                        sock.sendto(msg, addr)
+                    except OSError:
+                        pass  # a client that cannot be reached is the client's problem
+        finally:
+            self._running = False
+        return st
+
+    @staticmethod
+    def _parse(data: bytes) -> tuple[int | None, int, float]:
+        """``(type, seq, volts)`` of a valid request, ``(None, 0, 0)`` otherwise."""
+        if len(data) < HEADER.size:
+            return None, 0, 0.0
+        magic, ver, kind, seq = HEADER.unpack_from(data)
+        if magic != MAGIC or ver != VERSION:
+            return None, 0, 0.0
+        if kind == CMD and len(data) == CMD_FMT.size:
+            volts = CMD_FMT.unpack(data)[4]
+            if not math.isfinite(volts):
+                return None, 0, 0.0
+            return CMD, seq, volts
+        if kind in (READ, RESET) and len(data) == HEADER.size:
+            return kind, seq, 0.0
+        return None, 0, 0.0
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+@dataclass
+class LinkStats:
+    """Client-side link statistics."""
+
+    sent: int = 0
+    received: int = 0
+    lost: int = 0
+    acks: int = 0
+    stale: int = 0
+    bad: int = 0
+    rtt_sum: float = 0.0
+    rtt_max: float = 0.0
+
+    @property
+    def rtt_mean(self) -> float:
+        """Mean round-trip time of answered requests (s)."""
+        return self.rtt_sum / self.received if self.received else math.nan
+
+    @property
+    def loss_rate(self) -> float:
+        """Fraction of requests that awaited an answer and got none in time."""
+        n = self.received + self.lost
+        return self.lost / n if n else 0.0
+
+    def summary(self) -> str:
+        return (f"sent {self.sent}, answered {self.received}, lost {self.lost} "
+                f"({100 * self.loss_rate:.3f} %), command acks {self.acks}, "
+                f"stale {self.stale}, malformed {self.bad}, "
+                f"rtt mean {1e6 * self.rtt_mean:.0f} us max {1e6 * self.rtt_max:.0f} us")
+
+
+class RigClient:
+    """UDP client of a :class:`RigServer` (used by :class:`servotune.hil.io.udp.UDPRig`).
+
+    Parameters
+    ----------
+    host, port : str, int
+        Server address.
+    timeout : float
+        Seconds to wait for the answer of one request before raising :class:`LinkLost`.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 5555, *,
+                 timeout: float = 0.05) -> None:
+        self.host = host
+        self.port = int(port)
+        self.timeout = check_positive_float("timeout", timeout)
+        self.stats = LinkStats()
+        self._seq = 0
+        # fire-and-forget commands whose STATE answer may still arrive (bounded)
+        self._pending: set[int] = set()
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        # connect(): only the server's datagrams arrive, and a dead server's ICMP
+        # "port unreachable" surfaces as ConnectionRefusedError instead of silence
+        self._sock.connect((host, self.port))
+        self._sock.setblocking(False)
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        return self._seq
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self._sock.send(data)
+        except OSError:
+            pass  # counted as a loss when the answer does not come
+        self.stats.sent += 1
+
+    def command(self, volts: float) -> int:
+        """Send a valve command without waiting; returns its sequence number."""
+        seq = self._next_seq()
+        if len(self._pending) > 1024:
+            self._pending.clear()
+        self._pending.add(seq)
+        self._send(CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts)))
+        return seq
+
+    def request(self, kind: int, volts: float = 0.0, *, timeout: float | None = None
+                ) -> RigReply:
+        """Send CMD/READ/RESET and wait for the STATE with the same sequence number."""
+        seq = self._next_seq()
+        if kind == CMD:
+            msg = CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts))
+        elif kind in (READ, RESET):
+            msg = HEADER.pack(MAGIC, VERSION, kind, seq)
+        else:
+            raise ValueError(f"kind: expected CMD, READ or RESET, got {kind!r}")
+        t0 = time.perf_counter()
+        self._send(msg)
+        return self._await(seq, t0, self.timeout if timeout is None else timeout)
+
+    def read(self, *, timeout: float | None = None) -> RigReply:
+        """Latest sample (does not feed the server's watchdog)."""
+        return self.request(READ, timeout=timeout)
+
+    def exchange(self, volts: float, *, timeout: float | None = None) -> RigReply:
+        """Command the valve and get the latest sample in one round trip."""
+        return self.request(CMD, volts, timeout=timeout)
+
+    def reset(self, *, timeout: float | None = None) -> RigReply:
+        """Put the server's rig back to rest (mid-stroke, valve centred)."""
+        return self.request(RESET, timeout=timeout)
+
+    def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
+        deadline = t0 + timeout
+        st = self.stats
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                st.lost += 1
+                raise LinkLost(f"rig server {self.host}:{self.port}: no answer within "
+                               f"{1e3 * timeout:.1f} ms (request {seq})")
+            ready, _, _ = select.select([self._sock], [], [], remaining)
+            if not ready:
+                continue
+            try:
+                data = self._sock.recv(_RX_BUF)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except ConnectionRefusedError:
+                st.lost += 1
+                raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
+                               "(server not running)") from None
+            if len(data) != STATE_FMT.size:
+                st.bad += 1
+                continue
+            magic, ver, kind, rseq, *rest = STATE_FMT.unpack(data)
+            if magic != MAGIC or ver != VERSION or kind != STATE:
+                st.bad += 1
+                continue
+            if rseq != seq:
+                if rseq in self._pending:
+                    self._pending.discard(rseq)
+                    st.acks += 1  # the answer to a fire-and-forget command
+                else:
+                    st.stale += 1  # a late answer to a request that already timed out
+                continue
+            rtt = time.perf_counter() - t0
+            st.received += 1
+            st.rtt_sum += rtt
+            st.rtt_max = max(st.rtt_max, rtt)
+            return RigReply(rseq, *rest)
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> RigClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int | None = None,
+          rate: float = 1000.0, watchdog: float = 0.05, duration: float | None = None,
+          quiet: bool = False) -> ServerStats:
+    """Build the rig, bind, print ``listening on HOST:PORT`` and serve until SIGINT/SIGTERM.
+
+    The first stdout line is the bound address (useful with ``port=0``).
+    """
+    from servotune.models.pneumatic import PneumaticRig, RigParams
+
+    if params is not None and not isinstance(params, RigParams):
+        params = RigParams.load(params)
+    watchdog = check_positive_float("watchdog", watchdog)
+    rig = PneumaticRig(params, seed=seed)
+    rig.step(5.0, 1.0 / rate)  # compile/load the jitted kernel before the clock starts
+    rig.reset()
+    server = RigServer(rig, host=host, port=port, rate=rate, watchdog=watchdog)
+
+    def log(msg: str) -> None:
+        if not quiet:
+            print(f"rig server: {msg}", file=sys.stderr, flush=True)
+
+    h, p = server.bind()
+    print(f"rig server listening on {h}:{p} (pid {os.getpid()}, {rate:g} Hz, "
+          f"watchdog {1e3 * watchdog:g} ms)", flush=True)
+
+    def on_signal(signum, frame) -> None:
+        server.stop()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        stats = server.serve_forever(duration=duration, log=log)
+    finally:
+        for s, h_old in old.items():
+            signal.signal(s, h_old)
+        server.close()
+    log(f"stopped: {stats.summary()}")
+    return stats
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``python -m servotune.hil.rig_server`` and ``servotune rig serve``."""
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
+    p.add_argument("--port", type=int, default=5555, help="UDP port (0: any free port)")
+    p.add_argument("--params", default=None, help="rig parameter JSON (RigParams.to_dict)")
+    p.add_argument("--seed", type=int, default=None, help="sensor noise seed")
+    p.add_argument("--rate", type=float, default=1000.0, help="clock rate, Hz (default 1000)")
+    p.add_argument("--watchdog", type=float, default=0.05,
+                   help="seconds without a command before the valve goes safe (0.05)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    p.add_argument("--quiet", action="store_true", help="no log on stderr")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m servotune.hil.rig_server",
+                                description="virtual servo-pneumatic rig on UDP")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        serve(host=args.host, port=args.port, params=args.params, seed=args.seed,
+              rate=args.rate, watchdog=args.watchdog, duration=args.duration,
+              quiet=args.quiet)
+    except (ValueError, TypeError, OSError) as e:
+        print(f"rig server: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
