@@ -1,1 +1,32 @@
-"""servotune.ident."""
+"""System identification from rig data (seed 001 chapters 3 and 5.3-5.5).
+
+Estimators in scikit-learn style (``fit`` returns self, learned values end in ``_``):
+:class:`ARX` (least squares), :class:`RLS` (recursive, forgetting, on-line ``update``),
+:class:`OutputErrorPSO` (seed 001 eq. (3.1) by particle swarm, SRIV start, pole
+parametrization, least-squares polish). Data: :func:`load_data`; validation:
+:func:`fit_percent`, :func:`validate`, :func:`residual_test`; order selection:
+:func:`order_scan`.
+"""
+
+from servotune.ident.arx import ARX, RLS
+from servotune.ident.data import IdentData, as_data, load_data
+from servotune.ident.oe import OEStage, OutputErrorPSO, oe_cost, sriv
+from servotune.ident.validate import (
+    OrderScan,
+    ResidualTest,
+    ValidationReport,
+    fit_percent,
+    margins,
+    mse,
+    order_scan,
+    pole_zero_table,
+    residual_test,
+    validate,
+)
+
+__all__ = [
+    "ARX", "RLS", "OutputErrorPSO", "OEStage", "sriv", "oe_cost",
+    "IdentData", "load_data", "as_data",
+    "fit_percent", "mse", "validate", "ValidationReport", "residual_test", "ResidualTest",
+    "order_scan", "OrderScan", "margins", "pole_zero_table",
+]
