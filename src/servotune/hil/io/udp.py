@@ -137,6 +137,10 @@ class UDPRig:
             raise RuntimeError("UDPRig: call open() first (or use it as a context manager)")
         return self._client
 
+    def reset_rig(self) -> None:
+        """Ask the server to put its rig back to rest (mid-stroke, valve centred)."""
+        self._accept(self._need_client().reset(timeout=self.link_timeout))
+
     def read_volts(self) -> float:
         """Latest sensor volts (bridging single losses, see the class doc)."""
         client = self._need_client()
