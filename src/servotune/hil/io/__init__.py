@@ -1,1 +1,83 @@
-"""servotune.hil.io."""
+"""I/O backends of the HIL runner, chosen by a rig spec string.
+
+``open_backend(spec, **kw)`` builds (does not open) the backend a spec names:
+
+==============================  =============================================================
+spec                            backend
+==============================  =============================================================
+``virtual``                     :class:`~servotune.hil.io.virtual.VirtualRig`, the seed 001
+                                pneumatic rig model in-process (``mode="realtime"`` or
+                                ``"lockstep"`` as a keyword)
+``udp://HOST:PORT``             :class:`~servotune.hil.io.udp.UDPRig`, a ``servotune rig
+                                serve`` process
+``nidaqmx:AI,AO``               :class:`~servotune.hil.io.nidaqmx.NIDAQmxBackend`, e.g.
+                                ``nidaqmx:Dev1/ai0,Dev1/ao0``
+==============================  =============================================================
+"""
+
+from __future__ import annotations
+
+from typing import Any
+from urllib.parse import urlsplit
+
+from servotune.hil.io.base import Calibration, IOBackend, LinkLost
+
+__all__ = ["open_backend", "parse_spec", "IOBackend", "Calibration", "LinkLost"]
+
+_SPEC_HELP = "expected 'virtual', 'udp://HOST:PORT' or 'nidaqmx:DEV/aiN,DEV/aoN'"
+
+
+def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """Split a rig spec into ``(kind, arguments)``; raises ValueError naming the problem."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r}")
+    spec = spec.strip()
+    if spec == "virtual":
+        return "virtual", {}
+    if spec.startswith("udp://"):
+        parts = urlsplit(spec)
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None or parts.path not in ("", "/"):
+            raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (bad host or port)")
+        return "udp", {"host": parts.hostname, "port": port}
+    if spec.startswith("nidaqmx:"):
+        chans = [c.strip() for c in spec[len("nidaqmx:"):].split(",")]
+        if len(chans) != 2 or not all("/" in c for c in chans):
+            raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (need one AI and one AO "
+                             "channel)")
+        return "nidaqmx", {"ai": chans[0], "ao": chans[1]}
+    raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r}")
+
+
+def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBackend:
+    """The backend a rig spec names, constructed with ``kw`` (open it with ``with``).
+
+    With ``rate_hz`` the per-backend timing defaults follow the loop period ``T``:
+    the virtual rig steps its model by ``dt = T``; the UDP client waits at most ``T / 2``
+    for one answer and reports the link lost after ``T`` of silence (the runner then
+    counts further silent periods, :mod:`servotune.hil.safety`); the DAQ card's hardware
+    clock runs at ``rate_hz``. Explicit ``kw`` win.
+    """
+    kind, args = parse_spec(spec)
+    if rate_hz is not None:
+        period = 1.0 / float(rate_hz)
+        defaults: dict[str, Any] = {
+            "virtual": {"dt": period},
+            "udp": {"reply_timeout": min(0.5 * period, 0.002), "link_timeout": period},
+            "nidaqmx": {"rate_hz": float(rate_hz)},
+        }[kind]
+        kw = {**defaults, **kw}
+    if kind == "virtual":
+        from servotune.hil.io.virtual import VirtualRig
+
+        return VirtualRig(**kw)
+    if kind == "udp":
+        from servotune.hil.io.udp import UDPRig
+
+        return UDPRig(args["host"], args["port"], **kw)
+    from servotune.hil.io.nidaqmx import NIDAQmxBackend
+
+    return NIDAQmxBackend(args["ai"], args["ao"], **kw)

@@ -1,0 +1,268 @@
+"""Fixed-rate scheduling for the hardware-in-the-loop runner.
+
+Seed 001 runs its HIL loop at Ts = 1 ms under MATLAB Real-Time Windows Target (section 5.2);
+servotune runs the same loop from Python on an ordinary Linux kernel. Three clocks share one
+interface (``start()``, ``wait() -> Tick``, ``period``):
+
+- :class:`Ticker` -- wall-clock ticks on the monotonic clock, *hybrid sleep then spin*:
+  ``time.sleep`` until ``spin`` seconds before the deadline (the kernel's wake-up jitter is
+  tens of microseconds), then a busy wait on ``time.perf_counter_ns`` up to the deadline.
+- :class:`SimulatedClock` -- no waiting at all: tick ``k`` is at ``k * period`` and is never
+  late. With the virtual rig in lockstep mode this runs a HIL session as fast as the CPU
+  allows, sample for sample what the real-time loop does when it keeps its deadlines.
+- :class:`ExternalClock` -- the backend paces the loop (a DAQ card in hardware-timed single
+  point mode blocks in ``read()`` until its sample clock); lateness is measured against the
+  software time base and used only for statistics.
+
+Overrun policy (all clocks): a tick that wakes up at or after the *next* deadline has missed
+the deadlines in between. Those ticks are **skipped, not run late in a burst**: the clock
+jumps to the latest deadline that has passed, ``Tick.missed`` says how many were skipped, and
+``Tick.index`` keeps counting periods since ``start()`` so the reference stays aligned with
+wall time. The safety layer turns a run of consecutive misses into a fault
+(:mod:`servotune.hil.safety`).
+
+:func:`realtime` asks the kernel for SCHED_FIFO, pins the process to one CPU and keeps the
+garbage collector out of the loop; where the process is not permitted to, it warns and goes
+on at normal priority.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+from servotune._checks import check_nonneg_float, check_positive_float
+
+__all__ = ["Tick", "Ticker", "SimulatedClock", "ExternalClock", "RealtimeStatus", "realtime",
+           "DEFAULT_SPIN"]
+
+#: default busy-wait margin before each deadline (s); Linux wakes ``time.sleep`` 50-100 us
+#: late on an idle, non-real-time kernel, so 200 us covers the common case with margin
+DEFAULT_SPIN = 200e-6
+
+
+@dataclass(frozen=True)
+class Tick:
+    """One period of the loop.
+
+    Attributes
+    ----------
+    index : int
+        Periods since ``start()`` (tick ``k`` is due at ``k * period``).
+    t : float
+        Nominal time of the tick, ``index * period`` (s).
+    lateness : float
+        Wake-up time minus deadline (s), >= 0 for the wall clocks, 0 for the simulated one.
+    missed : int
+        Deadlines skipped just before this tick (overrun policy in the module docstring).
+    """
+
+    index: int
+    t: float
+    lateness: float
+    missed: int
+
+
+class Ticker:
+    """Wall-clock ticks at a fixed period: sleep until ``spin`` before the deadline, then spin.
+
+    Parameters
+    ----------
+    period : float
+        Tick period (s), e.g. 0.001 for the seed's 1 kHz loop.
+    spin : float
+        Busy-wait margin (s) before each deadline; 0 means sleep only (the plain
+        ``time.sleep`` loop the benchmark compares against).
+    """
+
+    def __init__(self, period: float, *, spin: float = DEFAULT_SPIN) -> None:
+        self.period = check_positive_float("period", period)
+        self.spin = check_nonneg_float("spin", spin)
+        self._period_ns = int(round(self.period * 1e9))
+        self._spin_ns = int(round(self.spin * 1e9))
+        self._t0 = 0
+        self._next = 0
+        self._started = False
+
+    def start(self) -> None:
+        """Make *now* tick 0; the first ``wait()`` returns it immediately."""
+        self._t0 = time.perf_counter_ns()
+        self._next = 0
+        self._started = True
+
+    def wait(self) -> Tick:
+        """Block until the next deadline and return its :class:`Tick`."""
+        if not self._started:
+            raise RuntimeError("Ticker.wait() called before start()")
+        k = self._next
+        deadline = self._t0 + k * self._period_ns
+        now = time.perf_counter_ns()
+        remaining = deadline - now
+        if remaining > self._spin_ns:
+            time.sleep((remaining - self._spin_ns) * 1e-9)
+        while True:
+            now = time.perf_counter_ns()
+            if now >= deadline:
+                break
+        late_ns = now - deadline
+        missed = late_ns // self._period_ns
+        if missed:
+            # skip to the latest deadline that has passed: run it, not a burst of stale ones
+            k += missed
+            late_ns -= missed * self._period_ns
+        self._next = k + 1
+        return Tick(k, k * self.period, late_ns * 1e-9, int(missed))
+
+    def now(self) -> float:
+        """Seconds since ``start()`` on the monotonic clock."""
+        return (time.perf_counter_ns() - self._t0) * 1e-9
+
+
+class SimulatedClock:
+    """Ticks on a simulated time axis: never waits, never late (as-fast-as-possible runs)."""
+
+    def __init__(self, period: float) -> None:
+        self.period = check_positive_float("period", period)
+        self._next = 0
+
+    def start(self) -> None:
+        self._next = 0
+
+    def wait(self) -> Tick:
+        k = self._next
+        self._next = k + 1
+        return Tick(k, k * self.period, 0.0, 0)
+
+    def now(self) -> float:
+        return self._next * self.period
+
+
+class ExternalClock:
+    """The backend paces the loop (hardware-timed DAQ); ``wait()`` only keeps the books.
+
+    Each ``wait()`` is one hardware sample. Lateness is the wall time since ``start()`` minus
+    ``index * period``; when it exceeds a period the backend has dropped samples and the same
+    skip-and-count policy as :class:`Ticker` applies.
+    """
+
+    def __init__(self, period: float) -> None:
+        self.period = check_positive_float("period", period)
+        self._period_ns = int(round(self.period * 1e9))
+        self._t0 = 0
+        self._next = 0
+
+    def start(self) -> None:
+        self._t0 = time.perf_counter_ns()
+        self._next = 0
+
+    def wait(self) -> Tick:
+        k = self._next
+        late_ns = max(0, time.perf_counter_ns() - (self._t0 + k * self._period_ns))
+        missed = late_ns // self._period_ns
+        k += missed
+        late_ns -= missed * self._period_ns
+        self._next = k + 1
+        return Tick(k, k * self.period, late_ns * 1e-9, int(missed))
+
+    def now(self) -> float:
+        return (time.perf_counter_ns() - self._t0) * 1e-9
+
+
+@dataclass(frozen=True)
+class RealtimeStatus:
+    """What :func:`realtime` obtained: scheduler, CPU, GC state and the warnings it raised."""
+
+    requested: bool
+    sched_fifo: bool = False
+    priority: int | None = None
+    cpu: int | None = None
+    gc_disabled: bool = False
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        return {"requested": self.requested, "sched_fifo": self.sched_fifo,
+                "priority": self.priority, "cpu": self.cpu, "gc_disabled": self.gc_disabled,
+                "warnings": list(self.warnings)}
+
+
+@contextmanager
+def realtime(enable: bool = True, *, priority: int = 80,
+             cpu: int | None = None) -> Iterator[RealtimeStatus]:
+    """Run the enclosed block with real-time scheduling, a pinned CPU and the GC held off.
+
+    Parameters
+    ----------
+    enable : bool
+        False yields a status that records nothing was asked (so callers need no branch).
+    priority : int
+        SCHED_FIFO priority (1-99); 80 leaves room above for kernel threads that must preempt.
+    cpu : int, optional
+        CPU to pin to; default the last CPU this process may run on (CPU 0 takes most
+        interrupts on a stock kernel).
+
+    Yields
+    ------
+    RealtimeStatus
+        What was actually obtained. Anything refused (no CAP_SYS_NICE, no affinity support)
+        is reported by a ``RuntimeWarning`` and in ``status.warnings``; the run goes on.
+
+    Notes
+    -----
+    The garbage collector is frozen (``gc.freeze``) and disabled for the block, then restored:
+    a generation-2 collection takes milliseconds, i.e. several deadlines at 1 kHz. The loop
+    allocates little (preallocated buffers), so memory stays flat without it.
+    Scheduler policy and affinity are restored on exit.
+    """
+    if not enable:
+        yield RealtimeStatus(requested=False)
+        return
+    notes: list[str] = []
+    old_policy = old_param = old_affinity = None
+    fifo = False
+    pinned = None
+    try:
+        old_policy = os.sched_getscheduler(0)
+        old_param = os.sched_getparam(0)
+        lo = os.sched_get_priority_min(os.SCHED_FIFO)
+        hi = os.sched_get_priority_max(os.SCHED_FIFO)
+        prio = min(max(int(priority), lo), hi)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        fifo = True
+    except (AttributeError, OSError) as e:
+        notes.append(f"SCHED_FIFO not granted ({type(e).__name__}: {e}); running at normal "
+                     "priority")
+    try:
+        old_affinity = os.sched_getaffinity(0)
+        target = max(old_affinity) if cpu is None else int(cpu)
+        os.sched_setaffinity(0, {target})
+        pinned = target
+    except (AttributeError, OSError, ValueError) as e:
+        notes.append(f"CPU pinning not granted ({type(e).__name__}: {e})")
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    for msg in notes:
+        warnings.warn(f"--realtime: {msg}", RuntimeWarning, stacklevel=3)
+    try:
+        yield RealtimeStatus(requested=True, sched_fifo=fifo, priority=prio if fifo else None,
+                             cpu=pinned, gc_disabled=True, warnings=tuple(notes))
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+        gc.unfreeze()
+        if fifo and old_policy is not None:
+            try:
+                os.sched_setscheduler(0, old_policy, old_param)
+            except OSError:
+                pass
+        if pinned is not None and old_affinity is not None:
+            try:
+                os.sched_setaffinity(0, old_affinity)
+            except OSError:
+                pass

@@ -1,0 +1,616 @@
+"""The hardware-in-the-loop runner: read -> controller.step(r, y) -> limit -> write -> log.
+
+Seed 001 chapters 3.5-3.6 and 5.7: the controller verified off-line is applied to the rig
+through a DAQ card, swapped by replacing one component, while its signals are monitored,
+logged and fed to identification. :func:`run` does this for any Controller (PID,
+CascadePID, LTIController) against any IOBackend (virtual rig, UDP rig server, NI card).
+
+Command convention
+------------------
+The controller's output ``u`` is the valve command as a *deviation from the valve's closed
+centre* in volts (``servotune.controllers.pid``), so a controller tuned on an identified
+model around the centre runs unchanged. Each tick the runner writes the absolute command::
+
+    v_k = clip(io.safe_volts + (u_k + d_k), v_min, v_max)
+
+with ``io.safe_volts`` = 5 V for the seed's 5/3 valve, ``[v_min, v_max]`` = 0-10 V
+(:class:`~servotune.hil.safety.SafetyConfig`), and ``d_k`` the optional *load disturbance*:
+volts added to the controller's command at the valve, the "small disturbance" of seed 001
+Figs. 5.22, 5.26, 5.31 and 5.33. ``y`` is the position in engineering units (cm on the
+rig) through the backend's :class:`~servotune.hil.io.base.Calibration`.
+
+Tick order and timing
+---------------------
+For tick ``k`` (due at ``k / rate_hz`` s): wait for the deadline, check timing (overrun),
+``read()`` (link and sensor checks), ``u_k = controller.step(r_k, y_k)``, limit, ``write``,
+then the work that may use the slack of the period: log row, on-line identification update,
+status line. The clocks and the overrun policy (skip missed ticks and count them) are in
+:mod:`servotune.hil.clock`; the fault paths in :mod:`servotune.hil.safety`. On every exit
+-- end of the profile, a fault, Ctrl-C, SIGTERM, an exception -- the backend is driven to
+its safe state, the log is flushed and closed and the summary JSON written.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from servotune._checks import check_positive_float
+from servotune.hil.clock import (
+    DEFAULT_SPIN,
+    ExternalClock,
+    RealtimeStatus,
+    SimulatedClock,
+    Ticker,
+    realtime,
+)
+from servotune.hil.io.base import LinkLost
+from servotune.hil.log import LogWriter, summary_path_for, table57_stats, write_summary
+from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
+
+__all__ = ["RunResult", "run", "disturbance_signal", "reference_signal", "EXIT_CODES"]
+
+#: process exit code per exit reason (the CLI returns these)
+EXIT_CODES = {"completed": 0, "fault": 3, "interrupt": 130, "terminate": 143}
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """One HIL run, as :func:`run` returns it.
+
+    Attributes
+    ----------
+    t, r, y, u, v, d : ndarray (samples,)
+        Tick time (nominal, s), reference, measured position, controller output (deviation,
+        V), absolute command written (V) and load disturbance (V) of each executed tick.
+        Skipped ticks (overruns) have no row; a tick where the link was lost has ``y`` = nan.
+    lateness : ndarray (samples,)
+        Wake-up lateness of each tick (s).
+    work : ndarray (samples,)
+        Time from wake-up to the end of the tick's work: read, controller, write, log (s).
+    samples : int
+        Ticks executed.
+    missed : int
+        Deadlines skipped by the overrun policy.
+    clamped : int
+        Ticks whose command hit the 0-10 V limits.
+    fault : Fault or None
+        The safety path that stopped the run (name, time, detail).
+    exit_reason : {"completed", "fault", "interrupt", "terminate"}
+    rate_hz : float
+    elapsed : float
+        Wall time of the loop (s).
+    log_path, summary_path, ident_path : Path or None
+    ident_model : python-control model or None
+        The on-line RLS estimate at the end of the run.
+    realtime : RealtimeStatus
+    info : dict
+        Controller, backend, safety configuration, reference/disturbance descriptions.
+    """
+
+    t: np.ndarray
+    r: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    d: np.ndarray
+    lateness: np.ndarray
+    work: np.ndarray
+    samples: int
+    missed: int
+    clamped: int
+    fault: Fault | None
+    exit_reason: str
+    rate_hz: float
+    elapsed: float
+    log_path: Path | None = None
+    summary_path: Path | None = None
+    ident_path: Path | None = None
+    ident_model: Any = None
+    realtime: RealtimeStatus = field(default_factory=lambda: RealtimeStatus(requested=False))
+    info: dict = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        """0 completed, 3 safety fault, 130 SIGINT, 143 SIGTERM."""
+        return EXIT_CODES[self.exit_reason]
+
+    @property
+    def e(self) -> np.ndarray:
+        """Tracking error ``r - y``."""
+        return self.r - self.y
+
+    def stats(self) -> dict[str, Any]:
+        """The numbers of the summary JSON (timing, faults, seed 001 Table 5.7 statistics)."""
+        late_us = self.lateness * 1e6
+        work_us = self.work * 1e6
+
+        def pct(a: np.ndarray) -> dict[str, float]:
+            if a.size == 0:
+                return {"p50": math.nan, "p99": math.nan, "max": math.nan, "mean": math.nan}
+            p50, p99 = np.percentile(a, [50, 99])
+            return {"p50": float(p50), "p99": float(p99), "max": float(a.max()),
+                    "mean": float(a.mean())}
+
+        e = self.e
+        total = self.samples + self.missed
+        return {
+            "samples": self.samples,
+            "rate_hz": self.rate_hz,
+            "duration_s": float(self.t[-1]) if self.samples else 0.0,
+            "elapsed_s": self.elapsed,
+            "lateness_us": pct(late_us),
+            "work_us": pct(work_us),
+            "deadline_misses": self.missed,
+            "miss_fraction": self.missed / total if total else 0.0,
+            "overrun_policy": "skip missed ticks, count them",
+            "clamped_ticks": self.clamped,
+            "fault": self.fault.to_dict() if self.fault else None,
+            "exit_reason": self.exit_reason,
+            "exit_code": self.exit_code,
+            "tracking": {"y": table57_stats(self.y), "abs_e": table57_stats(np.abs(e)),
+                         "rms_e": float(np.sqrt(np.nanmean(e**2))) if self.samples
+                         else math.nan},
+            "realtime": self.realtime.to_dict(),
+            "log": str(self.log_path) if self.log_path else None,
+            "ident_model": str(self.ident_path) if self.ident_path else None,
+            **self.info,
+        }
+
+    def summary(self) -> str:
+        s = self.stats()
+        lat, work = s["lateness_us"], s["work_us"]
+        ty, te = s["tracking"]["y"], s["tracking"]["abs_e"]
+        lines = [
+            f"HIL run: {self.exit_reason}"
+            + (f" ({self.fault})" if self.fault else ""),
+            f"  samples {self.samples} at {self.rate_hz:g} Hz ({s['duration_s']:.3f} s of "
+            f"profile in {self.elapsed:.3f} s wall)",
+            f"  lateness p50 {lat['p50']:.1f} us  p99 {lat['p99']:.1f} us  "
+            f"max {lat['max']:.1f} us; deadline misses {self.missed} "
+            f"({100 * s['miss_fraction']:.3f} %)",
+            f"  work per tick p50 {work['p50']:.1f} us  p99 {work['p99']:.1f} us; "
+            f"clamped ticks {self.clamped}",
+            "  Table 5.7     min        max        mean       std",
+            f"    y       {ty['min']:10.5g} {ty['max']:10.5g} {ty['mean']:10.5g} "
+            f"{ty['std']:10.5g}",
+            f"    |e|     {te['min']:10.5g} {te['max']:10.5g} {te['mean']:10.5g} "
+            f"{te['std']:10.5g}",
+        ]
+        if self.log_path:
+            lines.append(f"  log {self.log_path}")
+        if self.summary_path:
+            lines.append(f"  summary {self.summary_path}")
+        if self.ident_path:
+            lines.append(f"  on-line RLS model {self.ident_path}")
+        return "\n".join(lines)
+
+    def plot(self):
+        """Figure: reference and position, command, lateness histogram."""
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(3, 1, figsize=(8, 8), constrained_layout=True)
+        ax = axes[0]
+        ax.plot(self.t, self.r, label="r (reference)")
+        ax.plot(self.t, self.y, label="y (measured)")
+        if self.fault:
+            ax.axvline(self.fault.time, color="red", ls="--", label=f"fault: {self.fault.name}")
+        ax.set_ylabel("position")
+        ax.legend(loc="best")
+        axes[1].plot(self.t, self.v, label="v (valve, absolute)")
+        if np.any(self.d):
+            axes[1].plot(self.t, self.d, label="d (load disturbance)")
+        axes[1].set_ylabel("volts")
+        axes[1].set_xlabel("t (s)")
+        axes[1].legend(loc="best")
+        axes[2].hist(self.lateness * 1e6, bins=100, log=True)
+        axes[2].set_xlabel("lateness (us)")
+        axes[2].set_ylabel("ticks")
+        return fig
+
+
+def reference_signal(reference: Any, n: int, period: float) -> np.ndarray:
+    """The reference as ``n`` samples at ``period``.
+
+    ``reference`` is an array (one sample per tick; shorter ones hold their last value), a
+    ``(t, r)`` pair (interpolated onto the tick grid), a callable ``r(t)`` on the tick
+    times, a number, or a profile name for :func:`servotune.signals.reference`.
+    """
+    t = np.arange(n) * period
+    if isinstance(reference, str):
+        from servotune.signals import reference as profile
+
+        _, r = profile(reference, (n - 1) * period, period)
+        return _fit_length(np.asarray(r, dtype=float), n, "reference")
+    if callable(reference):
+        r = np.broadcast_to(np.asarray(reference(t), dtype=float), (n,)).copy()
+    elif isinstance(reference, tuple) and len(reference) == 2:
+        tr, rr = (np.asarray(a, dtype=float) for a in reference)
+        if tr.ndim != 1 or tr.shape != rr.shape or tr.size < 2:
+            raise ValueError("reference: a (t, r) pair needs two 1-D arrays of equal length")
+        r = np.interp(t, tr, rr)
+    elif np.ndim(reference) == 0:
+        r = np.full(n, float(reference))
+    else:
+        r = _fit_length(np.asarray(reference, dtype=float), n, "reference")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reference: non-finite values")
+    return r
+
+
+def _fit_length(a: np.ndarray, n: int, name: str) -> np.ndarray:
+    if a.ndim != 1 or a.size == 0:
+        raise ValueError(f"{name}: expected a 1-D array, got shape {a.shape}")
+    if a.size >= n:
+        return a[:n].copy()
+    return np.concatenate([a, np.full(n - a.size, a[-1])])
+
+
+def disturbance_signal(spec: Any, n: int, period: float) -> np.ndarray:
+    """Load disturbance ``d_k`` (volts at the valve) for ``n`` ticks.
+
+    ``spec`` is None (zero), an array / ``(t, d)`` pair / callable / number as for
+    :func:`reference_signal`, or a string:
+
+    - ``"step:AMP@T"``: ``AMP`` volts from ``T`` seconds on;
+    - ``"pulse:AMP@T:WIDTH"``: ``AMP`` volts during ``[T, T + WIDTH)``;
+    - ``"none"``.
+    """
+    if spec is None:
+        return np.zeros(n)
+    if isinstance(spec, str):
+        return _parse_disturbance(spec, n, period)
+    return reference_signal(spec, n, period)
+
+
+def _parse_disturbance(spec: str, n: int, period: float) -> np.ndarray:
+    s = spec.strip().lower()
+    t = np.arange(n) * period
+    if s in ("", "none", "0"):
+        return np.zeros(n)
+    msg = (f"disturbance: expected 'step:AMP@T' or 'pulse:AMP@T:WIDTH' (volts, seconds), "
+           f"got {spec!r}")
+    kind, _, rest = s.partition(":")
+    if kind not in ("step", "pulse") or "@" not in rest:
+        raise ValueError(msg)
+    amp_s, _, when = rest.partition("@")
+    parts = when.split(":")
+    try:
+        amp = float(amp_s)
+        t0 = float(parts[0])
+        width = float(parts[1]) if kind == "pulse" and len(parts) == 2 else None
+    except ValueError:
+        raise ValueError(msg) from None
+    if (kind == "pulse") != (width is not None) or (kind == "step" and len(parts) != 1):
+        raise ValueError(msg)
+    if not (math.isfinite(amp) and math.isfinite(t0) and t0 >= 0):
+        raise ValueError(msg)
+    # half a period of slack so "@0.5" switches on the tick at 0.5 s despite rounding
+    on = t >= t0 - 0.5 * period
+    if width is not None:
+        if not (math.isfinite(width) and width > 0):
+            raise ValueError(msg)
+        on &= t < t0 + width - 0.5 * period
+    return np.where(on, amp, 0.0)
+
+
+class _Signals:
+    """SIGINT / SIGTERM -> a flag the loop polls (main thread only; restored afterwards)."""
+
+    def __init__(self, enable: bool) -> None:
+        self.enable = enable and threading.current_thread() is threading.main_thread()
+        self.reason: str | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum, frame) -> None:
+        self.reason = "interrupt" if signum == signal.SIGINT else "terminate"
+
+    def __enter__(self) -> _Signals:
+        if self.enable:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _choose_clock(clock: Any, io: Any, period: float, spin: float):
+    if clock is None:
+        if getattr(io, "lockstep", False):
+            return SimulatedClock(period)
+        if getattr(io, "paces_loop", False):
+            return ExternalClock(period)
+        return Ticker(period, spin=spin)
+    if isinstance(clock, str):
+        if clock == "simulated":
+            return SimulatedClock(period)
+        if clock == "realtime":
+            return Ticker(period, spin=spin)
+        if clock == "external":
+            return ExternalClock(period)
+        raise ValueError(f"clock: expected 'realtime', 'simulated' or 'external', got {clock!r}")
+    if not (hasattr(clock, "start") and hasattr(clock, "wait")):
+        raise TypeError("clock: expected a clock object with start() and wait()")
+    return clock
+
+
+def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
+        duration: float | None = None, safety: SafetyConfig | dict | None = None,
+        log: str | Path | None = None, online_ident: Any = None, disturbance: Any = None,
+        clock: Any = None, realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
+        status: Callable[[float, float, float, float, float], None] | None = None,
+        status_every: float = 0.25, handle_signals: bool = True,
+        info: dict | None = None) -> RunResult:
+    """Run ``controller`` against the rig behind ``io`` along ``reference`` at ``rate_hz``.
+
+    Parameters
+    ----------
+    controller : Controller
+        Any object of the Controller protocol; ``controller.dt`` must equal ``1 / rate_hz``.
+        It is reset first and stepped once per executed tick.
+    io : IOBackend or str
+        An unopened backend (the runner opens and closes it) or a rig spec for
+        :func:`servotune.hil.io.open_backend` (``"virtual"``, ``"udp://127.0.0.1:5555"``,
+        ``"nidaqmx:Dev1/ai0,Dev1/ao0"``).
+    reference : array, (t, r) pair, callable, number or profile name
+        See :func:`reference_signal`; profile names (``"step"``, ``"ramp"``, ``"speed"``,
+        ``"multi-speed"``) need ``duration``.
+    rate_hz : float
+        Loop rate (seed 001: 1 kHz).
+    duration : float, optional
+        Seconds of profile; the run has ``round(duration * rate_hz) + 1`` ticks. Default: one
+        tick per reference sample.
+    safety : SafetyConfig or dict, optional
+        Limits and fault thresholds (default :class:`SafetyConfig`).
+    log : path, optional
+        ``*.csv`` or ``*.parquet`` log; the summary goes to ``<stem>.summary.json`` and the
+        on-line model to ``<stem>.rls.json``.
+    online_ident : object, optional
+        Updated every tick with ``update(u_k, y_k)``, ``u_k = v_k - safe_volts`` the valve
+        deviation actually applied (after limits, with the disturbance) and ``y_k`` the
+        position; its ``model_`` is saved at the end (e.g. ``servotune.ident.RLS``).
+    disturbance : str, array, callable or number, optional
+        Load disturbance in volts added to the command (:func:`disturbance_signal`).
+    clock : {"realtime", "simulated", "external"} or clock object, optional
+        Default: simulated for a lockstep virtual rig, external for a backend that paces the
+        loop (hardware-timed DAQ), otherwise the wall-clock :class:`Ticker`.
+    realtime_mode : bool
+        SCHED_FIFO, CPU pinning and GC off for the loop (:func:`servotune.hil.clock.realtime`);
+        warns and continues where not permitted.
+    spin : float
+        Busy-wait margin of the Ticker (s).
+    status : callable, optional
+        ``status(t, r, y, u, lateness)`` every ``status_every`` seconds of profile (the CLI's
+        live status line).
+    handle_signals : bool
+        Turn SIGINT / SIGTERM into a safe stop (main thread only).
+    info : dict, optional
+        Extra entries for the summary JSON.
+
+    Returns
+    -------
+    RunResult
+        ``exit_reason`` says why the run ended; the summary JSON holds the same numbers.
+
+    Notes
+    -----
+    Seed 001 Table 5.7 compares min, max, mean and std of simulated and experimental
+    responses; ``RunResult.stats()["tracking"]`` gives them for ``y`` and for ``|r - y|``.
+    """
+    rate_hz = check_positive_float("rate_hz", rate_hz)
+    period = 1.0 / rate_hz
+    cdt = getattr(controller, "dt", None)
+    if cdt is None or not callable(getattr(controller, "step", None)):
+        raise TypeError("controller: expected a Controller (dt, reset(), step(r, y))")
+    if abs(float(cdt) - period) > 1e-9 * period:
+        raise ValueError(f"rate_hz: the controller runs at dt = {cdt:g} s but the loop period "
+                         f"is {period:g} s; retune or pass rate_hz = {1 / float(cdt):g}")
+    if duration is not None:
+        duration = check_positive_float("duration", duration)
+        n = int(round(duration * rate_hz)) + 1
+    elif isinstance(reference, str) or callable(reference) or np.ndim(reference) == 0:
+        raise ValueError("duration: required with a profile name, callable or constant "
+                         "reference")
+    elif isinstance(reference, tuple) and len(reference) == 2:
+        n = int(round(float(np.asarray(reference[0])[-1]) * rate_hz)) + 1
+    else:
+        n = int(np.asarray(reference).shape[0])
+    if n < 1:
+        raise ValueError("reference: empty")
+    r_arr = reference_signal(reference, n, period)
+    d_arr = disturbance_signal(disturbance, n, period)
+    if isinstance(safety, dict):
+        safety = SafetyConfig.from_dict(safety)
+    cfg = safety or SafetyConfig()
+    backend_name = io if isinstance(io, str) else type(io).__name__
+    if isinstance(io, str):
+        from servotune.hil.io import open_backend
+
+        io = open_backend(io, rate_hz=rate_hz)
+    for attr in ("open", "read", "write", "safe_state", "close"):
+        if not callable(getattr(io, attr, None)):
+            raise TypeError(f"io: expected an IOBackend, {type(io).__name__} has no {attr}()")
+    calibration = getattr(io, "calibration", None)
+    if calibration is None:
+        from servotune.hil.io.base import Calibration
+
+        calibration = Calibration()
+    safe = float(io.safe_volts)
+    monitor = SafetyMonitor(cfg, calibration, period, safe)
+    tick_clock = _choose_clock(clock, io, period, spin)
+    log_path = Path(log) if log is not None else None
+    n_status = max(1, int(round(status_every * rate_hz)))
+
+    T = np.empty(n)
+    R = np.empty(n)
+    Y = np.empty(n)
+    U = np.empty(n)
+    V = np.empty(n)
+    D = np.empty(n)
+    L = np.empty(n)
+    W = np.empty(n)
+    i = 0
+    missed_total = 0
+    fault: Fault | None = None
+    exit_reason = "completed"
+    writer: LogWriter | None = None
+    rt_status = RealtimeStatus(requested=realtime_mode)
+    ident_error: str | None = None
+    perf_ns = time.perf_counter_ns
+    controller.reset()
+    t_start = time.perf_counter()
+    with _Signals(handle_signals) as sigs:
+        try:
+            io.open()
+            n_ch = None
+            if log_path is not None:
+                extra = int(getattr(io, "n_channels", 1)) - 1
+                cols = ["t", "r", "y", "u", "v", "d", "lateness_us"] + \
+                    [f"y{j}" for j in range(1, extra + 1)]
+                n_ch = extra + 1
+                writer = LogWriter(log_path, cols, rate_hz=rate_hz)
+            with realtime(realtime_mode) as rt_status:
+                v_prev = safe
+                u_prev = 0.0
+                tick_clock.start()
+                while True:
+                    tick = tick_clock.wait()
+                    wake = perf_ns()
+                    k = tick.index
+                    if k >= n:
+                        missed_total += max(0, n - (k - tick.missed))
+                        break
+                    missed_total += tick.missed
+                    tk = tick.t
+                    if sigs.reason:
+                        exit_reason = sigs.reason
+                        fault = Fault(sigs.reason, tk, "SIGINT (Ctrl-C)" if sigs.reason ==
+                                      "interrupt" else "SIGTERM")
+                        break
+                    fault = monitor.check_timing(tk, tick.missed)
+                    if fault:
+                        break
+                    rk = r_arr[k]
+                    dk = d_arr[k]
+                    try:
+                        meas = np.asarray(io.read(), dtype=float).reshape(-1)
+                    except LinkLost as e:
+                        fault = monitor.check_link_lost(tk, e)
+                        if fault:
+                            break
+                        # hold the last command for this period; the controller is not
+                        # stepped on a sample it did not get
+                        io.write(v_prev)
+                        T[i], R[i], Y[i], U[i], V[i], D[i] = tk, rk, math.nan, u_prev, v_prev, dk
+                        L[i] = tick.lateness
+                        W[i] = (perf_ns() - wake) * 1e-9
+                        if writer is not None:
+                            writer.append((tk, rk, math.nan, u_prev, v_prev, dk,
+                                           tick.lateness * 1e6) + (math.nan,) * (n_ch - 1))
+                        i += 1
+                        continue
+                    monitor.link_ok()
+                    fault = monitor.check_measurement(tk, meas, v_prev)
+                    if fault:
+                        break
+                    yk = float(meas[0])
+                    try:
+                        uk = float(controller.step(rk, yk if meas.size == 1 else meas))
+                    except Exception as e:  # any failure of the law is a safety stop
+                        fault = Fault("controller", tk, f"controller.step raised "
+                                      f"{type(e).__name__}: {e}")
+                        break
+                    if not math.isfinite(uk):
+                        fault = Fault("controller", tk, f"non-finite command u = {uk}")
+                        break
+                    vk = monitor.limit(safe + (uk + dk))
+                    io.write(vk)
+                    T[i], R[i], Y[i], U[i], V[i], D[i] = tk, rk, yk, uk, vk, dk
+                    L[i] = tick.lateness
+                    if writer is not None:
+                        row = (tk, rk, yk, uk, vk, dk, tick.lateness * 1e6)
+                        writer.append(row if meas.size == 1 else row + tuple(meas[1:n_ch]))
+                    if online_ident is not None:
+                        try:
+                            online_ident.update(vk - safe, yk)
+                        except Exception as e:  # identification must not stop the rig
+                            ident_error = f"{type(e).__name__}: {e}"
+                            online_ident = None
+                    if status is not None and i % n_status == 0:
+                        status(tk, rk, yk, uk, tick.lateness)
+                    W[i] = (perf_ns() - wake) * 1e-9
+                    v_prev, u_prev = vk, uk
+                    i += 1
+        except KeyboardInterrupt:
+            exit_reason = "interrupt"
+            fault = Fault("interrupt", T[i - 1] if i else 0.0, "KeyboardInterrupt")
+        except LinkLost as e:  # raised by write() or open(): the rig is gone
+            fault = Fault("link_lost", T[i - 1] if i else 0.0, str(e))
+        except Exception as e:
+            fault = Fault("backend", T[i - 1] if i else 0.0, f"{type(e).__name__}: {e}")
+        finally:
+            try:
+                io.safe_state()
+            finally:
+                try:
+                    io.close()
+                finally:
+                    if writer is not None:
+                        writer.close()
+    elapsed = time.perf_counter() - t_start
+    if fault is not None and exit_reason == "completed":
+        exit_reason = "fault"
+
+    ident_model = None
+    ident_path = None
+    if online_ident is not None:
+        ident_model = getattr(online_ident, "model_", None)
+        if ident_model is not None and log_path is not None:
+            from servotune.models.io import save_plant
+
+            ident_path = log_path.with_name(log_path.stem + ".rls.json")
+            try:
+                save_plant(ident_model, ident_path)
+            except Exception as e:  # a model that cannot be written must not hide the run
+                ident_error = f"saving {ident_path}: {type(e).__name__}: {e}"
+                ident_path = None
+
+    run_info = {"controller": _controller_dict(controller), "backend": backend_name,
+                "safety": cfg.to_dict(), "safe_volts": safe,
+                "disturbance": disturbance if isinstance(disturbance, str | None) else "array"}
+    if ident_error:
+        run_info["ident_error"] = ident_error
+    run_info.update(info or {})
+    result = RunResult(t=T[:i].copy(), r=R[:i].copy(), y=Y[:i].copy(), u=U[:i].copy(),
+                       v=V[:i].copy(), d=D[:i].copy(), lateness=L[:i].copy(), work=W[:i].copy(),
+                       samples=i, missed=missed_total, clamped=monitor.clamped, fault=fault,
+                       exit_reason=exit_reason, rate_hz=rate_hz, elapsed=elapsed,
+                       log_path=log_path, ident_path=ident_path, ident_model=ident_model,
+                       realtime=rt_status, info=run_info)
+    if log_path is not None:
+        sp = write_summary(summary_path_for(log_path), result.stats())
+        result = _replace(result, summary_path=sp)
+    return result
+
+
+def _replace(result: RunResult, **kw: Any) -> RunResult:
+    from dataclasses import replace
+
+    return replace(result, **kw)
+
+
+def _controller_dict(controller: Any) -> dict | str:
+    try:
+        return controller.to_dict()
+    except Exception:  # a stand-in without to_dict still runs
+        return type(controller).__name__

@@ -1,0 +1,213 @@
+"""Safety layer of the HIL loop: output limits and the faults that put the rig in its safe state.
+
+Seed 001 (section 6.1) names safety as a reason for HIL: an aggressive gain set by mistake
+"may harm anyone in the scene or cause a potential damage to the components". The runner
+checks every tick, in this order, and on the first fault drives the backend to its safe
+state (valve centre, 5 V on the seed's 5/3 valve), stops, flushes the log and records the
+:class:`Fault`:
+
+==================  =========================================================================
+name                fires when
+==================  =========================================================================
+``link_lost``       the backend raised ``LinkLost`` for more than ``link_lost_periods``
+                    consecutive periods (the rig stopped answering)
+``overrun``         ``max_missed`` or more consecutive deadlines were missed
+``sensor_nan``      a measurement is NaN or infinite
+``sensor_range``    a measurement is outside the backend calibration's volt range
+                    (broken wire, shorted potentiometer)
+``soft_limit``      the position leaves ``[y_min, y_max]`` (engineering units)
+``sensor_frozen``   the measurement has not changed by more than ``frozen_tol`` for
+                    ``frozen_time`` s while the valve was open (``|v - safe| > open_band``)
+``controller``      the controller raised or returned a non-finite command
+``interrupt``       SIGINT (Ctrl-C) arrived
+``terminate``       SIGTERM arrived
+==================  =========================================================================
+
+The command limit is not a fault: every command is clamped to ``[v_min, v_max]`` (0-10 V for
+the seed's valve) before it is written, and the number of clamped ticks is reported.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from servotune._checks import check_finite_float, check_nonneg_float, check_positive_int
+from servotune.hil.io.base import Calibration
+
+__all__ = ["Fault", "SafetyConfig", "SafetyMonitor", "FAULT_NAMES"]
+
+FAULT_NAMES = ("link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
+               "sensor_frozen", "controller", "interrupt", "terminate")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Which safety path fired, when (s since the start of the run) and why."""
+
+    name: str
+    time: float
+    detail: str
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "time": self.time, "detail": self.detail}
+
+    def __str__(self) -> str:
+        return f"{self.name} at t = {self.time:.4f} s: {self.detail}"
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits of the safety layer (defaults for the seed 001 rig, 100 mm stroke in cm).
+
+    Parameters
+    ----------
+    v_min, v_max : float
+        Absolute actuator command limits (V); the seed's valve takes 0-10 V.
+    y_min, y_max : float or None
+        Position soft limits in engineering units; None disables that side. Defaults keep
+        the piston 5 mm away from both end stops of the 0-10 cm stroke.
+    frozen_time : float
+        Seconds the sensor may stay unchanged while the valve is open; 0 disables the check.
+        0.5 s: long enough that stiction at a small opening (the PID integrator needs time
+        to break it loose) is not mistaken for a dead sensor.
+    frozen_tol : float
+        Changes up to this size (units) count as "unchanged"; 0 means bit-identical.
+    open_band : float
+        The valve counts as open when ``|v - safe_volts| > open_band`` (V).
+    max_missed : int
+        Consecutive missed deadlines that trip ``overrun`` (10 = 10 ms blind at 1 kHz).
+    link_lost_periods : int
+        A link silent for more than this many periods trips ``link_lost``.
+    """
+
+    v_min: float = 0.0
+    v_max: float = 10.0
+    y_min: float | None = 0.5
+    y_max: float | None = 9.5
+    frozen_time: float = 0.5
+    frozen_tol: float = 0.0
+    open_band: float = 1.0
+    max_missed: int = 10
+    link_lost_periods: int = 3
+
+    def __post_init__(self) -> None:
+        v_min = check_finite_float("v_min", self.v_min)
+        v_max = check_finite_float("v_max", self.v_max)
+        if v_min >= v_max:
+            raise ValueError(f"v_max: expected > v_min ({v_min}), got {v_max}")
+        for name in ("y_min", "y_max"):
+            val = getattr(self, name)
+            if val is not None:
+                check_finite_float(name, val)
+        if self.y_min is not None and self.y_max is not None and self.y_min >= self.y_max:
+            raise ValueError(f"y_max: expected > y_min ({self.y_min}), got {self.y_max}")
+        check_nonneg_float("frozen_time", self.frozen_time)
+        check_nonneg_float("frozen_tol", self.frozen_tol)
+        check_nonneg_float("open_band", self.open_band)
+        check_positive_int("max_missed", self.max_missed)
+        check_positive_int("link_lost_periods", self.link_lost_periods)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SafetyConfig:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"safety: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+class SafetyMonitor:
+    """Per-tick checks of :class:`SafetyConfig` (state: frozen-sensor and miss counters).
+
+    Each ``check_*`` returns a :class:`Fault` or None; the runner acts on the first fault.
+    """
+
+    def __init__(self, config: SafetyConfig, calibration: Calibration, period: float,
+                 safe_volts: float) -> None:
+        self.config = config
+        self.calibration = calibration
+        self.period = float(period)
+        self.safe_volts = float(safe_volts)
+        if not config.v_min <= self.safe_volts <= config.v_max:
+            raise ValueError(f"safe_volts: {self.safe_volts} V is outside the command limits "
+                             f"[{config.v_min}, {config.v_max}] V")
+        self._frozen_ticks = (int(math.ceil(config.frozen_time / self.period))
+                              if config.frozen_time > 0 else 0)
+        self.reset()
+
+    def reset(self) -> None:
+        self._missed_run = 0
+        self._lost_run = 0
+        self._last_y = math.nan
+        self._same = 0
+        self.clamped = 0
+
+    def limit(self, v: float) -> float:
+        """Clamp an absolute command to ``[v_min, v_max]`` (counts the clamped ticks)."""
+        c = self.config
+        if v < c.v_min:
+            self.clamped += 1
+            return c.v_min
+        if v > c.v_max:
+            self.clamped += 1
+            return c.v_max
+        return v
+
+    def check_timing(self, t: float, missed: int) -> Fault | None:
+        """Overrun: consecutive missed deadlines (a tick on time resets the count)."""
+        self._missed_run = self._missed_run + missed if missed else 0
+        if self._missed_run >= self.config.max_missed:
+            return Fault("overrun", t, f"{self._missed_run} consecutive deadlines missed "
+                         f"(limit {self.config.max_missed}, period "
+                         f"{self.period * 1e3:g} ms)")
+        return None
+
+    def link_ok(self) -> None:
+        self._lost_run = 0
+
+    def check_link_lost(self, t: float, error: BaseException) -> Fault | None:
+        """One more period without an answer from the rig."""
+        self._lost_run += 1
+        if self._lost_run > self.config.link_lost_periods:
+            return Fault("link_lost", t, f"no answer from the rig for {self._lost_run} periods "
+                         f"(> {self.config.link_lost_periods}): {error}")
+        return None
+
+    def check_measurement(self, t: float, y: np.ndarray, v_prev: float) -> Fault | None:
+        """Sensor NaN, out of calibrated range, position soft limits, frozen sensor.
+
+        ``y`` is the measurement vector in engineering units, ``v_prev`` the command that was
+        on the valve during the last period (what moves the piston into this sample).
+        """
+        if not np.all(np.isfinite(y)):
+            return Fault("sensor_nan", t, f"non-finite measurement {y.tolist()}")
+        cal = self.calibration
+        volts = cal.to_volts(y)
+        if not cal.in_range(volts):
+            return Fault("sensor_range", t, f"sensor reads {np.round(volts, 4).tolist()} V, "
+                         f"outside the calibrated range [{cal.v_min}, {cal.v_max}] V")
+        c = self.config
+        pos = float(y[0])
+        if c.y_min is not None and pos < c.y_min:
+            return Fault("soft_limit", t, f"position {pos:.4g} {cal.unit} below the soft "
+                         f"limit {c.y_min:g} {cal.unit}")
+        if c.y_max is not None and pos > c.y_max:
+            return Fault("soft_limit", t, f"position {pos:.4g} {cal.unit} above the soft "
+                         f"limit {c.y_max:g} {cal.unit}")
+        if self._frozen_ticks:
+            valve_open = abs(v_prev - self.safe_volts) > c.open_band
+            if valve_open and abs(pos - self._last_y) <= c.frozen_tol:
+                self._same += 1
+            else:
+                self._same = 0
+            self._last_y = pos
+            if self._same >= self._frozen_ticks:
+                return Fault("sensor_frozen", t, f"position stuck at {pos:.6g} {cal.unit} for "
+                             f"{self._same * self.period:.3g} s with the valve open "
+                             f"(|v - {self.safe_volts:g} V| > {c.open_band:g} V)")
+        return None
