@@ -660,23 +660,28 @@ class PneumaticRig:
         self.reset()
 
     # pickling: the deque and generator pickle by themselves; nothing else to do
-    def reset(self, position: float | None = None) -> float:
+    def reset(self, position: float | None = None, *,
+              pressures: tuple[float, float] | None = None) -> float:
         """Back to rest at ``position`` (m, default the constructor's), valve centred.
 
-        Both chambers start at the centre-leakage equilibrium pressure of the closed valve,
-        the piston stuck. Returns the first sensor sample (V). The noise generator restarts
-        from ``seed``, so a reset rig repeats its run exactly.
+        Both chambers start at the centre-leakage equilibrium pressure of the closed valve
+        (or at ``pressures = (p_a, p_b)`` in Pa, e.g. from :meth:`equilibrium`), the piston
+        stuck. Returns the first sensor sample (V). The noise generator restarts from
+        ``seed``, so a reset rig repeats its run exactly.
         """
         if position is not None:
             self.x0 = check_finite_float("position", position)
             if not 0.0 <= self.x0 <= self.params.cylinder.stroke:
                 raise ValueError(f"position: expected in [0, {self.params.cylinder.stroke}] "
                                  f"m, got {self.x0}")
-        p_eq = self._centre_pressure()
+        if pressures is None:
+            pa = pb = self._centre_pressure()
+        else:
+            pa, pb = (check_positive_float("pressures", p) for p in pressures)
         st = np.zeros(_NSTATE)
         st[_X] = self.x0
-        st[_PA] = p_eq
-        st[_PB] = p_eq
+        st[_PA] = pa
+        st[_PB] = pb
         st[_STUCK] = 1.0
         self._st = st
         self.t = 0.0
