@@ -20,7 +20,7 @@ from scipy import stats
 from servotune._checks import check_1d_finite, check_positive_int
 
 __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
-           "ValidationReport", "order_scan", "OrderScan", "margins", "pole_zero_table",
+           "ValidationReport", "simulate_ic", "order_scan", "OrderScan", "margins", "pole_zero_table",
            "parse_orders"]
 
 
@@ -163,12 +163,28 @@ def pole_zero_table(sys, decimals: int = 4) -> str:
     return f"poles: {fmt(sys.poles())}\nzeros: {fmt(sys.zeros())}"
 
 
-def _sim(model, u: np.ndarray) -> np.ndarray:
-    import control as ct
+def simulate_ic(sys, u, y=None) -> np.ndarray:
+    """Free-run output of the discrete SISO ``sys`` for input ``u``.
 
-    if hasattr(model, "simulate"):
-        return model.simulate(u)
-    return ct.forced_response(model, U=u).outputs.ravel()
+    With ``y`` given, the initial state is the least-squares fit of the free response to
+    ``y - forced response`` (MATLAB ``compare`` with estimated initial conditions): a
+    validation segment cut from a running record does not start at rest, and a zero
+    initial state would charge the model for the cut (the "high error at the beginning"
+    of seed 001 Fig. 5.7).
+    """
+    import scipy.signal as sig
+
+    num = np.asarray(sys.num[0][0], float)
+    den = np.asarray(sys.den[0][0], float)
+    u = np.asarray(u, float)
+    y_forced = sig.lfilter(num, den, u)
+    n = max(den.size, num.size) - 1
+    if y is None or n == 0:
+        return y_forced
+    zero = np.zeros(u.size)
+    free = np.column_stack([sig.lfilter(num, den, zero, zi=np.eye(n)[i])[0] for i in range(n)])
+    x0, *_ = np.linalg.lstsq(free, np.asarray(y, float) - y_forced, rcond=None)
+    return y_forced + free @ x0
 
 
 @dataclass(frozen=True)
@@ -248,20 +264,25 @@ class ValidationReport:
         return fig
 
 
-def validate(model, u, y, *, t=None, max_lag: int = 25) -> ValidationReport:
+def validate(model, u, y, *, t=None, max_lag: int = 25,
+             initial: str = "estimate") -> ValidationReport:
     """Validate ``model`` (an ident estimator or a discrete python-control system) on u, y.
 
     For an ARX/RLS estimator the one-step prediction uses its ``predict``; for an
     output-error model or a bare transfer function the one-step prediction of an OE
     structure is the simulation itself. Residuals are those of the criterion the model
     was fitted with (one-step for ARX, simulation for output error).
+    ``initial="estimate"`` (default) fits the initial state of the simulation to the data
+    (:func:`simulate_ic`); ``"zero"`` simulates from rest.
     """
+    if initial not in ("estimate", "zero"):
+        raise ValueError(f"initial: expected 'estimate' or 'zero', got {initial!r}")
     u = check_1d_finite("u", u, min_len=3)
     y = check_1d_finite("y", y, min_len=3)
     if u.size != y.size:
         raise ValueError(f"y: expected {u.size} samples like u, got {y.size}")
     sys = model.model_ if hasattr(model, "model_") else model
-    y_sim = _sim(model, u)
+    y_sim = simulate_ic(sys, u, y if initial == "estimate" else None)
     is_arx = hasattr(model, "predict") and hasattr(model, "na")
     y_pred = model.predict(u, y) if is_arx else y_sim
     gm, pm, wg, wp = margins(sys)
@@ -394,7 +415,7 @@ def order_scan(u, y, orders: Iterable[int] | str = "1..8", *, nk: int = 1, dt: f
         d = 2 * n
         rows.append({
             "n": n, "n_params": d, "loss": loss,
-            "fit_val": fit_percent(y_val, m.simulate(u_val)),
+            "fit_val": fit_percent(y_val, simulate_ic(m.model_, u_val, y_val)),
             "fit_est": fit_percent(y, m.simulate(u)),
             "aic": float(np.log(loss) + 2 * d / n_eq) if loss > 0 else -np.inf,
             "fpe": float(loss * (1 + d / n_eq) / (1 - d / n_eq)),

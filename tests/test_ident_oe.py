@@ -1,0 +1,185 @@
+"""PSO output-error identification (seed 001 eq. (3.1), section 5.4), fast-sampling robustness."""
+
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+import pytest
+import scipy.signal as sig
+from scipy.optimize import linear_sum_assignment
+
+from servotune.ident import ARX, OutputErrorPSO, fit_percent, oe_cost, sriv
+from servotune.ident import oe as oe_mod
+from servotune.models.catalog import seed001_rls_model
+from servotune.signals import prbs
+
+TS = 1e-3
+
+
+def match(p_est, p_true):
+    """Relative error of each true pole to its assigned estimate."""
+    c = np.abs(p_est[:, None] - p_true[None, :])
+    r, k = linear_sum_assignment(c)
+    return np.abs(p_est[r] - p_true[k]) / np.abs(p_true[k]), p_true[k]
+
+
+def noisy(y0, snr_db, seed):
+    e = np.random.default_rng(seed).standard_normal(y0.size)
+    return y0 + e * np.std(y0) / np.std(e) / 10 ** (snr_db / 20)
+
+
+# ---- batched kernels against scipy
+
+
+def test_poly_kernel_equals_lfilter_per_particle():
+    rng = np.random.default_rng(0)
+    u, y = rng.standard_normal(400), rng.standard_normal(400)
+    F = np.array([[-1.5, 0.7], [-0.2, 0.01], [0.3, -0.1]])
+    B = rng.standard_normal((3, 3))
+    for nk in (0, 2):
+        sse = oe_mod._sse_poly(F, B, u, y, nk)
+        ref = [oe_cost(F[i], B[i], nk, u, y) ** 2 for i in range(3)]
+        np.testing.assert_allclose(sse, ref, rtol=1e-10)
+
+
+def test_variable_projection_kernel_equals_lstsq():
+    rng = np.random.default_rng(1)
+    u = rng.standard_normal(600)
+    y = sig.lfilter([0, 0.1, 0.05], [1, -1.6, 0.8], u) + 0.01 * rng.standard_normal(600)
+    F = np.array([[-1.6, 0.8], [-1.2, 0.5]])
+    for nk, nb in ((1, 2), (0, 3)):
+        sse = oe_mod._sse_vp(F, u, y, nk, nb)
+        for i in range(2):
+            b = oe_mod._vp_numerator(F[i], u, y, nk, nb)
+            # the VP numerator is the least-squares one: any other numerator is worse
+            assert sse[i] == pytest.approx(oe_cost(F[i], b, nk, u, y) ** 2, rel=1e-8)
+            assert oe_cost(F[i], b * 1.01, nk, u, y) > oe_cost(F[i], b, nk, u, y)
+
+
+def test_ct_parametrization_maps_poles_exactly():
+    sc = np.array([-3 + 40j, -3 - 40j, -15.0, -200 + 10j, -200 - 10j])
+    den = np.real(np.poly(np.exp(sc * TS)))
+    x = oe_mod._den_to_ct(den[1:], TS)
+    np.testing.assert_allclose(oe_mod._ct_to_den(x, 5, TS)[0], den[1:], atol=1e-12)
+    # two real poles make one pair with zeta > 1
+    den2 = np.real(np.poly(np.exp(np.array([-5.0, -50.0]) * TS)))
+    x2 = oe_mod._den_to_ct(den2[1:], TS)
+    assert x2[1] > 1
+    np.testing.assert_allclose(oe_mod._ct_to_den(x2, 2, TS)[0], den2[1:], atol=1e-12)
+    # a negative real pole has no real continuous-time image
+    assert oe_mod._den_to_ct(np.array([0.5]), TS) is None
+
+
+# ---- the seed's case: RLS model, output noise
+
+
+def test_output_noise_arx_biased_oe_consistent():
+    # seed 001 G1 with white output noise at SNR 20 dB (reference check (b) of issue 3)
+    g = seed001_rls_model()
+    num, den = g.num[0][0], g.den[0][0]
+    n, n_est = 30000, 20000
+    u = prbs(n, hold=1, order=15, seed=1)
+    y0 = sig.lfilter(num, den, u)
+    y = noisy(y0, 20, 101)
+    arx = ARX(4, 4, 0, dt=TS).fit(u[:n_est], y[:n_est])
+    oe = OutputErrorPSO(4, 4, 0, dt=TS, seed=1, n_particles=40, max_iter=15).fit(
+        u[:n_est], y[:n_est])
+    err_arx, _ = match(arx.model_.poles(), g.poles())
+    err_oe, true = match(oe.model_.poles(), g.poles())
+    # ARX is biased: its complex pair lands more than 100 % away
+    assert err_arx.max() > 1.0
+    # the two dominant poles (0.9682, 0.8193) within 2 %
+    slow = np.abs(true) > 0.5
+    assert np.all(err_oe[slow] < 0.02), err_oe
+    # the fast pair 0.0976 +/- 0.3837i carries little output power; at 20 dB its
+    # output-error (= maximum-likelihood) estimate scatters by several percent, so check
+    # it loosely and check instead that the swarm found a cost below the true parameters'
+    assert np.all(err_oe[~slow] < 0.15), err_oe
+    assert oe.cost_ <= oe_cost(den[1:], num[:4], 0, u[:n_est], y[:n_est])
+    fit_oe = fit_percent(y[n_est:], oe.simulate(u[n_est:]))
+    fit_arx = fit_percent(y[n_est:], arx.simulate(u[n_est:]))
+    assert fit_oe > fit_arx + 20
+    assert fit_oe > 85
+    assert oe.parametrization_ == "ct"
+    assert [s.name for s in oe.stages_] == ["init", "swarm", "polish"]
+    assert "swarm" in oe.summary()
+
+
+# ---- fast sampling: lightly damped third order at 1 kHz, 20 dB output noise
+
+
+def third_order_case(seed=5):
+    wn, zeta, a = 2 * np.pi * 8, 0.05, 15.0
+    gc = ct.tf([wn**2 * a], np.polymul([1, 2 * zeta * wn, wn**2], [1, a]))
+    gd = ct.c2d(gc, TS, "zoh")
+    u = prbs(10000, hold=20, seed=2)
+    y0 = sig.lfilter(gd.num[0][0], gd.den[0][0], u)
+    return gc, u, noisy(y0, 20, seed)
+
+
+def ct_errors(model, gc):
+    s = np.log(model.poles().astype(complex)) / TS
+    return match(s, gc.poles())[0]
+
+
+def test_fast_sampling_lightly_damped_third_order():
+    gc, u, y = third_order_case()
+    oe = OutputErrorPSO(3, 3, 1, dt=TS, seed=0, n_particles=60, max_iter=20).fit(u, y)
+    assert np.all(ct_errors(oe.model_, gc) < 0.03), ct_errors(oe.model_, gc)
+    # what the issue warns about, on the same data: ARX and the seed's plain swarm fail
+    arx = ARX(3, 3, 1, dt=TS).fit(u, y)
+    assert ct_errors(arx.model_, gc).max() > 0.3
+    plain = OutputErrorPSO(3, 3, 1, dt=TS, seed=0, n_particles=60, max_iter=20,
+                           parametrization="poly", init=None, polish=False).fit(u, y)
+    assert ct_errors(plain.model_, gc).max() > 0.3
+    assert plain.cost_ > 2 * oe.cost_
+
+
+def test_sriv_alone_is_consistent_on_fast_sampling():
+    gc, u, y = third_order_case(seed=9)
+    f, b, n_iter = sriv(u, y, 3, 3, 1)
+    model = ct.tf(np.r_[0, b], np.r_[1, f], TS)
+    assert np.all(ct_errors(model, gc) < 0.03)
+    assert n_iter >= 1
+
+
+def test_seed_poly_swarm_noise_free_first_order():
+    # the seed's plain coding on an easy case: coefficients in [-5, 10], no start, no polish
+    u = prbs(600, hold=3, seed=3)
+    y = sig.lfilter([0, 0.4], [1, -0.6], u)
+    m = OutputErrorPSO(1, 1, 1, parametrization="poly", init=None, polish=False,
+                       n_particles=60, max_iter=60, seed=4).fit(u, y)
+    np.testing.assert_allclose(m.params_, [-0.6, 0.4], atol=2e-3)
+    assert m.result_.nfev == 60 * 61
+    assert m.result_.fun == pytest.approx(m.cost_)
+
+
+def test_polish_reaches_noise_free_optimum_and_model_form():
+    u = prbs(2000, hold=2, seed=5)
+    y = sig.lfilter([0, 0.05, 0.03], [1, -1.5, 0.6], u)
+    m = OutputErrorPSO(2, 2, 1, dt=0.01, seed=0, n_particles=20, max_iter=5).fit(u, y)
+    np.testing.assert_allclose(m.params_, [-1.5, 0.6, 0.05, 0.03], atol=1e-6)
+    np.testing.assert_allclose(m.model_.den[0][0], [1, -1.5, 0.6], atol=1e-6)
+    ref = ct.tf([0.05, 0.03], [1, -1.5, 0.6], 0.01)
+    z = np.exp(1j * np.array([0.1, 1.0, 3.0]))
+    np.testing.assert_allclose(m.model_(z), ref(z), rtol=1e-5)
+    assert m.model_.dt == 0.01
+    np.testing.assert_allclose(m.simulate(u), y, atol=1e-5)
+
+
+def test_oe_errors():
+    with pytest.raises(ValueError, match="parametrization"):
+        OutputErrorPSO(2, 2, parametrization="zpk")
+    with pytest.raises(ValueError, match="init"):
+        OutputErrorPSO(2, 2, init="lucky")
+    with pytest.raises(ValueError, match="nf"):
+        OutputErrorPSO(0, 2)
+    with pytest.raises(ValueError, match="too few samples"):
+        OutputErrorPSO(4, 4).fit(np.ones(8), np.ones(8))
+    with pytest.raises(ValueError, match="not persistently exciting"):
+        OutputErrorPSO(2, 2).fit(np.ones(300), np.linspace(0, 1, 300))
+    with pytest.raises(ValueError, match="bounds"):
+        OutputErrorPSO(1, 1, parametrization="poly", bounds=[(1, 0)], init=None).fit(
+            np.random.default_rng(0).standard_normal(50), np.ones(50))
+    with pytest.raises(ValueError, match="fit"):
+        OutputErrorPSO(1, 1).model_
