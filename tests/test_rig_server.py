@@ -1,0 +1,247 @@
+"""The UDP rig server as a real subprocess, RigClient and the UDPRig backend."""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from servotune.hil.io.base import IOBackend, LinkLost
+from servotune.hil.io.udp import UDPRig, parse_udp_url
+from servotune.hil.rig_server import (
+    CMD,
+    CMD_FMT,
+    HEADER,
+    MAGIC,
+    READ,
+    VERSION,
+    RigClient,
+    RigServer,
+)
+from servotune.hil.rig_server import main as server_main
+from servotune.models.pneumatic import RIG_CALIBRATION
+
+STARTUP = 30.0  # s: first start may compile/load the numba cache on a busy machine
+
+
+def start_server(*args: str, module: str = "servotune.hil.rig_server"):
+    """Start a server on a free loopback port (``--port 0``); return (process, port)."""
+    cmd = [sys.executable, "-m", module, *args]
+    if module == "servotune.cli":
+        cmd = [sys.executable, "-m", module, "rig", "serve", *args]
+    proc = subprocess.Popen([*cmd, "--port", "0", "--quiet"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], STARTUP)
+        line = proc.stdout.readline() if ready else ""
+        if "listening on" not in line:
+            raise RuntimeError(f"server did not start: {line!r} {proc.stderr.read()}")
+        port = int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
+    except BaseException:
+        stop(proc)
+        raise
+    return proc, port
+
+
+def stop(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    for f in (proc.stdout, proc.stderr):
+        if f:
+            f.close()
+    return proc.returncode
+
+
+@pytest.fixture
+def server():
+    proc, port = start_server("--seed", "1")
+    try:
+        yield proc, port
+    finally:
+        stop(proc)
+
+
+def test_round_trip_and_plant_runs_on_its_own_clock(server):
+    proc, port = server
+    with RigClient("127.0.0.1", port, timeout=0.5) as c:
+        r1 = c.read()
+        assert r1.seq == 1 and not math.isnan(r1.sensor_volts)
+        assert RIG_CALIBRATION.to_units(r1.sensor_volts) == pytest.approx(5.0, abs=0.05)
+        assert r1.watchdog and r1.valve_volts == 5.0  # no command yet: safe centre
+        time.sleep(0.3)
+        r2 = c.read()
+        # 1 kHz clock independent of the client (loose bounds: shared, loaded CPU)
+        ticks = r2.sample - r1.sample
+        wall = r2.server_time - r1.server_time
+        assert 0.25 < wall < 1.0
+        assert ticks == pytest.approx(1000 * wall, rel=0.2)
+        r3 = c.exchange(5.2)
+        assert r3.seq == 3 and not r3.watchdog
+        assert c.stats.received == 3 and c.stats.lost == 0 and c.stats.rtt_max < 0.5
+
+
+def test_commands_move_the_piston_and_silent_client_trips_watchdog(server):
+    _, port = server
+    with RigClient("127.0.0.1", port, timeout=0.5) as c:
+        y0 = c.read().sensor_volts
+        t_end = time.perf_counter() + 0.15
+        while time.perf_counter() < t_end:
+            c.command(6.0)
+            time.sleep(0.005)
+        r = c.read()
+        assert r.valve_volts == pytest.approx(6.0, abs=1e-3) and not r.watchdog
+        assert r.sensor_volts > y0 + 0.05  # extended
+        # go silent: after the 50 ms watchdog the server holds the valve at the centre
+        time.sleep(0.2)
+        r = c.read()
+        assert r.watchdog and r.valve_volts == 5.0
+        y1 = r.sensor_volts
+        time.sleep(0.2)
+        assert abs(c.read().sensor_volts - y1) < 0.01  # and the piston stays put
+        assert c.stats.acks > 0  # the fire-and-forget commands were answered too
+
+
+def test_garbage_packets_are_counted_and_dropped(server):
+    proc, port = server
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    bad = [
+        b"",
+        b"hello",
+        os.urandom(3000),  # oversized
+        b"XX" + HEADER.pack(MAGIC, VERSION, READ, 1)[2:],  # wrong magic
+        HEADER.pack(MAGIC, VERSION + 1, READ, 1),  # wrong version
+        HEADER.pack(MAGIC, VERSION, 99, 1),  # unknown type
+        HEADER.pack(MAGIC, VERSION, CMD, 1),  # CMD without volts
+        CMD_FMT.pack(MAGIC, VERSION, CMD, 1, float("nan")),  # non-finite command
+        CMD_FMT.pack(MAGIC, VERSION, CMD, 1, 6.0) + b"\0",  # one byte too long
+        struct.pack("<2sBBId", MAGIC, VERSION, READ, 1, 1.0),  # READ with payload
+    ]
+    for b in bad:
+        raw.sendto(b, ("127.0.0.1", port))
+    raw.close()
+    time.sleep(0.1)
+    assert proc.poll() is None
+    with RigClient("127.0.0.1", port, timeout=0.5) as c:
+        r = c.read()
+    assert r.bad_packets == len(bad)
+    assert r.watchdog and r.valve_volts == 5.0  # no garbage reached the valve
+
+
+def test_sigterm_shuts_down_cleanly():
+    proc, port = start_server("--seed", "2")
+    try:
+        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+            c.read()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        stop(proc)
+
+
+def test_server_killed_client_times_out_clearly():
+    proc, port = start_server()
+    try:
+        c = RigClient("127.0.0.1", port, timeout=0.05)
+        c.read()
+        proc.kill()
+        proc.wait(10)
+        t0 = time.perf_counter()
+        with pytest.raises(LinkLost, match=f"rig server 127.0.0.1:{port}"):
+            c.read()
+        assert time.perf_counter() - t0 < 1.0
+        assert c.stats.lost == 1
+        c.close()
+    finally:
+        stop(proc)
+
+
+def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout():
+    proc, port = start_server("--seed", "3")
+    try:
+        io = UDPRig(f"udp://127.0.0.1:{port}", link_timeout=0.1)
+        assert isinstance(io, IOBackend)
+        with io:
+            y = io.read()
+            assert y.shape == (1,) and y[0] == pytest.approx(5.0, abs=0.05)
+            for _ in range(100):
+                io.write(5.8)
+                y = io.read()
+                time.sleep(0.002)
+            assert y[0] > 5.05
+            assert io.last_reply.valve_volts == pytest.approx(5.8, abs=1e-3)
+            with pytest.raises(ValueError, match="finite"):
+                io.write(float("nan"))
+            io.write(99.0)  # clipped to the valve's 10 V
+            assert io.read() is not None
+            proc.kill()
+            proc.wait(10)
+            t0 = time.perf_counter()
+            with pytest.raises(LinkLost, match="no answer for 100 ms"):
+                while time.perf_counter() - t0 < 2.0:  # bridged for link_timeout, then lost
+                    io.read()
+                    time.sleep(0.001)
+            assert time.perf_counter() - t0 < 1.0
+            s = io.stats
+            assert s.lost >= 1 and s.answered > 100
+            assert "lost" in s.summary()
+            io.safe_state()  # must not raise with the server gone
+        assert np.isfinite(io.stats.rtt_mean)
+    finally:
+        stop(proc)
+
+
+def test_udp_backend_open_without_server_explains():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()  # a port nobody listens on
+    with pytest.raises(LinkLost, match="rig serve"):
+        UDPRig("127.0.0.1", port, link_timeout=0.05).open()
+    with pytest.raises(RuntimeError, match="open"):
+        UDPRig("127.0.0.1", port).read()
+
+
+def test_cli_serve_runs_for_duration_and_exits():
+    proc, port = start_server("--duration", "1.0", "--seed", "0", module="servotune.cli")
+    try:
+        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+            assert c.exchange(5.0).sample >= 0
+        assert proc.wait(15) == 0
+    finally:
+        stop(proc)
+
+
+def test_server_in_process_and_argument_errors():
+    srv = RigServer(port=0, seed=0)
+    host, port = srv.bind()
+    assert host == "127.0.0.1" and port > 0
+    stats = srv.serve_forever(duration=0.05)
+    srv.close()
+    assert 10 < stats.ticks <= 60 and stats.bad_packets == 0
+    assert "ticks" in stats.summary()
+    with pytest.raises(ValueError, match="port"):
+        RigServer(port=70000)
+    with pytest.raises(ValueError, match="rate"):
+        RigServer(rate=0.0)
+    assert server_main(["--port", "0", "--watchdog", "-1", "--quiet"]) == 2
+    assert server_main(["--port", "0", "--params", "/nonexistent.json", "--quiet"]) == 2
+    for bad in ("tcp://x:1", "udp://host", "udp://:5", 5):
+        with pytest.raises((ValueError, TypeError), match="url"):
+            parse_udp_url(bad)
+    assert parse_udp_url("udp://[::1]:6000") == ("::1", 6000)
+    with pytest.raises(ValueError, match="kind"):
+        RigClient("127.0.0.1", 9).request(42)
