@@ -73,7 +73,7 @@ class LogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         ncol = len(self.columns)
         if fmt == "csv":
-            self._line = ",".join(["%.10g"] * ncol) + "\n"
+            self._line = ",".join(["%s"] * ncol) + "\n"  # str(float): shortest exact repr
             self._pending: list[str] = []
             self._fh = open(self.path, "w", encoding="ascii", newline="")
             self._fh.write(",".join(self.columns) + "\n")

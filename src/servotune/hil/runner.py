@@ -56,7 +56,8 @@ from servotune.hil.io.base import LinkLost
 from servotune.hil.log import LogWriter, summary_path_for, table57_stats, write_summary
 from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
 
-__all__ = ["RunResult", "run", "disturbance_signal", "reference_signal", "EXIT_CODES"]
+__all__ = ["RunResult", "run", "Comparison", "compare", "disturbance_signal", "reference_signal",
+           "read_log_columns", "EXIT_CODES"]
 
 #: process exit code per exit reason (the CLI returns these)
 EXIT_CODES = {"completed": 0, "fault": 3, "interrupt": 130, "terminate": 143}
@@ -614,3 +615,160 @@ def _controller_dict(controller: Any) -> dict | str:
         return controller.to_dict()
     except Exception:  # a stand-in without to_dict still runs
         return type(controller).__name__
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A logged HIL run next to the off-line simulation of the same controller and profile.
+
+    Attributes
+    ----------
+    t, r : ndarray
+        Logged tick times and reference.
+    y_run, y_sim : ndarray
+        Measured and simulated position at those ticks.
+    u_run, u_sim : ndarray
+        Logged and simulated controller output (deviation volts).
+    stats_run, stats_sim : dict
+        Seed 001 Table 5.7 statistics (min, max, mean, std) of ``y`` and of ``|e|``.
+    max_abs_dy, rms_dy : float
+        Largest and RMS difference ``y_run - y_sim``.
+    plant : str
+        What was simulated.
+    """
+
+    t: np.ndarray
+    r: np.ndarray
+    y_run: np.ndarray
+    y_sim: np.ndarray
+    u_run: np.ndarray
+    u_sim: np.ndarray
+    stats_run: dict
+    stats_sim: dict
+    max_abs_dy: float
+    rms_dy: float
+    plant: str
+
+    def summary(self) -> str:
+        lines = [f"HIL run vs off-line simulation ({self.plant}), seed 001 Table 5.7 layout",
+                 f"{'':8s}{'run':>44s}{'simulation':>44s}",
+                 f"{'':8s}" + "".join(f"{c:>11s}" for c in ("min", "max", "mean", "std") * 2)]
+        for key, label in (("y", "y"), ("abs_e", "|e|")):
+            a, b = self.stats_run[key], self.stats_sim[key]
+            lines.append(f"{label:8s}" + "".join(f"{a[c]:11.5g}" for c in ("min", "max",
+                         "mean", "std")) + "".join(f"{b[c]:11.5g}" for c in ("min", "max",
+                                                                             "mean", "std")))
+        lines.append(f"agreement: max |y_run - y_sim| = {self.max_abs_dy:.4g}, "
+                     f"rms = {self.rms_dy:.4g}")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        return {"plant": self.plant, "run": self.stats_run, "sim": self.stats_sim,
+                "max_abs_dy": self.max_abs_dy, "rms_dy": self.rms_dy}
+
+    def plot(self):
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+        axes[0].plot(self.t, self.r, label="r")
+        axes[0].plot(self.t, self.y_run, label="y (HIL run)")
+        axes[0].plot(self.t, self.y_sim, "--", label=f"y (simulation, {self.plant})")
+        axes[0].set_ylabel("position")
+        axes[0].legend(loc="best")
+        axes[1].plot(self.t, self.u_run, label="u (HIL run)")
+        axes[1].plot(self.t, self.u_sim, "--", label="u (simulation)")
+        axes[1].set_ylabel("u (V, deviation)")
+        axes[1].set_xlabel("t (s)")
+        axes[1].legend(loc="best")
+        return fig
+
+
+def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
+            seed: int | None = None, safe_volts: float = 5.0, v_min: float = 0.0,
+            v_max: float = 10.0) -> Comparison:
+    """Simulate a logged run off-line and set the two side by side (seed 001 Table 5.7).
+
+    Parameters
+    ----------
+    log : path or dict
+        A run log (:func:`servotune.hil.log.read_log`) or its columns; needs ``t``, ``r``,
+        ``y``, ``u`` and ``d``.
+    controller : Controller
+        The controller of the run (e.g. loaded from the same ``pid.json``).
+    plant : "virtual", nonlinear plant object, or python-control LTI model
+        ``"virtual"`` is the seed 001 pneumatic rig model with ``seed`` for its sensor noise
+        (the rig of ``--rig virtual``). A nonlinear object takes absolute valve volts and
+        returns sensor volts, calibrated with the rig's ``RIG_CALIBRATION``. A linear model
+        maps valve deviation volts to the log's position units around the first logged
+        position (deviation variables).
+    seed : int, optional
+        Noise seed of the virtual rig; the same seed as the run reproduces it exactly.
+    safe_volts, v_min, v_max : float
+        Valve centre and command limits of the run.
+
+    Returns
+    -------
+    Comparison
+    """
+    from servotune.sim.loop import is_lti, simulate
+
+    cols = read_log_columns(log)
+    t_log = cols["t"]
+    if t_log.size < 2:
+        raise ValueError("log: need at least 2 samples to compare")
+    period = float(controller.dt)
+    k_idx = np.rint(t_log / period).astype(int)
+    if np.any(np.abs(k_idx * period - t_log) > 1e-6 * max(1.0, float(t_log[-1]))) or \
+            np.any(np.diff(k_idx) <= 0):
+        raise ValueError(f"log: tick times are not on the controller's grid "
+                         f"(dt = {period:g} s)")
+    n = int(k_idx[-1]) + 1
+    grid = np.arange(n)
+    r_full = np.interp(grid, k_idx, cols["r"])
+    d_full = np.interp(grid, k_idx, cols["d"]) if "d" in cols else np.zeros(n)
+    umin, umax = v_min - safe_volts, v_max - safe_volts
+    if isinstance(plant, str):
+        if plant != "virtual":
+            raise ValueError(f"plant: expected 'virtual', a plant object or an LTI model, "
+                             f"got {plant!r}")
+        from servotune.hil.io.virtual import DeviationPlant, default_rig
+
+        rig, cal = default_rig(seed=seed)
+        sim_plant, label, offset = DeviationPlant(rig, cal, safe_volts=safe_volts, v_min=v_min,
+                                                  v_max=v_max), "virtual rig", 0.0
+    elif is_lti(plant):
+        sim_plant, label = plant, "linear model"
+        offset = float(cols["y"][np.isfinite(cols["y"])][0])
+    else:
+        from servotune.hil.io.virtual import DeviationPlant
+        from servotune.models.pneumatic import RIG_CALIBRATION
+
+        sim_plant = DeviationPlant(plant, RIG_CALIBRATION, safe_volts=safe_volts,
+                                   v_min=v_min, v_max=v_max)
+        label, offset = type(plant).__name__, 0.0
+    sim = simulate(controller, sim_plant, r_full - offset, umin=umin, umax=umax,
+                   load_disturbance=d_full)
+    y_sim = np.asarray(sim.y)[k_idx] + offset
+    u_sim = np.asarray(sim.u)[k_idx]
+    y_run = cols["y"]
+    dy = y_run - y_sim
+    ok = np.isfinite(dy)
+    r_log = cols["r"]
+    return Comparison(
+        t=t_log, r=r_log, y_run=y_run, y_sim=y_sim, u_run=cols["u"], u_sim=u_sim,
+        stats_run={"y": table57_stats(y_run), "abs_e": table57_stats(np.abs(r_log - y_run))},
+        stats_sim={"y": table57_stats(y_sim), "abs_e": table57_stats(np.abs(r_log - y_sim))},
+        max_abs_dy=float(np.max(np.abs(dy[ok]))) if ok.any() else math.nan,
+        rms_dy=float(np.sqrt(np.mean(dy[ok] ** 2))) if ok.any() else math.nan,
+        plant=label)
+
+
+def read_log_columns(log: str | Path | dict) -> dict[str, np.ndarray]:
+    """Columns of a run log given as a path or already as a dict (checked for t, r, y, u)."""
+    from servotune.hil.log import read_log
+
+    cols = log if isinstance(log, dict) else read_log(log)
+    missing = [c for c in ("t", "r", "y", "u") if c not in cols]
+    if missing:
+        raise ValueError(f"log: missing columns {missing}")
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}

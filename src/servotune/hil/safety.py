@@ -21,6 +21,7 @@ name                fires when
 ``controller``      the controller raised or returned a non-finite command
 ``interrupt``       SIGINT (Ctrl-C) arrived
 ``terminate``       SIGTERM arrived
+``backend``         the backend raised anything else (driver error); recorded, not re-raised
 ==================  =========================================================================
 
 The command limit is not a fault: every command is clamped to ``[v_min, v_max]`` (0-10 V for
@@ -40,7 +41,7 @@ from servotune.hil.io.base import Calibration
 __all__ = ["Fault", "SafetyConfig", "SafetyMonitor", "FAULT_NAMES"]
 
 FAULT_NAMES = ("link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
-               "sensor_frozen", "controller", "interrupt", "terminate")
+               "sensor_frozen", "controller", "interrupt", "terminate", "backend")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,217 @@
+"""``servotune hil``: run a controller file against a rig in real time, compare with simulation.
+
+``hil run`` writes the log (CSV or Parquet), ``<log stem>.summary.json`` and, with
+``--ident``, ``<log stem>.rls.json``, prints the summary and exits with the run's exit code
+(0 completed, 3 safety fault, 130 Ctrl-C, 143 SIGTERM). ``hil compare`` simulates a logged
+run off-line and prints seed 001 Table 5.7 for both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+PROFILES = ("step", "ramp", "speed", "multi-speed")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("hil", help="run a controller in the loop with a rig; compare with "
+                       "simulation")
+    hs = p.add_subparsers(dest="hil_command", metavar="{run,compare}",
+                          parser_class=type(p))
+
+    r = hs.add_parser("run", help="run a controller file against a rig in real time")
+    r.add_argument("--rig", default="virtual",
+                   help="virtual | udp://HOST:PORT | nidaqmx:DEV/aiN,DEV/aoN (default virtual)")
+    r.add_argument("--controller", required=True, help="controller JSON (pid, cascade, lti)")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--profile", choices=PROFILES, default="step",
+                   help="reference profile (default step)")
+    g.add_argument("--reference", metavar="CSV",
+                   help="reference from a log/CSV with columns t and r instead of a profile")
+    r.add_argument("--duration", type=float, default=None,
+                   help="seconds (default 10, or the length of --reference)")
+    r.add_argument("--rate", type=float, default=None,
+                   help="loop rate in Hz (default 1/controller dt)")
+    r.add_argument("--disturbance", default=None, metavar="SPEC",
+                   help="load disturbance at the valve: step:AMP@T or pulse:AMP@T:WIDTH "
+                   "(volts, seconds)")
+    r.add_argument("--realtime", action="store_true",
+                   help="SCHED_FIFO, pinned CPU, GC off (warns where not permitted)")
+    r.add_argument("--fast", action="store_true",
+                   help="virtual rig only: lockstep, simulated clock, as fast as possible")
+    r.add_argument("--seed", type=int, default=0,
+                   help="virtual rig sensor-noise seed (default 0)")
+    r.add_argument("--log", default="run.csv", help="log file, .csv or .parquet (default "
+                   "run.csv)")
+    r.add_argument("--safety", metavar="JSON", help="safety limits (SafetyConfig keys)")
+    r.add_argument("--ident", metavar="NA,NB[,NK]", default=None,
+                   help="on-line RLS identification of ARX(na, nb, nk) from (u, y)")
+    r.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor")
+    r.add_argument("--compare-plant", metavar="PLANT", default=None,
+                   help="after the run, simulate it off-line on PLANT (virtual or a plant "
+                   "JSON) and print Table 5.7 side by side")
+    r.add_argument("--plot", metavar="PNG", help="write a figure of the run")
+    st = r.add_mutually_exclusive_group()
+    st.add_argument("--status", dest="status", action="store_true", default=None,
+                    help="live status line (default: when stderr is a terminal)")
+    st.add_argument("--no-status", dest="status", action="store_false")
+    r.set_defaults(func=cmd_run)
+
+    c = hs.add_parser("compare", help="simulate a logged run off-line, Table 5.7 side by side")
+    c.add_argument("log", help="run log (.csv or .parquet)")
+    c.add_argument("--controller", required=True, help="the controller JSON of the run")
+    c.add_argument("--plant", default="virtual",
+                   help="virtual (the rig model) or a plant JSON (default virtual)")
+    c.add_argument("--seed", type=int, default=None,
+                   help="virtual rig noise seed (default: the run's, from its summary)")
+    c.add_argument("--plot", metavar="PNG", help="write the comparison figure")
+    c.set_defaults(func=cmd_compare)
+    p.set_defaults(func=lambda args: _no_sub(p))
+
+
+def _no_sub(p: argparse.ArgumentParser) -> int:
+    p.print_help()
+    return 2
+
+
+def _parse_ident(spec: str, dt: float, forgetting: float):
+    from servotune.ident import RLS
+
+    try:
+        orders = [int(x) for x in spec.split(",")]
+    except ValueError:
+        orders = []
+    if len(orders) not in (2, 3):
+        raise ValueError(f"--ident: expected NA,NB or NA,NB,NK (integers), got {spec!r}")
+    na, nb = orders[:2]
+    nk = orders[2] if len(orders) == 3 else 1
+    return RLS(na, nb, nk, forgetting, dt=dt)
+
+
+def _status_printer(stream):
+    tty = stream.isatty()
+
+    def show(t, r, y, u, late):
+        line = (f"t {t:8.3f} s  r {r:8.4f}  y {y:8.4f}  u {u:+8.4f} V  "
+                f"late {late * 1e6:7.1f} us")
+        stream.write(("\r" + line) if tty else line + "\n")
+        stream.flush()
+
+    return show
+
+
+def _load_plant_arg(spec: str):
+    if spec == "virtual":
+        return "virtual"
+    from servotune.models.io import load_plant
+
+    return load_plant(spec)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import json
+
+    from servotune.controllers.base import load_controller
+    from servotune.hil.io import open_backend, parse_spec
+    from servotune.hil.runner import compare, read_log_columns, run
+    from servotune.hil.safety import SafetyConfig
+
+    controller = load_controller(args.controller)
+    rate = args.rate if args.rate is not None else 1.0 / controller.dt
+    if rate <= 0:
+        raise ValueError(f"--rate: expected a positive number, got {rate}")
+    kind, _ = parse_spec(args.rig)
+    if args.fast and kind != "virtual":
+        raise ValueError("--fast: only with --rig virtual (a real rig runs in real time)")
+    if args.duration is not None and args.duration <= 0:
+        raise ValueError(f"--duration: expected a positive number, got {args.duration}")
+    if args.reference:
+        cols = read_log_columns_tr(args.reference)
+        reference = (cols["t"], cols["r"])
+        duration = args.duration if args.duration is not None else float(cols["t"][-1])
+    else:
+        reference = args.profile
+        duration = args.duration if args.duration is not None else 10.0
+    safety = None
+    if args.safety:
+        p = Path(args.safety)
+        if not p.is_file():
+            raise FileNotFoundError(f"safety file not found: {p}")
+        try:
+            safety = SafetyConfig.from_dict(json.loads(p.read_text()))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    kw = {}
+    if kind == "virtual":
+        kw = {"seed": args.seed, "mode": "lockstep" if args.fast else "realtime"}
+    io = open_backend(args.rig, rate_hz=rate, **kw)
+    ident = _parse_ident(args.ident, 1.0 / rate, args.forgetting) if args.ident else None
+    show = args.status if args.status is not None else sys.stderr.isatty()
+    info = {"rig": args.rig, "profile": None if args.reference else args.profile,
+            "reference_file": args.reference, "controller_file": str(args.controller)}
+    if kind == "virtual":
+        info.update(rig_seed=args.seed, rig_mode=kw["mode"])
+    result = run(controller, io, reference, rate_hz=rate, duration=duration, safety=safety,
+                 log=args.log, online_ident=ident, disturbance=args.disturbance,
+                 realtime_mode=args.realtime,
+                 status=_status_printer(sys.stderr) if show else None, info=info)
+    if show and sys.stderr.isatty():
+        sys.stderr.write("\n")
+    print(result.summary())
+    if args.plot:
+        _save(result.plot(), args.plot)
+    if args.compare_plant:
+        cmp = compare(read_log_columns(result.log_path), controller,
+                      _load_plant_arg(args.compare_plant),
+                      seed=args.seed if kind == "virtual" else None,
+                      safe_volts=io.safe_volts,
+                      v_min=result.info["safety"]["v_min"], v_max=result.info["safety"]["v_max"])
+        print(cmp.summary())
+    if result.fault is not None:
+        print(f"servotune: hil run stopped: {result.fault}", file=sys.stderr)
+    return result.exit_code
+
+
+def read_log_columns_tr(path: str):
+    from servotune.hil.log import read_log
+
+    cols = read_log(path)
+    if "t" not in cols or "r" not in cols:
+        raise ValueError(f"{path}: --reference needs columns t and r")
+    if cols["t"].size < 2:
+        raise ValueError(f"{path}: --reference needs at least 2 samples")
+    return cols
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from servotune.controllers.base import load_controller
+    from servotune.hil.log import read_summary, summary_path_for
+    from servotune.hil.runner import compare
+
+    controller = load_controller(args.controller)
+    seed = args.seed
+    safe, v_min, v_max = 5.0, 0.0, 10.0
+    sp = summary_path_for(args.log)
+    if sp.is_file():
+        s = read_summary(sp)
+        if seed is None:
+            seed = s.get("rig_seed")
+        safe = s.get("safe_volts", safe)
+        v_min = s.get("safety", {}).get("v_min", v_min)
+        v_max = s.get("safety", {}).get("v_max", v_max)
+    cmp = compare(args.log, controller, _load_plant_arg(args.plant), seed=seed,
+                  safe_volts=safe, v_min=v_min, v_max=v_max)
+    print(cmp.summary())
+    if args.plot:
+        _save(cmp.plot(), args.plot)
+    return 0
+
+
+def _save(fig, path: str) -> None:
+    import matplotlib.pyplot as plt
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
