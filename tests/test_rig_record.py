@@ -1,0 +1,126 @@
+"""``servotune rig record`` / ``rig info`` and the record() excitation."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from servotune.cli import main
+from servotune.commands.rig import record
+from servotune.models.pneumatic import RIG_CALIBRATION
+
+
+def arx_ls(u: np.ndarray, y: np.ndarray, na: int = 4, nb: int = 4) -> np.ndarray:
+    """Least-squares ARX(na, nb, nk=1) denominator, built independently of servotune.ident."""
+    n = y.size
+    k0 = max(na, nb)
+    phi = np.column_stack([-y[k0 - i:n - i] for i in range(1, na + 1)]
+                          + [u[k0 - i:n - i] for i in range(1, nb + 1)])
+    theta, *_ = np.linalg.lstsq(phi, y[k0:], rcond=None)
+    return np.r_[1.0, theta[:na]]
+
+
+def test_record_virtual_prbs_columns_and_informative_data():
+    res = record("virtual", "prbs", 8.0, seed=1)
+    n = 8000
+    assert res.t.shape == (n,) and np.allclose(np.diff(res.t), 0.001)
+    np.testing.assert_allclose(res.u, res.u_volts - 5.0)
+    np.testing.assert_allclose(res.y, RIG_CALIBRATION.to_units(res.y_volts))
+    assert np.all(np.abs(res.y - 5.0) < 2.0)  # the P loop keeps it near mid-stroke
+    assert np.all((res.u_volts >= 0) & (res.u_volts <= 10))
+    assert set(np.unique(res.e)) == {-0.5, 0.5}
+    # the loop law u = kp (r - y) + e holds sample by sample (before clipping)
+    np.testing.assert_allclose(res.u, 0.5 * (5.0 - res.y) + res.e, atol=1e-12)
+    # ARX on the record sees the integrating cylinder: a real pole within 0.5 % of z = 1
+    poles = np.roots(arx_ls(res.u, res.y))
+    assert np.min(np.abs(poles - 1.0)) < 5e-3
+    again = record("virtual", "prbs", 8.0, seed=1)
+    np.testing.assert_array_equal(again.y_volts, res.y_volts)
+    assert "virtual rig" in res.summary()
+
+
+@pytest.mark.parametrize("signal", ["multisine", "steps"])
+def test_record_other_signals(signal):
+    res = record("virtual", signal, 3.0, amplitude=0.4, seed=2)
+    # multisine is scaled to its peak; random steps are uniform in [-A, A]
+    assert 0.3 < np.max(np.abs(res.e)) <= 0.4 + 1e-12
+    assert np.ptp(res.y) > 0.1 and np.all(np.abs(res.y - 5.0) < 4.0)
+
+
+def test_record_guard_stops_a_runaway():
+    with pytest.raises(ValueError, match="amplitude: the excitation drove the piston"):
+        record("virtual", "steps", 5.0, amplitude=3.0, kp=0.0, hold=1.0)
+
+
+def test_cli_record_writes_csv_for_identify(tmp_path, capsys):
+    out = tmp_path / "data.csv"
+    png = tmp_path / "rec.png"
+    rc = main(["rig", "record", "--rig", "virtual", "--signal", "prbs", "--duration", "6",
+               "--out", str(out), "--plot", str(png), "--seed", "3"])
+    assert rc == 0
+    assert png.stat().st_size > 1000
+    with open(out, newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["t", "u", "u_volts", "y", "y_volts", "e"]
+    assert len(rows) == 6001
+    data = np.array(rows[1:], dtype=float)
+    np.testing.assert_allclose(data[:, 1], data[:, 2] - 5.0, atol=2e-6)
+    assert "wrote" in capsys.readouterr().out
+    # and the identify command accepts it as written
+    model = tmp_path / "model.json"
+    rc = main(["identify", str(out), "--u", "u", "--y", "y", "--t", "t", "--na", "4",
+               "--nb", "4", "--out", str(model)])
+    assert rc == 0
+    m = json.loads(model.read_text())
+    poles = np.roots(m["den"])
+    assert np.min(np.abs(poles - 1.0)) < 5e-3
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--rig", "serial://x"], "rig"),
+    (["--duration", "-1"], "duration"),
+    (["--kp", "-1"], "kp"),
+    (["--amplitude", "4", "--kp", "0", "--signal", "steps", "--hold", "1"], "amplitude"),
+    (["--rig", "udp://127.0.0.1"], "url"),
+])
+def test_cli_record_user_errors(tmp_path, capsys, argv, needle):
+    rc = main(["rig", "record", "--duration", "2", *argv, "--out", str(tmp_path / "x.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_record_missing_directory(tmp_path, capsys):
+    rc = main(["rig", "record", "--out", str(tmp_path / "no" / "x.csv")])
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
+
+
+def test_record_over_udp_server(tmp_path):
+    from test_rig_server import start_server, stop
+
+    proc, port = start_server("--seed", "4")
+    try:
+        res = record(f"udp://127.0.0.1:{port}", "prbs", 1.0, settle=0.2, seed=4)
+    finally:
+        stop(proc)
+    assert res.t.size == 1000
+    assert np.all(np.abs(res.y - 5.0) < 2.0) and np.ptp(res.y) > 0.05
+    assert 0.9 < res.elapsed < 3.0  # paced in real time (loose: loaded CI machine)
+    assert "udp link" in res.link
+
+
+def test_cli_info_prints_parameters_and_linearization(tmp_path, capsys):
+    pj = tmp_path / "rig.json"
+    rc = main(["rig", "info", "--write-params", str(pj)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "cylinder.bore" in out and "seed 001 G1 pole" in out and "mode" in out
+    assert json.loads(pj.read_text())["cylinder"]["bore"] == 0.027
+    rc = main(["rig", "info", "--params", str(pj), "--position", "3"])
+    assert rc == 0 and "x = 3.00 cm" in capsys.readouterr().out
+    pj.write_text('{"cylinder": {"bore": -1}}')
+    assert main(["rig", "info", "--params", str(pj)]) == 2
+    assert "cylinder.bore" in capsys.readouterr().err
