@@ -288,7 +288,8 @@ def _serve(args: argparse.Namespace) -> int:
     from servotune.hil.rig_server import serve
 
     serve(host=args.host, port=args.port, params=args.params, seed=args.seed, rate=args.rate,
-          watchdog=args.watchdog, duration=args.duration, quiet=args.quiet)
+          watchdog=args.watchdog, duration=args.duration, quiet=args.quiet,
+          realtime=args.realtime, cpu=args.cpu)
     return 0
 
 

@@ -411,11 +411,16 @@ class RigClient:
 
 def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int | None = None,
           rate: float = 1000.0, watchdog: float = 0.05, duration: float | None = None,
-          quiet: bool = False) -> ServerStats:
+          quiet: bool = False, realtime: bool = False, cpu: int = 0) -> ServerStats:
     """Build the rig, bind, print ``listening on HOST:PORT`` and serve until SIGINT/SIGTERM.
 
-    The first stdout line is the bound address (useful with ``port=0``).
+    The first stdout line is the bound address (useful with ``port=0``). ``realtime``
+    asks for SCHED_FIFO, pins the process to ``cpu`` and holds the garbage collector off
+    (:func:`servotune.hil.clock.realtime`); CPU 0 by default because the HIL runner pins
+    itself to the last CPU, and two FIFO tasks of equal priority on one CPU do not
+    preempt each other.
     """
+    from servotune.hil.clock import realtime as realtime_block
     from servotune.models.pneumatic import PneumaticRig, RigParams
 
     if params is not None and not isinstance(params, RigParams):
@@ -439,7 +444,10 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stats = server.serve_forever(duration=duration, log=log)
+        with realtime_block(realtime, cpu=cpu) as status:
+            if realtime:
+                log(f"realtime: SCHED_FIFO {status.sched_fifo}, cpu {status.cpu}")
+            stats = server.serve_forever(duration=duration, log=log)
     finally:
         for s, h_old in old.items():
             signal.signal(s, h_old)
@@ -459,6 +467,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds without a command before the valve goes safe (0.05)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many s")
     p.add_argument("--quiet", action="store_true", help="no log on stderr")
+    p.add_argument("--realtime", action="store_true",
+                   help="SCHED_FIFO, pinned CPU, GC off (needs CAP_SYS_NICE)")
+    p.add_argument("--cpu", type=int, default=0, help="CPU to pin to with --realtime (0)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -469,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         serve(host=args.host, port=args.port, params=args.params, seed=args.seed,
               rate=args.rate, watchdog=args.watchdog, duration=args.duration,
-              quiet=args.quiet)
+              quiet=args.quiet, realtime=args.realtime, cpu=args.cpu)
     except (ValueError, TypeError, OSError) as e:
         print(f"rig server: error: {e}", file=sys.stderr)
         return 2
