@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -189,7 +190,9 @@ def read_log(path: str | Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{p}: empty log file")
     cols = [c.strip() for c in header.split(",")]
     try:
-        data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # header-only log: no rows yet
+            data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
     except ValueError as e:
         raise ValueError(f"{p}: malformed log ({e})") from None
     if data.size == 0:

@@ -1,0 +1,109 @@
+"""Fixed-rate clocks: period, lateness, skip-and-count overrun policy, --realtime fallback."""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+import warnings
+
+import pytest
+
+from servotune.hil.clock import ExternalClock, SimulatedClock, Ticker, realtime
+
+
+def test_ticker_keeps_the_period_on_the_monotonic_clock():
+    period = 0.002
+    tk = Ticker(period)
+    tk.start()
+    t0 = time.perf_counter()
+    ticks = [tk.wait() for _ in range(100)]
+    elapsed = time.perf_counter() - t0
+    # 100 ticks = 99 periods after tick 0 (which is due at start)
+    assert elapsed >= 99 * period - 1e-4
+    idx = [t.index for t in ticks]
+    assert idx == sorted(idx) and len(set(idx)) == 100
+    for t in ticks:
+        assert t.lateness >= 0 and t.lateness < period
+        assert t.t == pytest.approx(t.index * period)
+    # index advances by 1 + missed every tick: the count of periods is exact
+    assert idx[-1] == 99 + sum(t.missed for t in ticks)
+
+
+def test_ticker_skips_missed_deadlines_and_counts_them():
+    period = 0.002
+    tk = Ticker(period)
+    tk.start()
+    assert tk.wait().index == 0
+    time.sleep(3.5 * period)  # the work of tick 0 overran by 2.5 periods
+    late = tk.wait()
+    assert late.missed >= 2 and late.index == 1 + late.missed
+    assert late.lateness < period
+    nxt = tk.wait()
+    assert nxt.index == late.index + 1 + nxt.missed
+
+
+def test_ticker_needs_start_and_checks_arguments():
+    with pytest.raises(RuntimeError, match="start"):
+        Ticker(0.001).wait()
+    with pytest.raises(ValueError, match="period"):
+        Ticker(0.0)
+    with pytest.raises(ValueError, match="spin"):
+        Ticker(0.001, spin=-1e-6)
+
+
+def test_simulated_clock_never_waits_nor_lates():
+    c = SimulatedClock(0.001)
+    c.start()
+    t0 = time.perf_counter()
+    ticks = [c.wait() for _ in range(10000)]
+    assert time.perf_counter() - t0 < 1.0
+    assert [t.index for t in ticks] == list(range(10000))
+    assert all(t.lateness == 0 and t.missed == 0 for t in ticks)
+    assert c.now() == pytest.approx(10.0)
+
+
+def test_external_clock_counts_samples_and_skips_when_behind():
+    c = ExternalClock(0.002)
+    c.start()
+    assert c.wait().index == 0
+    time.sleep(0.0065)
+    t = c.wait()
+    assert t.missed >= 2 and t.index == 1 + t.missed
+
+
+def test_realtime_disabled_is_a_no_op():
+    with realtime(False) as st:
+        assert not st.requested and not st.sched_fifo and gc.isenabled()
+
+
+def test_realtime_falls_back_with_a_warning_when_not_permitted(monkeypatch):
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    assert gc.isenabled()
+    with pytest.warns(RuntimeWarning) as rec:
+        with realtime(True) as st:
+            assert st.requested and not st.sched_fifo and st.cpu is None
+            assert st.gc_disabled and not gc.isenabled()
+            assert len(st.warnings) == 2 and "pinning" in st.warnings[1]
+    assert gc.isenabled()
+    msgs = [str(w.message) for w in rec]
+    assert any("SCHED_FIFO not granted" in m for m in msgs)
+    assert any("CPU pinning not granted" in m for m in msgs)
+
+
+def test_realtime_restores_scheduler_and_affinity():
+    policy, affinity = os.sched_getscheduler(0), os.sched_getaffinity(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # unprivileged CI: fallback path
+        with realtime(True, priority=10) as st:
+            if st.sched_fifo:
+                assert os.sched_getscheduler(0) == os.SCHED_FIFO and st.priority == 10
+            if st.cpu is not None:
+                assert os.sched_getaffinity(0) == {st.cpu}
+            assert st.to_dict()["requested"] is True
+    assert os.sched_getscheduler(0) == policy and os.sched_getaffinity(0) == affinity
+    assert gc.isenabled()
