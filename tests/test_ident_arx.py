@@ -159,7 +159,7 @@ def test_rank_deficient_output_lags():
 
 def test_unfitted_and_bad_rls_options():
     with pytest.raises(ValueError, match="fit"):
-        ARX(1, 1).model_
+        _ = ARX(1, 1).model_
     for lam in (0.0, 1.5, -0.1):
         with pytest.raises(ValueError, match="forgetting"):
             RLS(1, 1, forgetting=lam)

@@ -10,6 +10,7 @@ from scipy.optimize import linear_sum_assignment
 
 from servotune.ident import ARX, OutputErrorPSO, fit_percent, oe_cost, sriv
 from servotune.ident import oe as oe_mod
+from servotune.ident.validate import simulate_ic
 from servotune.models.catalog import seed001_rls_model
 from servotune.signals import prbs
 
@@ -113,7 +114,7 @@ def third_order_case(seed=5):
     gc = ct.tf([wn**2 * a], np.polymul([1, 2 * zeta * wn, wn**2], [1, a]))
     gd = ct.c2d(gc, TS, "zoh")
     u = prbs(10000, hold=20, seed=2)
-    y0 = sig.lfilter(gd.num[0][0], gd.den[0][0], u)
+    y0 = simulate_ic(gd, u)  # python-control drops num's leading zero: not lfilter(num, den)
     return gc, u, noisy(y0, 20, seed)
 
 
@@ -182,4 +183,4 @@ def test_oe_errors():
         OutputErrorPSO(1, 1, parametrization="poly", bounds=[(1, 0)], init=None).fit(
             np.random.default_rng(0).standard_normal(50), np.ones(50))
     with pytest.raises(ValueError, match="fit"):
-        OutputErrorPSO(1, 1).model_
+        _ = OutputErrorPSO(1, 1).model_

@@ -20,8 +20,8 @@ from scipy import stats
 from servotune._checks import check_1d_finite, check_positive_int
 
 __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
-           "ValidationReport", "simulate_ic", "order_scan", "OrderScan", "margins", "pole_zero_table",
-           "parse_orders"]
+           "ValidationReport", "simulate_ic", "order_scan", "OrderScan", "margins",
+           "pole_zero_table", "parse_orders"]
 
 
 def fit_percent(y, yhat) -> float:
@@ -176,6 +176,9 @@ def simulate_ic(sys, u, y=None) -> np.ndarray:
 
     num = np.asarray(sys.num[0][0], float)
     den = np.asarray(sys.den[0][0], float)
+    # python-control drops leading zeros of num; lfilter reads both in powers of z^-1
+    if num.size < den.size:
+        num = np.concatenate([np.zeros(den.size - num.size), num])
     u = np.asarray(u, float)
     y_forced = sig.lfilter(num, den, u)
     n = max(den.size, num.size) - 1
@@ -284,9 +287,18 @@ def validate(model, u, y, *, t=None, max_lag: int = 25,
     sys = model.model_ if hasattr(model, "model_") else model
     y_sim = simulate_ic(sys, u, y if initial == "estimate" else None)
     is_arx = hasattr(model, "predict") and hasattr(model, "na")
-    y_pred = model.predict(u, y) if is_arx else y_sim
+    if is_arx:
+        # the first samples have no complete regressor: taken as measured, not scored
+        from servotune.ident.arx import n_start
+
+        s = n_start(model.na, model.nb, model.nk)
+        y_pred = model.predict(u, y)
+        y_pred[:s] = y[:s]
+        res = residual_test((y - y_pred)[s:], u[s:], max_lag=max_lag)
+    else:
+        y_pred = y_sim
+        res = residual_test(y - y_sim, u, max_lag=max_lag)
     gm, pm, wg, wp = margins(sys)
-    res = residual_test(y - (y_pred if is_arx else y_sim), u, max_lag=max_lag)
     dt = float(sys.dt) if sys.dt not in (None, True) else 1.0
     tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)
     return ValidationReport(fit_percent(y, y_sim), fit_percent(y, y_pred), mse(y, y_sim),

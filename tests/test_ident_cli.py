@@ -1,0 +1,98 @@
+"""``servotune identify``: end to end on a CSV file, model.json round trip, user errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import scipy.signal as sig
+
+from servotune.cli import main
+from servotune.models.catalog import seed001_rls_model
+from servotune.models.io import load_plant
+from servotune.signals import prbs
+
+
+@pytest.fixture
+def rig_csv(tmp_path):
+    g = seed001_rls_model()
+    n = 4000
+    u = prbs(n, hold=2, seed=1)
+    e = 1e-4 * np.random.default_rng(0).standard_normal(n)
+    y = sig.lfilter(g.num[0][0], g.den[0][0], u) + sig.lfilter([1], g.den[0][0], e)
+    p = tmp_path / "rig.csv"
+    t = np.arange(n) * 1e-3
+    np.savetxt(p, np.column_stack([t, u, y]), delimiter=",", header="time,valve,pos",
+               comments="", fmt="%.10g")
+    return p
+
+
+def test_identify_arx_writes_loadable_model(rig_csv, tmp_path, capsys):
+    out = tmp_path / "model.json"
+    png = tmp_path / "val.png"
+    rc = main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
+               "--method", "arx", "--na", "4", "--nb", "4", "--nk", "0",
+               "--validate-fraction", "0.3", "--out", str(out), "--plot", str(png)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert d["type"] == "tf" and d["dt"] == pytest.approx(1e-3)
+    assert d["method"] == "arx" and (d["na"], d["nb"], d["nk"]) == (4, 4, 0)
+    assert d["fit_percent"] > 95 and d["mse"] > 0
+    g = seed001_rls_model()
+    np.testing.assert_allclose(d["den"], g.den[0][0], atol=5e-3)
+    np.testing.assert_allclose(d["num"], g.num[0][0], atol=5e-3)
+    sys = load_plant(out)
+    assert sys.dt == pytest.approx(1e-3)
+    assert png.stat().st_size > 1000
+    assert "fit (simulation)" in capsys.readouterr().out
+
+
+def test_identify_rls_and_oe(rig_csv, tmp_path, capsys):
+    out = tmp_path / "rls.json"
+    assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--ts", "0.001",
+                 "--method", "rls", "--nk", "0", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["method"] == "rls"
+    out2 = tmp_path / "oe.json"
+    assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
+                 "--method", "oe", "--nk", "0", "--seed", "3", "--particles", "20",
+                 "--iterations", "5", "--out", str(out2)]) == 0
+    d = json.loads(out2.read_text())
+    assert d["method"] == "oe" and d["seed"] == 3 and d["fit_percent"] > 95
+    assert "swarm" in capsys.readouterr().out
+
+
+def test_identify_order_scan(rig_csv, tmp_path, capsys):
+    out = tmp_path / "best.json"
+    assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
+                 "--nk", "0", "--order-scan", "2..5", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "order scan" in text and "AIC" in text
+    d = json.loads(out.read_text())
+    assert d["na"] in (4, 5)
+
+
+@pytest.mark.parametrize("extra, msg", [
+    (["--u", "nope", "--t", "time"], "no column 'nope'"),
+    (["--u", "valve", "--y", "pos"], "one of the arguments --t --ts is required"),
+    (["--u", "valve", "--y", "pos", "--ts", "-1"], "--ts"),
+    (["--u", "valve", "--y", "pos", "--t", "time", "--validate-fraction", "1.5"],
+     "--validate-fraction"),
+    (["--u", "valve", "--y", "pos", "--t", "time", "--na", "-2"], "na"),
+    (["--u", "valve", "--y", "pos", "--t", "time", "--order-scan", "x..y"], "orders"),
+    (["--u", "valve", "--y", "pos", "--t", "time", "--method", "magic"], "invalid choice"),
+])
+def test_identify_user_errors_one_line_exit_2(rig_csv, extra, msg, capsys):
+    assert main(["identify", str(rig_csv), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and msg in err
+
+
+def test_identify_bad_file_and_bad_cell(tmp_path, capsys):
+    assert main(["identify", str(tmp_path / "none.csv"), "--ts", "1"]) == 2
+    assert "not found" in capsys.readouterr().err
+    p = tmp_path / "bad.csv"
+    p.write_text("u,y\n" + "\n".join(f"{i % 3},{i}" for i in range(30)) + "\n1,\n")
+    assert main(["identify", str(p), "--ts", "0.01", "--na", "1", "--nb", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "row 32" in err and len(err.splitlines()) == 1
