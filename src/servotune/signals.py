@@ -1,17 +1,33 @@
 """Reference and excitation signals sampled on a uniform grid.
 
 Excitation for identification (PRBS, multisine, random steps) and references for tuning and
-the loop (step, ramp; speed profiles are added by the tuning module's owner). Every function
-returns plain float arrays; ``time_vector`` gives the matching sample times.
+the loop (step, ramp, trapezoidal speed and multi-speed profiles of seed 001 Figs. 5.15 and
+5.20-5.27, load disturbances). Every function returns plain float arrays; ``time_vector`` gives
+the matching sample times and :func:`reference` a named profile as ``(t, r)``.
+
+Positions are in cm inside the rig's 10 cm stroke (seed 001 section 5.2). The seed shows the
+profiles only as figures; the defaults here are documented choices that stay 1 cm away from
+the end stops: a speed profile 1 -> 7 cm at up to 5 cm/s, a multi-speed profile through
+1 -> 4 -> 7 -> 2 cm at 3, 6 and 8 cm/s with 0.5 s dwells, accelerations 50 cm/s^2.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from servotune._checks import check_finite_float, check_positive_float, check_positive_int
+from servotune._checks import (
+    check_finite_float,
+    check_nonneg_float,
+    check_positive_float,
+    check_positive_int,
+)
 
-__all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "random_steps"]
+__all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "random_steps", "trapezoid",
+           "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
+           "STROKE_CM"]
+
+#: stroke of the seed 001 rig's cylinder (section 5.2), cm
+STROKE_CM = 10.0
 
 
 def time_vector(duration: float, dt: float) -> np.ndarray:
@@ -102,3 +118,123 @@ def random_steps(n: int, *, amplitude: float = 1.0, min_hold: int = 50, max_hold
         out[i:i + h] = rng.uniform(-amplitude, amplitude)
         i += h
     return out
+
+
+def trapezoid(t: np.ndarray, start: float, end: float, *, v_max: float, a_max: float,
+              t0: float = 0.0) -> np.ndarray:
+    """Position moving ``start -> end`` from ``t0`` with a trapezoidal velocity.
+
+    Accelerates at ``a_max`` to ``v_max``, cruises, decelerates at ``a_max`` (a triangle
+    when the move is too short to reach ``v_max``); constant before and after.
+    """
+    t = np.asarray(t, dtype=float)
+    start = check_finite_float("start", start)
+    end = check_finite_float("end", end)
+    v_max = check_positive_float("v_max", v_max)
+    a_max = check_positive_float("a_max", a_max)
+    dist = abs(end - start)
+    sign = 1.0 if end >= start else -1.0
+    ta = v_max / a_max
+    if a_max * ta * ta > dist:            # triangular: never reaches v_max
+        ta = np.sqrt(dist / a_max)
+        v_peak = a_max * ta
+        tc = 0.0
+    else:
+        v_peak = v_max
+        tc = (dist - a_max * ta * ta) / v_max
+    tau = np.clip(t - t0, 0.0, None)
+    acc = 0.5 * a_max * np.minimum(tau, ta) ** 2
+    cruise = v_peak * np.clip(tau - ta, 0.0, tc)
+    td = np.clip(tau - ta - tc, 0.0, ta)
+    dec = v_peak * td - 0.5 * a_max * td**2
+    return start + sign * np.minimum(acc + cruise + dec, dist)
+
+
+def speed_profile(t: np.ndarray, *, start: float = 1.0, end: float = 7.0, v_max: float = 5.0,
+                  a_max: float = 50.0, t0: float = 0.5) -> np.ndarray:
+    """Seed 001 Fig. 5.15 / 5.20 speed profile: hold ``start``, one trapezoidal move, hold.
+
+    Defaults (cm, cm/s, cm/s^2, s) are this package's choice, inside the 10 cm stroke.
+    """
+    _check_stroke("start", start)
+    _check_stroke("end", end)
+    return trapezoid(t, start, end, v_max=v_max, a_max=a_max, t0=t0)
+
+
+def multi_speed_profile(t: np.ndarray, *, waypoints=(1.0, 4.0, 7.0, 2.0),
+                        speeds=(3.0, 6.0, 8.0), a_max: float = 50.0, dwell: float = 0.5,
+                        t0: float = 0.5) -> np.ndarray:
+    """Seed 001 Fig. 5.24 multi-speed profile: moves between ``waypoints`` at ``speeds``.
+
+    Each move is a :func:`trapezoid` at its own top speed, followed by ``dwell`` seconds of
+    rest; the first move starts at ``t0``.
+    """
+    t = np.asarray(t, dtype=float)
+    wp = [float(w) for w in waypoints]
+    sp = [float(v) for v in speeds]
+    if len(wp) < 2 or len(sp) != len(wp) - 1:
+        raise ValueError(f"speeds: expected {max(len(wp) - 1, 1)} speeds for {len(wp)} "
+                         f"waypoints, got {len(sp)}")
+    for i, w in enumerate(wp):
+        _check_stroke(f"waypoints[{i}]", w)
+    a_max = check_positive_float("a_max", a_max)
+    dwell = check_nonneg_float("dwell", dwell)
+    out = np.full(t.shape, wp[0])
+    ts = float(t0)
+    for a, b, v in zip(wp[:-1], wp[1:], sp, strict=True):
+        seg = trapezoid(t, a, b, v_max=v, a_max=a_max, t0=ts)
+        out = np.where(t >= ts, seg, out)
+        ts += _move_time(abs(b - a), v, a_max) + dwell
+    return out
+
+
+def load_step(t: np.ndarray, amplitude: float = 0.5, t0: float = 1.0,
+              duration: float | None = None) -> np.ndarray:
+    """Load (input) disturbance in volts: ``amplitude`` from ``t0`` (for ``duration`` s).
+
+    Pass it as ``simulate(..., load_disturbance=...)``; the seed's "small disturbance"
+    (Figs. 5.22, 5.26) has no given size, 0.5 V (10 % of the valve range) is the default.
+    """
+    t = np.asarray(t, dtype=float)
+    amplitude = check_finite_float("amplitude", amplitude)
+    on = t >= t0
+    if duration is not None:
+        on &= t < t0 + check_positive_float("duration", duration)
+    return np.where(on, amplitude, 0.0)
+
+
+def _move_time(dist: float, v_max: float, a_max: float) -> float:
+    ta = v_max / a_max
+    if a_max * ta * ta > dist:
+        return 2.0 * np.sqrt(dist / a_max)
+    return 2.0 * ta + (dist - a_max * ta * ta) / v_max
+
+
+def _check_stroke(name: str, value: float) -> None:
+    v = check_finite_float(name, value)
+    if not 0.0 <= v <= STROKE_CM:
+        raise ValueError(f"{name}: expected a position in [0, {STROKE_CM:g}] cm, got {v:g}")
+
+
+#: names understood by :func:`reference`
+REFERENCES = ("step", "ramp", "speed", "multi-speed")
+
+
+def reference(name: str, duration: float, dt: float, **options) -> tuple[np.ndarray, np.ndarray]:
+    """A named reference sampled at ``dt`` over ``duration``: ``(t, r)``.
+
+    ``"step"`` (``amplitude=1.0, t0=0.0, initial=0.0``: the seed's unit step),
+    ``"ramp"`` (``slope=1.0`` cm/s, ``t0=0.0, initial=0.0``), ``"speed"``
+    (:func:`speed_profile` options), ``"multi-speed"`` (:func:`multi_speed_profile`
+    options).
+    """
+    t = time_vector(duration, dt)
+    fns = {"step": step, "ramp": ramp, "speed": speed_profile,
+           "multi-speed": multi_speed_profile}
+    if name not in fns:
+        raise ValueError(f"reference: expected one of {REFERENCES}, got {name!r}")
+    try:
+        r = fns[name](t, **options)
+    except TypeError as e:
+        raise ValueError(f"reference {name!r}: {e}") from None
+    return t, np.asarray(r, dtype=float)

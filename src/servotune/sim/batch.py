@@ -1,0 +1,454 @@
+"""Batched closed-loop kernels: a whole swarm of PID / cascade controllers in one call.
+
+The per-sample loop of :func:`servotune.sim.loop.simulate` is run by numba over particles
+(``prange``), with the PID arithmetic of ``controllers/pid.py`` inlined and the same exact
+solution of the feedthrough algebraic loop, so both paths agree to 1e-9 (tests). The kernel
+streams the criteria features (ISE, IAE, ITAE, ITSE, effort, extrema, settling and rise
+indices) instead of storing traces, unless ``record=True``.
+
+Only SISO-input LTI plants (discretized with :func:`servotune.sim.loop.discrete_ss`) go
+through the kernels; nonlinear plants use the object path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from servotune.controllers.pid import PID, CascadePID
+from servotune.sim.loop import discrete_ss
+
+__all__ = ["BatchResult", "simulate_batch", "FEATURES"]
+
+#: columns of the feature matrix returned by the kernels
+FEATURES = ("ise", "iae", "itae", "itse", "effort", "ymax", "ymin", "k_settle", "k10", "k90",
+            "diverged", "pruned")
+
+_AW = {"clamping": 0, "backcalc": 1, "none": 2}
+_BIG = 1e12
+
+
+def _loop_cfg(pid: PID) -> np.ndarray:
+    """Fixed settings of one PID as a float vector (gains come per particle)."""
+    return np.array([
+        pid.b, pid.c, pid.bias,
+        -np.inf if pid.umin is None else pid.umin,
+        np.inf if pid.umax is None else pid.umax,
+        float(_AW[pid.antiwindup]), pid.kt,
+        -1.0 if pid.n is None else pid.n,
+    ])
+
+
+@nb.njit(cache=True, inline="always")
+def _pid_eval(kp, ki, kd, cfg, dt, i_state, d_state, ed_prev, first, r, y):
+    """Mirror of ``PID._compute``: returns (u, v, i_new, d_new, slope du/dy)."""
+    b, c, bias, umin, umax = cfg[0], cfg[1], cfg[2], cfg[3], cfg[4]
+    aw, nf = cfg[5], cfg[7]
+    e = r - y
+    ep = b * r - y
+    ed = c * r - y
+    if first:
+        ed_prev = ed
+    if nf < 0.0:
+        alpha = 0.0
+        beta = kd / dt
+    else:
+        alpha = 1.0 / (1.0 + nf * dt)
+        beta = kd * nf / (1.0 + nf * dt)
+    d = alpha * d_state + beta * (ed - ed_prev)
+    p = kp * ep
+    inc = ki * dt * e
+    rest = p + d + bias
+    i_new = i_state + inc
+    slope = -(kp + ki * dt + beta)
+    if aw == 0.0:
+        if inc > 0.0 and umax < np.inf:
+            lim = umax - rest
+            if i_new > lim:
+                i_new = lim
+                slope = 0.0
+            if i_new < i_state:
+                i_new = i_state
+                slope = 0.0
+        elif inc < 0.0 and umin > -np.inf:
+            lim = umin - rest
+            if i_new < lim:
+                i_new = lim
+                slope = 0.0
+            if i_new > i_state:
+                i_new = i_state
+                slope = 0.0
+    v = rest + i_new
+    u = v
+    if u > umax:
+        u = umax
+        slope = 0.0
+    if u < umin:
+        u = umin
+        slope = 0.0
+    return u, v, i_new, d, slope
+
+
+@nb.njit(cache=True, inline="always")
+def _newton_step(u, h, dh, lo, hi):
+    """One safeguarded Newton step for an increasing ``h``: (u_next, lo, hi, converged).
+
+    Plain Newton can cycle between the affine pieces of a saturating law; keeping the
+    bracket ``[lo, hi]`` of the iterates and bisecting when a step leaves it cannot.
+    """
+    if h > 0.0:
+        hi = min(hi, u)
+    else:
+        lo = max(lo, u)
+    un = u - h / dh if dh > 0.0 else np.nan
+    if not (lo < un < hi):
+        if lo > -np.inf and hi < np.inf:
+            un = 0.5 * (lo + hi)
+        elif lo > -np.inf:
+            un = lo + 2.0 * (1.0 + abs(lo))
+        else:
+            un = hi - 2.0 * (1.0 + abs(hi))
+    done = hi - lo <= 1e-15 * (1.0 + abs(un))
+    return un, lo, hi, done
+
+
+@nb.njit(cache=True, inline="always")
+def _ref_slope(kp, ki, kd, cfg, dt):
+    """d u / d r of a PID on its unsaturated piece (used for the inner loop's vref input)."""
+    nf = cfg[7]
+    beta = kd / dt if nf < 0.0 else kd * nf / (1.0 + nf * dt)
+    return kp * cfg[0] + ki * dt + beta * cfg[1]
+
+
+@nb.njit(cache=True)
+def _features_update(f, k, dt, r_k, y_k, u_k, r_f, r_i, band):
+    e = r_k - y_k
+    tk = k * dt
+    f[0] += e * e * dt
+    f[1] += abs(e) * dt
+    f[2] += tk * abs(e) * dt
+    f[3] += tk * e * e * dt
+    f[4] += u_k * u_k * dt
+    if y_k > f[5]:
+        f[5] = y_k
+    if y_k < f[6]:
+        f[6] = y_k
+    amp = r_f - r_i
+    if abs(y_k - r_f) > band * abs(amp):
+        f[7] = k
+    if amp != 0.0:
+        frac = (y_k - r_i) / amp
+        if f[8] < 0 and frac >= 0.1:
+            f[8] = k
+        if f[9] < 0 and frac >= 0.9:
+            f[9] = k
+
+
+@nb.njit(cache=True, inline="always")
+def _over_limit(f, w, limit):
+    """Weighted monotone criterion already above ``limit``: the run cannot win any more."""
+    if limit == np.inf:
+        return False
+    return w[0] * f[0] + w[1] * f[1] + w[2] * f[2] + w[3] * f[3] + w[4] * f[4] > limit
+
+
+@nb.njit(cache=True)
+def _features_init(f):
+    f[:] = 0.0
+    f[5] = -np.inf
+    f[6] = np.inf
+    f[7] = -1.0
+    f[8] = -1.0
+    f[9] = -1.0
+
+
+@nb.njit(cache=True)
+def _features_diverged(f):
+    for j in range(5):
+        f[j] = np.inf
+    f[7] = np.inf
+    f[10] = 1.0
+
+
+@nb.njit(cache=True, parallel=True)
+def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limit, record, Y,
+                U, F):
+    n = r.shape[0]
+    nx = A.shape[0]
+    npart = gains.shape[0]
+    d0 = D[0, 0]
+    feed = d0 != 0.0
+    for p in nb.prange(npart):
+        f = F[p]
+        _features_init(f)
+        if skip[p]:
+            _features_diverged(f)
+            continue
+        kp, ki, kd = gains[p, 0], gains[p, 1], gains[p, 2]
+        x = np.zeros(nx)
+        xn = np.zeros(nx)
+        i_state = 0.0
+        d_state = 0.0
+        ed_prev = 0.0
+        first = True
+        u = 0.0
+        for k in range(n):
+            rk = r[k]
+            dk = dl[k]
+            cx = 0.0
+            for j in range(nx):
+                cx += C[0, j] * x[j]
+            if feed:
+                # safeguarded Newton on h(u) = u - U(cx + D (u + d)) (see sim.loop)
+                lo = -np.inf
+                hi = np.inf
+                for _ in range(200):
+                    y = cx + d0 * (u + dk)
+                    uu, v, i_new, d_new, sl = _pid_eval(kp, ki, kd, cfg, dt, i_state, d_state,
+                                                        ed_prev, first, rk, y)
+                    h = u - uu
+                    if abs(h) <= 1e-14 * (1.0 + abs(u)):
+                        break
+                    u, lo, hi, done = _newton_step(u, h, 1.0 - sl * d0, lo, hi)
+                    if done:
+                        y = cx + d0 * (u + dk)
+                        uu, v, i_new, d_new, sl = _pid_eval(kp, ki, kd, cfg, dt, i_state,
+                                                            d_state, ed_prev, first, rk, y)
+                        break
+            else:
+                y = cx
+                uu, v, i_new, d_new, sl = _pid_eval(kp, ki, kd, cfg, dt, i_state, d_state,
+                                                    ed_prev, first, rk, y)
+            # the state update uses the last evaluation, made at the solved y
+            u = uu
+            y = cx + d0 * (u + dk)
+            if cfg[5] == 1.0:
+                i_new += cfg[6] * dt * (u - v)
+            i_state = i_new
+            d_state = d_new
+            ed_prev = cfg[1] * rk - y
+            first = False
+            if not (abs(y) < _BIG):
+                _features_diverged(f)
+                break
+            _features_update(f, k, dt, rk, y, u, r_f, r_i, band)
+            if _over_limit(f, w, limit[p]):
+                f[11] = 1.0
+                break
+            if record:
+                Y[p, k] = y
+                U[p, k] = u
+            for i in range(nx):
+                s = 0.0
+                for j in range(nx):
+                    s += A[i, j] * x[j]
+                xn[i] = s + B[i, 0] * (u + dk)
+            for i in range(nx):
+                x[i] = xn[i]
+
+
+@nb.njit(cache=True, parallel=True)
+def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i, band,
+                    skip, w, limit, record, Y, U, F):
+    n = r.shape[0]
+    nx = A.shape[0]
+    npart = gains.shape[0]
+    d0 = D[0, 0]
+    d1 = D[1, 0] if measured else 0.0
+    feed = d0 != 0.0 or d1 != 0.0
+    # d vel / d pos of the velocity filter, for the Newton slope
+    gv = 1.0 / dt if nv < 0.0 else nv / (1.0 + nv * dt)
+    for p in nb.prange(npart):
+        f = F[p]
+        _features_init(f)
+        if skip[p]:
+            _features_diverged(f)
+            continue
+        kpo, kio, kdo = gains[p, 0], gains[p, 1], gains[p, 2]
+        kpi, kii, kdi = gains[p, 3], gains[p, 4], gains[p, 5]
+        rs_in = _ref_slope(kpi, kii, kdi, cfi, dt)
+        x = np.zeros(nx)
+        xn = np.zeros(nx)
+        io = 0.0
+        do = 0.0
+        edo = 0.0
+        ii = 0.0
+        di = 0.0
+        edi = 0.0
+        v_state = 0.0
+        y_prev = 0.0
+        first = True
+        u = 0.0
+        for k in range(n):
+            rk = r[k]
+            dk = dl[k]
+            cx0 = 0.0
+            cx1 = 0.0
+            for j in range(nx):
+                cx0 += C[0, j] * x[j]
+                if measured:
+                    cx1 += C[1, j] * x[j]
+            lo = -np.inf
+            hi = np.inf
+            for _ in range(200 if feed else 1):
+                pos = cx0 + d0 * (u + dk)
+                if measured:
+                    vel = cx1 + d1 * (u + dk)
+                    dvel = d1
+                else:
+                    yp = pos if first else y_prev
+                    vel = (v_state + nv * (pos - yp)) / (1.0 + nv * dt) if nv >= 0.0 \
+                        else (pos - yp) / dt
+                    dvel = gv * d0
+                vref, vo, io_n, do_n, so = _pid_eval(kpo, kio, kdo, cfo, dt, io, do, edo,
+                                                     first, rk, pos)
+                uu, vi, ii_n, di_n, si = _pid_eval(kpi, kii, kdi, cfi, dt, ii, di, edi,
+                                                   first, vref, vel)
+                if not feed:
+                    u = uu
+                    break
+                h = u - uu
+                if abs(h) <= 1e-14 * (1.0 + abs(u)):
+                    break
+                # du/dy through both loops; zero when the inner output is saturated
+                sl = 0.0
+                if si != 0.0:
+                    sl = rs_in * so * d0 + si * dvel
+                u, lo, hi, done = _newton_step(u, h, 1.0 - sl, lo, hi)
+                if done:
+                    break
+            pos = cx0 + d0 * (u + dk)
+            if measured:
+                vel = cx1 + d1 * (u + dk)
+            else:
+                yp = pos if first else y_prev
+                vel = (v_state + nv * (pos - yp)) / (1.0 + nv * dt) if nv >= 0.0 \
+                    else (pos - yp) / dt
+            vref, vo, io_n, do_n, so = _pid_eval(kpo, kio, kdo, cfo, dt, io, do, edo, first,
+                                                 rk, pos)
+            uu, vi, ii_n, di_n, si = _pid_eval(kpi, kii, kdi, cfi, dt, ii, di, edi, first,
+                                               vref, vel)
+            u = uu
+            if cfo[5] == 1.0:
+                io_n += cfo[6] * dt * (vref - vo)
+            if cfi[5] == 1.0:
+                ii_n += cfi[6] * dt * (u - vi)
+            io, do, edo = io_n, do_n, cfo[1] * rk - pos
+            ii, di, edi = ii_n, di_n, cfi[1] * vref - vel
+            if not measured:
+                v_state = vel
+                y_prev = pos
+            first = False
+            if not (abs(pos) < _BIG):
+                _features_diverged(f)
+                break
+            _features_update(f, k, dt, rk, pos, u, r_f, r_i, band)
+            if _over_limit(f, w, limit[p]):
+                f[11] = 1.0
+                break
+            if record:
+                Y[p, k] = pos
+                U[p, k] = u
+            for i in range(nx):
+                s = 0.0
+                for j in range(nx):
+                    s += A[i, j] * x[j]
+                xn[i] = s + B[i, 0] * (u + dk)
+            for i in range(nx):
+                x[i] = xn[i]
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Features (and optionally traces) of a batch of closed-loop runs.
+
+    ``features`` has one row per particle and the columns :data:`FEATURES`; ``y``/``u`` are
+    ``(n_particles, n)`` traces when recorded (nan after a divergence).
+    """
+
+    features: np.ndarray
+    t: np.ndarray
+    r: np.ndarray
+    y: np.ndarray | None
+    u: np.ndarray | None
+
+    def feature(self, name: str) -> np.ndarray:
+        return self.features[:, FEATURES.index(name)]
+
+
+def simulate_batch(template: PID | CascadePID, params, plant, reference, *,
+                   load_disturbance=None, record: bool = False, band: float = 0.02,
+                   initial: float = 0.0, skip=None, weights=None, limit=None,
+                   realization=None) -> BatchResult:
+    """Simulate ``template`` with each row of ``params`` as its gains, all at once.
+
+    Parameters
+    ----------
+    template : PID or CascadePID
+        Fixed settings (dt, filter, weights, limits, anti-windup, velocity source); its gains
+        are replaced by each row of ``params``.
+    params : array (n_particles, 3) for a PID ``[kp, ki, kd]``, (n_particles, 6) for a
+        cascade ``[kp_o, ki_o, kd_o, kp_i, ki_i, kd_i]``.
+    plant : python-control LTI with one input (two outputs for a cascade with
+        ``velocity="measured"``).
+    reference : array (n,) or (t, r) pair.
+    load_disturbance : scalar or array (n,), optional
+        Added at the plant input, as in :func:`~servotune.sim.loop.simulate`.
+    record : bool
+        Keep the ``y`` and ``u`` traces.
+    band, initial : float
+        Settling band (fraction of the step ``r[-1] - initial``) and the level the run
+        starts from, for the settling / rise features.
+    skip : bool array (n_particles,), optional
+        Particles known to be unstable: not simulated, features set to inf.
+    weights, limit : array (5,) and array (n_particles,), optional
+        Pruning for the swarm: a run stops (feature ``pruned`` = 1, sums partial) as soon
+        as ``weights . [ise, iae, itae, itse, effort]`` exceeds its ``limit``. The sums only
+        grow, so the pruned value is a lower bound already above the limit.
+    realization : (A, B, C, D), optional
+        ``discrete_ss(plant, dt)`` computed once by a caller that runs many batches.
+    """
+    if isinstance(reference, tuple) and len(reference) == 2:
+        reference = reference[1]
+    r = np.ascontiguousarray(reference, dtype=float)
+    if r.ndim != 1 or r.size < 2:
+        raise ValueError(f"reference: expected a 1-D array of >= 2 samples, got {r.shape}")
+    n = r.size
+    dt = template.dt
+    A, B, C, D = discrete_ss(plant, dt) if realization is None else realization
+    if B.shape[1] != 1:
+        raise ValueError(f"plant: the batched kernels need one input, got {B.shape[1]}")
+    P = np.ascontiguousarray(np.atleast_2d(np.asarray(params, dtype=float)))
+    dl = np.zeros(n) if load_disturbance is None else np.broadcast_to(
+        np.asarray(load_disturbance, dtype=float), (n,)).copy()
+    skip = np.zeros(P.shape[0], dtype=np.bool_) if skip is None else np.asarray(skip, bool)
+    Y = np.full((P.shape[0], n) if record else (1, 1), np.nan)
+    U = np.full((P.shape[0], n) if record else (1, 1), np.nan)
+    F = np.zeros((P.shape[0], len(FEATURES)))
+    w = np.zeros(5) if weights is None else np.ascontiguousarray(weights, dtype=float)
+    lim = np.full(P.shape[0], np.inf) if limit is None else np.ascontiguousarray(
+        np.broadcast_to(np.asarray(limit, dtype=float), (P.shape[0],)))
+    r_f = float(r[-1])
+    if isinstance(template, CascadePID):
+        if P.shape[1] != 6:
+            raise ValueError(f"params: a cascade needs 6 gains per row, got {P.shape[1]}")
+        measured = template.velocity == "measured"
+        if measured and C.shape[0] < 2:
+            raise ValueError("plant: velocity='measured' needs outputs [position, velocity]")
+        nv = -1.0 if template.nv is None else float(template.nv)
+        _cascade_kernel(A, B, C, D, r, dl, P, _loop_cfg(template.outer),
+                        _loop_cfg(template.inner), nv, measured, dt, r_f, float(initial),
+                        float(band), skip, w, lim, record, Y, U, F)
+    elif isinstance(template, PID):
+        if P.shape[1] != 3:
+            raise ValueError(f"params: a PID needs 3 gains per row, got {P.shape[1]}")
+        if C.shape[0] != 1:
+            raise ValueError(f"plant: a PID needs one output, got {C.shape[0]}")
+        _pid_kernel(A, B, C, D, r, dl, P, _loop_cfg(template), dt, r_f, float(initial),
+                    float(band), skip, w, lim, record, Y, U, F)
+    else:
+        raise TypeError("template: expected a PID or CascadePID")
+    t = np.arange(n) * dt
+    return BatchResult(F, t, r, Y if record else None, U if record else None)

@@ -1,0 +1,469 @@
+"""Performance criteria of a closed-loop response and robustness of a linear loop.
+
+Time-domain criteria (seed 001 section 4.3.5 uses an error criterion; ISE/IAE/ITAE/ITSE are
+the classic family) are rectangle-rule sums over the samples ``t_k = k dt``::
+
+    ISE = sum e_k^2 dt      IAE = sum |e_k| dt      ITAE = sum t_k |e_k| dt
+    ITSE = sum t_k e_k^2 dt     effort = sum u_k^2 dt
+
+exactly what the batched kernels of :mod:`servotune.sim.batch` accumulate, so a criterion
+computed from a :class:`~servotune.sim.loop.SimResult` equals the swarm's to 1e-9.
+
+Step-response figures are measured against the final reference ``r_f = r[-1]`` and the level
+the run starts from, ``initial`` (0: plants start at rest): overshoot in percent of the step
+``r_f - initial``, 2 % settling time (first time after which the output stays within
+``band |r_f - initial|`` of ``r_f``; inf if it is outside at the last sample), 10-90 % rise
+time.
+
+Robustness of the loop broken at the plant input, ``L = C(z) G(z)``: maximum sensitivity
+``Ms = max |1/(1 + L)|`` (inf for an unstable closed loop), gain margin in dB and phase
+margin in degrees (python-control ``stability_margins``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import control as ct
+import numba as nb
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+__all__ = ["ise", "iae", "itae", "itse", "effort", "overshoot", "settling_time", "rise_time",
+           "Performance", "performance", "Robustness", "robustness", "loop_tf",
+           "parse_criterion", "CRITERIA", "plant_polys", "pid_polys", "cascade_char_polys",
+           "schur_stable", "ms_batch", "pid_basis", "pid_ms_batch"]
+
+#: criteria that can be weighted in a cost; the first five are monotone sums
+CRITERIA = ("ise", "iae", "itae", "itse", "effort", "overshoot", "settling", "rise")
+_MONOTONE = ("ise", "iae", "itae", "itse", "effort")
+
+
+def _dt(t: np.ndarray) -> float:
+    t = np.asarray(t, dtype=float)
+    if t.size < 2:
+        raise ValueError("t: expected at least 2 samples")
+    return float(t[1] - t[0])
+
+
+def ise(t, e) -> float:
+    """Integral of squared error (rectangle rule)."""
+    e = np.asarray(e, dtype=float)
+    return float(np.sum(e * e) * _dt(t))
+
+
+def iae(t, e) -> float:
+    """Integral of absolute error."""
+    return float(np.sum(np.abs(np.asarray(e, dtype=float))) * _dt(t))
+
+
+def itae(t, e) -> float:
+    """Integral of time-weighted absolute error."""
+    t = np.asarray(t, dtype=float)
+    return float(np.sum(t * np.abs(np.asarray(e, dtype=float))) * _dt(t))
+
+
+def itse(t, e) -> float:
+    """Integral of time-weighted squared error."""
+    t = np.asarray(t, dtype=float)
+    e = np.asarray(e, dtype=float)
+    return float(np.sum(t * e * e) * _dt(t))
+
+
+def effort(t, u) -> float:
+    """Control effort ``sum u^2 dt`` (V^2 s)."""
+    u = np.asarray(u, dtype=float)
+    return float(np.sum(u * u) * _dt(t))
+
+
+def overshoot(y, r_final: float, initial: float = 0.0) -> float:
+    """Peak beyond ``r_final`` in percent of the step ``r_final - initial`` (>= 0)."""
+    y = np.asarray(y, dtype=float)
+    amp = float(r_final) - float(initial)
+    if amp == 0:
+        return 0.0
+    peak = np.max((y - r_final) * np.sign(amp))
+    return float(max(0.0, peak / abs(amp) * 100.0))
+
+
+def settling_time(t, y, r_final: float, band: float = 0.02, initial: float = 0.0) -> float:
+    """First time after which ``|y - r_final| <= band |r_final - initial|`` for good."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    out = np.flatnonzero(~(np.abs(y - r_final) <= band * abs(r_final - initial)))
+    if out.size == 0:
+        return 0.0
+    k = out[-1]
+    return math.inf if k + 1 >= t.size else float(t[k + 1])
+
+
+def rise_time(t, y, r_final: float, initial: float = 0.0, lo: float = 0.1,
+              hi: float = 0.9) -> float:
+    """Time from ``lo`` to ``hi`` of the step (first crossings); inf if never reached."""
+    t = np.asarray(t, dtype=float)
+    amp = float(r_final) - float(initial)
+    if amp == 0:
+        return 0.0
+    frac = (np.asarray(y, dtype=float) - initial) / amp
+    a = np.flatnonzero(frac >= lo)
+    b = np.flatnonzero(frac >= hi)
+    if a.size == 0 or b.size == 0:
+        return math.inf
+    return float(t[b[0]] - t[a[0]])
+
+
+@dataclass(frozen=True)
+class Performance:
+    """Time-domain figures of one response (module doc for the definitions)."""
+
+    ise: float
+    iae: float
+    itae: float
+    itse: float
+    effort: float
+    overshoot: float
+    settling_time: float
+    rise_time: float
+    steady_state_error: float
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+    def value(self, criterion: Any) -> float:
+        """Weighted criterion (see :func:`parse_criterion`) from these figures."""
+        weights = parse_criterion(criterion)
+        named = {"ise": self.ise, "iae": self.iae, "itae": self.itae, "itse": self.itse,
+                 "effort": self.effort, "overshoot": self.overshoot,
+                 "settling": self.settling_time, "rise": self.rise_time}
+        return float(sum(w * named[k] for k, w in weights.items()))
+
+    def summary(self) -> str:
+        return (f"  ISE {self.ise:.4g}  IAE {self.iae:.4g}  ITAE {self.itae:.4g}  "
+                f"ITSE {self.itse:.4g}  effort {self.effort:.4g} V^2 s\n"
+                f"  overshoot {self.overshoot:.3g} %  settling (2 %) {self.settling_time:.4g} s"
+                f"  rise {self.rise_time:.4g} s  final error {self.steady_state_error:.3g}")
+
+
+def performance(result=None, *, t=None, r=None, y=None, u=None, band: float = 0.02,
+                initial: float = 0.0) -> Performance:
+    """Figures of a :class:`~servotune.sim.loop.SimResult` (or of explicit arrays)."""
+    if result is not None:
+        t, r, y, u = result.t, result.r, result.y, result.u
+        if np.ndim(y) == 2:
+            y = y[:, 0]
+        if np.ndim(r) == 2:
+            r = r[:, 0]
+        if np.ndim(u) == 2:
+            u = np.linalg.norm(u, axis=1)
+    if t is None or r is None or y is None:
+        raise ValueError("performance: expected a SimResult or t, r and y")
+    t, r, y = (np.asarray(a, dtype=float) for a in (t, r, y))
+    u = np.zeros_like(t) if u is None else np.asarray(u, dtype=float)
+    if not np.all(np.isfinite(y)):
+        inf = math.inf
+        return Performance(inf, inf, inf, inf, inf, inf, inf, inf, inf)
+    e = r - y
+    rf = float(r[-1])
+    return Performance(ise(t, e), iae(t, e), itae(t, e), itse(t, e), effort(t, u),
+                       overshoot(y, rf, initial), settling_time(t, y, rf, band, initial),
+                       rise_time(t, y, rf, initial), float(e[-1]))
+
+
+def parse_criterion(criterion: Any) -> dict[str, float]:
+    """``"itae"``, ``"itae+0.01*effort"`` or ``{"itae": 1, "effort": 0.01}`` -> weights."""
+    if isinstance(criterion, str):
+        weights: dict[str, float] = {}
+        for term in criterion.replace(" ", "").lower().split("+"):
+            if not term:
+                raise ValueError(f"criterion: empty term in {criterion!r}")
+            if "*" in term:
+                w, name = term.split("*", 1)
+                try:
+                    wv = float(w)
+                except ValueError:
+                    raise ValueError(f"criterion: bad weight {w!r} in {criterion!r}") from None
+            else:
+                wv, name = 1.0, term
+            weights[name] = weights.get(name, 0.0) + wv
+    elif isinstance(criterion, Mapping):
+        weights = {str(k).lower(): float(v) for k, v in criterion.items()}
+    else:
+        raise ValueError(f"criterion: expected a name, 'a*x+b*y' or a dict, got {criterion!r}")
+    for k, w in weights.items():
+        if k not in CRITERIA:
+            raise ValueError(f"criterion: unknown term {k!r}; expected any of {CRITERIA}")
+        if not math.isfinite(w) or w < 0:
+            raise ValueError(f"criterion: weight of {k!r} must be finite and >= 0, got {w}")
+    if not weights:
+        raise ValueError("criterion: no terms")
+    return weights
+
+
+def is_monotone(weights: Mapping[str, float]) -> bool:
+    """True when the criterion only sums non-negative per-sample terms (pruning allowed)."""
+    return all(k in _MONOTONE for k in weights)
+
+
+# -- robustness of a linear loop ----------------------------------------------------------
+
+@dataclass(frozen=True)
+class Robustness:
+    """Stability margins of the loop broken at the plant input."""
+
+    stable: bool
+    ms: float
+    gm_db: float
+    pm_deg: float
+    w_ms: float
+    spectral_radius: float
+
+    def summary(self) -> str:
+        if not self.stable:
+            return (f"  UNSTABLE closed loop (largest pole |z| = {self.spectral_radius:.4g}); "
+                    f"GM {self.gm_db:.3g} dB, PM {self.pm_deg:.3g} deg of the open loop")
+        return (f"  Ms {self.ms:.4g} (at {self.w_ms:.4g} rad/s)  GM {self.gm_db:.4g} dB  "
+                f"PM {self.pm_deg:.4g} deg")
+
+
+def _discrete(plant: ct.LTI, dt: float) -> ct.LTI:
+    if plant.isctime(strict=True) or plant.dt == 0:
+        return ct.c2d(ct.ss(plant), dt, method="zoh")
+    return plant
+
+
+def loop_tf(controller, plant: ct.LTI) -> ct.TransferFunction:
+    """Loop gain at the plant input ``L(z) = C_fb(z) G(z)`` of a PID or cascade.
+
+    A cascade with a derived velocity has ``C_fb = Ci (Co + Dv)``; with a measured velocity
+    (plant outputs [position, velocity]) ``L = Ci (Co Gp + Gv)``.
+    """
+    from servotune.controllers.pid import PID, CascadePID
+
+    G = ct.tf(_discrete(plant, controller.dt))
+    if isinstance(controller, PID):
+        if G.noutputs != 1 or G.ninputs != 1:
+            raise ValueError("plant: a PID loop needs a SISO plant")
+        return controller.tf() * G
+    if isinstance(controller, CascadePID):
+        co, ci = controller.outer.tf(), controller.inner.tf()
+        if controller.velocity == "measured":
+            if G.noutputs < 2:
+                raise ValueError("plant: velocity='measured' needs outputs [position, velocity]")
+            return ci * (co * G[0, 0] + G[1, 0])
+        return ci * (co + controller.velocity_tf()) * G[0, 0]
+    tf = getattr(controller, "tf", None)
+    if callable(tf):
+        return tf() * G
+    raise TypeError("controller: loop_tf needs a PID, a CascadePID or an object with tf()")
+
+
+def robustness(controller, plant: ct.LTI, *, n_grid: int = 4000) -> Robustness:
+    """Ms, gain margin (dB) and phase margin (deg) of ``controller`` on ``plant``.
+
+    ``Ms`` is the peak of ``|S(e^{jw dt})|`` over a log grid from ``1e-4/dt`` up to the
+    Nyquist frequency, refined by a bounded scalar search around the grid peak; it is inf
+    when the closed loop is unstable (closed-loop poles from python-control).
+    """
+    L = loop_tf(controller, plant)
+    dt = float(L.dt)
+    S = ct.feedback(1, L)
+    poles = S.poles()
+    rho = float(np.max(np.abs(poles))) if poles.size else 0.0
+    stable = rho < 1.0
+    gm, pm, _, _ = ct.margin(L)
+    gm_db = math.inf if gm is None or not np.isfinite(gm) else 20 * math.log10(gm)
+    pm = math.inf if pm is None or not np.isfinite(pm) else float(pm)
+    if not stable:
+        return Robustness(False, math.inf, gm_db, pm, math.nan, rho)
+    w = np.geomspace(1e-4 / dt, math.pi / dt, n_grid)
+    num, den = L.num[0][0], L.den[0][0]
+
+    def mag(wk):
+        z = np.exp(1j * np.asarray(wk) * dt)
+        return np.abs(np.polyval(den, z) / (np.polyval(den, z) + np.polyval(num, z)))
+
+    m = mag(w)
+    k = int(np.argmax(m))
+    lo, hi = w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]
+    ms, wms = float(m[k]), float(w[k])
+    if hi > lo:
+        res = minimize_scalar(lambda x: -mag(x), bounds=(lo, hi), method="bounded",
+                              options={"xatol": 1e-10 * hi})
+        if -res.fun > ms:
+            ms, wms = float(-res.fun), float(res.x)
+    return Robustness(True, ms, gm_db, pm, wms, rho)
+
+
+# -- batched versions for the swarm --------------------------------------------------------
+
+def plant_polys(plant: ct.LTI, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Common-denominator polynomials of a one-input plant: ``(nums (ny, n+1), den (n+1,))``.
+
+    From the realization of :func:`servotune.sim.loop.discrete_ss`:
+    ``G_i(z) = [det(zI - A + B C_i) - det(zI - A)] / det(zI - A) + D_i``.
+    """
+    from servotune.sim.loop import discrete_ss
+
+    A, B, C, D = discrete_ss(plant, dt)
+    den = np.real(np.poly(A)) if A.size else np.array([1.0])
+    nums = []
+    for i in range(C.shape[0]):
+        pi = np.real(np.poly(A - B @ C[i:i + 1])) if A.size else np.array([1.0])
+        nums.append(pi - den + D[i, 0] * den)
+    return np.array(nums), den
+
+
+def pid_polys(gains: np.ndarray, dt: float, n: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``C(z) = num/den`` (3 coefficients each) for gains ``(P, 3)``.
+
+    Rows with ``ki = 0`` are reduced to first order (leading zero), so no spurious root at
+    ``z = 1`` appears in the characteristic polynomial.
+    """
+    g = np.atleast_2d(np.asarray(gains, dtype=float))
+    kp, ki, kd = g[:, 0], g[:, 1], g[:, 2]
+    alpha = 0.0 if n is None else 1.0 / (1.0 + n * dt)
+    beta = kd / dt if n is None else kd * n / (1.0 + n * dt)
+    kit = ki * dt
+    num = np.stack([kp + kit + beta, -kp * (1 + alpha) - kit * alpha - 2 * beta,
+                    kp * alpha + beta], axis=1)
+    den = np.tile([1.0, -(1.0 + alpha), alpha], (g.shape[0], 1))
+    red = ki == 0
+    if np.any(red):
+        num[red] = np.stack([np.zeros(red.sum()), kp[red] + beta[red],
+                             -(kp[red] * alpha + beta[red])], axis=1)
+        den[red] = [0.0, 1.0, -alpha]
+    return num, den
+
+
+def _mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise polynomial products; ``b`` may be one row shared by all."""
+    a = np.atleast_2d(a)
+    b = np.atleast_2d(b)
+    rows = max(a.shape[0], b.shape[0])
+    out = np.zeros((rows, a.shape[1] + b.shape[1] - 1))
+    for j in range(b.shape[1]):
+        out[:, j:j + a.shape[1]] += a * b[:, j:j + 1]
+    return out
+
+
+def _add(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    n = max(a.shape[1], b.shape[1])
+    pa = np.pad(a, ((0, 0), (n - a.shape[1], 0)))
+    pb = np.pad(b, ((0, 0), (n - b.shape[1], 0)))
+    return pa + pb
+
+
+def pid_char_polys(gains, dt, n, plant_num, plant_den):
+    """Characteristic polynomials ``den_C den_G + num_C num_G`` of PID loops, row-wise."""
+    cn, cd = pid_polys(gains, dt, n)
+    return _add(_mul(cd, plant_den), _mul(cn, plant_num))
+
+
+def cascade_char_polys(gains, dt, n_outer, n_inner, nv, plant_nums, plant_den, measured):
+    """Characteristic polynomials of cascade loops (gains ``(P, 6)``), row-wise."""
+    g = np.atleast_2d(np.asarray(gains, dtype=float))
+    on, od = pid_polys(g[:, :3], dt, n_outer)
+    inn, ind = pid_polys(g[:, 3:], dt, n_inner)
+    gp = plant_nums[0]
+    if measured:
+        gv = plant_nums[1]
+        inner_sum = _add(_mul(on, gp), _mul(od, gv))           # No Gp + Do Gv (over den)
+        return _add(_mul(_mul(ind, od), plant_den), _mul(inn, inner_sum))
+    if nv is None:
+        vn, vd = np.array([1.0, -1.0]) / dt, np.array([1.0, 0.0])
+    else:
+        a = 1.0 / (1.0 + nv * dt)
+        vn, vd = nv * a * np.array([1.0, -1.0]), np.array([1.0, -a])
+    cfb_num = _mul(inn, _add(_mul(on, vd), _mul(od, vn)))
+    cfb_den = _mul(_mul(ind, od), vd)
+    return _add(_mul(cfb_den, plant_den), _mul(cfb_num, gp))
+
+
+@nb.njit(cache=True)
+def _schur_rows(polys, out):
+    for p in range(polys.shape[0]):
+        c = polys[p].copy()
+        start = 0
+        while start < c.size and c[start] == 0.0:
+            start += 1
+        a = c[start:].copy()
+        ok = a.size > 0 and np.all(np.isfinite(a))
+        while ok and a.size > 1:
+            # Schur-Cohn step: |a_n| < |a_0| and (a0 p - an p*) / z stable
+            m = a.size - 1
+            if abs(a[m]) >= abs(a[0]):
+                ok = False
+                break
+            k = a[m] / a[0]
+            b = np.empty(m)
+            for i in range(m):
+                b[i] = a[i] - k * a[m - i]
+            a = b
+        out[p] = ok
+
+
+def schur_stable(polys: np.ndarray) -> np.ndarray:
+    """Row-wise: are all roots strictly inside the unit circle? (Schur-Cohn-Jury test)."""
+    P = np.ascontiguousarray(np.atleast_2d(np.asarray(polys, dtype=float)))
+    out = np.zeros(P.shape[0], dtype=np.bool_)
+    _schur_rows(P, out)
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _ms_rows(num, den, gz, z, out):
+    for p in nb.prange(num.shape[0]):
+        worst = 0.0
+        for k in range(z.size):
+            a = 0j
+            b = 0j
+            for j in range(num.shape[1]):
+                a = a * z[k] + num[p, j]
+            for j in range(den.shape[1]):
+                b = b * z[k] + den[p, j]
+            s = 1.0 / abs(1.0 + a / b * gz[k])
+            if s > worst:
+                worst = s
+        out[p] = worst
+
+
+def ms_batch(cfb_num: np.ndarray, cfb_den: np.ndarray, g_resp: np.ndarray,
+             z: np.ndarray) -> np.ndarray:
+    """``max_w |1/(1 + C G)|`` row-wise on the grid ``z = e^{jw dt}`` (``g_resp = G(z)``)."""
+    num = np.ascontiguousarray(np.atleast_2d(cfb_num), dtype=float)
+    den = np.ascontiguousarray(np.atleast_2d(cfb_den), dtype=float)
+    if den.shape[0] != num.shape[0]:
+        den = np.ascontiguousarray(np.broadcast_to(den, (num.shape[0], den.shape[1])))
+    out = np.empty(num.shape[0])
+    _ms_rows(num, den, np.ascontiguousarray(g_resp, dtype=complex),
+             np.ascontiguousarray(z, dtype=complex), out)
+    return out
+
+
+def pid_basis(g_resp: np.ndarray, z: np.ndarray, dt: float, n: float | None) -> np.ndarray:
+    """``[G, dt z/(z-1) G, Dk(z) G]`` on the grid, with ``C = kp + ki dt z/(z-1) + kd Dk``.
+
+    ``1 + C G`` is then linear in the gains, so Ms of a whole swarm is two matrix products.
+    """
+    alpha = 0.0 if n is None else 1.0 / (1.0 + n * dt)
+    nfac = 1.0 / dt if n is None else n / (1.0 + n * dt)
+    b1 = dt * z / (z - 1.0)
+    b2 = nfac * (z - 1.0) / (z - alpha)
+    return np.vstack([g_resp, b1 * g_resp, b2 * g_resp])
+
+
+def pid_ms_batch(gains: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Grid Ms of PID loops ``(P, 3)`` from :func:`pid_basis`."""
+    g = np.atleast_2d(np.asarray(gains, dtype=float))
+    re = 1.0 + g @ basis.real
+    im = g @ basis.imag
+    return 1.0 / np.sqrt(np.min(re * re + im * im, axis=1))
+
+
+def grid(dt: float, n: int = 400) -> np.ndarray:
+    """Frequencies (rad/s) for the swarm's Ms: log-spaced up to Nyquist."""
+    return np.geomspace(1e-3 / dt, math.pi / dt, n)
