@@ -14,6 +14,13 @@ from pathlib import Path
 
 PROFILES = ("step", "ramp", "speed", "multi-speed")
 
+#: options of ``signals.reference`` per profile for a rig whose piston rests at mid-stroke:
+#: the seed's unit step and a slow ramp start at 5 cm; the speed and multi-speed profiles
+#: use the package defaults (1 -> 7 cm; 1 -> 4 -> 7 -> 2 cm), all inside the 10 cm stroke
+PROFILE_OPTIONS = {"step": {"initial": 5.0, "amplitude": 1.0, "t0": 0.5},
+                   "ramp": {"initial": 5.0, "slope": 0.3, "t0": 0.5},
+                   "speed": {}, "multi-speed": {}}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="run a controller in the loop with a rig; compare with "
@@ -132,8 +139,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         reference = (cols["t"], cols["r"])
         duration = args.duration if args.duration is not None else float(cols["t"][-1])
     else:
-        reference = args.profile
+        from servotune.signals import reference as profile
+
         duration = args.duration if args.duration is not None else 10.0
+        if duration <= 0:
+            raise ValueError(f"--duration: expected a positive number, got {duration}")
+        reference = profile(args.profile, duration, 1.0 / rate, **PROFILE_OPTIONS[args.profile])
     safety = None
     if args.safety:
         p = Path(args.safety)
@@ -145,14 +156,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
     kw = {}
     if kind == "virtual":
-        kw = {"seed": args.seed, "mode": "lockstep" if args.fast else "realtime"}
+        # the virtual piston starts where the profile starts (a real rig is positioned by
+        # hand or by its own homing before a run)
+        import numpy as np
+
+        r0 = float(np.interp(0.0, reference[0], reference[1]))
+        kw = {"seed": args.seed, "mode": "lockstep" if args.fast else "realtime",
+              "position": min(max(r0, 0.0), 10.0) / 100.0}
     io = open_backend(args.rig, rate_hz=rate, **kw)
     ident = _parse_ident(args.ident, 1.0 / rate, args.forgetting) if args.ident else None
     show = args.status if args.status is not None else sys.stderr.isatty()
     info = {"rig": args.rig, "profile": None if args.reference else args.profile,
             "reference_file": args.reference, "controller_file": str(args.controller)}
     if kind == "virtual":
-        info.update(rig_seed=args.seed, rig_mode=kw["mode"])
+        info.update(rig_seed=args.seed, rig_mode=kw["mode"], rig_position_m=kw["position"])
     result = run(controller, io, reference, rate_hz=rate, duration=duration, safety=safety,
                  log=args.log, online_ident=ident, disturbance=args.disturbance,
                  realtime_mode=args.realtime,
@@ -166,6 +183,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         cmp = compare(read_log_columns(result.log_path), controller,
                       _load_plant_arg(args.compare_plant),
                       seed=args.seed if kind == "virtual" else None,
+                      rig_kw={"position": kw["position"]} if kind == "virtual" else None,
                       safe_volts=io.safe_volts,
                       v_min=result.info["safety"]["v_min"], v_max=result.info["safety"]["v_max"])
         print(cmp.summary())
@@ -193,16 +211,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     controller = load_controller(args.controller)
     seed = args.seed
     safe, v_min, v_max = 5.0, 0.0, 10.0
+    rig_kw = None
     sp = summary_path_for(args.log)
     if sp.is_file():
         s = read_summary(sp)
         if seed is None:
             seed = s.get("rig_seed")
+        if s.get("rig_position_m") is not None:
+            rig_kw = {"position": s["rig_position_m"]}
         safe = s.get("safe_volts", safe)
         v_min = s.get("safety", {}).get("v_min", v_min)
         v_max = s.get("safety", {}).get("v_max", v_max)
     cmp = compare(args.log, controller, _load_plant_arg(args.plant), seed=seed,
-                  safe_volts=safe, v_min=v_min, v_max=v_max)
+                  rig_kw=rig_kw, safe_volts=safe, v_min=v_min, v_max=v_max)
     print(cmp.summary())
     if args.plot:
         _save(cmp.plot(), args.plot)

@@ -684,8 +684,8 @@ class Comparison:
 
 
 def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
-            seed: int | None = None, safe_volts: float = 5.0, v_min: float = 0.0,
-            v_max: float = 10.0) -> Comparison:
+            seed: int | None = None, rig_kw: dict | None = None, safe_volts: float = 5.0,
+            v_min: float = 0.0, v_max: float = 10.0) -> Comparison:
     """Simulate a logged run off-line and set the two side by side (seed 001 Table 5.7).
 
     Parameters
@@ -703,6 +703,9 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
         position (deviation variables).
     seed : int, optional
         Noise seed of the virtual rig; the same seed as the run reproduces it exactly.
+    rig_kw : dict, optional
+        More :class:`~servotune.models.pneumatic.PneumaticRig` arguments for ``"virtual"``
+        (e.g. ``position``, the start position of the run in m).
     safe_volts, v_min, v_max : float
         Valve centre and command limits of the run.
 
@@ -733,7 +736,7 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
                              f"got {plant!r}")
         from servotune.hil.io.virtual import DeviationPlant, default_rig
 
-        rig, cal = default_rig(seed=seed)
+        rig, cal = default_rig(seed=seed, **(rig_kw or {}))
         sim_plant, label, offset = DeviationPlant(rig, cal, safe_volts=safe_volts, v_min=v_min,
                                                   v_max=v_max), "virtual rig", 0.0
     elif is_lti(plant):

@@ -1,0 +1,141 @@
+"""`servotune hil run` / `hil compare`: end to end on the virtual rig, user errors, signals."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from servotune.cli import main
+from servotune.hil.log import read_log
+
+
+@pytest.fixture
+def pid_json(tmp_path):
+    from servotune.controllers.base import save_controller
+    from servotune.controllers.pid import PID
+
+    # seed 001 Table 5.4 gains, valve deviation limited to the 0-10 V range
+    return save_controller(PID(1.5, 4.7568, 0.00062219, dt=0.001, umin=-5, umax=5),
+                           tmp_path / "pid.json")
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def test_hil_run_fast_writes_log_summary_and_rls_model(tmp_path, pid_json, capsys):
+    log = tmp_path / "run.csv"
+    rc = main(["hil", "run", "--rig", "virtual", "--fast", "--controller", str(pid_json),
+               "--profile", "speed", "--duration", "3", "--disturbance", "step:0.5@2",
+               "--ident", "4,4", "--log", str(log), "--no-status", "--seed", "2",
+               "--compare-plant", "virtual"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "HIL run: completed" in out and "Table 5.7" in out
+    assert "agreement: max |y_run - y_sim| = 0," in out  # lockstep run = simulation
+    cols = read_log(log)
+    assert cols["t"].size == 3001 and cols["t"][-1] == pytest.approx(3.0)
+    assert np.all(cols["d"][cols["t"] >= 2.0] == 0.5)
+    s = json.loads((tmp_path / "run.summary.json").read_text())
+    assert s["exit_code"] == 0 and s["profile"] == "speed" and s["rig_seed"] == 2
+    assert s["controller"]["type"] == "pid" and s["disturbance"] == "step:0.5@2"
+    for k in ("min", "max", "mean", "std"):
+        assert k in s["tracking"]["y"] and k in s["tracking"]["abs_e"]
+    assert (tmp_path / "run.rls.json").is_file()
+    # the speed profile (1 -> 7 cm) is tracked
+    assert abs(cols["y"][-1] - 7.0) < 0.3
+
+    rc = main(["hil", "compare", str(log), "--controller", str(pid_json)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "rms = 0" in out and "simulation" in out
+
+
+def test_hil_run_realtime_short_with_status_and_parquet(tmp_path, pid_json, capsys):
+    log = tmp_path / "rt.parquet"
+    rc = main(["hil", "run", "--controller", str(pid_json), "--profile", "step",
+               "--duration", "0.6", "--log", str(log), "--status", "--plot",
+               str(tmp_path / "rt.png")])
+    cap = capsys.readouterr()
+    assert rc in (0, 3), cap.err  # 3 only if an overloaded machine trips the overrun path
+    assert "t " in cap.err and " us" in cap.err  # live status lines
+    assert read_log(log)["t"].size > 0
+    assert (tmp_path / "rt.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["hil", "run", "--controller", "nope.json"], "controller file not found"),
+    (["hil", "run", "--controller", "{pid}", "--rig", "serial:x"], "rig:"),
+    (["hil", "run", "--controller", "{pid}", "--rig", "udp://127.0.0.1:9", "--fast"],
+     "--fast"),
+    (["hil", "run", "--controller", "{pid}", "--duration", "-1"], "--duration"),
+    (["hil", "run", "--controller", "{pid}", "--profile", "zigzag"], "invalid choice"),
+    (["hil", "run", "--controller", "{pid}", "--fast", "--disturbance", "kick"],
+     "disturbance"),
+    (["hil", "run", "--controller", "{pid}", "--fast", "--ident", "4"], "--ident"),
+    (["hil", "run", "--controller", "{pid}", "--rate", "500"], "rate_hz"),
+    (["hil", "run", "--controller", "{pid}", "--safety", "missing.json"], "safety file"),
+    (["hil", "compare", "missing.csv", "--controller", "{pid}"], "log file not found"),
+])
+def test_user_errors_are_one_line_exit_2(argv, needle, pid_json, capsys):
+    argv = [a.replace("{pid}", str(pid_json)) for a in argv]
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert needle in _one_line(err)
+
+
+def test_bad_safety_json_and_bad_log(tmp_path, pid_json, capsys):
+    bad = tmp_path / "s.json"
+    bad.write_text("{not json")
+    assert main(["hil", "run", "--controller", str(pid_json), "--safety", str(bad)]) == 2
+    assert "malformed JSON" in _one_line(capsys.readouterr().err)
+    bad.write_text(json.dumps({"y_max": 3, "y_min": 4}))
+    assert main(["hil", "run", "--controller", str(pid_json), "--safety", str(bad)]) == 2
+    assert "y_max" in _one_line(capsys.readouterr().err)
+    log = tmp_path / "l.csv"
+    log.write_text("t,y\n0,1\n0.001,2\n")
+    assert main(["hil", "compare", str(log), "--controller", str(pid_json)]) == 2
+    assert "missing columns" in _one_line(capsys.readouterr().err)
+
+
+def test_safety_fault_exit_code_3(tmp_path, pid_json, capsys):
+    cfg = tmp_path / "safety.json"
+    cfg.write_text(json.dumps({"y_max": 6.5}))  # the speed profile goes to 7 cm
+    rc = main(["hil", "run", "--fast", "--controller", str(pid_json), "--profile", "speed",
+               "--duration", "3", "--safety", str(cfg), "--log", str(tmp_path / "f.csv"),
+               "--no-status"])
+    cap = capsys.readouterr()
+    assert rc == 3
+    assert "soft_limit" in cap.err and "stopped" in cap.err
+    s = json.loads((tmp_path / "f.summary.json").read_text())
+    assert s["fault"]["name"] == "soft_limit" and s["exit_code"] == 3
+
+
+def test_sigint_to_a_running_process_goes_safe_and_writes_summary(tmp_path, pid_json):
+    log = tmp_path / "sig.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "servotune.cli", "hil", "run", "--controller", str(pid_json),
+         "--profile", "step", "--duration", "30", "--log", str(log), "--no-status"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    deadline = time.time() + 60
+    while not log.exists() or log.stat().st_size < 2000:  # a few chunks in
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "interrupt" in err
+    s = json.loads((tmp_path / "sig.summary.json").read_text())
+    assert s["exit_reason"] == "interrupt" and s["fault"]["name"] == "interrupt"
+    assert read_log(log)["t"].size == s["samples"]
