@@ -659,7 +659,6 @@ class PneumaticRig:
         self._dac_max = (2 ** (s.dac_bits - 1) - 1) * self._dac_lsb
         self.reset()
 
-    # pickling: the deque and generator pickle by themselves; nothing else to do
     def reset(self, position: float | None = None, *,
               pressures: tuple[float, float] | None = None) -> float:
         """Back to rest at ``position`` (m, default the constructor's), valve centred.

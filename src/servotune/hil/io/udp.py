@@ -104,14 +104,18 @@ class UDPRig:
             raise ValueError(f"u_min: expected < u_max ({u_max}), got {u_min}")
         self.u_min, self.u_max = float(u_min), float(u_max)
         self._client = None
-        self._t_ok = -math.inf
+        self._t_miss: float | None = None
         self._y_volts = math.nan
         self._held = 0
         self._link_stats = None
         self.last_reply = None
 
+    #: the connection check of :meth:`open` waits at least this long (s): it is not a
+    #: real-time exchange, and a 1 ms link timeout would fail on a busy machine
+    OPEN_TIMEOUT = 0.5
+
     def open(self) -> None:
-        """Connect and check that the server answers within ``link_timeout``."""
+        """Connect and check that the server answers (within ``max(link_timeout, 0.5 s)``)."""
         from servotune.hil.rig_server import RigClient
 
         if self._client is not None:
@@ -119,7 +123,7 @@ class UDPRig:
         self._client = RigClient(self.host, self.port, timeout=self.reply_timeout)
         self._link_stats = self._client.stats
         try:
-            reply = self._client.read(timeout=self.link_timeout)
+            reply = self._client.read(timeout=max(self.link_timeout, self.OPEN_TIMEOUT))
         except LinkLost as e:
             self._client.close()
             self._client = None
@@ -130,7 +134,7 @@ class UDPRig:
     def _accept(self, reply) -> None:
         self.last_reply = reply
         self._y_volts = reply.sensor_volts
-        self._t_ok = time.perf_counter()
+        self._t_miss = None
 
     def _need_client(self):
         if self._client is None:
@@ -139,15 +143,24 @@ class UDPRig:
 
     def reset_rig(self) -> None:
         """Ask the server to put its rig back to rest (mid-stroke, valve centred)."""
-        self._accept(self._need_client().reset(timeout=self.link_timeout))
+        self._accept(self._need_client().reset(timeout=max(self.link_timeout,
+                                                           self.OPEN_TIMEOUT)))
 
     def read_volts(self) -> float:
-        """Latest sensor volts (bridging single losses, see the class doc)."""
+        """Latest sensor volts (bridging single losses, see the class doc).
+
+        The link counts as lost when requests have gone unanswered for ``link_timeout``,
+        measured from the first unanswered one (not from the last answer, so a pause
+        between ``open()`` and the first ``read()`` is no fault).
+        """
         client = self._need_client()
+        t_req = time.perf_counter()
         try:
             self._accept(client.read())
         except LinkLost as e:
-            if time.perf_counter() - self._t_ok > self.link_timeout:
+            if self._t_miss is None:
+                self._t_miss = t_req
+            if time.perf_counter() - self._t_miss > self.link_timeout:
                 raise LinkLost(f"{e}; no answer for {1e3 * self.link_timeout:.0f} ms") \
                     from None
             self._held += 1
