@@ -122,9 +122,12 @@ def test_safety_fault_exit_code_3(tmp_path, pid_json, capsys):
 
 def test_sigint_to_a_running_process_goes_safe_and_writes_summary(tmp_path, pid_json):
     log = tmp_path / "sig.csv"
+    relaxed = tmp_path / "relaxed.json"  # a loaded CI machine must not trip the overrun path
+    relaxed.write_text(json.dumps({"max_missed": 10**6}))
     proc = subprocess.Popen(
         [sys.executable, "-m", "servotune.cli", "hil", "run", "--controller", str(pid_json),
-         "--profile", "step", "--duration", "30", "--log", str(log), "--no-status"],
+         "--profile", "step", "--duration", "30", "--log", str(log), "--no-status",
+         "--safety", str(relaxed)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline = time.time() + 60

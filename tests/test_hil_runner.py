@@ -278,3 +278,27 @@ def test_virtual_rig_defaults_to_pneumatic_rig_and_realtime_catch_up():
         rig.read()
         # ~20 periods passed on the wall clock: the model caught up with the held command
         assert 15 <= rig.steps <= 60
+
+
+@pytest.mark.parametrize("profile", ["step", "speed", "multi-speed"])
+def test_run_profile_with_and_without_disturbance_matches_simulation(profile):
+    """What the reproduce study calls: a seed 001 section 5.7 experiment on the virtual
+    rig, each agreeing exactly with its off-line simulation."""
+    from servotune.controllers.pid import PID
+    from servotune.hil.runner import profile_reference, run_profile
+
+    pid = PID(1.5, 4.7568, 0.00062219, dt=DT, umin=-5, umax=5)
+    t, r = profile_reference(profile, 2.5, DT)
+    for dist in (None, "step:0.5@1.5"):
+        res = run_profile(pid, profile, duration=2.5, disturbance=dist, seed=4)
+        assert res.exit_reason == "completed" and res.samples == t.size
+        np.testing.assert_array_equal(res.r, r)
+        cols = {"t": res.t, "r": res.r, "y": res.y, "u": res.u, "d": res.d}
+        cmp = compare(cols, pid, "virtual", seed=4,
+                      rig_kw={"position": res.info["rig_position_m"]})
+        assert cmp.max_abs_dy == 0.0
+        assert res.y[0] == pytest.approx(r[0], abs=0.01)  # the piston starts on the profile
+    with pytest.raises(ValueError, match="profile"):
+        run_profile(pid, "zigzag", duration=1.0)
+    with pytest.raises(ValueError, match="fast"):
+        run_profile(pid, "step", rig="udp://127.0.0.1:9", duration=1.0)

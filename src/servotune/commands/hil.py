@@ -14,13 +14,6 @@ from pathlib import Path
 
 PROFILES = ("step", "ramp", "speed", "multi-speed")
 
-#: options of ``signals.reference`` per profile for a rig whose piston rests at mid-stroke:
-#: the seed's unit step and a slow ramp start at 5 cm; the speed and multi-speed profiles
-#: use the package defaults (1 -> 7 cm; 1 -> 4 -> 7 -> 2 cm), all inside the 10 cm stroke
-PROFILE_OPTIONS = {"step": {"initial": 5.0, "amplitude": 1.0, "t0": 0.5},
-                   "ramp": {"initial": 5.0, "slope": 0.3, "t0": 0.5},
-                   "speed": {}, "multi-speed": {}}
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="run a controller in the loop with a rig; compare with "
@@ -139,12 +132,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         reference = (cols["t"], cols["r"])
         duration = args.duration if args.duration is not None else float(cols["t"][-1])
     else:
-        from servotune.signals import reference as profile
+        from servotune.hil.runner import profile_reference
 
         duration = args.duration if args.duration is not None else 10.0
         if duration <= 0:
             raise ValueError(f"--duration: expected a positive number, got {duration}")
-        reference = profile(args.profile, duration, 1.0 / rate, **PROFILE_OPTIONS[args.profile])
+        reference = profile_reference(args.profile, duration, 1.0 / rate)
     safety = None
     if args.safety:
         p = Path(args.safety)

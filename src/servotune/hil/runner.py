@@ -56,7 +56,8 @@ from servotune.hil.io.base import LinkLost
 from servotune.hil.log import LogWriter, summary_path_for, table57_stats, write_summary
 from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
 
-__all__ = ["RunResult", "run", "Comparison", "compare", "disturbance_signal", "reference_signal",
+__all__ = ["RunResult", "run", "run_profile", "profile_reference", "PROFILE_OPTIONS",
+           "Comparison", "compare", "disturbance_signal", "reference_signal",
            "read_log_columns", "EXIT_CODES"]
 
 #: process exit code per exit reason (the CLI returns these)
@@ -775,3 +776,63 @@ def read_log_columns(log: str | Path | dict) -> dict[str, np.ndarray]:
     if missing:
         raise ValueError(f"log: missing columns {missing}")
     return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+
+
+#: options of ``signals.reference`` per profile for a rig whose piston rests at mid-stroke:
+#: the seed's unit step and a slow ramp start at 5 cm; the speed and multi-speed profiles
+#: use the package defaults (1 -> 7 cm; 1 -> 4 -> 7 -> 2 cm), all inside the 10 cm stroke
+PROFILE_OPTIONS: dict[str, dict[str, float]] = {
+    "step": {"initial": 5.0, "amplitude": 1.0, "t0": 0.5},
+    "ramp": {"initial": 5.0, "slope": 0.3, "t0": 0.5},
+    "speed": {},
+    "multi-speed": {},
+}
+
+
+def profile_reference(name: str, duration: float, dt: float,
+                      **options: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A seed 001 profile for the rig, ``(t, r)`` in cm: :data:`PROFILE_OPTIONS` + ``options``."""
+    from servotune.signals import REFERENCES, reference
+
+    if name not in REFERENCES:
+        raise ValueError(f"profile: expected one of {REFERENCES}, got {name!r}")
+    return reference(name, duration, dt, **{**PROFILE_OPTIONS[name], **options})
+
+
+def run_profile(controller: Any, profile: str = "step", *, duration: float = 10.0,
+                disturbance: Any = None, rig: str = "virtual", fast: bool = True,
+                seed: int | None = 0, log: str | Path | None = None, **kw: Any) -> RunResult:
+    """One seed 001 experiment (section 5.7): a profile, with or without load disturbance.
+
+    The entry point of the reproduce study: builds the profile (:func:`profile_reference`),
+    on the virtual rig starts the piston where the profile starts (``fast`` = lockstep, as
+    fast as the CPU allows, else real time) and calls :func:`run` (``kw`` passed on, e.g.
+    ``safety=``, ``online_ident=``, ``realtime_mode=``).
+
+    Examples
+    --------
+    >>> from servotune.controllers.pid import PID
+    >>> pid = PID(1.5, 4.7568, 0.00062219, dt=0.001, umin=-5, umax=5)
+    >>> res = run_profile(pid, "speed", duration=3, disturbance="step:0.5@2")
+    >>> res.exit_reason
+    'completed'
+    """
+    from servotune.hil.io import open_backend, parse_spec
+
+    dt = float(controller.dt)
+    t, r = profile_reference(profile, duration, dt)
+    kind, _ = parse_spec(rig)
+    info = {"profile": profile, "rig": rig}
+    if kind == "virtual":
+        position = min(max(float(r[0]), 0.0), 10.0) / 100.0
+        io = open_backend(rig, rate_hz=1.0 / dt, seed=seed, position=position,
+                          mode="lockstep" if fast else "realtime")
+        info.update(rig_seed=seed, rig_position_m=position,
+                    rig_mode="lockstep" if fast else "realtime")
+    else:
+        if fast:
+            raise ValueError("fast: only with the virtual rig (a real rig runs in real time)")
+        io = open_backend(rig, rate_hz=1.0 / dt)
+    info.update(kw.pop("info", None) or {})
+    return run(controller, io, (t, r), rate_hz=1.0 / dt, duration=duration,
+               disturbance=disturbance, log=log, info=info, **kw)
