@@ -173,6 +173,44 @@ def test_sealed_chamber_follows_polytropic_law():
     assert after[1] == pytest.approx(before[1], rel=2e-3)
 
 
+def test_energy_balance_of_the_sealed_air_spring():
+    # sealed chambers, viscous friction only: kinetic + gas energy p V / (n - 1) + work
+    # against the atmosphere on the rod area decreases exactly by the viscous dissipation
+    b = 2.0
+    params = dataclasses.replace(
+        P0, valve=dataclasses.replace(P0.valve, leak_fraction=0.0, overlap=0.5),
+        cylinder=dataclasses.replace(P0.cylinder, piston_leak=0.0),
+        friction=FrictionParams(static=0.0, coulomb=0.0, viscous=b))
+    c, n, patm = params.cylinder, params.gas.polytropic_n, params.gas.p_atm
+    rig = PneumaticRig(params, seed=0)
+    rig.reset(pressures=(6e5, 4e5))
+
+    def energy():
+        s = rig.state
+        va = c.dead_volume_a + c.area_a * s.position
+        vb = c.dead_volume_b + c.area_b * (c.stroke - s.position)
+        return (0.5 * c.mass * s.velocity**2 + (s.p_a * va + s.p_b * vb) / (n - 1)
+                + patm * (c.area_a - c.area_b) * s.position)
+
+    e0 = energy()
+    dissipated = 0.0
+    v_prev = 0.0
+    speeds = []
+    h = 1e-4  # fine periods: the dissipation integral is taken from sampled velocity
+    for _ in range(4000):
+        rig.step(SAFE_VOLTS, h)
+        v = rig.state.velocity
+        dissipated += b * 0.5 * (v_prev**2 + v**2) * h  # trapezoid over the period
+        v_prev = v
+        speeds.append(abs(v))
+    assert max(speeds) > 0.1  # it really oscillates (air-spring mode)
+    assert 0 < rig.state.position < c.stroke  # and stays off the stops
+    # with the default 100 us sub-step the balance closes to 1 % of the dissipated energy
+    # (0.1 % measured; 173 J of gas energy in total)
+    assert abs(energy() + dissipated - e0) < 0.01 * dissipated
+    assert dissipated > 0.3
+
+
 def test_substep_convergence():
     # the default 100 us sub-step against a 10 us reference on a smooth full-speed stroke
     fine = dataclasses.replace(no_friction(), sim=dataclasses.replace(P0.sim, max_substep=1e-5))

@@ -357,10 +357,11 @@ def _pneumatic_force(pa, pb, P):
 def _integrate(st, s_cmd, f_ext, dt, n_sub, P):
     """Advance the state ``st`` in place by ``dt`` with ``n_sub`` semi-implicit Euler steps.
 
-    Order within a sub-step: spool (2nd order), valve flows and chamber pressures
-    (polytropic law), then piston velocity with Karnopp stick-slip friction, then position
-    with the end stops. Velocity is updated before position (symplectic Euler), which
-    keeps the lightly damped air-spring mode from gaining energy.
+    Order within a sub-step: spool (2nd order); piston velocity from the current pressures
+    with Karnopp stick-slip friction, position with the end stops; then the chamber
+    pressures: the polytropic compression of that displacement exactly, the valve mass
+    flow explicitly. For the sealed air spring this is symplectic Euler (the pressures
+    are functions of position), so its lightly damped mode does not drift in energy.
     """
     h = dt / n_sub
     wv = P[_WV]
@@ -392,22 +393,16 @@ def _integrate(st, s_cmd, f_ext, dt, n_sub, P):
             sd = 0.0
         st[_S] = s
         st[_SD] = sd
-        # chambers: dp/dt = n/V (R T mdot - p dV/dt), Richer & Hurmuzlu 2000 eq. (9)-(10)
-        ma, mb = _flows(pa, pb, s, P)
-        va = P[_V0A] + aa * x
-        vb = P[_V0B] + ab * (L - x)
-        pa_new = pa + h * (nrt * ma - n * pa * aa * v) / va
-        pb_new = pb + h * (nrt * mb + n * pb * ab * v) / vb
-        st[_PA] = max(pa_new, pmin)
-        st[_PB] = max(pb_new, pmin)
-        # piston: m a = F_p - F_friction - F_ext, Karnopp stick-slip with Stribeck curve
+        # piston: m a = F_p - F_friction - F_ext with the pressures at the start of the
+        # sub-step; Karnopp stick-slip with the Stribeck curve
         fp = _pneumatic_force(pa, pb, P) - f_ext
         if st[_STUCK] > 0.5:
             if abs(fp) <= fs:
-                continue
-            st[_STUCK] = 0.0
-            # breakaway: friction starts at the static level, against the applied force
-            v_new = h * (fp - math.copysign(fs, fp)) / m
+                v_new = 0.0
+            else:
+                st[_STUCK] = 0.0
+                # breakaway: friction starts at the static level, against the force
+                v_new = h * (fp - math.copysign(fs, fp)) / m
         else:
             sg = 1.0 if v > 0.0 else -1.0
             ff = sg * (fc + (fs - fc) * math.exp(-(v / vs) ** 2)) + fv * v
@@ -432,6 +427,17 @@ def _integrate(st, s_cmd, f_ext, dt, n_sub, P):
                     st[_STUCK] = 1.0
         st[_X] = x_new
         st[_V] = v_new
+        # chambers: dp/dt = n/V (R T mdot - p dV/dt), Richer & Hurmuzlu 2000 eq. (9)-(10),
+        # split: the volume change of the displacement just taken is applied exactly,
+        # p (V_old / V_new)^n, so the air spring's energy does not drift with the step;
+        # the mass flow is added explicitly
+        ma, mb = _flows(pa, pb, s, P)
+        va = P[_V0A] + aa * x
+        vb = P[_V0B] + ab * (L - x)
+        va_new = P[_V0A] + aa * x_new
+        vb_new = P[_V0B] + ab * (L - x_new)
+        st[_PA] = max(pa * (va / va_new) ** n + h * nrt * ma / va_new, pmin)
+        st[_PB] = max(pb * (vb / vb_new) ** n + h * nrt * mb / vb_new, pmin)
 
 
 def _rhs_smooth(z: np.ndarray, u_dev: float, P: np.ndarray, s0: float) -> np.ndarray:
