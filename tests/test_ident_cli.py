@@ -96,3 +96,25 @@ def test_identify_bad_file_and_bad_cell(tmp_path, capsys):
     assert main(["identify", str(p), "--ts", "0.01", "--na", "1", "--nb", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "row 32" in err and len(err.splitlines()) == 1
+
+
+def test_identify_with_separate_step_validation_record(rig_csv, tmp_path, capsys):
+    g = seed001_rls_model()
+    n = 1500
+    t = np.arange(n) * 1e-3
+    u = np.where(t >= 0.1, 1.0, 0.0)  # a step test, as seed 001 Fig. 5.4
+    y = sig.lfilter(g.num[0][0], g.den[0][0], u)
+    step = tmp_path / "step.csv"
+    np.savetxt(step, np.column_stack([t, u, y]), delimiter=",", header="time,valve,pos",
+               comments="", fmt="%.10g")
+    out = tmp_path / "m.json"
+    assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
+                 "--nk", "0", "--validate-data", str(step), "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["fit_percent"] > 99
+    assert "step.csv" in capsys.readouterr().out
+    # a validation record at another rate is refused
+    np.savetxt(step, np.column_stack([t * 2, u, y]), delimiter=",", header="time,valve,pos",
+               comments="", fmt="%.10g")
+    assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
+                 "--validate-data", str(step)]) == 2
+    assert "sampling period" in capsys.readouterr().err

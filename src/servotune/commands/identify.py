@@ -28,6 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--validate-fraction", type=float, default=0.3,
                    help="last fraction of the record held out for validation (default 0.3; "
                         "0 validates on the estimation data)")
+    p.add_argument("--validate-data", metavar="VAL.csv",
+                   help="validate on this separate record instead (same columns; e.g. a step "
+                        "or ramp test, seed 001 Figs. 5.4-5.7); the whole DATA is then used "
+                        "for estimation")
     p.add_argument("--seed", type=int, default=None, help="random seed of the swarm (oe)")
     p.add_argument("--particles", type=int, default=500, help="swarm size (oe; seed 001: 500)")
     p.add_argument("--iterations", type=int, default=100,
@@ -63,9 +67,19 @@ def run(args: argparse.Namespace) -> int:
     f = args.validate_fraction
     if not 0 <= f < 1:
         raise ValueError(f"--validate-fraction: expected a number in [0, 1), got {f}")
-    est, val = data.split(f) if f > 0 else (data, data)
+    if args.validate_data:
+        est = data
+        val = load_data(args.validate_data, u=args.u, y=args.y, t=args.tcol, ts=args.ts)
+        val = val.detrend(args.detrend)
+        if abs(val.ts - data.ts) > 0.01 * data.ts:
+            raise ValueError(f"--validate-data: sampling period {val.ts:g} s differs from "
+                             f"the estimation data's {data.ts:g} s")
+        where = f"{args.validate_data}"
+    else:
+        est, val = data.split(f) if f > 0 else (data, data)
+        where = "same data" if f == 0 else f"last {100 * f:g} %"
     print(f"data: {args.data}: {len(data)} samples, Ts = {data.ts:g} s; estimation "
-          f"{len(est)}, validation {len(val)}{' (same data)' if f == 0 else ''}")
+          f"{len(est)}, validation {len(val)} ({where})")
     na, nb = args.na, args.nb
     if args.order_scan:
         scan = order_scan(est.u, est.y, args.order_scan, nk=args.nk, dt=data.ts,
@@ -85,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         extra = {"method": args.method, "na": na, "nb": nb, "nk": args.nk,
                  "fit_percent": report.fit_sim, "mse": report.mse_sim,
                  "fit_percent_prediction": report.fit_pred, "detrend": args.detrend,
-                 "validate_fraction": f}
+                 "validate_fraction": 0.0 if args.validate_data else f}
         if args.method == "oe":
             extra["seed"] = args.seed
         path = save_plant(model.model_, args.out, **extra)

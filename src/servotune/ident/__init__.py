@@ -21,6 +21,7 @@ from servotune.ident.validate import (
     order_scan,
     pole_zero_table,
     residual_test,
+    simulate_ic,
     validate,
 )
 
@@ -28,5 +29,6 @@ __all__ = [
     "ARX", "RLS", "OutputErrorPSO", "OEStage", "sriv", "oe_cost",
     "IdentData", "load_data", "as_data",
     "fit_percent", "mse", "validate", "ValidationReport", "residual_test", "ResidualTest",
+    "simulate_ic",
     "order_scan", "OrderScan", "margins", "pole_zero_table",
 ]

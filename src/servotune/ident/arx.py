@@ -342,6 +342,9 @@ class RLS(ARX):
         fill the regressor).
     n_updates_ : int
         Updates applied since the last ``fit``/``reset``.
+    loss_ : float
+        Mean squared a-priori error over the record after ``fit`` (includes the start-up
+        transient from the zero estimate, so it is larger than :class:`ARX`'s loss).
 
     Notes
     -----

@@ -419,9 +419,16 @@ class OutputErrorPSO:
         Swarm box. Default: seed 001 section 5.4, ``(-5, 10)`` for every ``"poly"``
         coefficient; for ``"ct"`` a box around the start (wn within a factor 5,
         zeta in ``[0.001, 3]``).
-    n_particles, max_iter, c1, c2, inertia, v_max, seed, patience
+    n_particles, max_iter, c1, c2, inertia, v_max, seed
         Passed to :func:`servotune.optim.pso.minimize`. Defaults: seed 001 Table 5.1
         (500 particles, 100 iterations, c1 = c2 = 2); inertia (0.9, 0.4).
+    patience : int, None or "auto", default "auto"
+        Early stop of the swarm when its best cost improved by less than ``tol``
+        (relative) over ``patience`` iterations. ``"auto"``: 10 when the swarm starts from an
+        estimate (``init`` not None), where it is a safety net around an already good
+        point, and the full budget (None) for the seed's plain swarm.
+    tol : float, default 1e-6
+        Relative improvement for ``patience``.
     dt : float, default 1.0
         Sampling period (s) of the data.
 
@@ -447,7 +454,8 @@ class OutputErrorPSO:
                  init: str | None = "sriv", polish: bool = True, bounds=None,
                  n_particles: int = 500, max_iter: int = 100, c1: float = 2.0,
                  c2: float = 2.0, inertia=(0.9, 0.4), v_max: float | None = 0.2,
-                 seed: int | None = None, patience: int | None = None, dt: float = 1.0):
+                 seed: int | None = None, patience: int | str | None = "auto",
+                 tol: float = 1e-6, dt: float = 1.0):
         self.nf = check_positive_int("nf", nf)
         self.nb = check_positive_int("nb", nb)
         self.nk = check_positive_int("nk", nk, minimum=0)
@@ -463,7 +471,9 @@ class OutputErrorPSO:
         self.n_particles = check_positive_int("n_particles", n_particles, minimum=2)
         self.max_iter = check_positive_int("max_iter", max_iter)
         self.c1, self.c2, self.inertia, self.v_max = c1, c2, inertia, v_max
-        self.seed, self.patience = seed, patience
+        if patience == "auto":
+            patience = None if init is None else 10
+        self.seed, self.patience, self.tol = seed, patience, tol
         self.dt = check_positive_float("dt", dt)
 
     # -- helpers
@@ -575,7 +585,7 @@ class OutputErrorPSO:
         res = minimize(self._batch_cost(kind, u, y), bounds, n_particles=self.n_particles,
                        max_iter=self.max_iter, inertia=self.inertia, c1=self.c1, c2=self.c2,
                        v_max=self.v_max, init=init_rows, seed=self.seed,
-                       patience=self.patience)
+                       patience=self.patience, tol=self.tol)
         f, b = self._decode(res.x, kind, u, y)
         stages.append(self._stage("swarm", f, b, u, y, t1))
         x_best = res.x

@@ -1,0 +1,163 @@
+"""Output-error identification by PSO: batched kernel vs a per-particle loop, and vs SIPPY.
+
+Data: the seed 001 RLS model G1 (section 5.5) with one more sample of input delay
+(G1 / z, so that SIPPY, whose numerators have no direct term, fits the same structure:
+na = nf = 4, nb = 4, nk = 1), PRBS input, white output noise at SNR 20 dB; 20,000
+estimation samples and a separate 10,000-sample validation record.
+
+Rows:
+- the seed's coding (raw coefficients in [-5, 10], no start, no polish) at the seed's
+  budget, 500 particles x 100 iterations (Table 5.1): all particles in one batched jitted
+  simulation, then the same swarm with ``scipy.signal.lfilter`` per particle;
+- servotune's default output-error path (SRIV start, continuous-time-pole swarm with the
+  numerator by variable projection, least-squares polish), same budget;
+- ARX by least squares, servotune and SIPPY; SIPPY's OE (``OE_mod="OPT"``) when it runs.
+
+    python bench/bench_ident.py [--samples 20000] [--particles 500] [--iterations 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import numpy as np
+import scipy.signal as sig
+from scipy.optimize import linear_sum_assignment
+
+from servotune.ident import ARX, OutputErrorPSO, fit_percent
+from servotune.ident.arx import arx_tf
+from servotune.ident.validate import simulate_ic
+from servotune.models.catalog import TS_RIG, seed001_rls_model
+from servotune.optim.pso import minimize
+from servotune.signals import prbs
+
+NF = NB = 4
+NK = 1
+
+
+def plant():
+    g = seed001_rls_model()
+    num = np.r_[0.0, g.num[0][0][:4]]  # b0..b3 one sample later: G1 / z
+    den = g.den[0][0]
+    return num, den
+
+
+def record(n, seed, num, den):
+    u = prbs(n, hold=1, order=15, seed=seed)
+    y0 = sig.lfilter(num, den, u)
+    e = np.random.default_rng(1000 + seed).standard_normal(n)
+    return u, y0 + e * np.std(y0) / np.std(e) / 10.0  # SNR 20 dB
+
+
+def pole_error(model_poles, den) -> float:
+    true = np.roots(den)
+    c = np.abs(model_poles[:, None] - true[None, :])
+    r, k = linear_sum_assignment(c)
+    return float(np.max(np.abs(model_poles[r] - true[k]) / np.abs(true[k])))
+
+
+def lfilter_cost(u, y):
+    """Seed 001 eq. (3.1) one particle at a time, same penalty as the batched cost."""
+    ynorm = float(np.sqrt(y @ y))
+
+    def cost(x):
+        f, b = x[:NF], x[NF:]
+        rho = np.max(np.abs(np.roots(np.r_[1.0, f])))
+        if rho >= 1.0:
+            return ynorm * (1e3 + rho)
+        e = y - sig.lfilter(np.r_[np.zeros(NK), b], np.r_[1.0, f], u)
+        return float(np.sqrt(e @ e))
+    return cost
+
+
+def row(name, seconds, fit, perr, note=""):
+    print(f"  {name:<46} {seconds:9.2f} s  fit {fit:7.2f} %  max pole err {100 * perr:8.2f} %"
+          f"  {note}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=20000)
+    ap.add_argument("--particles", type=int, default=500)
+    ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--skip-loop", action="store_true", help="skip the per-particle loop")
+    args = ap.parse_args()
+    num, den = plant()
+    u, y = record(args.samples, args.seed, num, den)
+    uv, yv = record(10000, args.seed + 1, num, den)
+    budget = f"{args.particles} x {args.iterations}"
+    print(f"output-error nf={NF} nb={NB} nk={NK}, {args.samples} samples, budget {budget}, "
+          f"seed {args.seed}")
+
+    def val_fit(model):
+        return fit_percent(yv, simulate_ic(model, uv, yv))
+
+    # warm the jit caches so compile time is not charged to the first row
+    OutputErrorPSO(NF, NB, NK, parametrization="poly", init=None, polish=False,
+                   n_particles=4, max_iter=1, dt=TS_RIG).fit(u[:200], y[:200])
+    OutputErrorPSO(NF, NB, NK, n_particles=4, max_iter=1, dt=TS_RIG).fit(u[:400], y[:400])
+
+    opts = dict(n_particles=args.particles, max_iter=args.iterations, seed=args.seed)
+    t0 = time.perf_counter()
+    seedpso = OutputErrorPSO(NF, NB, NK, parametrization="poly", init=None, polish=False,
+                             dt=TS_RIG, **opts).fit(u, y)
+    t_batch = time.perf_counter() - t0
+    row(f"seed coding, batched kernel ({budget})", t_batch, val_fit(seedpso.model_),
+        pole_error(seedpso.model_.poles(), den), f"cost {seedpso.cost_:.6g}")
+
+    if not args.skip_loop:
+        t0 = time.perf_counter()
+        res = minimize(lfilter_cost(u, y), np.tile([-5.0, 10.0], (NF + NB, 1)),
+                       vectorized=False, **opts)
+        t_loop = time.perf_counter() - t0
+        f, b = res.x[:NF], res.x[NF:]
+        loop_model = arx_tf(f, b, NK, TS_RIG)
+        row(f"seed coding, lfilter per particle ({budget})", t_loop, val_fit(loop_model),
+            pole_error(np.roots(np.r_[1.0, f]), den), f"cost {res.fun:.6g}")
+        print(f"  -> batched kernel is {t_loop / t_batch:.1f}x faster than the per-particle "
+              f"loop (goal: batched <= 10 s: {'met' if t_batch <= 10 else 'NOT met'})")
+
+    t0 = time.perf_counter()
+    robust = OutputErrorPSO(NF, NB, NK, dt=TS_RIG, **opts).fit(u, y)
+    t_rob = time.perf_counter() - t0
+    row(f"servotune OE default ({robust.parametrization_}, {budget})", t_rob,
+        val_fit(robust.model_), pole_error(robust.model_.poles(), den),
+        f"cost {robust.cost_:.6g}")
+    for s in robust.stages_:
+        print(f"      {s.line()}")
+
+    t0 = time.perf_counter()
+    arx = ARX(NF, NB, NK, dt=TS_RIG).fit(u, y)
+    row("servotune ARX (lstsq)", time.perf_counter() - t0, val_fit(arx.model_),
+        pole_error(arx.model_.poles(), den))
+
+    try:
+        from sippy_unipi import system_identification
+    except ImportError:
+        print("  SIPPY (sippy-unipi) not installed: pip install sippy-unipi to compare")
+        return
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sp = system_identification(y, u, "ARX", ARX_orders=[NF, NB, NK - 1], tsample=TS_RIG)
+    row("SIPPY ARX (LLS)", time.perf_counter() - t0, val_fit(sp.G),
+        pole_error(np.asarray(sp.G.poles()), den))
+    for mod in ("OPT", "RLLS"):
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                so = system_identification(y, u, "OE", OE_orders=[NB, NF, NK - 1],
+                                           OE_mod=mod, tsample=TS_RIG)
+        except Exception as e:  # a peer's failure is a result to report, not a crash
+            print(f"  SIPPY OE ({mod}): failed: {type(e).__name__}: {str(e)[:80]}")
+            continue
+        row(f"SIPPY OE ({mod})", time.perf_counter() - t0, val_fit(so.G),
+            pole_error(np.asarray(so.G.poles()), den))
+
+
+if __name__ == "__main__":
+    main()
