@@ -57,12 +57,14 @@ class RecordResult:
     reference: float
     seed: int | None
     elapsed: float
+    settle: float = 0.0
     link: str = ""
 
     def summary(self) -> str:
         s = (f"rig record: {self.rig}, {self.signal} +/-{self.amplitude:g} V, kp {self.kp:g} "
              f"V/cm around {self.reference:g} cm, {self.t.size} samples at "
-             f"{1e3 * self.dt:g} ms in {self.elapsed:.2f} s; y in [{self.y.min():.3f}, "
+             f"{1e3 * self.dt:g} ms in {self.elapsed:.2f} s (incl. {self.settle:g} s settling); "
+             f"y in [{self.y.min():.3f}, "
              f"{self.y.max():.3f}] cm, u rms {np.sqrt(np.mean(self.u**2)):.3f} V")
         return s + (f"\n{self.link}" if self.link else "")
 
@@ -220,7 +222,7 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
                         y=cal.gain * yv_log + cal.offset, y_volts=yv_log,
                         e=e[n_settle:], rig=name, signal=signal, dt=dt, kp=kp,
                         amplitude=amplitude, reference=reference, seed=seed,
-                        elapsed=elapsed, link=link)
+                        elapsed=elapsed, settle=n_settle * dt, link=link)
 
 
 def _calibration_for(params):

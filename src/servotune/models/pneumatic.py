@@ -19,11 +19,12 @@ sec. 5.2). The model has what makes the real rig hard to control (seed 001 sec. 
 - 16-bit D/A quantization of the command, potentiometer noise and 16-bit A/D
   quantization of the sensor.
 
-The integrator is a fixed-step semi-implicit Euler scheme, jitted with numba, run in
-sub-steps of at most ``SimParams.max_substep`` (100 us by default) inside every call of
-:meth:`PneumaticRig.step`. The fastest mode (pressure with a fully open valve near
-``pr = 1``, about 4e3 1/s) is resolved at that step; see ``readme_rig.md`` for the
-accuracy check against a 10 us reference.
+The integrator is a fixed-step semi-implicit (symplectic) Euler scheme with the
+polytropic volume change applied exactly, jitted with numba, run in sub-steps of at most
+``SimParams.max_substep`` (100 us by default) inside every call of
+:meth:`PneumaticRig.step`: about 5 us per 1 ms step. It converges at first order (0.12 mm
+worst position error against a 1 us reference on full-speed strokes) and the sealed air
+spring's energy balance closes to 0.1 % of the dissipated energy (tests/test_pneumatic.py).
 """
 
 from __future__ import annotations
@@ -144,10 +145,10 @@ class SensorParams:
     r_end: float = _p(12e3, "Ohm", "seed 001 sec. 5.2 (12 kOhm at full stroke)")
     r_track: float = _p(12e3, "Ohm", "assumed: track = largest wiper resistance")
     noise_volts: float = _p(1e-3, "V rms", "assumed: wiper + cable noise, ~3 LSB")
-    adc_bits: int = _p(16, "bit", "seed 001 sec. 5.2 (NI 6036E class card)")
+    adc_bits: int = _p(16, "bit", "issue #6; NI E-series card (seed 001 5.2: '1036E')")
     adc_range: float = _p(10.0, "V", "seed 001 sec. 5.2 (+/-10 V)")
-    dac_bits: int = _p(16, "bit", "NI 6036E class analog output")
-    dac_range: float = _p(10.0, "V", "NI 6036E class analog output (+/-10 V)")
+    dac_bits: int = _p(16, "bit", "issue #6; NI E-series analog output")
+    dac_range: float = _p(10.0, "V", "NI E-series analog output (+/-10 V)")
 
     def volts(self, x, stroke: float):
         """Noise-free potentiometer voltage at position ``x`` (m)."""
@@ -159,7 +160,8 @@ class SensorParams:
 class SimParams:
     """Integration settings."""
 
-    max_substep: float = _p(1e-4, "s", "stability: fastest pressure mode ~4e3 1/s")
+    max_substep: float = _p(1e-4, "s", "accuracy: 0.12 mm worst position error against a "
+                                        "1 us reference on full-speed strokes")
 
 
 _GROUPS = {"cylinder": CylinderParams, "gas": GasParams, "valve": ValveParams,
