@@ -91,7 +91,9 @@ def one_loop(name: str, port: int, duration: float, log_dir: str) -> dict:
         "lat_p50": s["lateness_us"]["p50"], "lat_p99": s["lateness_us"]["p99"],
         "lat_max": s["lateness_us"]["max"], "misses": res.missed,
         "miss_pct": 100 * s["miss_fraction"], "work_p50": s["work_us"]["p50"],
-        "work_p99": s["work_us"]["p99"], "rss_start": mem[0][1] if mem else float("nan"),
+        "work_p99": s["work_us"]["p99"], "io_p50": s["io_us"]["p50"],
+        "compute_p50": s["compute_us"]["p50"], "compute_p99": s["compute_us"]["p99"],
+        "rss_start": mem[0][1] if mem else float("nan"),
         "rss_end": mem[-1][1] if mem else float("nan"),
         "rss_max": max(m for _, m in mem) if mem else float("nan"),
         "udp_lost": link.lost, "udp_held": link.held, "rtt_mean_us": 1e6 * link.rtt_mean,
@@ -124,15 +126,16 @@ def main() -> int:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     hdr = (f"{'loop':9s} {'lat p50':>8s} {'lat p99':>8s} {'lat max':>9s} {'misses':>8s} "
            f"{'miss %':>7s} {'work p50':>9s} {'work p99':>9s} {'RSS start':>10s} "
-           f"{'RSS end':>8s} {'udp lost':>9s} {'rtt':>6s}")
+           f"{'RSS end':>8s} {'udp lost':>9s} {'rtt':>6s} {'I/O p50':>8s} {'ctl+log p50':>11s}")
     print(hdr)
     print(f"{'':9s} {'us':>8s} {'us':>8s} {'us':>9s} {'':>8s} {'':>7s} {'us':>9s} {'us':>9s} "
-          f"{'MB':>10s} {'MB':>8s} {'':>9s} {'us':>6s}")
+          f"{'MB':>10s} {'MB':>8s} {'':>9s} {'us':>6s} {'us':>8s} {'us':>11s}")
     for row in rows:
         print(f"{row['loop']:9s} {row['lat_p50']:8.1f} {row['lat_p99']:8.1f} "
               f"{row['lat_max']:9.1f} {row['misses']:8d} {row['miss_pct']:7.3f} "
               f"{row['work_p50']:9.1f} {row['work_p99']:9.1f} {row['rss_start']:10.1f} "
-              f"{row['rss_end']:8.1f} {row['udp_lost']:9d} {row['rtt_mean_us']:6.0f}")
+              f"{row['rss_end']:8.1f} {row['udp_lost']:9d} {row['rtt_mean_us']:6.0f} "
+              f"{row['io_p50']:8.1f} {row['compute_p50']:11.1f}")
     by = {r["loop"]: r for r in rows}
     if "sleep" in by:
         for name in ("hybrid", "realtime"):

@@ -115,24 +115,26 @@ def test_virtual_rig_run_agrees_exactly_with_sim_simulate():
 
 
 def test_short_realtime_run_agrees_with_simulation_within_tolerance(tmp_path):
-    """1 s at 1 kHz on the wall clock: lateness only shifts when the held command acts, so
-    the run stays within 0.05 cm (max) of the off-line simulation; skipped ticks, if the
-    shared machine causes any, are counted and excluded by `compare`."""
+    """1 s at 1 kHz on the wall clock. While every tick wakes less than half a period late,
+    the virtual rig has advanced exactly k periods at tick k, so the run equals the off-line
+    simulation exactly. A later tick lets the plant run one more period on the held command
+    and skipped ticks leave the controller blind: the stated tolerance then is 0.5 cm on
+    this 1 cm step (a shared, overloaded machine; the figures are in the summary)."""
     from servotune.controllers.pid import PID
 
     pid = PID(1.5, 4.7568, 0.00062219, dt=DT, umin=-5, umax=5)
     n = 1001
     r = np.where(np.arange(n) >= 50, 6.0, 5.0)
-    res = run(pid, VirtualRig(mode="realtime", seed=5), r, log=tmp_path / "rt.csv")
-    assert res.exit_reason in ("completed", "fault")
-    if res.fault is not None:  # a badly overloaded machine: the overrun path fired safely
-        assert res.fault.name == "overrun"
-        return
+    res = run(pid, VirtualRig(mode="realtime", seed=5), r, log=tmp_path / "rt.csv",
+              safety=SafetyConfig(max_missed=10**6))
+    assert res.exit_reason == "completed", res.fault
     assert res.samples + res.missed == n
     assert np.all(res.lateness >= 0) and res.elapsed >= 0.99
     cmp = compare(tmp_path / "rt.csv", pid, "virtual", seed=5)
-    tol = 0.05 if res.missed == 0 else 0.3
-    assert cmp.max_abs_dy < tol, cmp.summary()
+    if res.missed == 0 and res.lateness.max() < 0.5 * DT:
+        assert cmp.max_abs_dy == 0.0, cmp.summary()
+    else:
+        assert cmp.max_abs_dy < 0.5, cmp.summary()
     assert "Table 5.7" in cmp.summary()
 
 

@@ -78,6 +78,8 @@ class RunResult:
         Wake-up lateness of each tick (s).
     work : ndarray (samples,)
         Time from wake-up to the end of the tick's work: read, controller, write, log (s).
+    io_time : ndarray (samples,)
+        The part of ``work`` spent in the backend's ``read()`` and ``write()`` (s).
     samples : int
         Ticks executed.
     missed : int
@@ -106,6 +108,7 @@ class RunResult:
     d: np.ndarray
     lateness: np.ndarray
     work: np.ndarray
+    io_time: np.ndarray
     samples: int
     missed: int
     clamped: int
@@ -151,6 +154,8 @@ class RunResult:
             "elapsed_s": self.elapsed,
             "lateness_us": pct(late_us),
             "work_us": pct(work_us),
+            "io_us": pct(self.io_time * 1e6),
+            "compute_us": pct(work_us - self.io_time * 1e6),
             "deadline_misses": self.missed,
             "miss_fraction": self.missed / total if total else 0.0,
             "overrun_policy": "skip missed ticks, count them",
@@ -179,8 +184,8 @@ class RunResult:
             f"  lateness p50 {lat['p50']:.1f} us  p99 {lat['p99']:.1f} us  "
             f"max {lat['max']:.1f} us; deadline misses {self.missed} "
             f"({100 * s['miss_fraction']:.3f} %)",
-            f"  work per tick p50 {work['p50']:.1f} us  p99 {work['p99']:.1f} us; "
-            f"clamped ticks {self.clamped}",
+            f"  work per tick p50 {work['p50']:.1f} us  p99 {work['p99']:.1f} us "
+            f"(I/O p50 {s['io_us']['p50']:.1f} us); clamped ticks {self.clamped}",
             "  Table 5.7     min        max        mean       std",
             f"    y       {ty['min']:10.5g} {ty['max']:10.5g} {ty['mean']:10.5g} "
             f"{ty['std']:10.5g}",
@@ -453,14 +458,9 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     log_path = Path(log) if log is not None else None
     n_status = max(1, int(round(status_every * rate_hz)))
 
-    T = np.empty(n)
-    R = np.empty(n)
-    Y = np.empty(n)
-    U = np.empty(n)
-    V = np.empty(n)
-    D = np.empty(n)
-    L = np.empty(n)
-    W = np.empty(n)
+    # filled now, not lazily: every page is touched before the loop, so the loop allocates
+    # nothing and the resident memory stays flat over a long run
+    T, R, Y, U, V, D, L, W, IO = (np.full(n, math.nan) for _ in range(9))
     i = 0
     missed_total = 0
     fault: Fault | None = None
@@ -504,6 +504,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                         break
                     rk = r_arr[k]
                     dk = d_arr[k]
+                    t_io = perf_ns()
                     try:
                         meas = np.asarray(io.read(), dtype=float).reshape(-1)
                     except LinkLost as e:
@@ -513,6 +514,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                         # hold the last command for this period; the controller is not
                         # stepped on a sample it did not get
                         io.write(v_prev)
+                        IO[i] = (perf_ns() - t_io) * 1e-9
                         T[i], R[i], Y[i], U[i], V[i], D[i] = tk, rk, math.nan, u_prev, v_prev, dk
                         L[i] = tick.lateness
                         W[i] = (perf_ns() - wake) * 1e-9
@@ -521,6 +523,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                                            tick.lateness * 1e6) + (math.nan,) * (n_ch - 1))
                         i += 1
                         continue
+                    io_ns = perf_ns() - t_io
                     monitor.link_ok()
                     fault = monitor.check_measurement(tk, meas, v_prev)
                     if fault:
@@ -536,7 +539,9 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                         fault = Fault("controller", tk, f"non-finite command u = {uk}")
                         break
                     vk = monitor.limit(safe + (uk + dk))
+                    t_io = perf_ns()
                     io.write(vk)
+                    IO[i] = (io_ns + perf_ns() - t_io) * 1e-9
                     T[i], R[i], Y[i], U[i], V[i], D[i] = tk, rk, yk, uk, vk, dk
                     L[i] = tick.lateness
                     if writer is not None:
@@ -595,6 +600,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     run_info.update(info or {})
     result = RunResult(t=T[:i].copy(), r=R[:i].copy(), y=Y[:i].copy(), u=U[:i].copy(),
                        v=V[:i].copy(), d=D[:i].copy(), lateness=L[:i].copy(), work=W[:i].copy(),
+                       io_time=IO[:i].copy(),
                        samples=i, missed=missed_total, clamped=monitor.clamped, fault=fault,
                        exit_reason=exit_reason, rate_hz=rate_hz, elapsed=elapsed,
                        log_path=log_path, ident_path=ident_path, ident_model=ident_model,
