@@ -280,3 +280,18 @@ def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path
               np.full(2001, 5.0), safety=SafetyConfig(max_missed=1000))
     assert res.fault is not None and res.fault.name == "link_lost", res.fault
     assert res.fault.time < 0.6 and "periods" in res.fault.detail
+
+
+def test_hw_timed_card_paces_the_loop_with_the_external_clock(fake_daq):
+    from servotune.hil.clock import ExternalClock
+    from servotune.hil.runner import _choose_clock
+
+    b = NIDAQmxBackend("Dev1/ai0", "Dev1/ao0", calibration=CAL, task_factory=fake_daq)
+    b.open()
+    assert isinstance(_choose_clock(None, b, DT, 0.0), ExternalClock)
+    b.close()
+    # the fake card does not block in read(): the loop runs ahead of the software time
+    # base, which the external clock never counts as late
+    res = run(PI(), b, np.full(101, 6.0), safety=SafetyConfig(frozen_time=0.0))
+    assert res.exit_reason == "completed" and res.samples == 101 and res.missed == 0
+    assert np.all(res.lateness[1:] == 0.0) and res.lateness[0] < DT
