@@ -98,11 +98,13 @@ def test_to_jsonable_round_trips_through_strict_json(tmp_path):
     obj = {"a": np.arange(3), "b": np.float32(1.5), "c": complex(1, -2), "d": (1, 2),
            "e": float("inf"), "f": [np.nan, -np.inf], "g": np.bool_(True), "h": tmp_path}
     j = to_jsonable(obj)
-    assert j == {"a": [0, 1, 2], "b": 1.5, "c": [1.0, -2.0], "d": [1, 2], "e": "inf",
-                 "f": ["nan", "-inf"], "g": True, "h": tmp_path.as_posix()}
+    assert j == {"a": [0, 1, 2], "b": 1.5, "c": [1.0, -2.0], "d": [1, 2], "e": None,
+                 "f": [None, None], "g": True, "h": tmp_path.as_posix()}
     p = write_json(obj, tmp_path / "r.json")
     assert json.loads(p.read_text()) == j
-    assert sorted(non_finite(j)) == ["$.e", "$.f[0]", "$.f[1]"]
+    assert non_finite(j) == []
+    assert sorted(non_finite(obj)) == ["$.e", "$.f[0]", "$.f[1]"]
+    assert non_finite({"x": ["inf", "ok"]}) == ["$.x[0]"]
     assert non_finite({"x": [1.0, 2], "y": {"z": math.pi}}) == []
     with pytest.raises(TypeError, match="cannot store a object"):
         to_jsonable({"x": object()})

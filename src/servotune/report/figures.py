@@ -95,27 +95,41 @@ def plot_time_series(t: np.ndarray, series: Mapping[str, np.ndarray], *, title: 
 
 
 def plot_pzmap(poles: Sequence[complex], zeros: Sequence[complex], *, title: str = "",
-               locus: np.ndarray | None = None):
+               locus: np.ndarray | None = None, view: float | None = 1.6):
     """Pole-zero map in the z-plane with the unit circle (seed 001 Figs. 5.8-5.9).
 
     ``locus`` (optional, complex array of shape (n_gains, n_poles)) adds the root-locus
-    branches of the closed loop under proportional feedback.
+    branches of the closed loop under proportional feedback. ``view`` is the half-width of
+    the square shown around the origin (at least the largest pole); zeros outside it are
+    listed in the title. ``None`` shows everything.
     """
     fig, ax = new_figure(figsize=(4.6, 4.4))
     th = np.linspace(0, 2 * np.pi, 400)
     ax.plot(np.cos(th), np.sin(th), "k:", lw=0.8, label="unit circle")
     if locus is not None and np.size(locus):
         loc = np.asarray(locus)
-        for j in range(loc.shape[1]):
-            ax.plot(loc[:, j].real, loc[:, j].imag, "-", color="tab:gray", lw=0.8)
+        # dots, not lines: branches are not tracked across gains
+        ax.plot(loc.real.ravel(), loc.imag.ravel(), ".", color="tab:gray", ms=1.5,
+                label="closed-loop poles, k > 0")
     p = np.asarray(poles, dtype=complex)
     z = np.asarray(zeros, dtype=complex)
     ax.plot(p.real, p.imag, "x", color="tab:red", ms=9, mew=2, label="poles")
     ax.plot(z.real, z.imag, "o", mfc="none", color="tab:blue", ms=8, mew=1.5, label="zeros")
-    ax.set_aspect("equal", adjustable="datalim")
+    if view is not None:
+        lim = max(float(view), 1.1 * float(np.max(np.abs(p), initial=0.0)))
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        far = z[np.abs(z) > lim]
+        if far.size:
+            title = (title + "\n" if title else "") + "zeros outside the view: " + ", ".join(
+                f"{c.real:.3g}" + (f"{c.imag:+.3g}j" if abs(c.imag) > 1e-9 else "")
+                for c in far)
+    else:
+        ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("Re z")
     ax.set_ylabel("Im z")
-    ax.set_title(title)
+    ax.set_title(title, fontsize="medium")
     ax.legend(fontsize="small", loc="best")
     return fig
 

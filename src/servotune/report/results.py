@@ -2,10 +2,12 @@
 
 A study returns a dict that may hold numpy scalars and arrays, complex poles and the odd
 non-finite margin (an infinite gain margin is a real answer). :func:`to_jsonable` turns it
-into JSON types without losing information: complex numbers become ``[re, im]``,
-non-finite floats become the strings ``"inf"``, ``"-inf"`` and ``"nan"`` (JSON has no such
-numbers, and ``json.dumps`` would otherwise write non-standard ``Infinity``), so the file
-reads in any JSON parser. :func:`non_finite` lists where such values sit.
+into JSON types: complex numbers become ``[re, im]`` and non-finite floats become
+``null`` (JSON has no such numbers, and ``json.dumps`` would otherwise write non-standard
+``Infinity``/``NaN`` that strict parsers reject). A study says next to such a value why it
+is missing (``"stable": false`` next to the Ms of an unstable loop, say), as the tuning
+files of :mod:`servotune.tune.pid` do. :func:`non_finite` lists non-finite values left in
+a tree (the check of the tests).
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ def to_jsonable(obj: Any) -> Any:
     """A copy of ``obj`` made of dict/list/str/int/float/bool/None only.
 
     numpy arrays become (nested) lists, numpy scalars Python scalars, complex values
-    ``[re, im]``, tuples and sets lists, paths strings, dataclasses with ``to_dict()`` their
-    dict; non-finite floats become ``"inf"``, ``"-inf"`` or ``"nan"``.
+    ``[re, im]``, tuples and sets lists, paths strings, objects with ``to_dict()`` their
+    dict; non-finite floats become ``None``.
     """
     if obj is None or isinstance(obj, bool | str):
         return obj
@@ -53,10 +55,8 @@ def to_jsonable(obj: Any) -> Any:
     raise TypeError(f"results: cannot store a {type(obj).__name__} in JSON")
 
 
-def _float(x: float) -> float | str:
-    if math.isfinite(x):
-        return x
-    return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+def _float(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
 
 def iter_numbers(obj: Any, path: str = "$") -> Iterator[tuple[str, float]]:
@@ -74,7 +74,8 @@ def iter_numbers(obj: Any, path: str = "$") -> Iterator[tuple[str, float]]:
 
 
 def non_finite(obj: Any, path: str = "$") -> list[str]:
-    """JSON paths of non-finite numbers, or of the strings that stand for them."""
+    """JSON paths of non-finite numbers, or of the strings ``"inf"``/``"nan"`` standing
+    for them."""
     bad = [p for p, v in iter_numbers(obj, path) if not math.isfinite(v)]
     bad += _nonfinite_strings(obj, path)
     return bad

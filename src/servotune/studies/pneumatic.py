@@ -1,0 +1,1009 @@
+"""Seed 001 end to end on the virtual servo-pneumatic rig (thesis chapter 5).
+
+:func:`run` repeats the thesis' case study with servotune's pieces, on the virtual rig of
+:mod:`servotune.models.pneumatic` instead of the thesis' hardware:
+
+1. ``record``: identification data from the rig (PRBS valve excitation around mid-stroke
+   under a low-gain stabilizing loop, ``servotune rig record``), plus a step and a ramp
+   experiment for validation (seed 001 sec. 5.4, Figs. 5.4-5.7).
+2. ``ident_rls``: 4th-order ARX by recursive least squares (sec. 5.3, Fig. 5.2).
+3. ``ident_oe``: 4th-order output-error model by PSO (sec. 5.4, Table 5.1, eq. (3.1)).
+4. ``models``: poles and zeros (Table 5.2), root loci and Bode plots with margins
+   (Figs. 5.8-5.11), step comparison (Fig. 5.12), next to the printed models.
+5. ``tune_pid``: single PID by PSO on the identified model (sec. 5.6.1, Tables 5.3-5.4,
+   Figs. 5.14-5.15), and the seed's gains evaluated on the same model.
+6. ``tune_cascade``: cascaded PID by PSO, sequential and simultaneous (sec. 5.6.2,
+   Tables 5.5-5.6, Figs. 5.17-5.18).
+7. ``zn``: Ziegler-Nichols tuning on the identified model (sec. 5.7.3, Table 5.8) and the
+   seed's ZN gains on it.
+8. ``loop``: each PSO controller in the real-time 1 kHz loop against the rig with step,
+   speed and multi-speed profiles, with and without a load disturbance (sec. 5.7,
+   Figs. 5.20-5.34).
+9. ``table57``: seed 001 Table 5.7 (min, max, mean, std of the position) of the loop runs
+   next to the off-line simulation on the identified model.
+
+Every stage is isolated: one that fails (or needs a piece missing from this build) is
+recorded with its reason and the stages that do not depend on it still run. Modelling
+choices where the thesis is vague are in the module-level constants below and in
+``readme_report.md``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import sys
+import time
+import traceback
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["run", "PUBLISHED"]
+
+#: sampling period of the rig and of every model (seed 001 sec. 5.3: 1 ms)
+DT = 0.001
+#: model orders (seed 001 sec. 5.3-5.4: 4th order; nk = 1 sample, the ZOH delay)
+NA = NB = 4
+NK = 1
+#: fraction of the PRBS record held out for validation
+VALIDATE_FRACTION = 0.3
+#: "small disturbance" of seed 001 Figs. 5.22, 5.26, 5.31, 5.33 (no size given): a load
+#: step of 0.5 V at the valve (10 % of its half range) during the run
+DISTURBANCE_V = 0.5
+
+#: the numbers seed 001 prints that this study recomputes (chapter 5)
+PUBLISHED: dict[str, Any] = {
+    "table_5_1": {"population": 500, "iterations": 100, "c1": 2, "c2": 2, "bounds": [-5, 10]},
+    "table_5_2": {
+        "rls": {"poles": [0.9682, 0.8193, complex(0.0976, 0.3837), complex(0.0976, -0.3837)],
+                "zeros": [0.0, complex(1.2615, 1.1060), complex(1.2615, -1.1060), -0.0140]},
+        "pso": {"poles": [0.9637, complex(-0.2673, 0.6528), complex(-0.2673, -0.6528), -0.6041],
+                "zeros": [0.0, 2.3090, complex(-0.5508, 1.0625), complex(-0.5508, -1.0625)]},
+    },
+    "margins": {"rls": {"gm_db": 23.9, "pm_deg": 112.0}, "pso": {"gm_db": 20.2, "pm_deg": 128.0}},
+    "table_5_3": {"population": 200, "iterations": 5000, "c1": 2, "c2": 2},
+    "table_5_4": {"kp": 1.5, "ki": 4.7568, "kd": 0.00062219},
+    "table_5_5": {"population": 500, "iterations": 6000, "c1": 2, "c2": 2},
+    "table_5_6": {"inner": {"kp": 0.321653, "ki": 0.5442, "kd": 5.9563e-4},
+                  "outer": {"kp": 37.993, "ki": 7.993, "kd": 0.03777}},
+    "table_5_7": {  # (single PID, cascaded PID) x (min, max, mean, std)
+        "speed": {"single": [0.01831, 7.173, 6.209, 2.116],
+                  "cascade": [0.01734, 7.236, 6.130, 2.213]},
+        "speed+disturbance": {"single": [0.01953, 9.436, 6.601, 1.711],
+                              "cascade": [0.0177, 11.18, 6.245, 2.181]},
+        "multi-speed": {"single": [0.01831, 7.592, 4.662, 2.191],
+                        "cascade": [0.0177, 7.567, 4.651, 2.201]},
+        "multi-speed+disturbance": {"single": [0.01953, 8.965, 4.701, 2.204],
+                                    "cascade": [0.01709, 9.011, 4.693, 2.232]},
+    },
+    "table_5_8": {"kp": 14.0, "ki": 6.0, "kd": 0.2},
+}
+
+_VIRTUAL = "virtual rig (servotune's nonlinear model), not the seed's hardware"
+
+
+# --------------------------------------------------------------------------------------
+# budgets
+
+
+def _budgets(quick: bool) -> dict[str, Any]:
+    """Swarm budgets and run lengths; ``quick`` keeps ``reproduce all --quick`` <= 3 min."""
+    if quick:
+        return {"record_s": 20.0, "oe": (100, 30), "pid": (40, 80, 25), "cascade": (40, 60, 20),
+                "t_end": 1.0, "loop_step_s": 1.5, "loop_speed_s": 2.5, "loop_multi_s": 4.0,
+                "multi_dwell": 0.3}
+    return {"record_s": 30.0, "oe": (500, 100), "pid": (200, 5000, 200),
+            "cascade": (200, 1500, 150), "t_end": 2.0, "loop_step_s": 3.0,
+            "loop_speed_s": 4.0, "loop_multi_s": 6.0, "multi_dwell": 0.5}
+
+
+# --------------------------------------------------------------------------------------
+# stage machinery
+
+
+class _ToLog(io.TextIOBase):
+    """stdout replacement that forwards complete lines (the swarms' progress) to ``log``."""
+
+    def __init__(self, log: Callable[[str], None], real: Any) -> None:
+        self._log, self._real, self._buf = log, real, ""
+
+    def write(self, s: str) -> int:
+        self._buf += s
+        while "\n" in self._buf:
+            line, self._buf = self._buf.split("\n", 1)
+            saved, sys.stdout = sys.stdout, self._real  # log may print: no recursion
+            try:
+                self._log("    " + line.strip())
+            finally:
+                sys.stdout = saved
+        return len(s)
+
+
+class _Study:
+    def __init__(self, out_dir: Path, quick: bool, seed: int, log: Callable[[str], None]):
+        self.root = out_dir
+        self.dir = out_dir / "pneumatic"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.quick, self.seed, self.log = quick, seed, log
+        self.budget = _budgets(quick)
+        self.data: dict[str, Any] = {}
+        self.stages: list[dict[str, Any]] = []
+        self.figures: list[dict[str, str]] = []
+        self.tables: list[dict[str, Any]] = []
+        self.pvr: list[dict[str, Any]] = []
+        self.numbers: dict[str, Any] = {}
+        self.files: dict[str, str] = {}
+        self.notes: list[str] = []
+
+    # -- helpers used by the stages
+    def fig(self, fig, name: str, caption: str) -> None:
+        from servotune.report.figures import save_figure
+
+        self.figures.append(save_figure(fig, self.root, f"pneumatic/{name}.png", caption))
+
+    def table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = ""):
+        self.tables.append({"title": title, "columns": columns, "rows": rows, "note": note})
+
+    def compare(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
+        self.pvr.append({"quantity": quantity, "published": published, "this_run": this_run,
+                         "note": note})
+
+    def file(self, key: str, path: Path) -> None:
+        self.files[key] = path.relative_to(self.root).as_posix()
+
+    def stage(self, name: str, fn: Callable[[_Study], None], needs: tuple[str, ...] = ()):
+        missing = [k for k in needs if k not in self.data]
+        if missing:
+            msg = f"skipped: needs {', '.join(missing)} from an earlier stage that failed"
+            self.log(f"[pneumatic] {name}: {msg}")
+            self.stages.append({"name": name, "status": "skipped", "seconds": 0.0,
+                                "message": msg})
+            return
+        self.log(f"[pneumatic] {name} ...")
+        t0 = time.perf_counter()
+        status, msg = "ok", ""
+        try:
+            with contextlib.redirect_stdout(_ToLog(self.log, sys.stdout)), \
+                    warnings.catch_warnings():
+                # python-control's margin falls back to a frequency grid near z = 1 and says
+                # so on every call; the numbers are checked against the printed ones
+                warnings.simplefilter("ignore", UserWarning)
+                fn(self)
+        except KeyboardInterrupt:
+            raise
+        except ImportError as e:
+            status = "failed"
+            msg = (f"needs {e.name or e}, not available in this build of servotune "
+                   f"({type(e).__name__}: {e})")
+        except Exception as e:  # a failed stage must not stop the others
+            status = "failed"
+            msg = f"{type(e).__name__}: {e}"
+            with open(self.dir / "errors.txt", "a", encoding="utf-8") as fh:
+                fh.write(f"--- stage {name}\n{traceback.format_exc()}\n")
+        dt = time.perf_counter() - t0
+        self.stages.append({"name": name, "status": status, "seconds": round(dt, 2),
+                            "message": msg})
+        self.log(f"[pneumatic] {name}: {status} in {dt:.1f} s" + (f" -- {msg}" if msg else ""))
+
+
+# --------------------------------------------------------------------------------------
+# small numerical helpers (python-control, independent of the libraries under test)
+
+
+def _pz(sys_) -> tuple[np.ndarray, np.ndarray]:
+    p = np.asarray(sys_.poles(), dtype=complex)
+    z = np.asarray(sys_.zeros(), dtype=complex)
+    return _sort(p), _sort(z)
+
+
+def _sort(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=complex)
+    return v[np.lexsort((-v.imag, -np.abs(v)))]
+
+
+def _cstr(v) -> str:
+    out = []
+    for z in _sort(np.atleast_1d(v)):
+        if abs(z.imag) < 5e-5:
+            out.append(f"{z.real:.4f}")
+        else:
+            out.append(f"{z.real:.4f} {'+' if z.imag > 0 else '-'} {abs(z.imag):.4f}i")
+    return ", ".join(out) if out else "-"
+
+
+def _margins(sys_) -> tuple[float, float]:
+    from servotune.ident.validate import margins
+
+    gm, pm, _, _ = margins(sys_)
+    return gm, pm
+
+
+def _rho(sys_) -> float:
+    p = np.asarray(sys_.poles())
+    return float(np.max(np.abs(p))) if p.size else 0.0
+
+
+def _speed(y: np.ndarray, dt: float, window: int = 10) -> np.ndarray:
+    """Velocity from sampled position: central difference smoothed over ``window`` samples
+    (the potentiometer's 1 LSB steps would otherwise dominate at 1 ms)."""
+    y = np.asarray(y, dtype=float)
+    if y.size < 3:
+        return np.zeros_like(y)
+    v = np.gradient(y, dt)
+    k = np.ones(window) / window
+    return np.convolve(v, k, mode="same")
+
+
+def _root_locus(sys_, gains: np.ndarray) -> np.ndarray:
+    """Closed-loop poles of ``k sys`` under unity negative feedback for each gain."""
+    num = np.asarray(sys_.num[0][0], float)
+    den = np.asarray(sys_.den[0][0], float)
+    n = den.size - 1
+    num = np.concatenate([np.zeros(den.size - num.size), num])
+    out = np.empty((gains.size, n), dtype=complex)
+    for i, k in enumerate(gains):
+        r = np.roots(den + k * num)
+        out[i, : r.size] = _sort(r)
+        out[i, r.size:] = np.nan
+    return out
+
+
+def _stats(x: np.ndarray) -> list[float]:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return [math.nan] * 4
+    return [float(x.min()), float(x.max()), float(x.mean()), float(x.std())]
+
+
+# --------------------------------------------------------------------------------------
+# stages
+
+
+def _stage_record(s: _Study) -> None:
+    from servotune.commands.rig import record
+    from servotune.models.pneumatic import PneumaticRig
+
+    rec = record("virtual", "prbs", s.budget["record_s"], dt=DT, seed=s.seed)
+    s.log(f"    {rec.summary().splitlines()[0]}")
+    csv = s.dir / "ident_data.csv"
+    rec.to_csv(csv)
+    s.file("ident_data", csv)
+    s.data["rec"] = rec
+    # validation experiments: the same stabilizing loop, a step and then a ramp in the valve
+    # excitation (seed 001 Figs. 5.4 and 5.6 use a step and a ramp input)
+    rig = PneumaticRig(seed=s.seed + 1)
+    for kind in ("step", "ramp"):
+        s.data[f"val_{kind}"] = _excite(rig, kind, rec.kp, rec.reference)
+    s.numbers["record"] = {"samples": int(rec.t.size), "duration_s": float(rec.t[-1] + DT),
+                           "signal": rec.signal, "amplitude_v": rec.amplitude,
+                           "kp_v_per_cm": rec.kp, "reference_cm": rec.reference,
+                           "y_min_cm": float(rec.y.min()), "y_max_cm": float(rec.y.max()),
+                           "u_rms_v": float(np.sqrt(np.mean(rec.u**2)))}
+    from servotune.report.figures import plot_time_series
+
+    fig = plot_time_series(rec.t, {"position y (cm)": rec.y}, ylabel="position (cm)",
+                           lower={"valve deviation u (V)": rec.u}, lower_ylabel="u (V)",
+                           title="Identification record (PRBS around mid-stroke)")
+    s.fig(fig, "ident_record", "Identification data recorded from the virtual rig: PRBS "
+          "valve excitation under a low-gain stabilizing P loop (seed 001 sec. 5.3 ran the rig "
+          "open loop; an open-loop cylinder drifts into its stops).")
+
+
+def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> dict:
+    """Step or ramp valve excitation added to the stabilizing loop of ``rig record``."""
+    from servotune.models.pneumatic import RIG_CALIBRATION
+
+    n = int(round(duration / DT))
+    t = np.arange(n) * DT
+    if kind == "step":
+        e = np.where(t >= 0.5, 0.3, 0.0)
+    else:
+        e = np.clip((t - 0.5) / 2.0, 0.0, 1.0) * 0.4
+    cal = RIG_CALIBRATION
+    y = rig.reset()
+    for _ in range(1000):  # 1 s of loop-only running: pull-in to the reference
+        y = rig.step(min(max(5.0 + kp * (reference - (cal.gain * y + cal.offset)), 0), 10), DT)
+    u = np.empty(n)
+    yy = np.empty(n)
+    for k in range(n):
+        yc = cal.gain * y + cal.offset
+        u[k] = min(max(5.0 + kp * (reference - yc) + e[k], 0.0), 10.0)
+        yy[k] = yc
+        y = rig.step(u[k], DT)
+    return {"t": t, "u": u - 5.0, "y": yy, "e": e}
+
+
+def _split(s: _Study):
+    rec = s.data["rec"]
+    n = rec.u.size
+    ntr = int(round((1 - VALIDATE_FRACTION) * n))
+    u0, y0 = float(rec.u[:ntr].mean()), float(rec.y[:ntr].mean())
+    return (rec.u[:ntr] - u0, rec.y[:ntr] - y0, rec.u[ntr:] - u0, rec.y[ntr:] - y0,
+            rec.t[ntr:], u0, y0)
+
+
+def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
+    """Numbers of one identified model: fit, poles/zeros, margins, step/ramp fits.
+
+    The step and ramp experiments ran inside the stabilizing P loop of the record (an
+    open-loop cylinder drifts into a stop), so the model is validated inside the same loop:
+    ``y - y0 = G / (1 + kp G) e`` for the excitation ``e``. An open-loop simulation of an
+    integrating model from the measured ``u`` would grow any small bias into a drift and
+    measure that instead of the dynamics.
+    """
+    import control as ct
+
+    from servotune.ident.validate import fit_percent
+
+    sys_ = est.model_
+    p, z = _pz(sys_)
+    gm, pm = _margins(sys_)
+    out = {"fit_percent_sim": float(vrep.fit_sim), "fit_percent_pred": float(vrep.fit_pred),
+           "mse_sim": float(vrep.mse_sim), "poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm,
+           "spectral_radius": _rho(sys_), "num": np.asarray(sys_.num[0][0], float),
+           "den": np.asarray(sys_.den[0][0], float)}
+    loop = ct.feedback(sys_, s.data["rec"].kp)
+    for kind in ("step", "ramp"):
+        v = s.data[f"val_{kind}"]
+        y0 = v["y"][0]
+        ysim = y0 + np.asarray(ct.forced_response(loop, T=v["t"], U=v["e"]).outputs).ravel()
+        out[f"fit_percent_{kind}"] = float(fit_percent(v["y"], ysim))
+        s.data[f"{name}_{kind}_sim"] = ysim
+    return out
+
+
+def _stage_ident_rls(s: _Study) -> None:
+    from servotune.ident import RLS, validate
+    from servotune.models.io import save_plant
+    from servotune.report.figures import plot_time_series
+
+    ut, yt, uv, yv, tv, _, _ = _split(s)
+    est = RLS(NA, NB, NK, dt=DT).fit(ut, yt)
+    vrep = validate(est, uv, yv, t=tv)
+    num = _validation_rows(s, "rls", est, vrep)
+    s.numbers["rls"] = num
+    s.data["rls"] = est.model_
+    path = save_plant(est.model_, s.dir / "model_rls.json", method="rls", na=NA, nb=NB, nk=NK,
+                      fit_percent=num["fit_percent_sim"], mse=num["mse_sim"],
+                      source="servotune reproduce pneumatic: " + _VIRTUAL)
+    s.file("model_rls", path)
+    s.log(f"    RLS ARX({NA},{NB},{NK}): validation fit {num['fit_percent_sim']:.1f} % "
+          f"(simulation), {num['fit_percent_pred']:.2f} % (one-step); max |pole| "
+          f"{num['spectral_radius']:.5f}")
+    fig = plot_time_series(tv, {"actual (rig)": yv, "one-step prediction (RLS)": vrep.y_pred},
+                           ylabel="position deviation (cm)",
+                           lower={"error": yv - vrep.y_pred}, lower_ylabel="error (cm)",
+                           title="RLS ARX(4,4): one-step prediction on validation data")
+    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: on-line actual output, 4th-order RLS "
+          "model with one-step prediction, and the error (held-out 30 % of the record).")
+
+
+def _stage_ident_oe(s: _Study) -> None:
+    from servotune.ident import OutputErrorPSO, validate
+    from servotune.models.io import save_plant
+    from servotune.report.figures import plot_time_series
+
+    ut, yt, uv, yv, tv, _, _ = _split(s)
+    npart, nit = s.budget["oe"]
+    est = OutputErrorPSO(NA, NB, NK, n_particles=npart, max_iter=nit, seed=s.seed,
+                         dt=DT).fit(ut, yt)
+    for line in est.summary().splitlines():
+        s.log(f"    {line}")
+    vrep = validate(est, uv, yv, t=tv)
+    num = _validation_rows(s, "oe", est, vrep)
+    num["swarm"] = {"n_particles": npart, "max_iter": nit, "nit": int(est.result_.nit),
+                    "nfev": int(est.result_.nfev), "elapsed_s": float(est.result_.elapsed),
+                    "parametrization": est.parametrization_,
+                    "stages": [{"name": st.name, "cost": st.cost, "fit_percent": st.fit_percent,
+                                "elapsed_s": st.elapsed} for st in est.stages_]}
+    num["cost_eq_3_1"] = float(est.cost_)
+    s.numbers["oe"] = num
+    s.data["oe"] = est.model_
+    s.data["oe_history"] = np.asarray(est.result_.history, float)
+    path = save_plant(est.model_, s.dir / "model_oe.json", method="oe", na=NA, nb=NB, nk=NK,
+                      fit_percent=num["fit_percent_sim"], mse=num["mse_sim"],
+                      source="servotune reproduce pneumatic: " + _VIRTUAL)
+    s.file("model_oe", path)
+    s.log(f"    PSO output-error: validation fit {num['fit_percent_sim']:.1f} %, step "
+          f"{num['fit_percent_step']:.1f} %, ramp {num['fit_percent_ramp']:.1f} %")
+    pub = PUBLISHED["table_5_1"]
+    s.table("Table 5.1: PSO selection parameters (identification)",
+            ["parameter", "seed 001", "this run"],
+            [["population size", pub["population"], npart],
+             ["number of iterations", pub["iterations"], nit],
+             ["c1, c2", "2, 2", "2, 2"],
+             ["initialization bounds", "[-5, 10]", f"{est.parametrization_!r} coordinates "
+              "around the SRIV start" if est.parametrization_ == "ct" else "[-5, 10]"],
+             ["cost evaluations", None, int(est.result_.nfev)],
+             ["eq. (3.1) cost on the estimation data", None, float(est.cost_)]],
+            note="The swarm starts from a simplified refined instrumental-variable (SRIV) "
+                 "estimate and searches continuous-time pole coordinates where they exist; "
+                 "the raw-coefficient swarm of the seed lands in wrong minima at 1 kHz "
+                 "(servotune.ident.oe).")
+    for kind, fig_no, err_no in (("step", "5.4", "5.5"), ("ramp", "5.6", "5.7")):
+        v = s.data[f"val_{kind}"]
+        ysim = s.data[f"oe_{kind}_sim"]
+        fig = plot_time_series(v["t"], {"actual (rig)": v["y"], "PSO OE model": ysim},
+                               ylabel="position (cm)", lower={"error": v["y"] - ysim},
+                               lower_ylabel="error (cm)",
+                               title=f"{kind} input: PSO output-error model vs rig "
+                                     f"(fit {num[f'fit_percent_{kind}']:.1f} %)")
+        s.fig(fig, f"fig_{fig_no.replace('.', '_')}_oe_{kind}",
+              f"Figs. {fig_no}-{err_no}: {kind} input (valve excitation inside the "
+              f"stabilizing loop) response of the 4th-order PSO model against the rig's "
+              f"output, and the error between them.")
+
+
+def _stage_models(s: _Study) -> None:
+    import control as ct
+
+    from servotune.models.catalog import seed001_pso_model, seed001_rls_model
+    from servotune.report.figures import plot_bode, plot_pzmap, plot_time_series
+
+    printed = {"rls": seed001_rls_model(), "pso": seed001_pso_model()}
+    pub2, pubm = PUBLISHED["table_5_2"], PUBLISHED["margins"]
+    rows = []
+    recomputed: dict[str, Any] = {}
+    for key, label in (("rls", "RLS"), ("pso", "PSO")):
+        G = printed[key]
+        p, z = _pz(G)
+        gm, pm = _margins(G)
+        recomputed[key] = {"poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm}
+        rows.append([f"seed 001 {label} (published)", _cstr(pub2[key]["poles"]),
+                     _cstr(pub2[key]["zeros"]), pubm[key]["gm_db"], pubm[key]["pm_deg"]])
+        rows.append([f"seed 001 {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
+        s.compare(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
+                  _cstr(p), "recomputed from the coefficients printed in sec. 5.5")
+        s.compare(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
+                  _cstr(z), "recomputed from the coefficients printed in sec. 5.5")
+        s.compare(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
+                  "printed model, recomputed (sec. 5.5 prints 23.9 and 20.2 without unit)")
+        s.compare(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
+                  "printed model, recomputed")
+    s.numbers["printed_models"] = recomputed
+    ours = {k: s.data[k] for k in ("rls", "oe") if k in s.data}
+    for key, label in (("rls", "RLS"), ("oe", "PSO output-error")):
+        if key not in ours:
+            continue
+        n = s.numbers[key]
+        rows.append([f"this run {label} (virtual rig)", _cstr(n["poles"]), _cstr(n["zeros"]),
+                     n["gm_db"], n["pm_deg"]])
+        pk = "rls" if key == "rls" else "pso"
+        s.compare(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
+                  f"identified on the {_VIRTUAL}: a different plant (an integrating cylinder "
+                  "with a 2 ms delay), so the poles differ")
+        s.compare(f"GM (dB) / PM (deg), {label} identified",
+                  [pubm[pk]["gm_db"], pubm[pk]["pm_deg"]], [n["gm_db"], n["pm_deg"]],
+                  _VIRTUAL)
+        s.compare(f"validation fit (%), {label}", None, n["fit_percent_sim"],
+                  "simulation fit on held-out data; the seed prints no fit")
+    s.table("Table 5.2: poles and zeros, gain and phase margins",
+            ["model", "poles", "zeros", "GM (dB)", "PM (deg)"], rows,
+            note="Margins of the model itself under unity negative feedback, as sec. 5.5 "
+                 "reads them from the Bode plots (Figs. 5.10-5.11).")
+    for key, G, label, fno in (("rls", ours.get("rls"), "RLS", ("5.8", "5.10")),
+                               ("oe", ours.get("oe"), "PSO", ("5.9", "5.11"))):
+        if G is None:
+            continue
+        p, z = _pz(G)
+        gm, pm = _margins(G)
+        # gains on the scale of the model: up to 10 x the ultimate gain (the gain margin)
+        ku = 10.0 ** (gm / 20.0) if math.isfinite(gm) else 1.0 / max(
+            float(np.max(np.abs(np.squeeze(ct.frequency_response(G, np.geomspace(
+                0.1, math.pi / DT, 200)).complex)))), 1e-12)
+        gains = ku * np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 400)])
+        fig = plot_pzmap(p, z, locus=_root_locus(G, gains),
+                         title=f"Root locus, {label} model (this run), Ku = {ku:.3g}")
+        s.fig(fig, f"fig_{fno[0].replace('.', '_')}_rootlocus_{key}",
+              f"Fig. {fno[0]}: root locus of the {label} transfer function identified on the "
+              "virtual rig (gray: closed-loop poles for gains 1e-3..1e3).")
+        w = np.geomspace(0.1, math.pi / DT, 500)
+        Gp = printed["rls" if key == "rls" else "pso"]
+        mags, phs = [], []
+        for sysx in (G, Gp):
+            fr = ct.frequency_response(sysx, w)
+            c = np.squeeze(fr.complex)
+            mags.append(np.abs(c))
+            phs.append(np.degrees(np.unwrap(np.angle(c))))
+        fig = plot_bode(w, np.vstack(mags), np.vstack(phs), gm_db=gm, pm_deg=pm,
+                        labels=[f"{label}, this run", f"{label}, seed 001 (printed)"],
+                        title=f"Bode, {label} model")
+        s.fig(fig, f"fig_{fno[1].replace('.', '_')}_bode_{key}",
+              f"Fig. {fno[1]}: Bode plot of the 4th-order {label} model (this run, margins in "
+              "the title) next to the seed's printed model.")
+    v = s.data.get("val_step")
+    if v is not None and ours:
+        series = {"actual (rig)": v["y"]}
+        for key, label in (("rls", "RLS model"), ("oe", "PSO model")):
+            if f"{key}_step_sim" in s.data:
+                series[label] = s.data[f"{key}_step_sim"]
+        fig = plot_time_series(v["t"], series, ylabel="position (cm)",
+                               title="Step input: rig and identified models")
+        s.fig(fig, "fig_5_12_step_models", "Fig. 5.12: step responses of the rig (actual) and "
+              "the models identified by RLS and PSO, same valve input.")
+    if not ours:
+        raise RuntimeError("no identified model (stages ident_rls and ident_oe failed); "
+                           "only the printed models were checked")
+
+
+def _design_model(s: _Study):
+    """The identified model with the better validation fit: the plant for tuning."""
+    cands = [(s.numbers[k]["fit_percent_sim"], k) for k in ("oe", "rls") if k in s.data
+             and s.numbers[k]["spectral_radius"] < 1.0]
+    if not cands:
+        raise RuntimeError("no stable identified model to tune on")
+    fit, key = max(cands)
+    s.numbers["design_model"] = {"model": key, "fit_percent_sim": fit}
+    return key, s.data[key]
+
+
+def _progress(nit: int) -> int:
+    return max(1, nit // 8)
+
+
+def _stage_tune_pid(s: _Study) -> None:
+    from servotune.controllers.base import save_controller
+    from servotune.controllers.pid import PID
+    from servotune.signals import reference
+    from servotune.sim.loop import simulate
+    from servotune.tune.criteria import performance, robustness
+    from servotune.tune.pid import tune_pid
+
+    key, G = _design_model(s)
+    npart, nit, pat = s.budget["pid"]
+    t_end = s.budget["t_end"]
+    s.log(f"    tuning on the {key.upper()} model, unit step, ITAE, {t_end:g} s, |u| <= 5 V, "
+          f"Ms <= 1.6, swarm {npart} x {nit} (patience {pat})")
+    res = tune_pid(G, "step", criterion="itae", t_end=t_end, umin=-5, umax=5, ms_max=1.6,
+                   n_particles=npart, max_iter=nit, patience=pat, seed=s.seed,
+                   progress=_progress(nit))
+    for line in res.summary().splitlines():
+        s.log("    " + line)
+    path = save_controller(res.controller, s.dir / "pid.json", **res.report(),
+                           plant=f"model_{key}.json",
+                           source="servotune reproduce pneumatic")
+    s.file("pid", path)
+    s.data["pid"] = res.controller
+    s.data["pid_result"] = res
+    pub = PUBLISHED["table_5_4"]
+    seed_pid = PID(pub["kp"], pub["ki"], pub["kd"], dt=DT, umin=-5, umax=5)
+    _, r_step = reference("step", t_end, DT)
+    rows = []
+    evals = {}
+    for label, ctrl in (("seed 001 Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
+        rb = robustness(ctrl, G)
+        sim = simulate(ctrl, G, r_step, umin=-5, umax=5)
+        pf = performance(sim)
+        evals[label] = {"stable": rb.stable, "ms": rb.ms, "gm_db": rb.gm_db, "pm_deg": rb.pm_deg,
+                        "itae": pf.itae, "overshoot_percent": pf.overshoot,
+                        "settling_time_s": pf.settling_time}
+        g = ctrl.gains
+        rows.append([label, g[0], g[1], g[2], "yes" if rb.stable else "NO", rb.ms, rb.gm_db,
+                     rb.pm_deg, pf.itae, pf.overshoot, pf.settling_time])
+    cols = ["controller", "Kp", "Ki", "Kd", "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
+            "overshoot (%)", "settling 2 % (s)"]
+    s.table(f"Table 5.4: single PID gains, evaluated on this run's {key.upper()} model "
+            f"(unit step, {t_end:g} s, |u| <= 5 V)", cols, rows,
+            note="Gains in V per cm of position (this run's model maps valve volts to cm); the "
+                 "seed's gains were tuned for its own rig and model and are shown on ours for "
+                 "comparison only.")
+    s.table("Table 5.3: PSO selection parameters (single PID)",
+            ["parameter", "seed 001", "this run"],
+            [["population size", PUBLISHED["table_5_3"]["population"], npart],
+             ["number of iterations", PUBLISHED["table_5_3"]["iterations"],
+              f"{nit} (ran {res.swarm.nit}, early stop: {res.swarm.message})"],
+             ["c1, c2", "2, 2", "2, 2"], ["criterion", "error criterion (ch. 4)",
+                                          "ITAE with Ms <= 1.6"],
+             ["cost evaluations", None, int(res.swarm.nfev)],
+             ["swarm time (s)", None, float(res.swarm.elapsed)]])
+    g = res.gains
+    s.numbers["pid"] = {"gains": g, "report": res.report(), "model": key,
+                        "swarm": {"n_particles": npart, "max_iter": nit, "nit": res.swarm.nit,
+                                  "nfev": res.swarm.nfev, "elapsed_s": res.swarm.elapsed},
+                        "evaluation": evals}
+    s.compare("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+              [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
+    s.compare("PID ITAE on the design model (seed gains vs servotune)",
+              evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"],
+              "both evaluated on this run's identified model")
+    s.compare("PID Ms / GM (dB) / PM (deg)", None,
+              [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures")
+    s.compare("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
+              int(res.swarm.nit), "early stop when the best cost stalls")
+    _sim_figures(s, "pid", res.controller, G, "single PID", ("5.14", "5.15"))
+
+
+def _sim_figures(s: _Study, key: str, ctrl, G, label: str, fnos: tuple[str, str]) -> None:
+    from servotune.report.figures import plot_time_series
+    from servotune.signals import reference
+    from servotune.sim.loop import simulate
+
+    t_end = s.budget["t_end"]
+    t, r = reference("step", t_end, DT)
+    sim = simulate(ctrl, G, r, umin=-5, umax=5)
+    fig = plot_time_series(t, {"--reference": r, "y (model)": sim.y}, ylabel="position (cm)",
+                           lower={"u (V)": sim.u}, lower_ylabel="valve deviation (V)",
+                           title=f"{label} tuned off-line: unit step on the identified model")
+    s.fig(fig, f"fig_{fnos[0].replace('.', '_')}_{key}_step",
+          f"Fig. {fnos[0]}: step response of the {label} tuned off-line by PSO (simulation on "
+          "the identified model).")
+    t, r = reference("speed", s.budget["loop_speed_s"], DT)
+    sim = simulate(ctrl, G, r - r[0], umin=-5, umax=5)
+    y = sim.y + r[0]
+    fig = plot_time_series(t, {"--demand": r, "y (model)": y}, ylabel="position (cm)",
+                           lower={"--demand speed": _speed(r, DT), "speed (model)": _speed(y, DT)},
+                           lower_ylabel="speed (cm/s)",
+                           title=f"{label} tuned off-line: speed profile on the identified model")
+    s.fig(fig, f"fig_{fnos[1].replace('.', '_')}_{key}_speed",
+          f"Fig. {fnos[1]}: speed-profile response of the {label} tuned off-line (simulation "
+          "on the identified model).")
+
+
+def _stage_tune_cascade(s: _Study) -> None:
+    from servotune.controllers.base import save_controller
+    from servotune.controllers.pid import PID, CascadePID
+    from servotune.tune.criteria import robustness
+    from servotune.tune.pid import tune_cascade
+
+    key, G = _design_model(s)
+    npart, nit, pat = s.budget["cascade"]
+    t_end = s.budget["t_end"]
+    results = {}
+    opts = dict(criterion="itae", t_end=t_end, umin=-5, umax=5, ms_max=1.6,
+                n_particles=npart, max_iter=nit, patience=pat, seed=s.seed,
+                progress=_progress(nit))
+    box_note = ""
+    for mode in ("sequential", "simultaneous"):
+        s.log(f"    cascade, {mode}: swarm {npart} x {nit} (patience {pat})")
+        res = tune_cascade(G, "step", mode=mode, **opts)
+        if mode == "simultaneous" and not (res.stable and res.feasible):
+            # most of the default 6-D box is unstable: a small swarm may find no stable
+            # point at all; search again in a box scaled on the sequential solution
+            bo, bi = _box_around(results["sequential"].gains)
+            box_note = (f"The simultaneous search in the default box ended "
+                        f"{'unstable' if not res.stable else 'above Ms 1.6'}; it was repeated "
+                        f"in the box [0, 3 x] the sequential gains: outer {bo}, inner {bi}.")
+            s.log("    " + box_note)
+            res = tune_cascade(G, "step", mode=mode, bounds_outer=bo, bounds_inner=bi, **opts)
+        results[mode] = res
+        for line in res.summary().splitlines():
+            s.log("    " + line)
+    if box_note:
+        s.notes.append(box_note)
+    ok = {m: r for m, r in results.items() if r.stable}
+    if not ok:
+        raise RuntimeError("neither cascade mode found a stable controller")
+    best_mode = min(ok, key=lambda m: ok[m].value)
+    best = ok[best_mode]
+    path = save_controller(best.controller, s.dir / "cascade.json", **best.report(),
+                           plant=f"model_{key}.json",
+                           source="servotune reproduce pneumatic")
+    s.file("cascade", path)
+    s.data["cascade"] = best.controller
+    pub = PUBLISHED["table_5_6"]
+    seed_c = CascadePID(PID(**pub["outer"], dt=DT), PID(**pub["inner"], dt=DT, umin=-5, umax=5))
+    rb_seed = robustness(seed_c, G)
+    rows = []
+    for mode, r in results.items():
+        for loop in ("inner", "outer"):
+            g = r.gains[loop]
+            rows.append([f"servotune PSO, {mode} ({loop} loop)", g["kp"], g["ki"], g["kd"],
+                         r.value, r.ms, "yes" if r.stable else "NO"])
+    for loop in ("inner", "outer"):
+        g = pub[loop]
+        rows.append([f"seed 001 Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
+                     rb_seed.ms, "yes" if rb_seed.stable else "NO"])
+    s.table(f"Table 5.6: cascaded PID gains (inner: velocity loop, outer: position loop), "
+            f"on this run's {key.upper()} model",
+            ["controller", "Kp", "Ki", "Kd", "ITAE", "Ms", "stable"], rows,
+            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). The seed's "
+                 "gains were tuned on its own rig; on this model they are shown for "
+                 "comparison only.")
+    s.table("Table 5.5: PSO selection parameters (cascaded PID)",
+            ["parameter", "seed 001", "this run"],
+            [["population size", PUBLISHED["table_5_5"]["population"], npart],
+             ["number of iterations", PUBLISHED["table_5_5"]["iterations"],
+              ", ".join(f"{m}: {r.swarm.nit}" + (f" (+ inner {r.inner_swarm.nit})"
+                                                  if r.inner_swarm else "")
+                        for m, r in results.items())],
+             ["c1, c2", "2, 2", "2, 2"]])
+    s.numbers["cascade"] = {
+        "model": key, "best_mode": best_mode,
+        "modes": {m: {"gains": r.gains, "report": r.report(), "nit": r.swarm.nit,
+                      "nfev": r.swarm.nfev, "elapsed_s": r.elapsed} for m, r in results.items()},
+        "seed_gains_on_model": {"stable": rb_seed.stable, "ms": rb_seed.ms}}
+    for loop in ("inner", "outer"):
+        g, p = best.gains[loop], pub[loop]
+        s.compare(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
+                  [g["kp"], g["ki"], g["kd"]], f"{best_mode} mode; {_VIRTUAL}")
+    s.compare("cascade ITAE, sequential vs simultaneous", None,
+              [results["sequential"].value, results["simultaneous"].value],
+              f"the seed tunes sequentially only; {best_mode} wins here")
+    _sim_figures(s, "cascade", best.controller, G, f"cascaded PID ({best_mode})",
+                 ("5.17", "5.18"))
+
+
+def _box_around(gains: dict) -> tuple[dict, dict]:
+    """Search boxes ``[0, 3 g]`` around cascade gains (with a floor for zero gains)."""
+    floors = {"outer": {"kp": 1.0, "ki": 1.0, "kd": 0.01},
+              "inner": {"kp": 0.01, "ki": 0.1, "kd": 1e-3}}
+    return tuple({k: (0.0, float(max(3.0 * v, floors[loop][k])))
+                  for k, v in gains[loop].items()} for loop in ("outer", "inner"))
+
+
+def _stage_zn(s: _Study) -> None:
+    from servotune.tune import rules
+
+    key, G = _design_model(s)
+    t_end = s.budget["t_end"]
+    pub = PUBLISHED["table_5_8"]
+    tuned = s.data.get("pid_result")
+    cmp = rules.compare(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
+                        extra={"seed 001 Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
+                               "seed 001 Table 5.4 (PSO)": tuple(
+                                   PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
+                        tuned=tuned)
+    for line in cmp.summary().splitlines():
+        s.log("    " + line)
+    rows = [[r.method, r.kp, r.ki, r.kd, "yes" if r.stable else "NO (unstable)",
+             r.value if r.stable else None, r.ms if r.stable else None, r.gm_db, r.pm_deg,
+             r.overshoot if r.stable else None, r.settling_time if r.stable else None, r.note]
+            for r in cmp.rows]
+    s.table(f"Table 5.8 and the classic rules on this run's {key.upper()} model (unit step, "
+            f"{t_end:g} s, |u| <= 5 V, ITAE)",
+            ["tuning", "Kp", "Ki", "Kd", "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
+             "overshoot (%)", "settling 2 % (s)", "note"], rows,
+            note="Unstable rows are reported, not hidden: their saturated response is a limit "
+                 "cycle, not a controller.")
+    s.numbers["rules"] = cmp.to_dict()
+    zn = cmp.row("ZN closed loop (Ku, Pu)")
+    seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
+    s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
+                       "seed_gains_stable_on_model": seed_zn.stable}
+    s.compare("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+              [zn.kp, zn.ki, zn.kd], "ZN closed-loop rule (ultimate gain and period) on this "
+              "run's identified model of the " + _VIRTUAL)
+    s.compare("seed's ZN gains stable on this run's model", None, seed_zn.stable,
+              "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
+    if tuned is not None:
+        pso = cmp.row(f"servotune PSO ({tuned.criterion})")
+        s.compare("ITAE: ZN rule vs servotune PSO", zn.value if zn.stable else None,
+                  pso.value, "same model, reference, limits and criterion")
+
+
+#: loop cases: (case key, profile, disturbance?)
+_CASES = (("step", "step", False), ("speed", "speed", False),
+          ("speed+disturbance", "speed", True), ("multi-speed", "multi-speed", False),
+          ("multi-speed+disturbance", "multi-speed", True))
+
+#: seed figure numbers of the loop runs (position, speed), by controller and case
+_LOOP_FIGS = {
+    ("pid", "speed"): ("5.20", "5.21"), ("pid", "speed+disturbance"): ("5.22", "5.23"),
+    ("pid", "multi-speed"): ("5.24", "5.25"), ("pid", "multi-speed+disturbance"): ("5.26", "5.27"),
+    ("cascade", "multi-speed"): ("5.29", "5.30"),
+    ("cascade", "speed+disturbance"): ("5.31", "5.32"),
+    ("cascade", "multi-speed+disturbance"): ("5.33", "5.34"),
+}
+
+
+def _profile(s: _Study, case: str, profile: str) -> tuple[np.ndarray, float]:
+    """Reference samples (cm) and duration; each run starts with the rig at rest at r[0]."""
+    from servotune.signals import reference
+
+    b = s.budget
+    if profile == "step":
+        dur = b["loop_step_s"]
+        _, r = reference("step", dur, DT, amplitude=1.0, t0=0.2, initial=5.0)
+    elif profile == "speed":
+        dur = b["loop_speed_s"]
+        _, r = reference("speed", dur, DT)
+    else:
+        dur = b["loop_multi_s"]
+        _, r = reference("multi-speed", dur, DT, dwell=b["multi_dwell"])
+    return r, dur
+
+
+def _stage_loop(s: _Study) -> None:
+    from servotune.hil import runner
+    from servotune.hil.io import open_backend
+
+    ctrls = {k: s.data[k] for k in ("pid", "cascade") if k in s.data}
+    if not ctrls:
+        raise RuntimeError("no tuned controller to run")
+    _, G = _design_model(s)
+    logdir = s.dir / "loop"
+    logdir.mkdir(exist_ok=True)
+    runs: dict[str, Any] = {}
+    s.data["loop"] = runs
+    k = 0
+    for ckey, ctrl in ctrls.items():
+        for case, profile, dist in _CASES:
+            r, dur = _profile(s, case, profile)
+            # the load step comes after the move of the speed profile, mid-way through
+            # the multi-speed one
+            t_d = dur - 0.5 if profile == "speed" else 0.5 * dur
+            d = f"step:{DISTURBANCE_V}@{t_d:g}" if dist else None
+            io = open_backend("virtual", rate_hz=1000.0, seed=s.seed + 10 + k,
+                              position=float(r[0]) / 100.0)
+            k += 1
+            log_path = logdir / f"{ckey}_{case.replace('+', '_')}.csv"
+            # real-time scheduling where permitted (the runner warns otherwise): on a
+            # shared 2-core machine a plain sleep loop misses deadlines in bursts
+            res = runner.run(ctrl, io, r, rate_hz=1000.0, duration=dur, disturbance=d,
+                             log=log_path, realtime_mode=True,
+                             info={"study": "pneumatic", "case": case,
+                                   "controller_file": f"{ckey}.json"})
+            if res.exit_reason in ("interrupt", "terminate"):
+                raise KeyboardInterrupt
+            st = res.stats()
+            cols = {"t": res.t, "r": res.r, "y": res.y, "u": res.u, "d": res.d}
+            cmp_lin = runner.compare(cols, ctrl, G)
+            runs[f"{ckey}/{case}"] = {
+                "controller": ckey, "case": case, "profile": profile,
+                "disturbance": d, "duration_s": dur, "exit_reason": res.exit_reason,
+                "fault": res.fault.to_dict() if res.fault else None,
+                "samples": res.samples, "deadline_misses": res.missed,
+                "lateness_us": st["lateness_us"], "work_us": st["work_us"],
+                "clamped_ticks": res.clamped, "tracking": st["tracking"],
+                "realtime": st["realtime"],
+                "sim_model": cmp_lin.to_dict(), "log": log_path.relative_to(s.root).as_posix(),
+                "y_sim": cmp_lin.y_sim}
+            s.log(f"    {ckey:8s} {case:24s} {res.exit_reason}"
+                  + (f" ({res.fault})" if res.fault else "")
+                  + f"; |e| mean {st['tracking']['abs_e']['mean']:.3g} cm, lateness p99 "
+                    f"{st['lateness_us']['p99']:.0f} us, misses {res.missed}")
+            _loop_figure(s, ckey, case, res, cmp_lin.y_sim)
+    faults = [k for k, v in runs.items() if v["fault"]]
+    rows = [[k, v["exit_reason"] + (f" ({v['fault']['name']})" if v["fault"] else ""),
+             v["samples"], v["deadline_misses"], v["lateness_us"]["p50"],
+             v["lateness_us"]["p99"], v["work_us"]["p50"], v["tracking"]["rms_e"],
+             v["sim_model"]["rms_dy"]] for k, v in runs.items()]
+    s.table("Real-time loop runs (1 kHz, virtual rig in wall-clock mode)",
+            ["run", "exit", "ticks", "missed", "lateness p50 (us)", "lateness p99 (us)",
+             "work p50 (us)", "rms error (cm)", "rms(loop - model sim) (cm)"], rows,
+            note="Logs (CSV) and summaries are in pneumatic/loop/. The rig is "
+                 + _VIRTUAL + ".")
+    for v in runs.values():
+        v.pop("y_sim")
+    s.numbers["loop"] = runs
+    if faults:
+        raise RuntimeError(f"safety fault in {', '.join(faults)}")
+
+
+def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
+    from servotune.report.figures import plot_time_series
+
+    fnos = _LOOP_FIGS.get((ckey, case))
+    label = "single PID" if ckey == "pid" else "cascaded PID"
+    fig = plot_time_series(res.t, {"--demand": res.r, "real (loop)": res.y,
+                                   "simulated (model)": y_sim},
+                           ylabel="position (cm)",
+                           lower={"--demand speed": _speed(res.r, DT),
+                                  "real speed": _speed(res.y, DT)},
+                           lower_ylabel="speed (cm/s)",
+                           title=f"{label}, {case}: real-time loop on the virtual rig")
+    cap = (f"{label}, {case} profile, real-time loop against the virtual rig: demand and "
+           "real position (top; dashed the simulation on the identified model), demand and "
+           "real speed (bottom).")
+    name = f"loop_{ckey}_{case.replace('+', '_').replace('-', '_')}"
+    if fnos:
+        cap = f"Figs. {fnos[0]}-{fnos[1]}: " + cap
+        name = f"fig_{fnos[0].replace('.', '_')}_{name}"
+    else:
+        cap += " (no seed figure; run for Table 5.7)"
+    s.fig(fig, name, cap)
+
+
+def _stage_table57(s: _Study) -> None:
+    runs = s.data["loop"]
+    pub = PUBLISHED["table_5_7"]
+    rows = []
+    out: dict[str, Any] = {}
+    for case in pub:
+        row: list[Any] = [case]
+        for ckey, pk in (("pid", "single"), ("cascade", "cascade")):
+            run = runs.get(f"{ckey}/{case}")
+            if run is None:
+                row += [None] * 8
+                continue
+            loop = run["tracking"]["y"]
+            sim = run["sim_model"]["sim"]["y"]
+            lst = [loop[c] for c in ("min", "max", "mean", "std")]
+            sst = [sim[c] for c in ("min", "max", "mean", "std")]
+            out.setdefault(case, {})[ckey] = {"loop": lst, "sim": sst, "published": pub[case][pk]}
+            row += [*sst, *lst]
+            s.compare(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
+                      "(min, max, mean, std of position, cm)", pub[case][pk], lst,
+                      f"real-time loop on the {_VIRTUAL}; the seed's rig and profile differ")
+        rows.append(row)
+    cols = ["profile"] + [f"{c} {w} {q}" for c in ("single", "cascade")
+                          for w in ("sim", "loop") for q in ("min", "max", "mean", "std")]
+    s.table("Table 5.7: position statistics (cm), simulation on the identified model vs "
+            "real-time loop", cols, rows,
+            note="Statistics of the position response over each run, as the seed's Table 5.7 "
+                 "(its sim column is MATLAB's simulation, its loop column the real rig).")
+    pub_rows = [[case, *pub[case]["single"], *pub[case]["cascade"]] for case in pub]
+    s.table("Table 5.7 as published (seed 001; position in cm, real rig)",
+            ["profile", "single min", "single max", "single mean", "single std",
+             "cascade min", "cascade max", "cascade mean", "cascade std"], pub_rows)
+    s.numbers["table_5_7"] = out
+
+
+# --------------------------------------------------------------------------------------
+
+
+def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
+        log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run the seed 001 case study on the virtual rig and return its result dict.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path
+        Output directory of ``servotune reproduce``; this study writes under
+        ``out_dir/pneumatic/``: ``model_rls.json``, ``model_oe.json`` (plant files for
+        ``load_plant``), ``pid.json``, ``cascade.json`` (for ``load_controller`` and
+        ``servotune hil run --controller``), ``ident_data.csv``, the loop logs in
+        ``loop/`` and the figures.
+    quick : bool
+        Reduced swarm budgets and short real-time runs (``reproduce --quick``).
+    seed : int
+        Seeds the excitation, the rig's sensor noise and every swarm.
+    log : callable
+        Progress lines (stage starts and ends, swarm iterations).
+
+    Returns
+    -------
+    dict
+        JSON-able: ``title``, ``summary``, ``notes``, ``stages``, ``figures``, ``tables``,
+        ``published_vs_run``, ``files`` and the study's numbers (``record``, ``rls``,
+        ``oe``, ``printed_models``, ``pid``, ``cascade``, ``zn``, ``loop``, ``table_5_7``).
+    """
+    out_dir = Path(out_dir)
+    s = _Study(out_dir, bool(quick), int(seed), log)
+    s.stage("record", _stage_record)
+    s.stage("ident_rls", _stage_ident_rls, needs=("rec",))
+    s.stage("ident_oe", _stage_ident_oe, needs=("rec",))
+    s.stage("models", _stage_models)
+    s.stage("tune_pid", _stage_tune_pid, needs=("rec",))
+    s.stage("tune_cascade", _stage_tune_cascade, needs=("rec",))
+    s.stage("zn", _stage_zn, needs=("rec",))
+    s.stage("loop", _stage_loop, needs=("rec",))
+    s.stage("table57", _stage_table57, needs=("loop",))
+    from servotune.report.results import to_jsonable
+
+    failed = [st["name"] for st in s.stages if st["status"] != "ok"]
+    design = s.numbers.get("design_model", {}).get("model")
+    summary = (
+        "Seed 001 (servo-pneumatic rig thesis, chapter 5) repeated end to end on servotune's "
+        "virtual rig: identification data recorded from the rig, 4th-order models identified "
+        "by RLS and by PSO output-error, single and cascaded PID tuned by PSO on the "
+        f"identified model{f' ({design.upper()}, the better validation fit)' if design else ''}"
+        " and compared with Ziegler-Nichols, then each PSO controller run in the real-time "
+        "1 kHz loop against the rig. The rig is a simulation, not the thesis' hardware: "
+        "numbers identified or measured here describe that virtual plant.")
+    return to_jsonable({
+        "title": "Seed 001: servo-pneumatic rig, identification, PID tuning, real-time loop",
+        "summary": summary,
+        "notes": [
+            "Plant: " + _VIRTUAL + " (27 mm bore, 100 mm stroke, 5/3 valve 0-10 V, 2 ms "
+            "transport delay, stiction, 16-bit DAQ).",
+            "Models map valve deviation (V) to position (cm); controllers output valve "
+            "deviation from the 5 V centre (servotune.hil.runner convention).",
+            f"Budgets: {'--quick (reduced swarms, short runs)' if quick else 'full'}; seed "
+            f"{seed}.",
+            *s.notes,
+        ] + ([f"Stages not completed: {', '.join(failed)}."] if failed else []),
+        "stages": s.stages,
+        "figures": s.figures,
+        "tables": s.tables,
+        "published_vs_run": s.pvr,
+        "files": s.files,
+        "published": PUBLISHED,
+        **s.numbers,
+    })
