@@ -23,6 +23,7 @@ margin in degrees (python-control ``stability_margins``).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -273,7 +274,10 @@ def robustness(controller, plant: ct.LTI, *, n_grid: int = 4000) -> Robustness:
     poles = S.poles()
     rho = float(np.max(np.abs(poles))) if poles.size else 0.0
     stable = rho < 1.0
-    gm, pm, _, _ = ct.margin(L)
+    with warnings.catch_warnings():
+        # python-control notes it switched to its frequency-response method: expected
+        warnings.simplefilter("ignore", UserWarning)
+        gm, pm, _, _ = ct.margin(L)
     gm_db = math.inf if gm is None or not np.isfinite(gm) else 20 * math.log10(gm)
     pm = math.inf if pm is None or not np.isfinite(pm) else float(pm)
     if not stable:

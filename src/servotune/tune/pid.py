@@ -39,8 +39,9 @@ __all__ = ["TuningResult", "tune_pid", "tune_cascade", "DEFAULT_PID_BOUNDS",
 #: default search box of ``tune_pid`` (the CLI's ``--bounds kp=0:50,ki=0:200,kd=0:0.05``)
 DEFAULT_PID_BOUNDS = {"kp": (0.0, 50.0), "ki": (0.0, 200.0), "kd": (0.0, 0.05)}
 #: cascade: outer position loop (cm -> cm/s) and inner velocity loop (cm/s -> V)
-DEFAULT_OUTER_BOUNDS = {"kp": (0.0, 200.0), "ki": (0.0, 200.0), "kd": (0.0, 1.0)}
-DEFAULT_INNER_BOUNDS = {"kp": (0.0, 2.0), "ki": (0.0, 50.0), "kd": (0.0, 0.01)}
+#: (sized for the seed 001 rig model with the default 100 rad/s velocity filter)
+DEFAULT_OUTER_BOUNDS = {"kp": (0.0, 100.0), "ki": (0.0, 100.0), "kd": (0.0, 0.5)}
+DEFAULT_INNER_BOUNDS = {"kp": (0.0, 0.5), "ki": (0.0, 20.0), "kd": (0.0, 0.001)}
 
 _NAMES = ("kp", "ki", "kd")
 
@@ -361,6 +362,12 @@ def _swarm(cost, bounds, names, *, n_particles, max_iter, patience, tol, seed, i
                     progress=progress, names=names)
 
 
+def _require(sw: SwarmResult, what: str) -> None:
+    if not sw.success:
+        raise ValueError(f"bounds: no particle found a stabilizing {what} in the search box "
+                         f"({sw.nfev} evaluations); adjust the bounds or the limits")
+
+
 def _finish(controller, plant, r, weights, criterion, ms_max, swarm, elapsed, mode,
             load_disturbance, inner_swarm=None) -> TuningResult:
     sim = simulate(controller, plant, r, load_disturbance=load_disturbance, label=mode)
@@ -465,6 +472,7 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
     sw = _swarm(cost, b, list(_NAMES), n_particles=n_particles, max_iter=max_iter,
                 patience=patience, tol=tol, seed=seed, init=init, c1=c1, c2=c2,
                 inertia=inertia, progress=progress)
+    _require(sw, "PID")
     pid = PID(*sw.x, dt=dt, n=n, derivative=derivative, umin=umin, umax=umax,
               antiwindup=antiwindup)
     return _finish(pid, plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
@@ -476,7 +484,7 @@ def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
                  bounds_outer: Any = None, bounds_inner: Any = None,
                  umin: float | None = -5.0, umax: float | None = 5.0,
                  vmax: float | None = None, velocity: str = "derivative",
-                 nv: float | None = None, n_outer: float | None = None,
+                 nv: float | None = 100.0, n_outer: float | None = None,
                  n_inner: float | None = None, velocity_step: float = 1.0,
                  ms_max: float | None = 1.6, penalty: float = 100.0,
                  load_disturbance: Any = None, n_particles: int = 500, max_iter: int = 6000,
@@ -496,7 +504,9 @@ def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
     and budget. Default budget the seed's Table 5.5, 500 x 6000 with early stop.
 
     ``vmax`` limits the velocity reference (the outer PID's output, with anti-windup).
-    Other parameters as in :func:`tune_pid`.
+    ``nv`` is the velocity filter (rad/s, default 100: a pure difference at 1 kHz multiplies
+    sensor noise and the model's feedthrough by up to 2/dt, which leaves almost no stable
+    inner gains). Other parameters as in :func:`tune_pid`.
     """
     if mode not in ("sequential", "simultaneous"):
         raise ValueError(f"mode: expected 'sequential' or 'simultaneous', got {mode!r}")
@@ -532,6 +542,7 @@ def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
         icost = _Cost(inner_template, lambda X: X, gv, rv, weights, ms_max, penalty, n_grid,
                       load_disturbance, prune, n_particles, stage="inner")
         inner_sw = _swarm(icost, bi, [f"inner_{k}" for k in _NAMES], init=None, **opts)
+        _require(inner_sw, "inner velocity loop")
         gi = inner_sw.x
 
         def full(X):
@@ -540,12 +551,14 @@ def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
         cost = _Cost(template, full, plant, r, weights, ms_max, penalty, n_grid,
                      load_disturbance, prune, n_particles, stage="cascade")
         sw = _swarm(cost, bo, [f"outer_{k}" for k in _NAMES], init=None, **opts)
+        _require(sw, "outer loop around the tuned inner loop")
         g = np.concatenate([sw.x, gi])
     else:
         cost = _Cost(template, lambda X: X, plant, r, weights, ms_max, penalty, n_grid,
                      load_disturbance, prune, n_particles, stage="cascade")
         names = [f"outer_{k}" for k in _NAMES] + [f"inner_{k}" for k in _NAMES]
         sw = _swarm(cost, np.vstack([bo, bi]), names, init=None, **opts)
+        _require(sw, "cascade")
         g = sw.x
     return _finish(make(g), plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
                    mode, load_disturbance, inner_swarm=inner_sw)

@@ -1,0 +1,158 @@
+"""``servotune tune pid | cascade | rules``: PSO tuning and the classic-rules table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _ms(value: str):
+    if value.strip().lower() in ("none", "off", "0"):
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'off', got {value!r}") from None
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--plant", required=True, help="plant JSON file (servotune identify output)")
+    p.add_argument("--reference", default="step",
+                   choices=["step", "ramp", "speed", "multi-speed"],
+                   help="reference profile (default: unit step)")
+    p.add_argument("--criterion", default="itae",
+                   help="itae | ise | iae | itse, or a weighted sum like 'itae+1e-4*effort'")
+    p.add_argument("--t-end", type=float, default=2.0, help="horizon in seconds (default 2)")
+    p.add_argument("--umin", type=float, default=-5.0, help="valve limit, V (default -5)")
+    p.add_argument("--umax", type=float, default=5.0, help="valve limit, V (default 5)")
+    p.add_argument("--dt", type=float, default=None, help="period for a continuous plant (s)")
+
+
+def _swarm_opts(p: argparse.ArgumentParser, particles: int, iterations: int) -> None:
+    p.add_argument("--ms-max", type=_ms, default=1.6,
+                   help="robustness constraint Ms <= value (default 1.6; 'off' disables)")
+    p.add_argument("--particles", type=int, default=particles,
+                   help=f"swarm size (default {particles}, the seed's)")
+    p.add_argument("--iterations", type=int, default=iterations,
+                   help=f"maximum iterations (default {iterations}, the seed's)")
+    p.add_argument("--patience", type=int, default=200,
+                   help="early stop after this many stalled iterations (0: off; default 200)")
+    p.add_argument("--seed", type=int, default=None, help="random seed")
+    p.add_argument("--out", required=True, help="controller JSON file to write")
+    p.add_argument("--plot", default=None, help="write a response figure (PNG)")
+    p.add_argument("--quiet", action="store_true", help="no summary on stdout")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune", help="tune PID / cascade controllers (PSO, classic rules)")
+    tsub = p.add_subparsers(dest="tune_command", metavar="{pid,cascade,rules}",
+                            parser_class=type(p))
+    pp = tsub.add_parser("pid", help="PSO tuning of a single PID (seed 001 5.6.1)")
+    _common(pp)
+    pp.add_argument("--bounds", default=None,
+                    help="search box, e.g. kp=0:50,ki=0:200,kd=0:0.05 (the default)")
+    pp.add_argument("--n", type=float, default=None,
+                    help="derivative filter coefficient, rad/s (default: none)")
+    _swarm_opts(pp, 200, 5000)
+    pp.set_defaults(func=run_pid)
+
+    pc = tsub.add_parser("cascade", help="PSO tuning of a cascaded PID (seed 001 5.6.2)")
+    _common(pc)
+    pc.add_argument("--mode", default="sequential", choices=["sequential", "simultaneous"])
+    pc.add_argument("--bounds-outer", default=None, help="e.g. kp=0:200,ki=0:200,kd=0:1")
+    pc.add_argument("--bounds-inner", default=None, help="e.g. kp=0:2,ki=0:50,kd=0:0.01")
+    pc.add_argument("--velocity", default="derivative", choices=["derivative", "measured"],
+                    help="inner measurement: filtered derivative of position, or the "
+                         "plant's second output")
+    pc.add_argument("--nv", type=float, default=None,
+                    help="velocity filter coefficient, rad/s (default: pure difference)")
+    pc.add_argument("--vmax", type=float, default=None, help="velocity reference limit")
+    _swarm_opts(pc, 500, 6000)
+    pc.set_defaults(func=run_cascade)
+
+    pr = tsub.add_parser("rules", help="classic rules vs PSO: comparison table")
+    _common(pr)
+    pr.add_argument("--seed-gains", action="store_true",
+                    help="add the seed 001 Table 5.4 (PSO) and Table 5.8 (ZN) gains as rows")
+    pr.add_argument("--no-pso", action="store_true", help="leave out the servotune PSO row")
+    pr.add_argument("--ms-max", type=_ms, default=1.6, help="constraint of the PSO row")
+    pr.add_argument("--seed", type=int, default=0, help="random seed of the PSO row")
+    pr.add_argument("--json", default=None, help="write the table as JSON")
+    pr.add_argument("--plot", default=None, help="write the step responses (PNG)")
+    pr.set_defaults(func=run_rules)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _load(args):
+    from servotune.models.io import load_plant
+
+    return load_plant(args.plant)
+
+
+def _save_plot(fig, path: str) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def _finish(args, res) -> int:
+    from servotune.controllers.base import save_controller
+
+    save_controller(res.controller, args.out, **res.report())
+    if not args.quiet:
+        print(res.summary())
+        print(f"wrote {args.out}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        _save_plot(res.plot(), args.plot)
+    return 0 if res.stable else 1
+
+
+def run_pid(args: argparse.Namespace) -> int:
+    from servotune.tune.pid import tune_pid
+
+    res = tune_pid(_load(args), args.reference, criterion=args.criterion, t_end=args.t_end,
+                   dt=args.dt, bounds=args.bounds, umin=args.umin, umax=args.umax,
+                   ms_max=args.ms_max, n=args.n, n_particles=args.particles,
+                   max_iter=args.iterations, patience=args.patience or None, seed=args.seed)
+    return _finish(args, res)
+
+
+def run_cascade(args: argparse.Namespace) -> int:
+    from servotune.tune.pid import tune_cascade
+
+    res = tune_cascade(_load(args), args.reference, mode=args.mode, criterion=args.criterion,
+                       t_end=args.t_end, dt=args.dt, bounds_outer=args.bounds_outer,
+                       bounds_inner=args.bounds_inner, umin=args.umin, umax=args.umax,
+                       vmax=args.vmax, velocity=args.velocity, nv=args.nv,
+                       ms_max=args.ms_max, n_particles=args.particles,
+                       max_iter=args.iterations, patience=args.patience or None,
+                       seed=args.seed)
+    return _finish(args, res)
+
+
+def run_rules(args: argparse.Namespace) -> int:
+    from servotune.tune.pid import tune_pid
+    from servotune.tune.rules import SEED001_GAINS, compare
+
+    plant = _load(args)
+    tuned = None
+    if not args.no_pso:
+        tuned = tune_pid(plant, args.reference, criterion=args.criterion, t_end=args.t_end,
+                         dt=args.dt, umin=args.umin, umax=args.umax, ms_max=args.ms_max,
+                         seed=args.seed)
+    table = compare(plant, reference=args.reference, t_end=args.t_end,
+                    criterion=args.criterion, umin=args.umin, umax=args.umax, dt=args.dt,
+                    extra=SEED001_GAINS if args.seed_gains else None, tuned=tuned)
+    print(table.summary())
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(table.to_dict(), indent=2) + "\n")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        _save_plot(table.plot(), args.plot)
+    return 0
