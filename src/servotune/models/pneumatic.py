@@ -538,8 +538,8 @@ class RigLinearization:
         for p in self.poles:
             if p.imag < 0:
                 continue
-            wn = abs(p)
-            out.append((wn / (2 * math.pi), -p.real / wn if wn > 0 else 1.0))
+            wn = float(abs(p))
+            out.append((wn / (2 * math.pi), float(-p.real / wn) if wn > 0 else 1.0))
         return out
 
     def velocity_gain(self) -> float:
