@@ -304,3 +304,27 @@ def test_run_profile_with_and_without_disturbance_matches_simulation(profile):
         run_profile(pid, "zigzag", duration=1.0)
     with pytest.raises(ValueError, match="fast"):
         run_profile(pid, "step", rig="udp://127.0.0.1:9", duration=1.0)
+
+
+def test_cascade_and_lti_controllers_run_unchanged_and_match_simulation():
+    """Any Controller runs in the loop as verified off-line: CascadePID (seed 001 Table 5.6
+    gains) and an LTIController built from a discretized PI."""
+    import control as ct
+
+    from servotune.controllers.lti import LTIController
+    from servotune.controllers.pid import PID, CascadePID
+    from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
+    from servotune.sim.loop import simulate
+
+    n = 1001
+    r = np.where(np.arange(n) >= 50, 5.5, 5.0)
+    cascade = CascadePID(PID(37.993, 7.993, 0.03777, dt=DT, umin=-20, umax=20),
+                         PID(0.321653, 0.5442, 5.9563e-4, dt=DT, umin=-5, umax=5), nv=200.0)
+    lti = LTIController.from_system(ct.tf([2.0, 4.0], [1.0, 0.0]), DT)
+    for ctrl in (cascade, lti):
+        res = run(ctrl, VirtualRig(mode="lockstep", seed=2), r)
+        sim = simulate(ctrl, DeviationPlant(PneumaticRig(seed=2), RIG_CALIBRATION), r,
+                       umin=-5, umax=5)
+        assert res.exit_reason == "completed", res.fault
+        np.testing.assert_allclose(res.y, sim.y, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res.v - 5.0, np.clip(sim.u, -5, 5), rtol=0, atol=1e-12)

@@ -530,7 +530,9 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                         break
                     yk = float(meas[0])
                     try:
-                        uk = float(controller.step(rk, yk if meas.size == 1 else meas))
+                        uk = controller.step(rk, yk if meas.size == 1 else meas)
+                        if type(uk) is not float:  # numpy scalar or a 1-element array (LTI)
+                            uk = float(np.asarray(uk, dtype=float).reshape(-1)[0])
                     except Exception as e:  # any failure of the law is a safety stop
                         fault = Fault("controller", tk, f"controller.step raised "
                                       f"{type(e).__name__}: {e}")
