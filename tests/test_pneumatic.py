@@ -8,6 +8,8 @@ import pickle
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from servotune.models.pneumatic import (
     RIG_CALIBRATION,
@@ -335,3 +337,20 @@ def test_step_and_constructor_errors():
         rig.linearize(0.0)
     with pytest.raises(TypeError, match="JSON object"):
         RigParams.from_dict([1, 2])
+
+
+@settings(max_examples=25, deadline=None)
+@given(levels=st.lists(st.floats(0.0, 10.0), min_size=1, max_size=12),
+       hold=st.integers(1, 80), dt=st.sampled_from([2.5e-4, 1e-3, 2e-3]),
+       load=st.floats(-150.0, 150.0))
+def test_invariants_hold_for_any_command_sequence(levels, hold, dt, load):
+    rig = PneumaticRig(seed=0)
+    rig.load_force = load
+    for level in levels:
+        for _ in range(hold):
+            y = rig.step(level, dt)
+            s = rig.state
+            assert 0.0 <= s.position <= L
+            assert PATM * 0.99 <= s.p_a <= PS * 1.01 and PATM * 0.99 <= s.p_b <= PS * 1.01
+            assert math.isfinite(s.velocity) and abs(s.velocity) < 5.0
+            assert -10.0 <= y <= 10.0 and 0.0 <= s.valve_volts <= 10.0
