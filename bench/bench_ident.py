@@ -14,6 +14,12 @@ Rows:
 - ARX by least squares, servotune and SIPPY; SIPPY's OE (``OE_mod="OPT"``) when it runs.
 
     python bench/bench_ident.py [--samples 20000] [--particles 500] [--iterations 100]
+    python bench/bench_ident.py --case fast3
+
+``--case fast3``: what each output-error stage gives at fast sampling: a lightly damped
+third-order plant (8 Hz, zeta 0.05, real pole at 15 rad/s) sampled at 1 kHz, PRBS, 20 dB
+output noise, 10,000 samples; continuous-time pole errors of ARX, the seed's plain swarm,
+a polish from ARX, SRIV alone and the default path (and SIPPY's OE where it runs).
 """
 
 from __future__ import annotations
@@ -77,14 +83,91 @@ def row(name, seconds, fit, perr, note=""):
           f"  {note}")
 
 
+def fast3(args) -> None:
+    import control as ct
+
+    from servotune.ident import sriv
+
+    wn, zeta, a = 2 * np.pi * 8, 0.05, 15.0
+    gc = ct.tf([wn**2 * a], np.polymul([1, 2 * zeta * wn, wn**2], [1, a]))
+    gd = ct.c2d(gc, TS_RIG, "zoh")
+    u = prbs(10000, hold=20, seed=2)
+    y0 = simulate_ic(gd, u)
+    e = np.random.default_rng(5).standard_normal(u.size)
+    y = y0 + e * np.std(y0) / np.std(e) / 10.0
+
+    def ct_err(poles) -> float:
+        s = np.log(np.asarray(poles, complex)) / TS_RIG
+        true = gc.poles()
+        c = np.abs(s[:, None] - true[None, :])
+        r, k = linear_sum_assignment(c)
+        return float(np.max(np.abs(s[r] - true[k]) / np.abs(true[k])))
+
+    print("fast sampling: 3rd order, 8 Hz zeta 0.05 + 15 rad/s, Ts 1 ms, 20 dB output noise, "
+          f"10000 samples, budget {args.particles} x {args.iterations}")
+    print(f"  {'estimator':<46} {'time':>9}    fit (noise-free) max CT pole err")
+
+    def show(name, seconds, f, b):
+        fit = fit_percent(y0, sig.lfilter(np.r_[0.0, b], np.r_[1.0, f], u))
+        err = 100 * ct_err(np.roots(np.r_[1, f]))
+        print(f"  {name:<46} {seconds:7.2f} s  {fit:8.2f} %  {err:10.2f} %")
+
+    t0 = time.perf_counter()
+    arx = ARX(3, 3, 1, dt=TS_RIG).fit(u, y)
+    show("ARX(3, 3, 1)", time.perf_counter() - t0, arx.params_[:3], arx.params_[3:])
+    t0 = time.perf_counter()
+    f, b, it = sriv(u, y, 3, 3, 1)
+    show(f"SRIV alone ({it} iterations)", time.perf_counter() - t0, f, b)
+    budget = dict(n_particles=args.particles, max_iter=args.iterations, seed=args.seed,
+                  dt=TS_RIG)
+    variants = [
+        ("seed: plain swarm, raw coefficients", dict(parametrization="poly", init=None,
+                                                      polish=False)),
+        ("raw coefficients, ARX start + polish", dict(parametrization="poly", init="arx")),
+        ("CT poles, ARX start + polish", dict(parametrization="ct", init="arx")),
+        ("default: SRIV start, CT poles, polish", dict()),
+    ]
+    for name, kw in variants:
+        t0 = time.perf_counter()
+        m = OutputErrorPSO(3, 3, 1, **budget, **kw).fit(u, y)
+        show(name, time.perf_counter() - t0, m.f_, m.b_)
+        for st in m.stages_:
+            print(f"      {st.line()}   CT pole err {100 * ct_err(np.roots(np.r_[1, st.f])):.2f} %")
+    try:
+        from sippy_unipi import system_identification
+    except ImportError:
+        print("  SIPPY (sippy-unipi) not installed")
+        return
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            so = system_identification(y, u, "OE", OE_orders=[3, 3, 0], OE_mod="OPT",
+                                       tsample=TS_RIG)
+        den = np.asarray(so.G.den[0][0], float)
+        num = np.asarray(so.G.num[0][0], float)
+        num = np.r_[np.zeros(den.size - num.size), num]
+        fit = fit_percent(y0, sig.lfilter(num, den, u))
+        print(f"  {'SIPPY OE (OPT)':<46} {time.perf_counter() - t0:7.2f} s  {fit:8.2f} %  "
+              f"{100 * ct_err(np.roots(den)):10.2f} %")
+    except Exception as e:  # a peer's failure is a result to report, not a crash
+        print(f"  SIPPY OE (OPT): failed: {type(e).__name__}: {str(e)[:80]}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", choices=["seed4", "fast3"], default="seed4",
+                    help="seed4: timing and SIPPY on the seed model (default); fast3: stages "
+                         "at fast sampling")
     ap.add_argument("--samples", type=int, default=20000)
     ap.add_argument("--particles", type=int, default=500)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--skip-loop", action="store_true", help="skip the per-particle loop")
     args = ap.parse_args()
+    if args.case == "fast3":
+        fast3(args)
+        return
     num, den = plant()
     u, y = record(args.samples, args.seed, num, den)
     uv, yv = record(10000, args.seed + 1, num, den)
@@ -99,6 +182,24 @@ def main() -> None:
     OutputErrorPSO(NF, NB, NK, parametrization="poly", init=None, polish=False,
                    n_particles=4, max_iter=1, dt=TS_RIG).fit(u[:200], y[:200])
     OutputErrorPSO(NF, NB, NK, n_particles=4, max_iter=1, dt=TS_RIG).fit(u[:400], y[:400])
+
+    # pure simulation throughput: one swarm-sized batch of stable candidates near G1 / z
+    rng = np.random.default_rng(args.seed)
+    x_true = np.r_[den[1:], num[1:]]
+    X = x_true + 1e-4 * rng.standard_normal((args.particles, NF + NB))
+    batch = OutputErrorPSO(NF, NB, NK, parametrization="poly", dt=TS_RIG)._batch_cost(
+        "poly", u, y)
+    batch(X[:4])
+    t0 = time.perf_counter()
+    c_batch = batch(X)
+    t_b1 = time.perf_counter() - t0
+    one = lfilter_cost(u, y)
+    t0 = time.perf_counter()
+    c_loop = np.array([one(x) for x in X])
+    t_l1 = time.perf_counter() - t0
+    print(f"  one batch of {args.particles} stable candidates: kernel {1e3 * t_b1:.1f} ms, "
+          f"lfilter loop {1e3 * t_l1:.1f} ms ({t_l1 / t_b1:.1f}x); max rel. cost difference "
+          f"{np.max(np.abs(c_batch - c_loop) / c_loop):.1e}")
 
     opts = dict(n_particles=args.particles, max_iter=args.iterations, seed=args.seed)
     t0 = time.perf_counter()
