@@ -10,6 +10,7 @@ import json
 import sys
 import types
 
+import numpy as np
 import pytest
 
 from servotune.cli import main
@@ -122,3 +123,103 @@ def test_out_is_a_file(tmp_path, capsys):
     f.write_text("x")
     assert main(["reproduce", "--out", str(f)]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+# -- the real quick run -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    rc = main(["reproduce", "all", "--quick", "--quiet", "--out", str(out)])
+    return rc, out, json.loads((out / "results.json").read_text())
+
+
+def _closed_loop_rho(loop_tf) -> float:
+    """Largest closed-loop pole magnitude of 1 + L(z) = 0, from L's polynomials."""
+    num = np.asarray(loop_tf.num[0][0], float)
+    den = np.asarray(loop_tf.den[0][0], float)
+    n = max(num.size, den.size)
+    char = np.pad(den, (n - den.size, 0)) + np.pad(num, (n - num.size, 0))
+    return float(np.max(np.abs(np.roots(char))))
+
+
+def test_quick_run_succeeds_and_writes_files(quick_run):
+    from servotune.controllers.base import load_controller
+    from servotune.models.io import load_plant
+
+    rc, out, res = quick_run
+    assert rc == 0, {k: (v.get("status"), v.get("error"), [
+        s for s in v.get("stages", []) if s["status"] != "ok"]) for k, v in res["studies"].items()}
+    assert res["ok"] is True and res["complete"] is True
+    assert set(res["studies"]) == {"ehs", "pneumatic"}
+    page = (out / "index.html").read_text()
+    assert page.count("data:image/png;base64,") >= 25
+    assert "Published vs this run" in page and "Table 5.7" in page
+    for name in ("model_rls", "model_oe"):
+        load_plant(out / "pneumatic" / f"{name}.json")
+    for name in ("pid", "cascade"):
+        load_controller(out / "pneumatic" / f"{name}.json")
+
+
+def test_quick_run_numbers_finite(quick_run):
+    from servotune.report.results import iter_numbers, non_finite
+
+    _, _, res = quick_run
+    assert non_finite(res) == []
+    assert all(np.isfinite(v) for _, v in iter_numbers(res))
+    p = res["studies"]["pneumatic"]
+    for key in ("rls", "oe"):
+        for q in ("fit_percent_sim", "fit_percent_step", "fit_percent_ramp", "gm_db",
+                  "pm_deg", "spectral_radius"):
+            assert isinstance(p[key][q], float) and np.isfinite(p[key][q]), (key, q)
+        assert len(p[key]["poles"]) == 4
+    for case, v in p["table_5_7"].items():
+        for ck in ("pid", "cascade"):
+            assert all(isinstance(x, float) for x in v[ck]["loop"] + v[ck]["sim"]), case
+    for row in p["published_vs_run"]:
+        assert row["this_run"] is not None or row["published"] is None, row["quantity"]
+
+
+def test_quick_run_identified_models_stable(quick_run):
+    from servotune.models.io import load_plant
+
+    _, out, _ = quick_run
+    for name in ("model_rls", "model_oe"):
+        G = load_plant(out / "pneumatic" / f"{name}.json")
+        den = np.asarray(G.den[0][0], float)
+        assert G.dt == pytest.approx(0.001)
+        assert np.max(np.abs(np.roots(den))) < 1.0, name
+
+
+def test_quick_run_controllers_stable_on_identified_model(quick_run):
+    from servotune.controllers.base import load_controller
+    from servotune.models.io import load_plant
+    from servotune.tune.criteria import loop_tf
+
+    _, out, res = quick_run
+    d = out / "pneumatic"
+    for name in ("pid", "cascade"):
+        meta = json.loads((d / f"{name}.json").read_text())
+        G = load_plant(d / meta["plant"])
+        ctrl = load_controller(d / f"{name}.json")
+        assert _closed_loop_rho(loop_tf(ctrl, G)) < 1.0, name
+        assert meta["stable"] is True
+    # the PID loop also by hand: C(z) of the parallel PID with a backward-difference D
+    pid = json.loads((d / "pid.json").read_text())
+    G = load_plant(d / pid["plant"])
+    import control as ct
+
+    z = ct.tf([1, 0], [1], 0.001)
+    C = pid["kp"] + pid["ki"] * 0.001 * z / (z - 1) + pid["kd"] / 0.001 * (z - 1) / z
+    assert _closed_loop_rho(C * G) < 1.0
+
+
+def test_quick_run_loop_without_safety_fault(quick_run):
+    _, out, res = quick_run
+    loop = res["studies"]["pneumatic"]["loop"]
+    assert len(loop) == 10
+    for key, run in loop.items():
+        assert run["exit_reason"] == "completed" and run["fault"] is None, (key, run["fault"])
+        summary = json.loads((out / run["log"]).with_suffix(".summary.json").read_text())
+        assert summary["fault"] is None and summary["exit_code"] == 0
