@@ -122,6 +122,11 @@ class TuningResult:
                          f"  rise {self.rise_time:.4g} s")
         else:
             lines.append("  UNSTABLE linear closed loop: do not use this controller")
+            for sw in (self.inner_swarm, self.swarm):
+                if sw is not None and not sw.success:
+                    lines.append("  no particle found a stabilizing controller in the search "
+                                 "box: adjust the bounds or the limits")
+                    break
         if self.ms_max is not None and not self.feasible and self.stable:
             lines.append(f"  WARNING: Ms {self.ms:.4g} exceeds the constraint {self.ms_max:g}")
         for sw, label in ((self.inner_swarm, "inner swarm"), (self.swarm, "swarm")):
@@ -362,12 +367,6 @@ def _swarm(cost, bounds, names, *, n_particles, max_iter, patience, tol, seed, i
                     progress=progress, names=names)
 
 
-def _require(sw: SwarmResult, what: str) -> None:
-    if not sw.success:
-        raise ValueError(f"bounds: no particle found a stabilizing {what} in the search box "
-                         f"({sw.nfev} evaluations); adjust the bounds or the limits")
-
-
 def _finish(controller, plant, r, weights, criterion, ms_max, swarm, elapsed, mode,
             load_disturbance, inner_swarm=None) -> TuningResult:
     sim = simulate(controller, plant, r, load_disturbance=load_disturbance, label=mode)
@@ -472,7 +471,6 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
     sw = _swarm(cost, b, list(_NAMES), n_particles=n_particles, max_iter=max_iter,
                 patience=patience, tol=tol, seed=seed, init=init, c1=c1, c2=c2,
                 inertia=inertia, progress=progress)
-    _require(sw, "PID")
     pid = PID(*sw.x, dt=dt, n=n, derivative=derivative, umin=umin, umax=umax,
               antiwindup=antiwindup)
     return _finish(pid, plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
@@ -542,7 +540,6 @@ def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
         icost = _Cost(inner_template, lambda X: X, gv, rv, weights, ms_max, penalty, n_grid,
                       load_disturbance, prune, n_particles, stage="inner")
         inner_sw = _swarm(icost, bi, [f"inner_{k}" for k in _NAMES], init=None, **opts)
-        _require(inner_sw, "inner velocity loop")
         gi = inner_sw.x
 
         def full(X):
@@ -551,14 +548,12 @@ def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
         cost = _Cost(template, full, plant, r, weights, ms_max, penalty, n_grid,
                      load_disturbance, prune, n_particles, stage="cascade")
         sw = _swarm(cost, bo, [f"outer_{k}" for k in _NAMES], init=None, **opts)
-        _require(sw, "outer loop around the tuned inner loop")
         g = np.concatenate([sw.x, gi])
     else:
         cost = _Cost(template, lambda X: X, plant, r, weights, ms_max, penalty, n_grid,
                      load_disturbance, prune, n_particles, stage="cascade")
         names = [f"outer_{k}" for k in _NAMES] + [f"inner_{k}" for k in _NAMES]
         sw = _swarm(cost, np.vstack([bo, bi]), names, init=None, **opts)
-        _require(sw, "cascade")
         g = sw.x
     return _finish(make(g), plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
                    mode, load_disturbance, inner_swarm=inner_sw)

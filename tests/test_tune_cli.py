@@ -1,0 +1,67 @@
+"""``servotune tune pid | cascade | rules``."""
+
+import json
+
+import pytest
+
+from servotune.cli import main
+from servotune.models.catalog import seed001_rls_model
+from servotune.models.io import save_plant
+
+
+@pytest.fixture()
+def plant_file(tmp_path):
+    return str(save_plant(seed001_rls_model(), tmp_path / "model.json"))
+
+
+def test_tune_pid_writes_controller_with_figures(tmp_path, plant_file, capsys):
+    out = tmp_path / "pid.json"
+    png = tmp_path / "pid.png"
+    rc = main(["tune", "pid", "--plant", plant_file, "--particles", "20", "--iterations", "40",
+               "--seed", "1", "--out", str(out), "--plot", str(png)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert d["type"] == "pid" and d["dt"] == 0.001 and d["umax"] == 5.0
+    for key in ("criterion", "criterion_value", "ms", "gm_db", "pm_deg", "overshoot_percent",
+                "settling_time_s"):
+        assert key in d
+    assert d["ms"] <= 1.6 + 1e-9
+    assert png.stat().st_size > 1000
+    assert "Ms" in capsys.readouterr().out
+
+
+def test_tune_cascade_cli(tmp_path, plant_file):
+    out = tmp_path / "cascade.json"
+    rc = main(["tune", "cascade", "--plant", plant_file, "--mode", "simultaneous",
+               "--particles", "20", "--iterations", "30", "--seed", "2", "--quiet",
+               "--out", str(out)])
+    d = json.loads(out.read_text())
+    assert d["type"] == "cascade" and "outer" in d and "inner" in d
+    assert rc == (0 if d["stable"] else 1)
+
+
+def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
+    js = tmp_path / "table.json"
+    rc = main(["tune", "rules", "--plant", plant_file, "--seed-gains", "--no-pso",
+               "--json", str(js)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "Cohen-Coon" in text and "UNSTABLE" in text and "seed ZN (Table 5.8)" in text
+    assert len(json.loads(js.read_text())["rows"]) == 8
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["tune", "pid", "--plant", "missing.json", "--out", "x.json"], "not found"),
+    (["tune", "pid", "--plant", "{plant}", "--bounds", "kp=3:1", "--out", "x.json"],
+     "bounds"),
+    (["tune", "pid", "--plant", "{plant}", "--criterion", "nope", "--out", "x.json"],
+     "criterion"),
+    (["tune", "pid", "--plant", "{plant}", "--ms-max", "abc", "--out", "x.json"], "ms-max"),
+    (["tune", "cascade", "--plant", "{plant}", "--mode", "x", "--out", "x.json"], "mode"),
+])
+def test_user_errors_are_one_line(argv, msg, plant_file, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv = [a.replace("{plant}", plant_file) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert msg in err and len(err.splitlines()) == 1
