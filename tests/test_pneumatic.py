@@ -342,15 +342,24 @@ def test_step_and_constructor_errors():
 @settings(max_examples=25, deadline=None)
 @given(levels=st.lists(st.floats(0.0, 10.0), min_size=1, max_size=12),
        hold=st.integers(1, 80), dt=st.sampled_from([2.5e-4, 1e-3, 2e-3]),
-       load=st.floats(-150.0, 150.0))
+       load=st.one_of(st.just(0.0), st.floats(-150.0, 150.0)))
 def test_invariants_hold_for_any_command_sequence(levels, hold, dt, load):
     rig = PneumaticRig(seed=0)
     rig.load_force = load
+    # not a strict physical range: the cap side at supply can press the annulus side to
+    # A_a / A_b = 1.096 times supply (intensification); the static load adds load / area,
+    # and the energy the load and the piston's motion can put into the smallest chamber
+    # (kinetic 1/2 M v^2 at most 2 m/s, plus load times stroke) raises p V by (n - 1) E:
+    # the dynamic overpressure of an uncushioned stroke
+    c = P0.cylinder
+    energy = 0.5 * c.mass * 2.0**2 + abs(load) * c.stroke
+    dp = abs(load) / c.area_b + (P0.gas.polytropic_n - 1) * energy / c.dead_volume_a
+    lo, hi = PATM * 0.99 - dp, PS * c.area_a / c.area_b * 1.01 + dp
     for level in levels:
         for _ in range(hold):
             y = rig.step(level, dt)
             s = rig.state
             assert 0.0 <= s.position <= L
-            assert PATM * 0.99 <= s.p_a <= PS * 1.01 and PATM * 0.99 <= s.p_b <= PS * 1.01
+            assert lo <= s.p_a <= hi and lo <= s.p_b <= hi
             assert math.isfinite(s.velocity) and abs(s.velocity) < 5.0
             assert -10.0 <= y <= 10.0 and 0.0 <= s.valve_volts <= 10.0
