@@ -52,6 +52,9 @@ NA = NB = 4
 NK = 1
 #: fraction of the PRBS record held out for validation
 VALIDATE_FRACTION = 0.3
+#: a loop run stopped by the overrun fault (the machine was late, not the controller) is run
+#: again this many times; every attempt's fault is kept in the results
+LOOP_RETRIES = 2
 #: "small disturbance" of seed 001 Figs. 5.22, 5.26, 5.31, 5.33 (no size given): a load
 #: step of 0.5 V at the valve (10 % of its half range) during the run
 DISTURBANCE_V = 0.5
@@ -85,6 +88,9 @@ PUBLISHED: dict[str, Any] = {
 }
 
 _VIRTUAL = "virtual rig (servotune's nonlinear model), not the seed's hardware"
+_GM_NOTE = ("; GM < 0 dB: the loop is conditionally stable (integrating plant with PI "
+            "action, phase -180 deg at low frequency) and would go unstable if its gain "
+            "dropped by that factor")
 
 
 # --------------------------------------------------------------------------------------
@@ -98,7 +104,7 @@ def _budgets(quick: bool) -> dict[str, Any]:
                 "t_end": 1.0, "loop_step_s": 1.5, "loop_speed_s": 2.5, "loop_multi_s": 4.0,
                 "multi_dwell": 0.3}
     return {"record_s": 30.0, "oe": (500, 100), "pid": (200, 5000, 200),
-            "cascade": (200, 1500, 150), "t_end": 2.0, "loop_step_s": 3.0,
+            "cascade": (500, 6000, 200), "t_end": 2.0, "loop_step_s": 3.0,
             "loop_speed_s": 4.0, "loop_multi_s": 6.0, "multi_dwell": 0.5}
 
 
@@ -613,7 +619,8 @@ def _stage_tune_pid(s: _Study) -> None:
               evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"],
               "both evaluated on this run's identified model")
     s.compare("PID Ms / GM (dB) / PM (deg)", None,
-              [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures")
+              [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
+              + (_GM_NOTE if res.gm_db < 0 else ""))
     s.compare("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
               int(res.swarm.nit), "early stop when the best cost stalls")
     _sim_figures(s, "pid", res.controller, G, "single PID", ("5.14", "5.15"))
@@ -762,6 +769,20 @@ def _stage_zn(s: _Study) -> None:
             note="Unstable rows are reported, not hidden: their saturated response is a limit "
                  "cycle, not a controller.")
     s.numbers["rules"] = cmp.to_dict()
+    from servotune.report.figures import plot_time_series
+
+    stable = {r.method: cmp.simulations[r.method] for r in cmp.rows
+              if r.stable and r.method in cmp.simulations}
+    if stable:
+        any_sim = next(iter(stable.values()))
+        fig = plot_time_series(any_sim.t, {"--reference": any_sim.r,
+                                           **{m: sim.y for m, sim in stable.items()}},
+                               ylabel="position (cm)",
+                               title="Step responses on the identified model: rules vs PSO")
+        s.fig(fig, "rules_step", "Classic rules (Ziegler-Nichols closed and open loop, "
+              "Cohen-Coon, AMIGO, SIMC), the seed's gains and servotune's PSO PID: step "
+              "responses of the stable rows on this run's model (the seed's Figs. 5.35-5.36 "
+              "show ZN on its real rig).")
     zn = cmp.row("ZN closed loop (Ku, Pu)")
     seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
     s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
@@ -829,18 +850,25 @@ def _stage_loop(s: _Study) -> None:
             # the multi-speed one
             t_d = dur - 0.5 if profile == "speed" else 0.5 * dur
             d = f"step:{DISTURBANCE_V}@{t_d:g}" if dist else None
-            io = open_backend("virtual", rate_hz=1000.0, seed=s.seed + 10 + k,
-                              position=float(r[0]) / 100.0)
-            k += 1
             log_path = logdir / f"{ckey}_{case.replace('+', '_')}.csv"
-            # real-time scheduling where permitted (the runner warns otherwise): on a
-            # shared 2-core machine a plain sleep loop misses deadlines in bursts
-            res = runner.run(ctrl, io, r, rate_hz=1000.0, duration=dur, disturbance=d,
-                             log=log_path, realtime_mode=True,
-                             info={"study": "pneumatic", "case": case,
-                                   "controller_file": f"{ckey}.json"})
-            if res.exit_reason in ("interrupt", "terminate"):
-                raise KeyboardInterrupt
+            retried = []
+            for _attempt in range(1 + LOOP_RETRIES):
+                io = open_backend("virtual", rate_hz=1000.0, seed=s.seed + 10 + k,
+                                  position=float(r[0]) / 100.0)
+                # real-time scheduling where permitted (the runner warns otherwise): on a
+                # shared 2-core machine a plain sleep loop misses deadlines in bursts
+                res = runner.run(ctrl, io, r, rate_hz=1000.0, duration=dur, disturbance=d,
+                                 log=log_path, realtime_mode=True,
+                                 info={"study": "pneumatic", "case": case,
+                                       "controller_file": f"{ckey}.json"})
+                if res.exit_reason in ("interrupt", "terminate"):
+                    raise KeyboardInterrupt
+                if res.fault is None or res.fault.name != "overrun":
+                    break
+                # the safety layer did its job; the machine, not the controller, was late
+                retried.append(res.fault.to_dict())
+                s.log(f"    {ckey} {case}: {res.fault}; running it again")
+            k += 1
             st = res.stats()
             cols = {"t": res.t, "r": res.r, "y": res.y, "u": res.u, "d": res.d}
             cmp_lin = runner.compare(cols, ctrl, G)
@@ -851,7 +879,7 @@ def _stage_loop(s: _Study) -> None:
                 "samples": res.samples, "deadline_misses": res.missed,
                 "lateness_us": st["lateness_us"], "work_us": st["work_us"],
                 "clamped_ticks": res.clamped, "tracking": st["tracking"],
-                "realtime": st["realtime"],
+                "realtime": st["realtime"], "overrun_retries": retried,
                 "sim_model": cmp_lin.to_dict(), "log": log_path.relative_to(s.root).as_posix(),
                 "y_sim": cmp_lin.y_sim}
             s.log(f"    {ckey:8s} {case:24s} {res.exit_reason}"
@@ -860,6 +888,11 @@ def _stage_loop(s: _Study) -> None:
                     f"{st['lateness_us']['p99']:.0f} us, misses {res.missed}")
             _loop_figure(s, ckey, case, res, cmp_lin.y_sim)
     faults = [k for k, v in runs.items() if v["fault"]]
+    n_retry = sum(len(v["overrun_retries"]) for v in runs.values())
+    if n_retry:
+        s.notes.append(f"{n_retry} real-time loop run(s) stopped by the overrun fault (10 "
+                       "consecutive missed deadlines) and were run again; see "
+                       "loop[...].overrun_retries in results.json.")
     rows = [[k, v["exit_reason"] + (f" ({v['fault']['name']})" if v["fault"] else ""),
              v["samples"], v["deadline_misses"], v["lateness_us"]["p50"],
              v["lateness_us"]["p99"], v["work_us"]["p50"], v["tracking"]["rms_e"],
