@@ -124,3 +124,18 @@ def test_cli_info_prints_parameters_and_linearization(tmp_path, capsys):
     pj.write_text('{"cylinder": {"bore": -1}}')
     assert main(["rig", "info", "--params", str(pj)]) == 2
     assert "cylinder.bore" in capsys.readouterr().err
+
+
+def test_cli_serve_user_errors(tmp_path, capsys):
+    import socket
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        rc = main(["rig", "serve", "--port", str(busy.getsockname()[1]), "--quiet"])
+    finally:
+        busy.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot bind" in err and len(err.strip().splitlines()) == 1
+    rc = main(["rig", "serve", "--params", str(tmp_path / "none.json"), "--port", "0"])
+    assert rc == 2 and "none.json" in capsys.readouterr().err

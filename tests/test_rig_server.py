@@ -235,6 +235,13 @@ def test_server_in_process_and_argument_errors():
     assert "ticks" in stats.summary()
     with pytest.raises(ValueError, match="port"):
         RigServer(port=70000)
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        with pytest.raises(ValueError, match="cannot bind"):
+            RigServer(port=busy.getsockname()[1]).bind()
+    finally:
+        busy.close()
     with pytest.raises(ValueError, match="rate"):
         RigServer(rate=0.0)
     assert server_main(["--port", "0", "--watchdog", "-1", "--quiet"]) == 2

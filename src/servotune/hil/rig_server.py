@@ -142,7 +142,12 @@ class RigServer:
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_DGRAM)
         sock.setblocking(False)
-        sock.bind((self.host, self.port))
+        try:
+            sock.bind((self.host, self.port))
+        except OSError as e:  # in use, no such address: the user's choice, one line
+            sock.close()
+            raise ValueError(f"port: cannot bind {self.host}:{self.port}: {e.strerror or e}") \
+                from None
         self._sock = sock
         return self.address
 
