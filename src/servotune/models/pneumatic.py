@@ -543,12 +543,15 @@ class RigLinearization:
         return out
 
     def velocity_gain(self) -> float:
-        """Low-frequency gain of the integrator, sensor V/s per valve V."""
-        A, B, C, D = (np.asarray(m) for m in (self.sys.A, self.sys.B, self.sys.C, self.sys.D))
-        # y = C x; integrator: lim s->0 s G(s), found from the system with x's row dropped
-        s = 1e-6
-        g = C @ np.linalg.solve(s * np.eye(A.shape[0]) - A, B) + D
-        return float(np.real(s * g[0, 0]))
+        """Low-frequency gain of the integrator, sensor V/s per valve V.
+
+        The steady velocity per valve volt of the model with the position state dropped
+        (position enters the other equations only through the chamber volumes), times
+        the sensor's V/m.
+        """
+        A, B, C = (np.asarray(m, dtype=float) for m in (self.sys.A, self.sys.B, self.sys.C))
+        z_ss = -np.linalg.solve(A[1:, 1:], B[1:, :])
+        return float(C[0, 0] * z_ss[0, 0])
 
     def summary(self) -> str:
         """Rest point, poles and modes, and the seed 001 sec. 5.5 RLS model's poles."""
