@@ -184,3 +184,39 @@ def test_oe_errors():
             np.random.default_rng(0).standard_normal(50), np.ones(50))
     with pytest.raises(ValueError, match="fit"):
         _ = OutputErrorPSO(1, 1).model_
+
+
+def test_sos_parametrization_roundtrip_and_stability():
+    den = np.real(np.poly([0.9637, -0.2673 + 0.6528j, -0.2673 - 0.6528j, -0.6041, 0.5]))
+    x = oe_mod._den_to_sos(den[1:])
+    np.testing.assert_allclose(oe_mod._sos_to_den(x, 5)[0], den[1:], atol=1e-12)
+    # every point is a stable denominator: each section's roots lie inside the unit circle
+    # (checked per section: the roots of the expanded product near z = 1 are themselves
+    # ill-conditioned, which is the point of not searching raw coefficients)
+    X = np.random.default_rng(0).uniform(-6, 6, (200, 5))
+    F = oe_mod._sos_to_den(X, 5)
+    for x, f in zip(X, F, strict=True):
+        poles = []
+        for k in range(2):
+            c2 = np.tanh(x[2 * k + 1])
+            c1 = (1 + c2) * np.tanh(x[2 * k])
+            poles += list(np.roots([1.0, c1, c2]))
+        poles.append(np.tanh(x[4]))
+        assert np.max(np.abs(poles)) < 1
+        np.testing.assert_allclose(np.real(np.poly(poles))[1:], f, atol=1e-12)
+
+
+def test_negative_real_pole_uses_sos():
+    # seed 001 G2 (section 5.4, normalized) has a pole at -0.6041: no continuous-time image
+    from servotune.models.catalog import seed001_pso_model
+
+    g = seed001_pso_model()
+    num, den = g.num[0][0] / g.den[0][0][0], g.den[0][0] / g.den[0][0][0]
+    u = prbs(8000, hold=1, order=13, seed=1)
+    y = noisy(sig.lfilter(num, den, u), 20, 3)
+    m = OutputErrorPSO(4, 4, 0, dt=TS, seed=0, n_particles=30, max_iter=10).fit(u, y)
+    assert m.parametrization_ == "sos"
+    err, _ = match(m.model_.poles(), g.poles())
+    assert np.all(err < 0.02), err
+    with pytest.raises(ValueError, match="'ct' needs a start"):
+        OutputErrorPSO(4, 4, 0, parametrization="ct", n_particles=4, max_iter=1).fit(u, y)

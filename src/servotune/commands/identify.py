@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--particles", type=int, default=500, help="swarm size (oe; seed 001: 500)")
     p.add_argument("--iterations", type=int, default=100,
                    help="swarm iterations (oe; seed 001: 100)")
-    p.add_argument("--parametrization", choices=["auto", "ct", "poly"], default="auto",
+    p.add_argument("--parametrization", choices=["auto", "ct", "sos", "poly"], default="auto",
                    help="oe swarm coordinates (default auto)")
     p.add_argument("--order-scan", metavar="LO..HI",
                    help="scan na = nb over orders (e.g. 1..8), rank, and use the best")

@@ -17,7 +17,7 @@ Stages (each reported in :attr:`OutputErrorPSO.stages_`):
    (SRIV, Young 1976; Steiglitz-McBride iterations with instruments from the simulated
    output). Consistent under white output noise, where plain ARX is biased.
 2. ``swarm``: :func:`servotune.optim.pso.minimize` with all particles simulated in one
-   batched, jitted evaluation. Two parametrizations:
+   batched, jitted evaluation. Three parametrizations:
 
    - ``"poly"``: the seed's coding, raw coefficients ``[f_1..f_nf, b_0..b_{nb-1}]`` in the
      box ``[-5, 10]`` (seed 001 section 5.4). Unstable candidates get a graded penalty.
@@ -27,6 +27,10 @@ Stages (each reported in :attr:`OutputErrorPSO.stages_`):
      searched: for a given F it enters linearly and is solved by least squares
      (variable projection, Golub-Pereyra 1973) in the difference basis
      :math:`(1 - q^{-1})^j`, which stays well conditioned at fast sampling.
+   - ``"sos"``: the denominator as stable second-order sections in the stability
+     triangle (:func:`_sos_to_den`), numerator by variable projection as for ``"ct"``;
+     stable by construction and able to hold negative real poles, which ``"ct"`` cannot
+     (the seed's PSO model has one at -0.6041).
 3. ``polish``: ``scipy.optimize.least_squares`` on the same criterion from the best point.
 
 Why: at 1 kHz the poles sit near z = 1. Raw coefficients are then ill-conditioned
@@ -267,6 +271,55 @@ def _ct_bounds(x0: np.ndarray | None, nf: int, dt: float) -> np.ndarray:
     return np.asarray(rows, dtype=float)
 
 
+def _sos_to_den(x: np.ndarray, nf: int) -> np.ndarray:
+    """Monic F from stable second-order sections in the stability triangle.
+
+    Section ``(p, q)``: :math:`z^2 + c_1 z + c_2` with :math:`c_2 = \tanh q`,
+    :math:`c_1 = (1 + c_2)\tanh p`, which covers exactly the stable sections
+    (:math:`|c_2| < 1`, :math:`|c_1| < 1 + c_2`), negative real poles included. Odd ``nf``:
+    a last real pole :math:`\tanh r`.
+    """
+    x = np.atleast_2d(x)
+    n_p = x.shape[0]
+    poly = np.ones((n_p, 1))
+    for k in range(nf // 2):
+        c2 = np.tanh(x[:, 2 * k + 1])
+        c1 = (1.0 + c2) * np.tanh(x[:, 2 * k])
+        poly = _polymul_rows(poly, np.column_stack([np.ones(n_p), c1, c2]))
+    if nf % 2:
+        poly = _polymul_rows(poly, np.column_stack([np.ones(n_p), -np.tanh(x[:, -1])]))
+    return poly[:, 1:]
+
+
+def _den_to_sos(f: np.ndarray) -> np.ndarray:
+    """Section parameters of monic ``F`` (poles outside the unit circle reflected inside)."""
+    z = np.roots(np.concatenate([[1.0], f]))
+    mag = np.abs(z)
+    z = np.where(mag >= 1.0, z / np.maximum(mag, 1e-300) ** 2, z)
+    z = np.where(np.abs(z) > 1 - 1e-9, z / np.abs(z) * (1 - 1e-9), z)
+    tol = 1e-9
+    real = np.sort(z[np.abs(z.imag) <= tol].real)
+    cplx = z[z.imag > tol]
+    quads = [(-2 * p.real, abs(p) ** 2) for p in cplx]
+    quads += [(-(real[2 * k] + real[2 * k + 1]), real[2 * k] * real[2 * k + 1])
+              for k in range(real.size // 2)]
+    lim = 1 - 1e-12
+    x = []
+    for c1, c2 in quads:
+        c2 = np.clip(c2, -lim, lim)
+        x += [np.arctanh(np.clip(c1 / (1 + c2), -lim, lim)), np.arctanh(c2)]
+    if real.size % 2:
+        x.append(np.arctanh(np.clip(real[-1], -lim, lim)))
+    return np.asarray(x)
+
+
+def _sos_bounds(x0: np.ndarray | None, nf: int) -> np.ndarray:
+    """Box in section coordinates: +/- 2 around the start (within +/- 6), else +/- 4."""
+    if x0 is None:
+        return np.tile([-4.0, 4.0], (nf, 1))
+    return np.column_stack([np.maximum(x0 - 2.0, -6.0), np.minimum(x0 + 2.0, 6.0)])
+
+
 def _vp_numerator(f: np.ndarray, u: np.ndarray, y: np.ndarray, nk: int, nb: int):
     """Numerator ``b`` minimizing the simulation error for denominator ``F = [1, f]``."""
     w = sig.lfilter([1.0], np.concatenate([[1.0], f]), u)
@@ -407,9 +460,10 @@ class OutputErrorPSO:
         Number of numerator coefficients.
     nk : int, default 1
         Input delay in samples (0: direct term, as the seed's printed models).
-    parametrization : {"auto", "ct", "poly"}, default "auto"
+    parametrization : {"auto", "ct", "sos", "poly"}, default "auto"
         Swarm coordinates (module docstring). ``"auto"``: ``"ct"`` when the starting
-        estimate's poles have a continuous-time image, else ``"poly"``.
+        estimate's poles have a continuous-time image, else ``"sos"``; ``"poly"`` when
+        there is no start (``init=None``: the seed's swarm).
     init : {"sriv", "arx", None}, default "sriv"
         Starting estimate placed as one particle (and used to centre the ``"ct"`` box).
         ``None`` with ``"poly"`` is the seed's plain swarm.
@@ -418,7 +472,8 @@ class OutputErrorPSO:
     bounds : (lo, hi) or array (n_dims, 2), optional
         Swarm box. Default: seed 001 section 5.4, ``(-5, 10)`` for every ``"poly"``
         coefficient; for ``"ct"`` a box around the start (wn within a factor 5,
-        zeta in ``[0.001, 3]``).
+        zeta in ``[0.001, 3]``); for ``"sos"`` +/- 2 around the start in section
+        coordinates.
     n_particles, max_iter, c1, c2, inertia, v_max, seed
         Passed to :func:`servotune.optim.pso.minimize`. Defaults: seed 001 Table 5.1
         (500 particles, 100 iterations, c1 = c2 = 2); inertia (0.9, 0.4).
@@ -459,9 +514,9 @@ class OutputErrorPSO:
         self.nf = check_positive_int("nf", nf)
         self.nb = check_positive_int("nb", nb)
         self.nk = check_positive_int("nk", nk, minimum=0)
-        if parametrization not in ("auto", "ct", "poly"):
-            raise ValueError(
-                f"parametrization: expected 'auto', 'ct' or 'poly', got {parametrization!r}")
+        if parametrization not in ("auto", "ct", "sos", "poly"):
+            raise ValueError("parametrization: expected 'auto', 'ct', 'sos' or 'poly', got "
+                             f"{parametrization!r}")
         if init not in ("sriv", "arx", None):
             raise ValueError(f"init: expected 'sriv', 'arx' or None, got {init!r}")
         self.parametrization = parametrization
@@ -486,18 +541,23 @@ class OutputErrorPSO:
         return OEStage(name, oe_cost(f, b, self.nk, u, y), self._fit_pct(f, b, u, y),
                        time.perf_counter() - t0, np.array(f, float), np.array(b, float))
 
-    def _decode(self, x, kind, u, y):
+    def _den(self, X, kind):
         if kind == "ct":
-            f = _ct_to_den(x, self.nf, self.dt)[0]
+            return _ct_to_den(X, self.nf, self.dt)
+        return _sos_to_den(X, self.nf)
+
+    def _decode(self, x, kind, u, y):
+        if kind in ("ct", "sos"):
+            f = self._den(x, kind)[0]
             return f, _vp_numerator(f, u, y, self.nk, self.nb)
         return x[:self.nf].copy(), x[self.nf:].copy()
 
     def _batch_cost(self, kind, u, y):
-        nf, nk, nb, dt = self.nf, self.nk, self.nb, self.dt
+        nf, nk, nb = self.nf, self.nk, self.nb
         ynorm = float(np.sqrt(y @ y)) + 1e-300
-        if kind == "ct":
+        if kind in ("ct", "sos"):
             def cost(X):
-                F = np.ascontiguousarray(_ct_to_den(X, nf, dt))
+                F = np.ascontiguousarray(self._den(X, kind))
                 return np.sqrt(_sse_vp(F, u, y, nk, nb))
             return cost
 
@@ -556,27 +616,36 @@ class OutputErrorPSO:
             stages.append(self._stage("init", f0, b0, u, y, t0))
         kind = self.parametrization
         x0 = None
-        if kind in ("auto", "ct"):
-            x0 = None if start is None else _den_to_ct(start[0], self.dt)
-            if kind == "ct" and start is not None and x0 is None:
+        if kind == "auto":
+            if start is None:
+                kind = "poly"
+            else:
+                x0 = _den_to_ct(start[0], self.dt)
+                kind = "ct" if x0 is not None else "sos"
+        elif kind == "ct" and start is not None:
+            x0 = _den_to_ct(start[0], self.dt)
+            if x0 is None:
                 raise ValueError("parametrization: 'ct' needs a start without negative real "
-                                 "poles; use 'poly' or 'auto'")
-            kind = "ct" if (x0 is not None or (kind == "ct")) else "poly"
-        if kind == "ct":
-            bounds = (_ct_bounds(x0, nf, self.dt) if self.bounds is None
-                      else as_bounds(self.bounds))
+                                 "poles; use 'sos' or 'auto'")
+        if kind == "sos" and start is not None and x0 is None:
+            x0 = _den_to_sos(start[0])
+        n_dims = nf if kind in ("ct", "sos") else nf + nb
+        if self.bounds is not None:
+            b_ = np.asarray(self.bounds, float)
+            bounds = as_bounds(np.tile(b_, (n_dims, 1)) if b_.shape == (2,) else b_)
+        elif kind == "ct":
+            bounds = _ct_bounds(x0, nf, self.dt)
+        elif kind == "sos":
+            bounds = _sos_bounds(x0, nf)
+        else:
+            bounds = np.tile([-5.0, 10.0], (n_dims, 1))
+        if bounds.shape[0] != n_dims:
+            raise ValueError(f"bounds: expected {n_dims} rows for parametrization {kind!r}, "
+                             f"got {bounds.shape[0]}")
+        if kind in ("ct", "sos"):
             init_rows = None if x0 is None else x0[None, :]
         else:
-            if self.bounds is None:
-                bounds = np.tile([-5.0, 10.0], (nf + nb, 1))
-            else:
-                b_ = np.asarray(self.bounds, float)
-                bounds = np.tile(b_, (nf + nb, 1)) if b_.shape == (2,) else b_
-            bounds = as_bounds(bounds)
             init_rows = None if start is None else np.concatenate(start)[None, :]
-        if bounds.shape[0] != (nf if kind == "ct" else nf + nb):
-            raise ValueError(f"bounds: expected {nf if kind == 'ct' else nf + nb} rows for "
-                             f"parametrization {kind!r}, got {bounds.shape[0]}")
         if init_rows is not None:
             # the box must hold the start, or the swarm could only get worse than it
             bounds = np.column_stack([np.minimum(bounds[:, 0], init_rows[0]),
