@@ -1,0 +1,184 @@
+"""``servotune robust eps-max | ncfsyn | structured | margin | nugap``: H-infinity loop shaping.
+
+Plants and weights are plant JSON files (``{"type": "ss" | "tf", ...}``, continuous);
+``--plant ehs`` is the EHS stand-in of seed 000 and ``--w1 ehs`` its weight, eq. (13).
+Controllers are written as ``{"type": "lti", "domain": "continuous", ...}`` files, which the
+HIL runner discretizes (Tustin) at ``dt``; all negative feedback, ``u = K (r - y)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _plant(arg: str):
+    if arg == "ehs":
+        from servotune.models.hydraulic import ehs_plant
+
+        return ehs_plant()
+    from servotune.models.io import load_plant
+
+    return load_plant(arg)
+
+
+def _weight(arg: str | None, which: int):
+    if arg is None:
+        return None
+    if arg == "ehs":
+        from servotune.models.hydraulic import ehs_weights
+
+        return ehs_weights()[which - 1]
+    return _plant(arg)
+
+
+def _controller_file(K, dt: float, **extra) -> dict:
+    d = {"type": "lti", "domain": "continuous", "method": "tustin", "feedback": "negative",
+         "dt": dt, "A": np.asarray(K.A, float).tolist(), "B": np.asarray(K.B, float).tolist(),
+         "C": np.asarray(K.C, float).tolist(), "D": np.asarray(K.D, float).tolist()}
+    d.update(extra)
+    return d
+
+
+def _load_continuous_controller(path: str):
+    import control as ct
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"controller file not found: {p}")
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: expected a JSON object")
+    if d.get("type") == "lti":
+        if d.get("domain") != "continuous":
+            raise ValueError(f"{p}: margins need a continuous controller "
+                             f"(\"domain\": \"continuous\")")
+        K = ct.ss(d.get("A", []), d.get("B", []), d.get("C", []), d["D"])
+        return -K if d.get("feedback") == "positive" else K
+    from servotune.models.io import plant_from_dict
+
+    return plant_from_dict(d)
+
+
+def _common(p, *, plant=True):
+    if plant:
+        p.add_argument("--plant", required=True, help="plant JSON file, or 'ehs'")
+    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (eq. (13))")
+    p.add_argument("--w2", default=None, help="post-compensator JSON (default identity)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("robust", help="H-infinity loop shaping: eps_max, ncfsyn, PSO PI, "
+                                      "margins (seed 000)")
+    rs = p.add_subparsers(dest="robust_command", metavar="{eps-max,ncfsyn,structured,"
+                          "margin,nugap}", parser_class=type(p))
+    pe = rs.add_parser("eps-max", help="optimal stability margin of W2 G W1")
+    _common(pe)
+    pe.set_defaults(func=run_eps_max)
+
+    pn = rs.add_parser("ncfsyn", help="full-order McFarlane-Glover controller")
+    _common(pn)
+    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min (> 1)")
+    pn.add_argument("--dt", type=float, default=0.001, help="controller period in the file")
+    pn.add_argument("--out", required=True, help="controller JSON to write")
+    pn.set_defaults(func=run_ncfsyn)
+
+    ps = rs.add_parser("structured", help="fixed-structure controller by PSO (eq. (14))")
+    _common(ps)
+    ps.add_argument("--structure", default="mimo-pi",
+                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure")
+    ps.add_argument("--pole", type=float, default=0.001, help="PI pole (eq. (14): 0.001)")
+    ps.add_argument("--bound", type=float, default=60.0, help="|p_i| <= bound (default 60)")
+    ps.add_argument("--particles", type=int, default=500)
+    ps.add_argument("--iterations", type=int, default=100)
+    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget")
+    ps.add_argument("--seed", type=int, default=None)
+    ps.add_argument("--dt", type=float, default=0.001, help="controller period in the file")
+    ps.add_argument("--out", required=True, help="controller JSON to write")
+    ps.set_defaults(func=run_structured)
+
+    pm = rs.add_parser("margin", help="b(Gs, W1^-1 K W2^-1) of a controller")
+    _common(pm)
+    pm.add_argument("--controller", required=True, help="continuous controller JSON")
+    pm.set_defaults(func=run_margin)
+
+    pg = rs.add_parser("nugap", help="Vinnicombe nu-gap between two plants")
+    pg.add_argument("--plant", required=True)
+    pg.add_argument("--plant2", required=True)
+    pg.set_defaults(func=run_nugap)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def run_eps_max(args) -> int:
+    from servotune.robust import eps_max, shape_plant
+
+    G = _plant(args.plant)
+    W1 = _weight(args.w1, 1)
+    Gs = shape_plant(G, W1 if W1 is not None else np.eye(G.ninputs), _weight(args.w2, 2))
+    print(f"eps_max = {eps_max(Gs):.6g}")
+    return 0
+
+
+def run_ncfsyn(args) -> int:
+    from servotune.robust import ncfsyn
+
+    r = ncfsyn(_plant(args.plant), _weight(args.w1, 1), _weight(args.w2, 2),
+               factor=args.factor)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(_controller_file(r.K, args.dt, eps=r.eps, gamma=r.gamma,
+                                               eps_max=r.eps_max, order=r.order),
+                              indent=2) + "\n")
+    print(r.summary())
+    print(f"wrote {out}")
+    return 0
+
+
+def run_structured(args) -> int:
+    from servotune.robust import MIMOPI, PIDF, DecentralizedPI, loopsyn_structured
+
+    G = _plant(args.plant)
+    if args.structure == "mimo-pi":
+        st = MIMOPI(G.ninputs, G.noutputs, pole=args.pole)
+    elif args.structure == "diag-pi":
+        st = DecentralizedPI(G.ninputs, pole=args.pole)
+    else:
+        st = PIDF(G.ninputs, pole=args.pole)
+    if args.bound <= 0:
+        raise ValueError(f"--bound: expected > 0, got {args.bound}")
+    r = loopsyn_structured(G, _weight(args.w1, 1), _weight(args.w2, 2), st,
+                           [(-args.bound, args.bound)] * st.n_params,
+                           n_particles=args.particles, max_iter=args.iterations,
+                           max_evaluations=args.evaluations, seed=args.seed)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(_controller_file(
+        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.params],
+        structure=args.structure, evaluations=r.evaluations), indent=2) + "\n")
+    print(r.summary())
+    print(f"wrote {out}")
+    return 0
+
+
+def run_margin(args) -> int:
+    from servotune.robust import shaped_margin
+
+    G = _plant(args.plant)
+    W1 = _weight(args.w1, 1)
+    b = shaped_margin(G, _load_continuous_controller(args.controller),
+                      W1 if W1 is not None else np.eye(G.ninputs), _weight(args.w2, 2))
+    print(f"b = {b:.6g}" + ("  (closed loop unstable)" if b == 0 else ""))
+    return 0
+
+
+def run_nugap(args) -> int:
+    from servotune.robust import nugap
+
+    print(f"nu-gap = {nugap(_plant(args.plant), _plant(args.plant2)):.6g}")
+    return 0
