@@ -123,3 +123,21 @@ def test_oe_model_validates_with_equal_sim_and_prediction():
     m = OutputErrorPSO(2, 2, 1, seed=0, n_particles=10, max_iter=3).fit(u, y)
     rep = validate(m, u, y)
     assert rep.fit_sim == pytest.approx(rep.fit_pred) and rep.fit_sim > 99.9
+
+
+def test_compare_seed_models_on_a_step():
+    # seed 001 Fig. 5.12: step responses of the RLS and PSO models against a measured one
+    from servotune.ident import compare
+    from servotune.models.catalog import seed001_pso_model
+
+    g1, g2 = seed001_rls_model(), seed001_pso_model()
+    u = np.r_[np.zeros(50), np.ones(950)]
+    y = simulate_ic(g1, u)
+    fig, fits = compare({"RLS": g1, "PSO": g2}, u, y, initial="zero")
+    assert fits["RLS"] == pytest.approx(100)
+    # independent: the PSO model's step response by python-control
+    y2 = ct.forced_response(g2, U=u).outputs
+    assert fits["PSO"] == pytest.approx(fit_percent(y, y2), abs=1e-9)
+    assert len(fig.axes[0].lines) == 3
+    with pytest.raises(ValueError, match="models"):
+        compare({}, u, y)

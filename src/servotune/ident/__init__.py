@@ -15,6 +15,7 @@ from servotune.ident.validate import (
     OrderScan,
     ResidualTest,
     ValidationReport,
+    compare,
     fit_percent,
     margins,
     mse,
@@ -29,6 +30,6 @@ __all__ = [
     "ARX", "RLS", "OutputErrorPSO", "OEStage", "sriv", "oe_cost",
     "IdentData", "load_data", "as_data",
     "fit_percent", "mse", "validate", "ValidationReport", "residual_test", "ResidualTest",
-    "simulate_ic",
+    "simulate_ic", "compare",
     "order_scan", "OrderScan", "margins", "pole_zero_table",
 ]

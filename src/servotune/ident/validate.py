@@ -21,7 +21,7 @@ from servotune._checks import check_1d_finite, check_positive_int
 
 __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
            "ValidationReport", "simulate_ic", "order_scan", "OrderScan", "margins",
-           "pole_zero_table", "parse_orders"]
+           "pole_zero_table", "parse_orders", "compare"]
 
 
 def fit_percent(y, yhat) -> float:
@@ -252,7 +252,12 @@ class ValidationReport:
         ax01b = ax01.twinx()
         ax01b.semilogx(w, np.degrees(np.unwrap(np.asarray(ph).ravel())), "C2")
         ax01b.set_ylabel("phase (deg)", color="C2")
-        ax01.set_title(f"Bode: GM {self.gm_db:.1f} dB, PM {self.pm_deg:.0f} deg")
+        for wx, style in ((self.wg, "C3:"), (self.wp, "C1:")):
+            if np.isfinite(wx) and wx > 0:
+                ax01.axvline(wx, color=style[:2], ls=":", lw=1)
+        ax01.axhline(0.0, color="k", lw=0.5)
+        ax01.set_title(f"Bode: GM {self.gm_db:.1f} dB at {self.wg:.3g} rad/s, "
+                       f"PM {self.pm_deg:.0f} deg at {self.wp:.3g} rad/s", fontsize=9)
         ax01.set_xlabel("rad/s")
         th = np.linspace(0, 2 * np.pi, 200)
         ax[1, 1].plot(np.cos(th), np.sin(th), "k:", lw=0.8)
@@ -304,6 +309,39 @@ def validate(model, u, y, *, t=None, max_lag: int = 25,
     return ValidationReport(fit_percent(y, y_sim), fit_percent(y, y_pred), mse(y, y_sim),
                             mse(y, y_pred), np.asarray(sys.poles()), np.asarray(sys.zeros()),
                             gm, pm, wg, wp, res, tt, u, y, y_sim, y_pred, sys)
+
+
+def compare(models: dict, u, y, *, t=None, initial: str = "estimate", ax=None):
+    """Measured output and each model's simulated output with its fit %, MATLAB ``compare``.
+
+    ``models`` maps a label to an ident estimator or a discrete python-control system, e.g.
+    ``{"RLS": g1, "PSO": g2}`` for seed 001 Fig. 5.12. Returns ``(figure, {label: fit %})``.
+    """
+    import matplotlib.pyplot as plt
+
+    u = check_1d_finite("u", u)
+    y = check_1d_finite("y", y)
+    if u.size != y.size:
+        raise ValueError(f"y: expected {u.size} samples like u, got {y.size}")
+    if not models:
+        raise ValueError("models: expected at least one model")
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(7, 4))
+    fig = ax.figure
+    systems = {k: (m.model_ if hasattr(m, "model_") else m) for k, m in models.items()}
+    first = next(iter(systems.values()))
+    dt = float(first.dt) if first.dt not in (None, True) else 1.0
+    tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)
+    ax.plot(tt, y, "k", lw=1.2, label="measured", zorder=0)
+    fits = {}
+    for label, sys in systems.items():
+        ys = simulate_ic(sys, u, y if initial == "estimate" else None)
+        fits[label] = fit_percent(y, ys)
+        ax.plot(tt, ys, lw=1, label=f"{label} ({fits[label]:.1f} %)")
+    ax.set_xlabel("t (s)")
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return fig, fits
 
 
 def parse_orders(spec) -> list[int]:
