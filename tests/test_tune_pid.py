@@ -123,3 +123,19 @@ def test_tuning_result_plot(tuned):
     matplotlib.use("Agg")
     fig = tuned.plot()
     assert len(fig.axes) == 3
+
+
+def test_cascade_with_measured_velocity_channel():
+    import control as ct
+
+    # outputs [position, velocity] of a damped mass, with feedthrough on both channels
+    A = np.array([[1.0, DT], [0.0, 0.98]])
+    B = np.array([[0.0], [0.05]])
+    plant = ct.ss(A, B, np.eye(2), np.array([[0.002], [0.01]]), DT)
+    res = tune_cascade(plant, mode="simultaneous", velocity="measured", n_particles=20,
+                       max_iter=30, seed=0, bounds_outer="kp=0:50,ki=0:10,kd=0:0.1",
+                       bounds_inner="kp=0:5,ki=0:50,kd=0:0.01")
+    assert res.stable and res.controller.velocity == "measured"
+    assert res.simulation.y.shape[1] == 2
+    with pytest.raises(ValueError, match="position, velocity"):
+        tune_cascade(G, velocity="measured", max_iter=1)

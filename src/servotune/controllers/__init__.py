@@ -7,7 +7,8 @@ from servotune.controllers.base import (
     load_controller,
     save_controller,
 )
+from servotune.controllers.lti import LTIController
 from servotune.controllers.pid import PID, CascadePID
 
-__all__ = ["Controller", "PID", "CascadePID", "controller_from_dict", "load_controller",
-           "save_controller", "CONTROLLER_TYPES"]
+__all__ = ["Controller", "PID", "CascadePID", "LTIController", "controller_from_dict",
+           "load_controller", "save_controller", "CONTROLLER_TYPES"]

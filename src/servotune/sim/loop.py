@@ -112,8 +112,8 @@ def discrete_ss(plant: ct.LTI, dt: float) -> tuple[np.ndarray, np.ndarray, np.nd
                 f"dt: the controller period {dt:g} s differs from the discrete plant's {pdt:g} s"
             )
         sys = ct.ss(plant)
-    return (np.array(sys.A, dtype=float), np.array(sys.B, dtype=float),
-            np.array(sys.C, dtype=float), np.array(sys.D, dtype=float))
+    # C-contiguous copies: the numba kernels are compiled for that layout only
+    return tuple(np.ascontiguousarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
 
 
 def _signal(name: str, value: Any, n: int, width: int | None) -> np.ndarray | None:

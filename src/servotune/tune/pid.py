@@ -361,10 +361,10 @@ def _deflate_unit_root(polys: np.ndarray) -> np.ndarray:
 
 
 def _swarm(cost, bounds, names, *, n_particles, max_iter, patience, tol, seed, init, c1, c2,
-           inertia, progress):
+           inertia, progress, callback=None):
     return minimize(cost, bounds, n_particles=n_particles, max_iter=max_iter, c1=c1, c2=c2,
                     inertia=inertia, seed=seed, tol=tol, patience=patience, init=init,
-                    progress=progress, names=names)
+                    progress=progress, names=names, callback=callback)
 
 
 def _finish(controller, plant, r, weights, criterion, ms_max, swarm, elapsed, mode,
@@ -412,7 +412,7 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
              patience: int | None = 200, tol: float = 1e-6, c1: float = 2.0,
              c2: float = 2.0, inertia: Any = (0.9, 0.4), seed: int | None = None,
              init: Any = None, prune: bool = True, n_grid: int = 400,
-             progress: bool | int = False) -> TuningResult:
+             progress: bool | int = False, callback: Any = None) -> TuningResult:
     """Tune a PID on a linear plant model by particle swarm, seed 001 section 5.6.1.
 
     Parameters
@@ -450,6 +450,10 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
         ``[kp, ki, kd]`` starting points (e.g. a rule-based tuning).
     prune : bool
         Cut short runs that cannot beat their particle's best (monotone criteria only).
+    n_grid : int
+        Frequencies of the swarm's Ms grid (log-spaced to Nyquist; the final Ms is refined).
+    progress, callback
+        Passed to the swarm (``callback(state)`` after every iteration; True stops).
 
     Returns
     -------
@@ -470,7 +474,7 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
                  load_disturbance, prune, n_particles)
     sw = _swarm(cost, b, list(_NAMES), n_particles=n_particles, max_iter=max_iter,
                 patience=patience, tol=tol, seed=seed, init=init, c1=c1, c2=c2,
-                inertia=inertia, progress=progress)
+                inertia=inertia, progress=progress, callback=callback)
     pid = PID(*sw.x, dt=dt, n=n, derivative=derivative, umin=umin, umax=umax,
               antiwindup=antiwindup)
     return _finish(pid, plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
