@@ -17,7 +17,7 @@ signal ``e`` is added to the valve command::
 
 The recorded ``u`` is the valve deviation actually applied, so ``u -> y`` is the plant's
 input-output pair (closed-loop data: the sensor noise also reaches ``u`` through ``kp``;
-with the default ``kp`` = 0.5 V/cm the noise part of ``u`` is 0.4 mV rms against a 0.5 V
+with the default ``kp`` = 0.5 V/cm the noise part of ``u`` is 0.6 mV rms against a 0.5 V
 excitation, so the ARX bias is negligible).
 """
 
