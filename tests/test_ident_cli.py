@@ -88,6 +88,22 @@ def test_identify_user_errors_one_line_exit_2(rig_csv, extra, msg, capsys):
     assert len(err.splitlines()) == 1 and msg in err
 
 
+def test_identify_offset_hint_and_detrend(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    u = prbs(600, hold=3, seed=2)
+    y = 5.0 + sig.lfilter([0, 0.2], [1, -0.8], u) + 0.001 * rng.standard_normal(600)
+    p = tmp_path / "off.csv"
+    np.savetxt(p, np.column_stack([u, y]), delimiter=",", header="u,y", comments="")
+    assert main(["identify", str(p), "--ts", "0.01", "--na", "1", "--nb", "1"]) == 0
+    assert "--detrend mean" in capsys.readouterr().out
+    out = tmp_path / "m.json"
+    assert main(["identify", str(p), "--ts", "0.01", "--na", "1", "--nb", "1",
+                 "--detrend", "mean", "--out", str(out)]) == 0
+    assert "note:" not in capsys.readouterr().out
+    d = json.loads(out.read_text())
+    assert d["detrend"] == "mean" and d["fit_percent"] > 95
+
+
 def test_identify_bad_file_and_bad_cell(tmp_path, capsys):
     assert main(["identify", str(tmp_path / "none.csv"), "--ts", "1"]) == 2
     assert "not found" in capsys.readouterr().err

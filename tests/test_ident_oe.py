@@ -166,6 +166,10 @@ def test_polish_reaches_noise_free_optimum_and_model_form():
     np.testing.assert_allclose(m.model_(z), ref(z), rtol=1e-5)
     assert m.model_.dt == 0.01
     np.testing.assert_allclose(m.simulate(u), y, atol=1e-5)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    assert len(m.plot().axes[0].lines) == 1 + len(m.stages_)
 
 
 def test_oe_errors():

@@ -63,6 +63,10 @@ def run(args: argparse.Namespace) -> int:
     if args.ts is not None:
         check_positive_float("--ts", args.ts)
     data = load_data(args.data, u=args.u, y=args.y, t=args.tcol, ts=args.ts)
+    if args.detrend == "none" and abs(data.y.mean()) > 3 * data.y.std():
+        print(f"note: y has mean {data.y.mean():.4g}, {abs(data.y.mean()) / data.y.std():.0f} "
+              f"standard deviations from 0; the models have no offset term, so consider "
+              f"--detrend mean")
     data = data.detrend(args.detrend)
     f = args.validate_fraction
     if not 0 <= f < 1:

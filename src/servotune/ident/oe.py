@@ -705,5 +705,18 @@ class OutputErrorPSO:
         lines += ["  " + s.line() for s in self.stages_]
         return "\n".join(lines)
 
+    def plot(self):
+        """Swarm best cost per iteration, with the cost after each stage marked."""
+        self._fitted()
+        fig = self.result_.plot(label="swarm best")
+        ax = fig.axes[0]
+        for i, st in enumerate(self.stages_):
+            ax.axhline(st.cost, color=f"C{i + 1}", ls="--", lw=1,
+                       label=f"{st.name}: {st.cost:.4g} ({st.fit_percent:.1f} %)")
+        ax.set_ylabel("eq. (3.1) cost")
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+        return fig
+
     def __repr__(self) -> str:
         return f"OutputErrorPSO(nf={self.nf}, nb={self.nb}, nk={self.nk}, dt={self.dt})"
