@@ -103,7 +103,7 @@ def test_output_noise_arx_biased_oe_consistent():
     assert fit_oe > 85
     assert oe.parametrization_ == "ct"
     assert [s.name for s in oe.stages_] == ["init", "swarm", "polish"]
-    assert "swarm" in oe.summary()
+    assert "swarm" in oe.summary() and oe.init_ == "sriv"
 
 
 # ---- fast sampling: lightly damped third order at 1 kHz, 20 dB output noise

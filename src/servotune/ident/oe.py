@@ -348,10 +348,12 @@ def _simulate(f: np.ndarray, b: np.ndarray, nk: int, u: np.ndarray) -> np.ndarra
 
 
 def oe_cost(f: np.ndarray, b: np.ndarray, nk: int, u, y) -> float:
-    """Seed 001 eq. (3.1): ``sqrt(sum (y - B/F u)^2)`` for one model."""
-    e = np.asarray(y, float) - _simulate(np.asarray(f, float), np.asarray(b, float), nk,
-                                         np.asarray(u, float))
-    return float(np.sqrt(e @ e))
+    """Seed 001 eq. (3.1): ``sqrt(sum (y - B/F u)^2)`` for one model (inf if it diverges)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        e = np.asarray(y, float) - _simulate(np.asarray(f, float), np.asarray(b, float), nk,
+                                             np.asarray(u, float))
+        c = float(np.sqrt(e @ e))
+    return c if np.isfinite(c) else float("inf")
 
 
 # ---------------------------------------------------------------- SRIV start
@@ -501,6 +503,9 @@ class OutputErrorPSO:
         Cost, fit % and time after each stage (``init``, ``swarm``, ``polish``).
     parametrization_ : str
         The swarm coordinates actually used.
+    init_ : str
+        The start actually used (``"sriv"``, or ``"arx"`` when it simulated better; None
+        without a start).
     cost_ : float
         Final seed 001 eq. (3.1) cost on the estimation data.
     """
@@ -607,11 +612,17 @@ class OutputErrorPSO:
         stages: list[OEStage] = []
         t0 = time.perf_counter()
         start = None
+        self.init_ = None
         if self.init is not None:
             arx = ARX(nf, nb, nk).fit(u, y)  # also runs the excitation checks
             f0, b0 = arx.params_[:nf], arx.params_[nf:]
+            self.init_ = "arx"
             if self.init == "sriv":
-                f0, b0, _ = sriv(u, y, nf, nb, nk, start=(f0, b0))
+                fs, bs, _ = sriv(u, y, nf, nb, nk, start=(f0, b0))
+                # SRIV is consistent under output noise but can stop at a poor fixed point
+                # when the structure is wrong; keep whichever start simulates better
+                if oe_cost(fs, bs, nk, u, y) <= oe_cost(f0, b0, nk, u, y):
+                    f0, b0, self.init_ = fs, bs, "sriv"
             start = (f0, b0)
             stages.append(self._stage("init", f0, b0, u, y, t0))
         kind = self.parametrization
@@ -699,7 +710,8 @@ class OutputErrorPSO:
     def summary(self) -> str:
         """Stage report: what SRIV, the swarm and the polish each gave."""
         self._fitted()
-        lines = [f"output-error B/F, nf={self.nf} nb={self.nb} nk={self.nk}, "
+        start = f"start {self.init_}, " if self.init is not None else "no start, "
+        lines = [f"output-error B/F, nf={self.nf} nb={self.nb} nk={self.nk}, {start}"
                  f"swarm in {self.parametrization_!r} coordinates "
                  f"({self.result_.nfev} evaluations)"]
         lines += ["  " + s.line() for s in self.stages_]
