@@ -47,6 +47,25 @@ def rss_mb() -> float:
         return int(fh.read().split()[1]) * PAGE / 2**20
 
 
+def other_realtime_processes() -> list[str]:
+    """Other SCHED_FIFO/SCHED_RR processes: they share the CPU budget and skew the figures."""
+    found = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit() or int(d) == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as fh:
+                stat = fh.read()
+            with open(f"/proc/{d}/cmdline", "rb") as fh:
+                cmd = fh.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if int(fields[38]) in (1, 2) and cmd:  # field 41 of stat: policy (1 FIFO, 2 RR)
+            found.append(f"{d} {cmd[:80]}")
+    return found
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -118,7 +137,13 @@ def main() -> int:
     try:
         for name in loops:
             print(f"-- {name}: {args.duration:g} s at {RATE:g} Hz ...", flush=True)
+            others = [p for p in other_realtime_processes() if "rig_server" not in p]
             rows.append(one_loop(name, port, args.duration, args.log_dir))
+            others += [p for p in other_realtime_processes()
+                       if "rig_server" not in p and p not in others]
+            rows[-1]["other_rt"] = others
+            for p in others:
+                print(f"   note: another real-time process was running: {p}")
     finally:
         server.terminate()
         server.wait(timeout=10)
