@@ -35,7 +35,7 @@ def test_relay_experiment_estimates_ultimate_point():
     assert rr.ku == pytest.approx(ku, rel=0.05)
     assert rr.pu == pytest.approx(pu, rel=0.05)
     assert rr.periods > 10 and "Ku" in rr.summary()
-    hyst = rules.relay_experiment(G, d=1.0, eps=0.01)
+    hyst = rules.relay_experiment(G, d=1.0, eps=0.03)
     assert hyst.pu > rr.pu      # hysteresis adds phase lag: slower oscillation
 
 

@@ -42,27 +42,33 @@ def _loop_cfg(pid: PID) -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
-def _pid_eval(kp, ki, kd, cfg, dt, i_state, d_state, ed_prev, first, r, y):
-    """Mirror of ``PID._compute``: returns (u, v, i_new, d_new, slope du/dy)."""
+def _dcoef(kd, cfg, dt):
+    """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``, once per particle."""
+    nf = cfg[7]
+    if nf < 0.0:
+        return 0.0, kd / dt
+    return 1.0 / (1.0 + nf * dt), kd * nf / (1.0 + nf * dt)
+
+
+@nb.njit(cache=True, inline="always")
+def _pid_eval(kp, kit, alpha, beta, cfg, i_state, d_state, ed_prev, first, r, y):
+    """Mirror of ``PID._compute``: returns (u, v, i_new, d_new, slope du/dy).
+
+    ``kit = ki dt`` and the derivative coefficients come precomputed (:func:`_dcoef`).
+    """
     b, c, bias, umin, umax = cfg[0], cfg[1], cfg[2], cfg[3], cfg[4]
-    aw, nf = cfg[5], cfg[7]
+    aw = cfg[5]
     e = r - y
     ep = b * r - y
     ed = c * r - y
     if first:
         ed_prev = ed
-    if nf < 0.0:
-        alpha = 0.0
-        beta = kd / dt
-    else:
-        alpha = 1.0 / (1.0 + nf * dt)
-        beta = kd * nf / (1.0 + nf * dt)
     d = alpha * d_state + beta * (ed - ed_prev)
     p = kp * ep
-    inc = ki * dt * e
+    inc = kit * e
     rest = p + d + bias
     i_new = i_state + inc
-    slope = -(kp + ki * dt + beta)
+    slope = -(kp + kit + beta)
     if aw == 0.0:
         if inc > 0.0 and umax < np.inf:
             lim = umax - rest
@@ -115,11 +121,9 @@ def _newton_step(u, h, dh, lo, hi):
 
 
 @nb.njit(cache=True, inline="always")
-def _ref_slope(kp, ki, kd, cfg, dt):
+def _ref_slope(kp, kit, beta, cfg):
     """d u / d r of a PID on its unsaturated piece (used for the inner loop's vref input)."""
-    nf = cfg[7]
-    beta = kd / dt if nf < 0.0 else kd * nf / (1.0 + nf * dt)
-    return kp * cfg[0] + ki * dt + beta * cfg[1]
+    return kp * cfg[0] + kit + beta * cfg[1]
 
 
 @nb.njit(cache=True)
@@ -186,7 +190,8 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
         if skip[p]:
             _features_diverged(f)
             continue
-        kp, ki, kd = gains[p, 0], gains[p, 1], gains[p, 2]
+        kp, kit = gains[p, 0], gains[p, 1] * dt
+        al, be = _dcoef(gains[p, 2], cfg, dt)
         x = np.zeros(nx)
         xn = np.zeros(nx)
         i_state = 0.0
@@ -206,7 +211,7 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
                 hi = np.inf
                 for _ in range(200):
                     y = cx + d0 * (u + dk)
-                    uu, v, i_new, d_new, sl = _pid_eval(kp, ki, kd, cfg, dt, i_state, d_state,
+                    uu, v, i_new, d_new, sl = _pid_eval(kp, kit, al, be, cfg, i_state, d_state,
                                                         ed_prev, first, rk, y)
                     h = u - uu
                     if abs(h) <= 1e-14 * (1.0 + abs(u)):
@@ -214,12 +219,12 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
                     u, lo, hi, done = _newton_step(u, h, 1.0 - sl * d0, lo, hi)
                     if done:
                         y = cx + d0 * (u + dk)
-                        uu, v, i_new, d_new, sl = _pid_eval(kp, ki, kd, cfg, dt, i_state,
+                        uu, v, i_new, d_new, sl = _pid_eval(kp, kit, al, be, cfg, i_state,
                                                             d_state, ed_prev, first, rk, y)
                         break
             else:
                 y = cx
-                uu, v, i_new, d_new, sl = _pid_eval(kp, ki, kd, cfg, dt, i_state, d_state,
+                uu, v, i_new, d_new, sl = _pid_eval(kp, kit, al, be, cfg, i_state, d_state,
                                                     ed_prev, first, rk, y)
             # the state update uses the last evaluation, made at the solved y
             u = uu
@@ -266,9 +271,11 @@ def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r
         if skip[p]:
             _features_diverged(f)
             continue
-        kpo, kio, kdo = gains[p, 0], gains[p, 1], gains[p, 2]
-        kpi, kii, kdi = gains[p, 3], gains[p, 4], gains[p, 5]
-        rs_in = _ref_slope(kpi, kii, kdi, cfi, dt)
+        kpo, kito = gains[p, 0], gains[p, 1] * dt
+        kpi, kiti = gains[p, 3], gains[p, 4] * dt
+        alo, beo = _dcoef(gains[p, 2], cfo, dt)
+        ali, bei = _dcoef(gains[p, 5], cfi, dt)
+        rs_in = _ref_slope(kpi, kiti, bei, cfi)
         x = np.zeros(nx)
         xn = np.zeros(nx)
         io = 0.0
@@ -302,9 +309,9 @@ def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r
                     vel = (v_state + nv * (pos - yp)) / (1.0 + nv * dt) if nv >= 0.0 \
                         else (pos - yp) / dt
                     dvel = gv * d0
-                vref, vo, io_n, do_n, so = _pid_eval(kpo, kio, kdo, cfo, dt, io, do, edo,
+                vref, vo, io_n, do_n, so = _pid_eval(kpo, kito, alo, beo, cfo, io, do, edo,
                                                      first, rk, pos)
-                uu, vi, ii_n, di_n, si = _pid_eval(kpi, kii, kdi, cfi, dt, ii, di, edi,
+                uu, vi, ii_n, di_n, si = _pid_eval(kpi, kiti, ali, bei, cfi, ii, di, edi,
                                                    first, vref, vel)
                 if not feed:
                     u = uu
@@ -326,9 +333,9 @@ def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r
                 yp = pos if first else y_prev
                 vel = (v_state + nv * (pos - yp)) / (1.0 + nv * dt) if nv >= 0.0 \
                     else (pos - yp) / dt
-            vref, vo, io_n, do_n, so = _pid_eval(kpo, kio, kdo, cfo, dt, io, do, edo, first,
+            vref, vo, io_n, do_n, so = _pid_eval(kpo, kito, alo, beo, cfo, io, do, edo, first,
                                                  rk, pos)
-            uu, vi, ii_n, di_n, si = _pid_eval(kpi, kii, kdi, cfi, dt, ii, di, edi, first,
+            uu, vi, ii_n, di_n, si = _pid_eval(kpi, kiti, ali, bei, cfi, ii, di, edi, first,
                                                vref, vel)
             u = uu
             if cfo[5] == 1.0:

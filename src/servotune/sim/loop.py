@@ -150,8 +150,9 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
     keep a bracket of the root and bisect when a Newton step leaves it, so the cycling of
     plain Newton between saturated and linear pieces cannot happen. ``h`` is increasing when
     ``D dU/dy <= 0`` (a PID with positive gains on a plant with ``D > 0``): the root is
-    unique. A discontinuous law (a relay) may have none; the sample is then resolved at the
-    jump. Several inputs: Newton with a finite-difference Jacobian.
+    unique. A discontinuous law (a relay) may have none: the law then sees the output that
+    the previous command produces and its decision is applied. Several inputs: Newton with a
+    finite-difference Jacobian.
     """
     m = D.shape[1]
 
@@ -189,6 +190,10 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
                     xn = hi - 2.0 * (1.0 + abs(hi))
             x = xn
             if hi - lo <= 1e-15 * (1.0 + abs(x)):
+                if abs(h) > 1e-8 * (1.0 + abs(x) + abs(f)):
+                    # no solution: the law jumps across the root (a relay). It then sees
+                    # the output its previous command produces, and decides from that.
+                    return np.array(u_guess, dtype=float).reshape(1)
                 break
         return np.array([x])
     for _ in range(50):
