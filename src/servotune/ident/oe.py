@@ -540,7 +540,10 @@ class OutputErrorPSO:
     def _fit_pct(self, f, b, u, y) -> float:
         from servotune.ident.validate import fit_percent
 
-        return fit_percent(y, _simulate(f, b, self.nk, u))
+        with np.errstate(over="ignore", invalid="ignore"):
+            yhat = _simulate(f, b, self.nk, u)
+        # an unstable start (ARX can be) diverges: report it, do not fail on it
+        return fit_percent(y, yhat) if np.all(np.isfinite(yhat)) else float("-inf")
 
     def _stage(self, name, f, b, u, y, t0) -> OEStage:
         return OEStage(name, oe_cost(f, b, self.nk, u, y), self._fit_pct(f, b, u, y),
