@@ -224,3 +224,11 @@ def test_negative_real_pole_uses_sos():
     assert np.all(err < 0.02), err
     with pytest.raises(ValueError, match="'ct' needs a start"):
         OutputErrorPSO(4, 4, 0, parametrization="ct", n_particles=4, max_iter=1).fit(u, y)
+
+
+def test_diverging_candidate_costs_inf_not_an_error():
+    u = np.ones(3000)
+    y = np.zeros(3000)
+    assert oe_cost([-1.5], [1.0], 1, u, y) == np.inf
+    assert OutputErrorPSO(1, 1)._fit_pct(np.array([-1.5]), np.array([1.0]), u,
+                                         np.arange(3000.0)) == -np.inf
