@@ -15,6 +15,10 @@ Rows:
 
     python bench/bench_ident.py [--samples 20000] [--particles 500] [--iterations 100]
     python bench/bench_ident.py --case fast3
+    python bench/bench_ident.py --case rls
+
+``--case rls``: cost of one ``RLS.update`` call (the HIL runner's per-tick path at 1 kHz),
+ARX(4, 4, 0), against the same recursion written in plain numpy, in the same run.
 
 ``--case fast3``: what each output-error stage gives at fast sampling: a lightly damped
 third-order plant (8 Hz, zeta 0.05, real pole at 15 rad/s) sampled at 1 kHz, PRBS, 20 dB
@@ -154,11 +158,43 @@ def fast3(args) -> None:
         print(f"  SIPPY OE (OPT): failed: {type(e).__name__}: {str(e)[:80]}")
 
 
+def rls_timing() -> None:
+    from servotune.ident import RLS
+
+    num, den = seed001_rls_model().num[0][0], seed001_rls_model().den[0][0]
+    n = 20000
+    u = prbs(n, hold=2, seed=3)
+    y = sig.lfilter(num, den, u)
+    r = RLS(4, 4, 0, forgetting=0.999, dt=TS_RIG)
+    r.update(0.0, 0.0)
+    r.reset()
+    t0 = time.perf_counter()
+    for k in range(n):
+        r.update(u[k], y[k])
+    t_st = (time.perf_counter() - t0) / n
+
+    theta, P = np.zeros(8), np.eye(8) * 1e4
+    lam = 0.999
+    yp, up = np.r_[np.zeros(4), y], np.r_[np.zeros(3), u]  # from rest, as update() starts
+    t0 = time.perf_counter()
+    for k in range(n):
+        phi = np.r_[-yp[k + 3::-1][:4], up[k + 3::-1][:4]]
+        e = y[k] - phi @ theta
+        pphi = P @ phi
+        gain = pphi / (lam + phi @ pphi)
+        theta = theta + gain * e
+        P = (P - np.outer(gain, pphi)) / lam
+    t_np = (time.perf_counter() - t0) / n
+    print(f"RLS ARX(4, 4, 0) update: servotune {1e6 * t_st:.2f} us/call, plain numpy "
+          f"{1e6 * t_np:.2f} us/call ({t_np / t_st:.1f}x); budget at 1 kHz: 1000 us; "
+          f"max |theta difference| {np.max(np.abs(theta - r.params_)):.1e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", choices=["seed4", "fast3"], default="seed4",
+    ap.add_argument("--case", choices=["seed4", "fast3", "rls"], default="seed4",
                     help="seed4: timing and SIPPY on the seed model (default); fast3: stages "
-                         "at fast sampling")
+                         "at fast sampling; rls: cost of one RLS.update")
     ap.add_argument("--samples", type=int, default=20000)
     ap.add_argument("--particles", type=int, default=500)
     ap.add_argument("--iterations", type=int, default=100)
@@ -167,6 +203,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.case == "fast3":
         fast3(args)
+        return
+    if args.case == "rls":
+        rls_timing()
         return
     num, den = plant()
     u, y = record(args.samples, args.seed, num, den)
