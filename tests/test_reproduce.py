@@ -223,3 +223,47 @@ def test_quick_run_loop_without_safety_fault(quick_run):
         assert run["exit_reason"] == "completed" and run["fault"] is None, (key, run["fault"])
         summary = json.loads((out / run["log"]).with_suffix(".summary.json").read_text())
         assert summary["fault"] is None and summary["exit_code"] == 0
+
+
+def test_quick_run_has_the_seed_figures(quick_run):
+    _, out, res = quick_run
+    files = [f["file"] for f in res["studies"]["pneumatic"]["figures"]]
+    for no in ("5_2", "5_4", "5_6", "5_8", "5_9", "5_10", "5_11", "5_12", "5_14", "5_15",
+               "5_17", "5_18", "5_20", "5_22", "5_24", "5_26", "5_29", "5_31", "5_33"):
+        assert any(f.startswith(f"pneumatic/fig_{no}_") for f in files), no
+    for f in files:
+        assert (out / f).read_bytes().startswith(b"\x89PNG")
+
+
+# -- stage isolation inside the pneumatic study (fast) ------------------------------------
+
+
+def test_stage_failures_are_isolated(tmp_path):
+    from servotune.studies.pneumatic import _Study
+
+    lines = []
+    s = _Study(tmp_path, True, 0, lines.append)
+
+    def missing(st):
+        import servotune._no_such_piece  # noqa: F401
+
+    def broken(st):
+        raise RuntimeError("bad data")
+
+    def good(st):
+        print("swarm progress line")
+        st.data["x"] = 1
+
+    s.stage("a", missing)
+    s.stage("b", broken)
+    s.stage("c", good)
+    s.stage("d", good, needs=("y",))
+    st = {x["name"]: x for x in s.stages}
+    assert st["a"]["status"] == "failed"
+    assert "needs servotune._no_such_piece, not available" in st["a"]["message"]
+    assert st["b"]["status"] == "failed" and st["b"]["message"] == "RuntimeError: bad data"
+    assert "bad data" in (tmp_path / "pneumatic" / "errors.txt").read_text()
+    assert st["c"]["status"] == "ok" and s.data["x"] == 1
+    assert st["d"]["status"] == "skipped" and "needs y" in st["d"]["message"]
+    # stdout of a stage (the swarms' progress) reaches the study's log, not the terminal
+    assert "    swarm progress line" in lines

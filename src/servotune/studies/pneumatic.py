@@ -615,9 +615,9 @@ def _stage_tune_pid(s: _Study) -> None:
                         "evaluation": evals}
     s.compare("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
-    s.compare("PID ITAE on the design model (seed gains vs servotune)",
-              evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"],
-              "both evaluated on this run's identified model")
+    s.compare("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
+              [evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
+              "both evaluated on this run's identified model (the seed prints no ITAE)")
     s.compare("PID Ms / GM (dB) / PM (deg)", None,
               [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
               + (_GM_NOTE if res.gm_db < 0 else ""))
@@ -794,8 +794,9 @@ def _stage_zn(s: _Study) -> None:
               "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
     if tuned is not None:
         pso = cmp.row(f"servotune PSO ({tuned.criterion})")
-        s.compare("ITAE: ZN rule vs servotune PSO", zn.value if zn.stable else None,
-                  pso.value, "same model, reference, limits and criterion")
+        s.compare("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
+                  [zn.value if zn.stable else None, pso.value],
+                  "same model, reference, limits and criterion")
 
 
 #: loop cases: (case key, profile, disturbance?)
