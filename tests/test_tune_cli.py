@@ -40,6 +40,15 @@ def test_tune_cascade_cli(tmp_path, plant_file):
     assert rc == (0 if d["stable"] else 1)
 
 
+def test_tune_cascade_both_reports_winner(tmp_path, plant_file, capsys):
+    out = tmp_path / "cascade.json"
+    main(["tune", "cascade", "--plant", plant_file, "--mode", "both", "--particles", "16",
+          "--iterations", "15", "--seed", "3", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert "winner:" in text and "sequential" in text and "simultaneous" in text
+    assert json.loads(out.read_text())["mode"] in ("sequential", "simultaneous")
+
+
 def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
     js = tmp_path / "table.json"
     rc = main(["tune", "rules", "--plant", plant_file, "--seed-gains", "--no-pso",

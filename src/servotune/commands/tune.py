@@ -59,7 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pc = tsub.add_parser("cascade", help="PSO tuning of a cascaded PID (seed 001 5.6.2)")
     _common(pc)
-    pc.add_argument("--mode", default="sequential", choices=["sequential", "simultaneous"])
+    pc.add_argument("--mode", default="sequential", choices=["sequential", "simultaneous", "both"],
+                    help="sequential (inner loop first, seed 5.6.2), simultaneous (all six "
+                         "gains), or both: run both, report which wins, write the winner")
     pc.add_argument("--bounds-outer", default=None, help="e.g. kp=0:200,ki=0:200,kd=0:1")
     pc.add_argument("--bounds-inner", default=None, help="e.g. kp=0:2,ki=0:50,kd=0:0.01")
     pc.add_argument("--velocity", default="derivative", choices=["derivative", "measured"],
@@ -95,12 +97,13 @@ def _save_plot(fig, path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
-def _finish(args, res) -> int:
+def _finish(args, res, *, show: bool = True) -> int:
     from servotune.controllers.base import save_controller
 
     save_controller(res.controller, args.out, **res.report())
     if not args.quiet:
-        print(res.summary())
+        if show:
+            print(res.summary())
         print(f"wrote {args.out}")
     if args.plot:
         import matplotlib
@@ -123,14 +126,31 @@ def run_pid(args: argparse.Namespace) -> int:
 def run_cascade(args: argparse.Namespace) -> int:
     from servotune.tune.pid import tune_cascade
 
-    res = tune_cascade(_load(args), args.reference, mode=args.mode, criterion=args.criterion,
-                       t_end=args.t_end, dt=args.dt, bounds_outer=args.bounds_outer,
-                       bounds_inner=args.bounds_inner, umin=args.umin, umax=args.umax,
-                       vmax=args.vmax, velocity=args.velocity, nv=args.nv,
-                       ms_max=args.ms_max, n_particles=args.particles,
-                       max_iter=args.iterations, patience=args.patience or None,
-                       seed=args.seed)
-    return _finish(args, res)
+    plant = _load(args)
+    modes = ["sequential", "simultaneous"] if args.mode == "both" else [args.mode]
+    results = {}
+    for mode in modes:
+        results[mode] = tune_cascade(
+            plant, args.reference, mode=mode, criterion=args.criterion, t_end=args.t_end,
+            dt=args.dt, bounds_outer=args.bounds_outer, bounds_inner=args.bounds_inner,
+            umin=args.umin, umax=args.umax, vmax=args.vmax, velocity=args.velocity, nv=args.nv,
+            ms_max=args.ms_max, n_particles=args.particles, max_iter=args.iterations,
+            patience=args.patience or None, seed=args.seed)
+    if len(results) == 1:
+        return _finish(args, results[modes[0]])
+    # the winner: stable and feasible first, then the lower criterion value
+    def rank(mode):
+        r = results[mode]
+        return (not r.stable, not r.feasible, r.value)
+
+    best = min(results, key=rank)
+    if not args.quiet:
+        for mode in modes:
+            print(results[mode].summary())
+        other = [m for m in modes if m != best][0]
+        print(f"winner: {best} ({results[best].criterion} {results[best].value:.4g} vs "
+              f"{results[other].value:.4g})")
+    return _finish(args, results[best], show=False)
 
 
 def run_rules(args: argparse.Namespace) -> int:

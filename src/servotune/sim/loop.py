@@ -260,7 +260,9 @@ def simulate(controller, plant, reference, *, dt: float | None = None,
     ``y_k`` and returns ``u_k``, then the state advances. With ``D != 0`` (the seed's RLS
     model, ``b0 = 0.0070699``, seed 001 section 5.5) ``y_k`` depends on ``u_k`` and ``u_k``
     on ``y_k``: this algebraic loop is solved exactly at every sample (``_solve_feedthrough``)
-    rather than broken by an extra delay. For a PID with ``D kp > -1`` the root is unique.
+    rather than broken by an extra delay. The root is unique when ``1 + D g > 0`` on every
+    affine piece of the law (``g = -du/dy``): any PID with non-negative gains on a plant with
+    ``D >= 0``.
 
     A cascade controller with ``velocity="measured"`` needs a plant with two outputs
     ``[position, velocity]``; with ``velocity="derivative"`` the plant's first output is the
