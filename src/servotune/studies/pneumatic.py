@@ -815,19 +815,23 @@ _LOOP_FIGS = {
 
 
 def _profile(s: _Study, case: str, profile: str) -> tuple[np.ndarray, float]:
-    """Reference samples (cm) and duration; each run starts with the rig at rest at r[0]."""
-    from servotune.signals import reference
+    """Reference samples (cm) and duration; each run starts with the rig at rest at r[0].
+
+    The profiles of ``servotune hil run --profile`` (:func:`servotune.hil.runner.
+    profile_reference`), so a user can repeat any run from the command line.
+    """
+    from servotune.hil.runner import profile_reference
 
     b = s.budget
     if profile == "step":
         dur = b["loop_step_s"]
-        _, r = reference("step", dur, DT, amplitude=1.0, t0=0.2, initial=5.0)
+        _, r = profile_reference("step", dur, DT)
     elif profile == "speed":
         dur = b["loop_speed_s"]
-        _, r = reference("speed", dur, DT)
+        _, r = profile_reference("speed", dur, DT)
     else:
         dur = b["loop_multi_s"]
-        _, r = reference("multi-speed", dur, DT, dwell=b["multi_dwell"])
+        _, r = profile_reference("multi-speed", dur, DT, dwell=b["multi_dwell"])
     return r, dur
 
 
