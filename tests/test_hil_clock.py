@@ -107,3 +107,53 @@ def test_realtime_restores_scheduler_and_affinity():
             assert st.to_dict()["requested"] is True
     assert os.sched_getscheduler(0) == policy and os.sched_getaffinity(0) == affinity
     assert gc.isenabled()
+
+
+def test_overrun_policy_invariants_on_a_fake_clock(monkeypatch):
+    """Ticker against a fake monotonic clock with random oversleep and random work: every
+    tick is a real deadline, never early, less than a period late, and the skipped count
+    closes the books (index = ticks run + deadlines skipped - 1)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    import servotune.hil.clock as clock_mod
+
+    @settings(max_examples=60, deadline=None)
+    @given(st.lists(st.tuples(st.integers(0, 3_000_000), st.integers(0, 400_000)),
+                    min_size=1, max_size=60))
+    def check(steps):
+        now = [10**9]
+
+        class FakeTime:
+            @staticmethod
+            def perf_counter_ns():
+                now[0] += 50  # reading the clock costs a little, so spinning terminates
+                return now[0]
+
+            @staticmethod
+            def sleep(s):
+                now[0] += int(s * 1e9) + jitter[0]
+
+        jitter = [0]
+        monkeypatch.setattr(clock_mod, "time", FakeTime)
+        period_ns = 1_000_000
+        tk = Ticker(period_ns * 1e-9, spin=200e-6)
+        tk.start()
+        t0 = now[0]
+        ran = skipped = 0
+        prev = -1
+        for work_ns, oversleep_ns in steps:
+            jitter[0] = oversleep_ns
+            tick = tk.wait()
+            wake = now[0]
+            deadline = t0 + tick.index * period_ns
+            assert wake >= deadline  # never early
+            assert tick.lateness * 1e9 < period_ns + 1  # a later tick would have been skipped
+            assert tick.index == prev + 1 + tick.missed
+            ran += 1
+            skipped += tick.missed
+            prev = tick.index
+            now[0] += work_ns  # the tick's work, sometimes longer than several periods
+        assert prev == ran + skipped - 1
+
+    check()
