@@ -302,7 +302,8 @@ class CallableStructure(Structure):
         self.names = tuple(names)
         if not self.names:
             raise ValueError("names: expected at least one parameter name")
-        K0 = _ss(fn(np.zeros(len(self.names))), "fn(p)")
+        # ones, not zeros: a zero gain can realize with fewer states
+        K0 = _ss(fn(np.ones(len(self.names))), "fn(p)")
         self.n_out, self.n_in = K0.noutputs, K0.ninputs
         self._nk = K0.nstates
 
@@ -469,18 +470,34 @@ def _s2_22(g, w1, w2, k):
 
 
 @numba.njit(cache=True)
+def _sys_eval(s, sd):
+    """Fixed system at ``s``: modal sum, or a Hessenberg solve when not diagonalizable."""
+    if sd[0] == 0:
+        return _modal_eval(s, sd[1], sd[2], sd[3], sd[4])
+    H, Bh, Ch = sd[5], sd[6], sd[7]
+    n = H.shape[0]
+    M = -H.astype(np.complex128)
+    for i in range(n):
+        M[i, i] += s
+    return _mm(Ch, np.linalg.solve(M, Bh)) + sd[4]
+
+
+@numba.njit(cache=True)
+def _sys_eval22(s, sd):
+    if sd[0] == 0:
+        return _modal22(s, sd[1], sd[2], sd[3], sd[4])
+    M = _sys_eval(s, sd)
+    return M[0, 0], M[0, 1], M[1, 0], M[1, 1]
+
+
+@numba.njit(cache=True)
 def _s2_at(w, gs, w1, w2, mu, Ckv, Bkv, Dk):
     s = 1j * w
-    if gs[3].shape[0] == 2 and gs[3].shape[1] == 2:
-        return _s2_22(_modal22(s, gs[0], gs[1], gs[2], gs[3]),
-                      _modal22(s, w1[0], w1[1], w1[2], w1[3]),
-                      _modal22(s, w2[0], w2[1], w2[2], w2[3]),
+    if gs[4].shape[0] == 2 and gs[4].shape[1] == 2:
+        return _s2_22(_sys_eval22(s, gs), _sys_eval22(s, w1), _sys_eval22(s, w2),
                       _modal22(s, mu, Ckv, Bkv, Dk))
-    Gs = _modal_eval(s, gs[0], gs[1], gs[2], gs[3])
-    W1i = _modal_eval(s, w1[0], w1[1], w1[2], w1[3])
-    W2i = _modal_eval(s, w2[0], w2[1], w2[2], w2[3])
-    K = _modal_eval(s, mu, Ckv, Bkv, Dk)
-    return _s2_point(Gs, W1i, W2i, K)
+    return _s2_point(_sys_eval(s, gs), _sys_eval(s, w1), _sys_eval(s, w2),
+                     _modal_eval(s, mu, Ckv, Bkv, Dk))
 
 
 @numba.njit(cache=True)
@@ -584,13 +601,13 @@ def _estimate_kernel(w_grid, Gs_g, W1_g, W2_g, gs, w1, w2, MU, CKV, BKV, DK, WP,
                     best = max(best, fd)
         # s = infinity: T_zw(inf) from the feedthrough terms alone, exactly
         if two:
-            G, A, B = gs[3], w1[3], w2[3]
+            G, A, B = gs[4], w1[4], w2[4]
             vinf = _s2_22((G[0, 0], G[0, 1], G[1, 0], G[1, 1]),
                           (A[0, 0], A[0, 1], A[1, 0], A[1, 1]),
                           (B[0, 0], B[0, 1], B[1, 0], B[1, 1]),
                           (Dk[0, 0], Dk[0, 1], Dk[1, 0], Dk[1, 1]))
         else:
-            vinf = _s2_point(gs[3], w1[3], w2[3], Dk)
+            vinf = _s2_point(gs[4], w1[4], w2[4], Dk)
         out[i] = max(best, vinf)
     return out
 
@@ -622,12 +639,18 @@ class _Modal:
             self.H, self.Bh, self.Ch = H, Q.T @ B, C @ Q
 
     def data(self):
-        """``(lam, Cv, Bv, D)`` complex arrays for the numba kernel (modal or static)."""
+        """``(mode, lam, Cv, Bv, D, H, Bh, Ch)`` for the numba kernel (mode 0 modal/static,
+        1 Hessenberg); the unused half holds empty arrays of the right types."""
+        p, m = self.D.shape
+        e1, e2 = np.zeros(0, complex), np.zeros((0, 0), complex)
         if self.mode == "static":
-            p, m = self.D.shape
-            return (np.zeros(0, complex), np.zeros((p, 0), complex), np.zeros((0, m), complex),
-                    self.D)
-        return (self.lam.astype(complex), self.Cv.astype(complex), self.Bv, self.D)
+            return (0, e1, np.zeros((p, 0), complex), np.zeros((0, m), complex), self.D,
+                    e2, e2, e2)
+        if self.mode == "modal":
+            return (0, self.lam.astype(complex), self.Cv.astype(complex), self.Bv, self.D,
+                    e2, e2, e2)
+        return (1, e1, np.zeros((p, 0), complex), np.zeros((0, m), complex), self.D,
+                self.H.astype(complex), self.Bh.astype(complex), self.Ch.astype(complex))
 
     def __call__(self, s: np.ndarray) -> np.ndarray:
         shape = s.shape
@@ -704,8 +727,11 @@ class ShapedLoopCost:
         w = default_grid(ct.ss(self.Ag, self.Bg, self.Cg, self.Dg), 200)
         self._w_lo, self._w_hi = w[0] / 100, w[-1] * 100
         # the band ends are samples too: the peak can sit at very low or very high frequency
-        self.w_grid = np.concatenate([[self._w_lo], np.logspace(np.log10(w[0]), np.log10(w[-1]),
-                                                                n_grid), [self._w_hi]])
+        # (a peak at w = 0 is approached from far below the band: the shaped plant may have
+        # poles at the origin, so the limit itself is not evaluated)
+        self.w_grid = np.concatenate([self._w_lo * np.array([1e-6, 1e-4, 1e-2, 1.0]),
+                                      np.logspace(np.log10(w[0]), np.log10(w[-1]), n_grid),
+                                      [self._w_hi]])
         self.bandwidth = float(np.max(np.abs(np.linalg.eigvals(self.Ag)))) if A.size else 1.0
         self.refine_iter = check_positive_int("refine_iter", refine_iter)
         self.n_peaks = check_positive_int("n_peaks", n_peaks)
@@ -713,9 +739,7 @@ class ShapedLoopCost:
         self._grid = self._fixed(sg[None, :])
         self._grid_k = tuple(np.ascontiguousarray(g[0]) for g in self._grid[:3])
         modal = (self._gs, self._w1i, self._w2i)
-        self._kernel = None
-        if all(md.mode in ("modal", "static") for md in modal):
-            self._kernel = tuple(md.data() for md in modal)
+        self._kernel = tuple(md.data() for md in modal)
         self.n_exact = 0
 
     # -- frequency-domain pieces -------------------------------------------------------
@@ -1084,9 +1108,10 @@ def loopsyn_structured(
     if not isinstance(structure, Structure):
         raise TypeError("structure: expected a servotune.robust.structured.Structure")
     d = structure.n_params
+    if bounds is not None and np.ndim(bounds) == 2 and np.shape(bounds)[0] != d:
+        raise ValueError(f"bounds: expected {d} rows for {d} parameters, got "
+                         f"{np.shape(bounds)[0]}")
     bounds = as_bounds([(-60.0, 60.0)] * d if bounds is None else bounds, structure.names)
-    if bounds.shape[0] != d:
-        raise ValueError(f"bounds: expected {d} rows for {d} parameters, got {bounds.shape[0]}")
     n_particles = check_positive_int("n_particles", n_particles, minimum=2)
     max_iter = check_positive_int("max_iter", max_iter)
     if norm not in ("refined", "exact"):

@@ -38,6 +38,9 @@ SEED_PI = np.array([-0.5284, 36.683, -0.0717, 8.0878, -0.0322, 3.2293, -0.8966, 
 #: the perturbed plant of Figs. 9-10 (the paper: "mass increasing, torque motor gain
 #: variation"; no numbers): mass x1.5 and valve gains x0.8
 FIG9_CASE = "mass x1.5, valve x0.8"
+#: swarm budgets and seed counts of the full and the quick study
+FULL = {"swarm": {"n_particles": 500, "max_evaluations": 50_000}, "seeds": 10}
+QUICK = {"swarm": {"n_particles": 200, "max_evaluations": 20_000}, "seeds": 3}
 
 
 def _ssdict(sys) -> dict[str, Any]:
@@ -118,9 +121,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     G = ehs_plant()
     W1, W2 = ehs_weights()
     structure = MIMOPI()
-    swarm = ({"n_particles": 200, "max_evaluations": 20_000} if quick
-             else {"n_particles": 500, "max_evaluations": 50_000})
-    n_seeds = 3 if quick else 10
+    budget = QUICK if quick else FULL
+    swarm, n_seeds = dict(budget["swarm"]), int(budget["seeds"])
     res: dict[str, Any] = {}
 
     def shaping():
