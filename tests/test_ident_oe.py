@@ -232,3 +232,20 @@ def test_diverging_candidate_costs_inf_not_an_error():
     assert oe_cost([-1.5], [1.0], 1, u, y) == np.inf
     assert OutputErrorPSO(1, 1)._fit_pct(np.array([-1.5]), np.array([1.0]), u,
                                          np.arange(3000.0)) == -np.inf
+
+
+@pytest.mark.slow
+def test_seed_budget_defaults_on_seed_case():
+    # the defaults as shipped: 500 particles x 100 iterations (seed 001 Table 5.1)
+    g = seed001_rls_model()
+    num, den = g.num[0][0], g.den[0][0]
+    u = prbs(20000, hold=1, order=15, seed=2)
+    y = noisy(sig.lfilter(num, den, u), 20, 102)
+    oe = OutputErrorPSO(4, 4, 0, dt=TS, seed=2).fit(u, y)
+    err, true = match(oe.model_.poles(), g.poles())
+    assert np.all(err[np.abs(true) > 0.5] < 0.02)
+    assert oe.cost_ <= oe_cost(den[1:], num[:4], 0, u, y)
+    plain = OutputErrorPSO(4, 4, 0, dt=TS, seed=2, parametrization="poly", init=None,
+                           polish=False).fit(u, y)
+    assert plain.result_.nit == 100 and plain.result_.nfev == 500 * 101
+    assert plain.cost_ > oe.cost_
