@@ -142,3 +142,69 @@ def test_sigint_to_a_running_process_goes_safe_and_writes_summary(tmp_path, pid_
     s = json.loads((tmp_path / "sig.summary.json").read_text())
     assert s["exit_reason"] == "interrupt" and s["fault"]["name"] == "interrupt"
     assert read_log(log)["t"].size == s["samples"]
+
+
+def test_hil_run_on_an_ni_card_through_a_fake_task(tmp_path, pid_json, capsys, monkeypatch):
+    """`--rig nidaqmx:...` end to end with nidaqmx.Task replaced by a fake card whose AI
+    reads a potentiometer that follows the valve (no NI hardware on this machine)."""
+    import nidaqmx
+
+    class Chans:
+        def __init__(self, task):
+            self.task = task
+
+        def add_ai_voltage_chan(self, chan, **kw):
+            self.task.chans.append(chan)
+
+        add_ao_voltage_chan = add_ai_voltage_chan
+
+    class Timing:
+        def cfg_samp_clk_timing(self, rate, **kw):
+            raise RuntimeError("no HW-timed single point on this fake")
+
+    volts = [5.0]  # 5 V on the potentiometer = 4 cm with the calibration below
+    writes = []
+
+    class FakeTask:
+        def __init__(self, name=""):
+            self.chans = []
+            self.ai_channels = self.ao_channels = Chans(self)
+            self.timing = Timing()
+
+        def start(self):
+            pass
+
+        def stop(self):
+            pass
+
+        def close(self):
+            pass
+
+        def read(self, timeout=10.0):
+            return volts[0]
+
+        def write(self, v):
+            writes.append(v)
+            volts[0] += 0.001 * (v - 5.0)
+
+    monkeypatch.setattr(nidaqmx, "Task", FakeTask)
+    cfg = tmp_path / "s.json"
+    cfg.write_text(json.dumps({"frozen_time": 0.0, "max_missed": 10**6}))
+    rc = main(["hil", "run", "--rig", "nidaqmx:Dev1/ai0,Dev1/ao0", "--controller",
+               str(pid_json), "--profile", "step", "--duration", "0.3", "--calibration",
+               "1.0,-1.0,0,10", "--safety", str(cfg), "--log", str(tmp_path / "ni.csv"),
+               "--no-status"])
+    assert rc == 0, capsys.readouterr()
+    cols = read_log(tmp_path / "ni.csv")
+    assert cols["y"][0] == pytest.approx(4.0)  # 5 V * 1.0 - 1.0
+    assert writes[0] == 5.0 and writes[-1] == 5.0  # centred first and last
+    assert all(0.0 <= w <= 10.0 for w in writes)
+
+
+@pytest.mark.parametrize("cal", ["1", "0,1", "a,b", "1,0,5,2"])
+def test_bad_calibration_is_a_user_error(cal, pid_json, capsys):
+    rc = main(["hil", "run", "--rig", "nidaqmx:Dev1/ai0,Dev1/ao0", "--controller",
+               str(pid_json), "--calibration", cal])
+    assert rc == 2 and "--calibration" in _one_line(capsys.readouterr().err)
+    rc = main(["hil", "run", "--controller", str(pid_json), "--calibration", "1,0"])
+    assert rc == 2 and "virtual rig" in _one_line(capsys.readouterr().err)

@@ -9,6 +9,7 @@ run off-line and prints seed 001 Table 5.7 for both.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -41,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="SCHED_FIFO, pinned CPU, GC off (warns where not permitted)")
     r.add_argument("--fast", action="store_true",
                    help="virtual rig only: lockstep, simulated clock, as fast as possible")
+    r.add_argument("--calibration", metavar="GAIN,OFFSET[,VMIN,VMAX]", default=None,
+                   help="sensor volts -> cm of a udp/nidaqmx rig, cm = GAIN V + OFFSET, "
+                   "readings outside [VMIN, VMAX] V are a sensor fault (default: the seed "
+                   "001 rig's potentiometer, RIG_CALIBRATION)")
     r.add_argument("--seed", type=int, default=0,
                    help="virtual rig sensor-noise seed (default 0)")
     r.add_argument("--log", default="run.csv", help="log file, .csv or .parquet (default "
@@ -88,6 +93,22 @@ def _parse_ident(spec: str, dt: float, forgetting: float):
     na, nb = orders[:2]
     nk = orders[2] if len(orders) == 3 else 1
     return RLS(na, nb, nk, forgetting, dt=dt)
+
+
+def _parse_calibration(spec: str):
+    from servotune.hil.io.base import Calibration
+
+    try:
+        vals = [float(x) for x in spec.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 4) or not all(map(math.isfinite, vals)) or vals[0] == 0:
+        raise ValueError(f"--calibration: expected GAIN,OFFSET or GAIN,OFFSET,VMIN,VMAX "
+                         f"(numbers, GAIN != 0), got {spec!r}")
+    if len(vals) == 4 and vals[2] >= vals[3]:
+        raise ValueError(f"--calibration: expected VMIN < VMAX, got {spec!r}")
+    lo, hi = (vals[2], vals[3]) if len(vals) == 4 else (-10.0, 10.0)
+    return Calibration(gain=vals[0], offset=vals[1], v_min=lo, v_max=hi, unit="cm")
 
 
 def _status_printer(stream):
@@ -148,6 +169,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         except json.JSONDecodeError as e:
             raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
     kw = {}
+    if args.calibration and kind == "virtual":
+        raise ValueError("--calibration: the virtual rig has its own (RIG_CALIBRATION)")
+    if kind != "virtual":
+        from servotune.models.pneumatic import RIG_CALIBRATION
+
+        kw["calibration"] = (_parse_calibration(args.calibration) if args.calibration
+                             else RIG_CALIBRATION)
     if kind == "virtual":
         # the virtual piston starts where the profile starts (a real rig is positioned by
         # hand or by its own homing before a run)
