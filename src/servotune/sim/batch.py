@@ -1,10 +1,15 @@
 """Batched closed-loop kernels: a whole swarm of PID / cascade controllers in one call.
 
-The per-sample loop of :func:`servotune.sim.loop.simulate` is run by numba over particles
-(``prange``), with the PID arithmetic of ``controllers/pid.py`` inlined and the same exact
+The per-sample loop of :func:`servotune.sim.loop.simulate` is run by numba over particles,
+with the PID arithmetic of ``controllers/pid.py`` inlined and the same exact
 solution of the feedthrough algebraic loop, so both paths agree to 1e-9 (tests). The kernel
 streams the criteria features (ISE, IAE, ITAE, ITSE, effort, extrema, settling and rise
 indices) instead of storing traces, unless ``record=True``.
+
+The kernels are serial on purpose: one swarm iteration is a few milliseconds of work, and
+numba's threads cost more than they save once the machine is shared (measured on the 2-core
+build machine under load: 1000 iterations of 200 particles in 3.6 s serial, 12.7 s with
+OpenMP threads). Run independent tunings in separate processes to use more cores.
 
 Only SISO-input LTI plants (discretized with :func:`servotune.sim.loop.discrete_ss`) go
 through the kernels; nonlinear plants use the object path.
@@ -176,7 +181,7 @@ def _features_diverged(f):
     f[10] = 1.0
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
 def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limit, record, Y,
                 U, F):
     n = r.shape[0]
@@ -184,7 +189,7 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
     npart = gains.shape[0]
     d0 = D[0, 0]
     feed = d0 != 0.0
-    for p in nb.prange(npart):
+    for p in range(npart):
         f = F[p]
         _features_init(f)
         if skip[p]:
@@ -254,7 +259,7 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
                 x[i] = xn[i]
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
 def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i, band,
                     skip, w, limit, record, Y, U, F):
     n = r.shape[0]
@@ -265,7 +270,7 @@ def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r
     feed = d0 != 0.0 or d1 != 0.0
     # d vel / d pos of the velocity filter, for the Newton slope
     gv = 1.0 / dt if nv < 0.0 else nv / (1.0 + nv * dt)
-    for p in nb.prange(npart):
+    for p in range(npart):
         f = F[p]
         _features_init(f)
         if skip[p]:

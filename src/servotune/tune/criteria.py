@@ -418,9 +418,9 @@ def schur_stable(polys: np.ndarray) -> np.ndarray:
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
 def _ms_rows(num, den, gz, z, out):
-    for p in nb.prange(num.shape[0]):
+    for p in range(num.shape[0]):
         worst = 0.0
         for k in range(z.size):
             a = 0j
