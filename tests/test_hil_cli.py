@@ -62,13 +62,17 @@ def test_hil_run_fast_writes_log_summary_and_rls_model(tmp_path, pid_json, capsy
 def test_hil_run_realtime_short_with_status_and_parquet(tmp_path, pid_json, capsys):
     log = tmp_path / "rt.parquet"
     rc = main(["hil", "run", "--controller", str(pid_json), "--profile", "step",
-               "--duration", "0.6", "--log", str(log), "--status", "--plot",
+               "--duration", "0.6", "--log", str(log), "--status", "--realtime", "--plot",
                str(tmp_path / "rt.png")])
     cap = capsys.readouterr()
     assert rc in (0, 3), cap.err  # 3 only if an overloaded machine trips the overrun path
     assert "t " in cap.err and " us" in cap.err  # live status lines
     assert read_log(log)["t"].size > 0
     assert (tmp_path / "rt.png").stat().st_size > 0
+    rt = json.loads((tmp_path / "rt.summary.json").read_text())["realtime"]
+    # granted (root) or refused with a warning (unprivileged CI); either way it ran
+    assert rt["requested"] and (rt["sched_fifo"] or "SCHED_FIFO" in " ".join(rt["warnings"]))
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
 @pytest.mark.parametrize("argv,needle", [

@@ -27,7 +27,8 @@ then the work that may use the slack of the period: log row, on-line identificat
 status line. The clocks and the overrun policy (skip missed ticks and count them) are in
 :mod:`servotune.hil.clock`; the fault paths in :mod:`servotune.hil.safety`. On every exit
 -- end of the profile, a fault, Ctrl-C, SIGTERM, an exception -- the backend is driven to
-its safe state, the log is flushed and closed and the summary JSON written.
+its safe state, the log (when one is asked for) is flushed and closed and the summary JSON
+written next to it.
 """
 
 from __future__ import annotations
