@@ -409,6 +409,9 @@ def _stage_ident_oe(s: _Study) -> None:
                     "stages": [{"name": st.name, "cost": st.cost, "fit_percent": st.fit_percent,
                                 "elapsed_s": st.elapsed} for st in est.stages_]}
     num["cost_eq_3_1"] = float(est.cost_)
+    s.compare("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
+              int(est.result_.nit), "swarm started from the SRIV estimate; early stop when "
+              "the best cost stalls")
     s.numbers["oe"] = num
     s.data["oe"] = est.model_
     s.data["oe_history"] = np.asarray(est.result_.history, float)
@@ -732,6 +735,24 @@ def _stage_tune_cascade(s: _Study) -> None:
     s.compare("cascade ITAE, sequential vs simultaneous", None,
               [results["sequential"].value, results["simultaneous"].value],
               f"the seed tunes sequentially only; {best_mode} wins here")
+    s.compare("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
+              PUBLISHED["table_5_5"]["iterations"],
+              [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
+               results["simultaneous"].swarm.nit], "early stop when the best cost stalls")
+    from servotune.report.figures import plot_convergence
+
+    hist = {}
+    if "pid_result" in s.data:
+        hist["single PID"] = s.data["pid_result"].swarm.history
+    hist["cascade, sequential (outer stage)"] = results["sequential"].swarm.history
+    hist["cascade, simultaneous"] = results["simultaneous"].swarm.history
+    hist = {k: np.asarray(v, float) for k, v in hist.items()
+            if np.any(np.isfinite(np.asarray(v, float)))}
+    if hist:
+        s.fig(plot_convergence(hist, title="PSO tuning: best ITAE (penalized) per iteration",
+                               ylabel="best cost"), "pso_convergence_tuning",
+              "Convergence of the tuning swarms (best penalized ITAE per iteration); the seed "
+              "prints its budgets (Tables 5.3, 5.5), not the convergence.")
     _sim_figures(s, "cascade", best.controller, G, f"cascaded PID ({best_mode})",
                  ("5.17", "5.18"))
 
@@ -862,10 +883,14 @@ def _stage_loop(s: _Study) -> None:
                                   position=float(r[0]) / 100.0)
                 # real-time scheduling where permitted (the runner warns otherwise): on a
                 # shared 2-core machine a plain sleep loop misses deadlines in bursts
-                res = runner.run(ctrl, io, r, rate_hz=1000.0, duration=dur, disturbance=d,
-                                 log=log_path, realtime_mode=True,
-                                 info={"study": "pneumatic", "case": case,
-                                       "controller_file": f"{ckey}.json"})
+                with warnings.catch_warnings():
+                    # a refused SCHED_FIFO is recorded in the run's realtime status and
+                    # reported once below, not warned ten times
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    res = runner.run(ctrl, io, r, rate_hz=1000.0, duration=dur,
+                                     disturbance=d, log=log_path, realtime_mode=True,
+                                     info={"study": "pneumatic", "case": case,
+                                           "controller_file": f"{ckey}.json"})
                 if res.exit_reason in ("interrupt", "terminate"):
                     raise KeyboardInterrupt
                 if res.fault is None or res.fault.name != "overrun":
@@ -893,6 +918,9 @@ def _stage_loop(s: _Study) -> None:
                     f"{st['lateness_us']['p99']:.0f} us, misses {res.missed}")
             _loop_figure(s, ckey, case, res, cmp_lin.y_sim)
     faults = [k for k, v in runs.items() if v["fault"]]
+    refused = sorted({w for v in runs.values() for w in v["realtime"].get("warnings", ())})
+    if refused:
+        s.notes.append("Real-time loop: " + "; ".join(refused) + ".")
     n_retry = sum(len(v["overrun_retries"]) for v in runs.values())
     if n_retry:
         s.notes.append(f"{n_retry} real-time loop run(s) stopped by the overrun fault (10 "
