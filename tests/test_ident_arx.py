@@ -167,3 +167,11 @@ def test_unfitted_and_bad_rls_options():
         RLS(1, 1, p0=0)
     with pytest.raises(ValueError, match="dt"):
         ARX(1, 1, dt=0)
+
+
+def test_fir_special_case_na_zero():
+    u = np.random.default_rng(0).standard_normal(500)
+    y = sig.lfilter([0, 0.5, 0.2], [1], u)
+    np.testing.assert_allclose(ARX(0, 2, 1).fit(u, y).params_, [0.5, 0.2], atol=1e-12)
+    np.testing.assert_allclose(RLS(0, 2, 1, p0=1e12).fit(u, y).params_, [0.5, 0.2], atol=1e-9)
+    assert ARX(0, 2, 1).fit(u, y).model_.poles().size == 2  # two poles at z = 0

@@ -251,6 +251,7 @@ class ValidationReport:
         ax01.set_ylabel("|G| (dB)", color="C0")
         ax01b = ax01.twinx()
         ax01b.semilogx(w, np.degrees(np.unwrap(np.asarray(ph).ravel())), "C2")
+        ax01b.axhline(-180.0, color="C2", lw=0.5, ls="--")
         ax01b.set_ylabel("phase (deg)", color="C2")
         for wx, style in ((self.wg, "C3:"), (self.wp, "C1:")):
             if np.isfinite(wx) and wx > 0:
