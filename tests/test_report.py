@@ -88,7 +88,8 @@ def test_failed_and_unavailable_sections(tmp_path):
     (0.00062219, "0.00062219"), (5.9563e-5, "5.9563e-05"),
     (float("inf"), "inf"), (float("nan"), "nan"), ([1.5, 2], "1.5, 2"), ("abc", "abc"),
     ([[1.0, 2.0], [1.0, -2.0]], "1 + 2i, 1 - 2i"), (np.float64(2.5), "2.5"), (1 + 0j, "1"),
-    ({"kp": 1.5}, "kp=1.5"),
+    ({"kp": 1.5}, "kp=1.5"), (np.array([1.0, 2.5]), "1, 2.5"),
+    (np.array([0.5 + 1j, 0.5 - 1j]), "0.5 + 1i, 0.5 - 1i"),
 ])
 def test_format_value(value, text):
     assert format_value(value) == text

@@ -70,6 +70,8 @@ def format_value(v: Any) -> str:
         return f"{v:.5g}"
     if isinstance(v, complex):
         return _complex(v.real, v.imag)
+    if hasattr(v, "tolist") and getattr(v, "ndim", 0) > 0:  # numpy array
+        return format_value(v.tolist())
     if isinstance(v, Mapping):
         return ", ".join(f"{k}={format_value(x)}" for k, x in v.items())
     if isinstance(v, Sequence) and not isinstance(v, str):
