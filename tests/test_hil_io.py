@@ -209,16 +209,18 @@ def test_runner_closes_the_loop_through_the_fake_card(fake_daq):
     bench plant from 5.2 cm to the 6.0 cm set point through the scaling both ways."""
     fake_daq.refuse_hw = True
     b = NIDAQmxBackend("Dev1/ai0", "Dev1/ao0", calibration=CAL, task_factory=fake_daq)
-    res = run(PI(), b, np.full(301, 6.0), safety=SafetyConfig(frozen_time=0.0))
+    res = run(PI(), b, np.full(301, 6.0),
+              safety=SafetyConfig(frozen_time=0.0, max_missed=10**6))
     assert res.exit_reason == "completed", res.fault
     assert res.y[0] == pytest.approx(5.2)
-    # in cm, y+ = y + 1.2 * 0.001 * u per tick: compare with the same recursion
+    # in cm, y+ = y + 1.2 * 0.001 * u per executed tick (the bench plant moves per write,
+    # so skipped ticks on a loaded machine do not change this): the same recursion
     y, i = 5.2, 0.0
     for _ in range(res.samples - 1):
         e = 6.0 - y
         i += 5.0 * DT * e
         y += 1.2e-3 * min(max(4.0 * e + i, -5.0), 5.0)
-    assert res.y[-1] == pytest.approx(y, abs=1e-9) if res.missed == 0 else True
+    assert res.y[-1] == pytest.approx(y, abs=1e-9)
     assert abs(res.y[-1] - 6.0) < abs(res.y[0] - 6.0)
     ao = fake_daq.registry[0]
     assert ao.writes[-1] == 5.0 and ao.closed

@@ -274,12 +274,18 @@ def test_virtual_rig_defaults_to_pneumatic_rig_and_realtime_catch_up():
     assert isinstance(rig.plant, PneumaticRig) and rig.calibration == RIG_CALIBRATION
     assert rig.mode == "realtime" and rig.safe_volts == 5.0
     with rig:
+        a = time.perf_counter()
         y0 = rig.read()
+        b = time.perf_counter()
         assert y0.shape == (1,) and y0[0] == pytest.approx(5.0, abs=0.05)
         time.sleep(0.02)
+        c = time.perf_counter()
         rig.read()
-        # ~20 periods passed on the wall clock: the model caught up with the held command
-        assert 15 <= rig.steps <= 60
+        d = time.perf_counter()
+        # the model caught up with the wall clock (rounded to whole periods), holding the
+        # last command
+        assert int((c - b) / DT + 0.5) <= rig.steps <= int((d - a) / DT + 0.5) + 1
+        assert rig.steps >= 19
 
 
 @pytest.mark.parametrize("profile", ["step", "speed", "multi-speed"])

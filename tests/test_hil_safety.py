@@ -234,7 +234,8 @@ def test_real_overrun_on_the_wall_clock():
     io = VirtualRig(Integrator(), CAL, mode="realtime")
     res = run(P(hook=stall), io, np.full(200, 5.0), safety=NO_LIMITS)
     assert res.fault is not None and res.fault.name == "overrun"
-    assert res.missed >= 10 and res.samples == 21
+    # tick 20 at the latest (an overloaded machine may trip it earlier, which is correct)
+    assert res.missed >= 10 and res.samples <= 21
 
 
 @pytest.mark.parametrize("sig,reason,code", [(signal.SIGINT, "interrupt", 130),
