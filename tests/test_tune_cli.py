@@ -49,6 +49,13 @@ def test_tune_cascade_both_reports_winner(tmp_path, plant_file, capsys):
     assert json.loads(out.read_text())["mode"] in ("sequential", "simultaneous")
 
 
+def test_tune_pid_with_load_disturbance(tmp_path, plant_file):
+    out = tmp_path / "pid.json"
+    assert main(["tune", "pid", "--plant", plant_file, "--particles", "10", "--iterations",
+                 "10", "--seed", "1", "--load", "0.5@1.0", "--quiet", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["stable"]
+
+
 def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
     js = tmp_path / "table.json"
     rc = main(["tune", "rules", "--plant", plant_file, "--seed-gains", "--no-pso",
@@ -67,6 +74,7 @@ def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
      "criterion"),
     (["tune", "pid", "--plant", "{plant}", "--ms-max", "abc", "--out", "x.json"], "ms-max"),
     (["tune", "cascade", "--plant", "{plant}", "--mode", "x", "--out", "x.json"], "mode"),
+    (["tune", "pid", "--plant", "{plant}", "--load", "big", "--out", "x.json"], "--load"),
 ])
 def test_user_errors_are_one_line(argv, msg, plant_file, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -27,6 +27,23 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--umin", type=float, default=-5.0, help="valve limit, V (default -5)")
     p.add_argument("--umax", type=float, default=5.0, help="valve limit, V (default 5)")
     p.add_argument("--dt", type=float, default=None, help="period for a continuous plant (s)")
+    p.add_argument("--load", default=None, metavar="VOLTS[@T0]",
+                   help="load disturbance step at the plant input during tuning, e.g. 0.5@1.0")
+
+
+def _load_disturbance(args, dt: float):
+    """``--load 0.5@1.0`` -> a step of 0.5 V from t = 1.0 s over the horizon (None if unset)."""
+    if not args.load:
+        return None
+    from servotune.signals import load_step, time_vector
+
+    amp, _, t0 = args.load.partition("@")
+    try:
+        amp_v = float(amp)
+        t0_v = float(t0) if t0 else 0.5 * args.t_end
+    except ValueError:
+        raise ValueError(f"--load: expected VOLTS[@T0], got {args.load!r}") from None
+    return load_step(time_vector(args.t_end, dt), amp_v, t0_v)
 
 
 def _swarm_opts(p: argparse.ArgumentParser, particles: int, iterations: int) -> None:
@@ -92,6 +109,14 @@ def _load(args):
     return load_plant(args.plant)
 
 
+def _period(plant, args) -> float:
+    if plant.isdtime(strict=True):
+        return float(plant.dt)
+    if args.dt is None:
+        raise ValueError("--dt: a continuous plant needs the controller period")
+    return args.dt
+
+
 def _save_plot(fig, path: str) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -116,10 +141,13 @@ def _finish(args, res, *, show: bool = True) -> int:
 def run_pid(args: argparse.Namespace) -> int:
     from servotune.tune.pid import tune_pid
 
-    res = tune_pid(_load(args), args.reference, criterion=args.criterion, t_end=args.t_end,
+    plant = _load(args)
+    dl = _load_disturbance(args, _period(plant, args))
+    res = tune_pid(plant, args.reference, criterion=args.criterion, t_end=args.t_end,
                    dt=args.dt, bounds=args.bounds, umin=args.umin, umax=args.umax,
                    ms_max=args.ms_max, n=args.n, n_particles=args.particles,
-                   max_iter=args.iterations, patience=args.patience or None, seed=args.seed)
+                   max_iter=args.iterations, patience=args.patience or None, seed=args.seed,
+                   load_disturbance=dl)
     return _finish(args, res)
 
 
@@ -127,6 +155,7 @@ def run_cascade(args: argparse.Namespace) -> int:
     from servotune.tune.pid import tune_cascade
 
     plant = _load(args)
+    dl = _load_disturbance(args, _period(plant, args))
     modes = ["sequential", "simultaneous"] if args.mode == "both" else [args.mode]
     results = {}
     for mode in modes:
@@ -135,7 +164,7 @@ def run_cascade(args: argparse.Namespace) -> int:
             dt=args.dt, bounds_outer=args.bounds_outer, bounds_inner=args.bounds_inner,
             umin=args.umin, umax=args.umax, vmax=args.vmax, velocity=args.velocity, nv=args.nv,
             ms_max=args.ms_max, n_particles=args.particles, max_iter=args.iterations,
-            patience=args.patience or None, seed=args.seed)
+            patience=args.patience or None, seed=args.seed, load_disturbance=dl)
     if len(results) == 1:
         return _finish(args, results[modes[0]])
     # the winner: stable and feasible first, then the lower criterion value
@@ -158,14 +187,16 @@ def run_rules(args: argparse.Namespace) -> int:
     from servotune.tune.rules import SEED001_GAINS, compare
 
     plant = _load(args)
+    dl = _load_disturbance(args, _period(plant, args))
     tuned = None
     if not args.no_pso:
         tuned = tune_pid(plant, args.reference, criterion=args.criterion, t_end=args.t_end,
                          dt=args.dt, umin=args.umin, umax=args.umax, ms_max=args.ms_max,
-                         seed=args.seed)
+                         seed=args.seed, load_disturbance=dl)
     table = compare(plant, reference=args.reference, t_end=args.t_end,
                     criterion=args.criterion, umin=args.umin, umax=args.umax, dt=args.dt,
-                    extra=SEED001_GAINS if args.seed_gains else None, tuned=tuned)
+                    extra=SEED001_GAINS if args.seed_gains else None, tuned=tuned,
+                    load_disturbance=dl)
     print(table.summary())
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

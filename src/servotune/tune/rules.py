@@ -337,7 +337,8 @@ class Comparison:
 def compare(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
             criterion: Any = "itae", umin: float | None = -5.0, umax: float | None = 5.0,
             n: float | None = None, extra: dict[str, tuple[float, float, float]] | None = None,
-            tuned=None, relay: dict | None = None, dt: float | None = None) -> Comparison:
+            tuned=None, relay: dict | None = None, dt: float | None = None,
+            load_disturbance: Any = None) -> Comparison:
     """Tune ``plant`` by every rule and evaluate all of them, plus ``extra`` gains and a
     ``tuned`` :class:`~servotune.tune.pid.TuningResult`, in one table.
 
@@ -345,7 +346,8 @@ def compare(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
     anti-windup, derivative filter ``n``) simulated along ``reference``; the criterion,
     overshoot and 2 % settling time of that run; Ms, GM, PM of the linear loop. A row whose
     linear closed loop is unstable is kept and marked UNSTABLE (its saturated response may
-    look bounded: it is a limit cycle, not a controller).
+    look bounded: it is a limit cycle, not a controller). ``load_disturbance`` (volts at the
+    plant input, per sample) is present in every run.
     """
     from servotune.tune.pid import _reference
 
@@ -388,7 +390,7 @@ def compare(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
                                       math.inf, math.nan, math.nan, math.inf, math.inf, note))
             continue
         pid = PID(*g, dt=ts, n=n, umin=umin, umax=umax)
-        sim = simulate(pid, G, r, label=label)
+        sim = simulate(pid, G, r, label=label, load_disturbance=load_disturbance)
         perf = cr.performance(sim)
         rob = cr.robustness(pid, G)
         sims[label] = sim
