@@ -54,7 +54,9 @@ NK = 1
 VALIDATE_FRACTION = 0.3
 #: a loop run stopped by the overrun fault (the machine was late, not the controller) is run
 #: again this many times; every attempt's fault is kept in the results
-LOOP_RETRIES = 2
+LOOP_RETRIES = 3
+#: seconds to wait before such a repeat
+LOOP_RETRY_PAUSE = 0.5
 #: "small disturbance" of seed 001 Figs. 5.22, 5.26, 5.31, 5.33 (no size given): a load
 #: step of 0.5 V at the valve (10 % of its half range) during the run
 DISTURBANCE_V = 0.5
@@ -898,6 +900,7 @@ def _stage_loop(s: _Study) -> None:
                 # the safety layer did its job; the machine, not the controller, was late
                 retried.append(res.fault.to_dict())
                 s.log(f"    {ckey} {case}: {res.fault}; running it again")
+                time.sleep(LOOP_RETRY_PAUSE)  # let a burst of load on the machine pass
             k += 1
             st = res.stats()
             cols = {"t": res.t, "r": res.r, "y": res.y, "u": res.u, "d": res.d}
