@@ -212,3 +212,16 @@ def test_bad_calibration_is_a_user_error(cal, pid_json, capsys):
     assert rc == 2 and "--calibration" in _one_line(capsys.readouterr().err)
     rc = main(["hil", "run", "--controller", str(pid_json), "--calibration", "1,0"])
     assert rc == 2 and "virtual rig" in _one_line(capsys.readouterr().err)
+
+
+def test_realtime_refused_is_a_one_line_warning(tmp_path, pid_json, capsys, monkeypatch):
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    rc = main(["hil", "run", "--fast", "--controller", str(pid_json), "--duration", "0.2",
+               "--realtime", "--log", str(tmp_path / "w.csv"), "--no-status"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    lines = [ln for ln in err.splitlines() if "SCHED_FIFO" in ln]
+    assert len(lines) == 1 and lines[0].startswith("servotune: warning: --realtime:")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import warnings
 from pathlib import Path
 
 PROFILES = ("step", "ramp", "speed", "multi-speed")
@@ -111,6 +112,10 @@ def _parse_calibration(spec: str):
     return Calibration(gain=vals[0], offset=vals[1], v_min=lo, v_max=hi, unit="cm")
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"servotune: warning: {message}", file=sys.stderr, flush=True)
+
+
 def _status_printer(stream):
     tty = stream.isatty()
 
@@ -191,10 +196,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             "reference_file": args.reference, "controller_file": str(args.controller)}
     if kind == "virtual":
         info.update(rig_seed=args.seed, rig_mode=kw["mode"], rig_position_m=kw["position"])
-    result = run(controller, io, reference, rate_hz=rate, duration=duration, safety=safety,
-                 log=args.log, online_ident=ident, disturbance=args.disturbance,
-                 realtime_mode=args.realtime,
-                 status=_status_printer(sys.stderr) if show else None, info=info)
+    with warnings.catch_warnings():
+        # "--realtime: SCHED_FIFO not granted ..." as one line, when it happens
+        warnings.showwarning = _one_line_warning
+        result = run(controller, io, reference, rate_hz=rate, duration=duration,
+                     safety=safety, log=args.log, online_ident=ident,
+                     disturbance=args.disturbance, realtime_mode=args.realtime,
+                     status=_status_printer(sys.stderr) if show else None, info=info)
     if show and sys.stderr.isatty():
         sys.stderr.write("\n")
     print(result.summary())
