@@ -225,3 +225,23 @@ def test_realtime_refused_is_a_one_line_warning(tmp_path, pid_json, capsys, monk
     assert rc == 0
     lines = [ln for ln in err.splitlines() if "SCHED_FIFO" in ln]
     assert len(lines) == 1 and lines[0].startswith("servotune: warning: --realtime:")
+
+
+def test_reference_from_a_csv_file(tmp_path, pid_json, capsys):
+    t = np.arange(0, 1.0001, 0.01)
+    r = 5.0 + 0.5 * (t >= 0.3)
+    ref = tmp_path / "ref.csv"
+    ref.write_text("t,r\n" + "".join(f"{a},{b}\n" for a, b in zip(t, r, strict=True)))
+    rc = main(["hil", "run", "--fast", "--controller", str(pid_json), "--reference", str(ref),
+               "--log", str(tmp_path / "ref_run.csv"), "--no-status"])
+    assert rc == 0, capsys.readouterr().err
+    cols = read_log(tmp_path / "ref_run.csv")
+    assert cols["t"].size == 1001  # interpolated onto the 1 kHz grid, duration from the file
+    np.testing.assert_allclose(cols["r"], np.interp(cols["t"], t, r))
+    s = json.loads((tmp_path / "ref_run.summary.json").read_text())
+    assert s["reference_file"] == str(ref) and s["profile"] is None
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,pos\n0,1\n1,2\n")
+    assert main(["hil", "run", "--fast", "--controller", str(pid_json), "--reference",
+                 str(bad)]) == 2
+    assert "columns t and r" in _one_line(capsys.readouterr().err)
