@@ -201,7 +201,7 @@ class RunResult:
             lines.append(f"  on-line RLS model {self.ident_path}")
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Any:
         """Figure: reference and position, command, lateness histogram."""
         import matplotlib.pyplot as plt
 
@@ -676,7 +676,7 @@ class Comparison:
         return {"plant": self.plant, "run": self.stats_run, "sim": self.stats_sim,
                 "max_abs_dy": self.max_abs_dy, "rms_dy": self.rms_dy}
 
-    def plot(self):
+    def plot(self) -> Any:
         import matplotlib.pyplot as plt
 
         fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
