@@ -139,3 +139,11 @@ def test_cascade_with_measured_velocity_channel():
     assert res.simulation.y.shape[1] == 2
     with pytest.raises(ValueError, match="position, velocity"):
         tune_cascade(G, velocity="measured", max_iter=1)
+
+
+def test_default_budget_is_the_seeds_with_early_stop(seed_case):
+    perf, _ = seed_case
+    res = tune_pid(G, seed=0)          # 200 x 5000 (seed 001 Table 5.3), patience 200
+    assert res.swarm.nit < 5000 and "over 200 iterations" in res.swarm.message
+    assert res.swarm.nfev == 200 * (res.swarm.nit + 1)
+    assert res.feasible and res.value < perf.itae / 1000 and res.settling_time < 0.05
