@@ -195,3 +195,18 @@ def test_simresult_plot_and_summary():
     fig = res.plot()
     assert len(fig.axes) == 3
     assert "ITAE" in res.summary()
+
+
+def test_mimo_feedthrough_with_lti_controller_matches_python_control():
+    from servotune.controllers import LTIController
+
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    plant = ct.ss(A, 0.1 * np.eye(2), np.eye(2), [[0.01, 0.0], [0.002, 0.02]], DT)
+    K = ct.ss([[1.0]], [[0.001, 0.001]], [[1.0], [0.5]], [[2.0, 0.1], [0.1, 1.5]], DT)
+    r = np.zeros((500, 2))
+    r[:, 0] = 1.0
+    # no peek(): the loop is solved on copies of the controller (Newton, FD Jacobian)
+    res = simulate(LTIController.from_system(K), plant, r)
+    ref = ct.forced_response(ct.feedback(plant * K, np.eye(2)), res.t, r.T).outputs.T
+    np.testing.assert_allclose(res.y, ref, atol=1e-12)
+    assert res.e.shape == (500, 2)
