@@ -131,74 +131,119 @@ def _ref_slope(kp, kit, beta, cfg):
     return kp * cfg[0] + kit + beta * cfg[1]
 
 
-@nb.njit(cache=True)
-def _features_update(f, k, dt, r_k, y_k, u_k, r_f, r_i, band):
-    e = r_k - y_k
-    tk = k * dt
-    f[0] += e * e * dt
-    f[1] += abs(e) * dt
-    f[2] += tk * abs(e) * dt
-    f[3] += tk * e * e * dt
-    f[4] += u_k * u_k * dt
-    if y_k > f[5]:
-        f[5] = y_k
-    if y_k < f[6]:
-        f[6] = y_k
-    amp = r_f - r_i
-    if abs(y_k - r_f) > band * abs(amp):
-        f[7] = k
-    if amp != 0.0:
-        frac = (y_k - r_i) / amp
-        if f[8] < 0 and frac >= 0.1:
-            f[8] = k
-        if f[9] < 0 and frac >= 0.9:
-            f[9] = k
+@nb.njit(cache=True, inline="always")
+def _acc(a, k, t_k, e, y, u, r_f, r_i, band_abs, amp):
+    """Add sample ``k`` to the running features ``a`` (a local tuple, kept in registers).
+
+    ``a = (ise, iae, itae, itse, effort, ymax, ymin, k_settle, k10, k90)`` with the sums not
+    yet multiplied by ``dt``.
+    """
+    s0, s1, s2, s3, s4, ymax, ymin, ks, k10, k90 = a
+    ae = abs(e)
+    e2 = e * e
+    s0 += e2
+    s1 += ae
+    s2 += t_k * ae
+    s3 += t_k * e2
+    s4 += u * u
+    if y > ymax:
+        ymax = y
+    if y < ymin:
+        ymin = y
+    if abs(y - r_f) > band_abs:
+        ks = k
+    if amp != 0.0 and (k10 < 0.0 or k90 < 0.0):
+        frac = (y - r_i) / amp
+        if k10 < 0.0 and frac >= 0.1:
+            k10 = k
+        if k90 < 0.0 and frac >= 0.9:
+            k90 = k
+    return (s0, s1, s2, s3, s4, ymax, ymin, ks, k10, k90)
 
 
 @nb.njit(cache=True, inline="always")
-def _over_limit(f, w, limit):
-    """Weighted monotone criterion already above ``limit``: the run cannot win any more."""
-    if limit == np.inf:
-        return False
-    return w[0] * f[0] + w[1] * f[1] + w[2] * f[2] + w[3] * f[3] + w[4] * f[4] > limit
+def _acc_init():
+    return (0.0, 0.0, 0.0, 0.0, 0.0, -np.inf, np.inf, -1.0, -1.0, -1.0)
+
+
+@nb.njit(cache=True, inline="always")
+def _over(a, w, limit_sum):
+    """Weighted monotone criterion (sums without dt) above ``limit / dt``."""
+    return w[0] * a[0] + w[1] * a[1] + w[2] * a[2] + w[3] * a[3] + w[4] * a[4] > limit_sum
 
 
 @nb.njit(cache=True)
-def _features_init(f):
-    f[:] = 0.0
-    f[5] = -np.inf
-    f[6] = np.inf
-    f[7] = -1.0
-    f[8] = -1.0
-    f[9] = -1.0
+def _store(f, a, dt, diverged, pruned):
+    if diverged:
+        for j in range(5):
+            f[j] = np.inf
+        f[5] = a[5]
+        f[6] = a[6]
+        f[7] = np.inf
+        f[8] = a[8]
+        f[9] = a[9]
+        f[10] = 1.0
+        f[11] = 0.0
+        return
+    for j in range(5):
+        f[j] = a[j] * dt
+    for j in range(5, 10):
+        f[j] = a[j]
+    f[10] = 0.0
+    f[11] = 1.0 if pruned else 0.0
 
 
 @nb.njit(cache=True)
 def _features_diverged(f):
     for j in range(5):
         f[j] = np.inf
+    f[5] = -np.inf
+    f[6] = np.inf
     f[7] = np.inf
+    f[8] = -1.0
+    f[9] = -1.0
     f[10] = 1.0
+    f[11] = 0.0
+
+
+@nb.njit(cache=True, inline="always")
+def _df2t(s, b, a, u, y):
+    """Plant state update, transposed direct form II of ``b(z)/a(z)`` (``a[0] = 1``):
+    ``y_k = s_0 + b_0 u_k``; ``s_i <- s_{i+1} + b_{i+1} u_k - a_{i+1} y_k``.
+
+    O(order) per sample (a dense state-space update is O(order^2) and three times slower
+    here); the outputs equal the state-space recursion of the object path to rounding.
+    """
+    n = a.size - 1
+    for i in range(n - 1):
+        s[i] = s[i + 1] + b[i + 1] * u - a[i + 1] * y
+    if n > 0:
+        s[n - 1] = b[n] * u - a[n] * y
 
 
 @nb.njit(cache=True)
-def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limit, record, Y,
+def _pid_kernel(num, den, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limit, record, Y,
                 U, F):
     n = r.shape[0]
-    nx = A.shape[0]
+    nx = den.size - 1
     npart = gains.shape[0]
-    d0 = D[0, 0]
+    d0 = num[0, 0]
     feed = d0 != 0.0
+    amp = r_f - r_i
+    band_abs = band * abs(amp)
     for p in range(npart):
         f = F[p]
-        _features_init(f)
         if skip[p]:
             _features_diverged(f)
             continue
+        a = _acc_init()
+        # a pruned run must stay above its limit after rounding: keep a 1e-12 margin
+        lim = limit[p] / dt * (1.0 + 1e-12)
+        diverged = False
+        pruned = False
         kp, kit = gains[p, 0], gains[p, 1] * dt
         al, be = _dcoef(gains[p, 2], cfg, dt)
-        x = np.zeros(nx)
-        xn = np.zeros(nx)
+        x = np.zeros(max(nx, 1))
         i_state = 0.0
         d_state = 0.0
         ed_prev = 0.0
@@ -207,9 +252,7 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
         for k in range(n):
             rk = r[k]
             dk = dl[k]
-            cx = 0.0
-            for j in range(nx):
-                cx += C[0, j] * x[j]
+            cx = x[0] if nx > 0 else 0.0
             if feed:
                 # safeguarded Newton on h(u) = u - U(cx + D (u + d)) (see sim.loop)
                 lo = -np.inf
@@ -241,48 +284,49 @@ def _pid_kernel(A, B, C, D, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limi
             ed_prev = cfg[1] * rk - y
             first = False
             if not (abs(y) < _BIG):
-                _features_diverged(f)
+                diverged = True
                 break
-            _features_update(f, k, dt, rk, y, u, r_f, r_i, band)
-            if _over_limit(f, w, limit[p]):
-                f[11] = 1.0
-                break
+            a = _acc(a, float(k), k * dt, rk - y, y, u, r_f, r_i, band_abs, amp)
             if record:
                 Y[p, k] = y
                 U[p, k] = u
-            for i in range(nx):
-                s = 0.0
-                for j in range(nx):
-                    s += A[i, j] * x[j]
-                xn[i] = s + B[i, 0] * (u + dk)
-            for i in range(nx):
-                x[i] = xn[i]
+            if _over(a, w, lim):
+                pruned = True
+                break
+            _df2t(x, num[0], den, u + dk, y)
+        _store(f, a, dt, diverged, pruned)
 
 
 @nb.njit(cache=True)
-def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i, band,
+def _cascade_kernel(num, den, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i, band,
                     skip, w, limit, record, Y, U, F):
     n = r.shape[0]
-    nx = A.shape[0]
+    nx = den.size - 1
     npart = gains.shape[0]
-    d0 = D[0, 0]
-    d1 = D[1, 0] if measured else 0.0
+    d0 = num[0, 0]
+    d1 = num[1, 0] if measured else 0.0
     feed = d0 != 0.0 or d1 != 0.0
     # d vel / d pos of the velocity filter, for the Newton slope
     gv = 1.0 / dt if nv < 0.0 else nv / (1.0 + nv * dt)
+    amp = r_f - r_i
+    band_abs = band * abs(amp)
     for p in range(npart):
         f = F[p]
-        _features_init(f)
         if skip[p]:
             _features_diverged(f)
             continue
+        a = _acc_init()
+        # a pruned run must stay above its limit after rounding: keep a 1e-12 margin
+        lim = limit[p] / dt * (1.0 + 1e-12)
+        diverged = False
+        pruned = False
         kpo, kito = gains[p, 0], gains[p, 1] * dt
         kpi, kiti = gains[p, 3], gains[p, 4] * dt
         alo, beo = _dcoef(gains[p, 2], cfo, dt)
         ali, bei = _dcoef(gains[p, 5], cfi, dt)
         rs_in = _ref_slope(kpi, kiti, bei, cfi)
-        x = np.zeros(nx)
-        xn = np.zeros(nx)
+        x = np.zeros(max(nx, 1))
+        x1 = np.zeros(max(nx, 1))
         io = 0.0
         do = 0.0
         edo = 0.0
@@ -296,12 +340,8 @@ def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r
         for k in range(n):
             rk = r[k]
             dk = dl[k]
-            cx0 = 0.0
-            cx1 = 0.0
-            for j in range(nx):
-                cx0 += C[0, j] * x[j]
-                if measured:
-                    cx1 += C[1, j] * x[j]
+            cx0 = x[0] if nx > 0 else 0.0
+            cx1 = x1[0] if nx > 0 else 0.0
             lo = -np.inf
             hi = np.inf
             for _ in range(200 if feed else 1):
@@ -354,22 +394,19 @@ def _cascade_kernel(A, B, C, D, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r
                 y_prev = pos
             first = False
             if not (abs(pos) < _BIG):
-                _features_diverged(f)
+                diverged = True
                 break
-            _features_update(f, k, dt, rk, pos, u, r_f, r_i, band)
-            if _over_limit(f, w, limit[p]):
-                f[11] = 1.0
-                break
+            a = _acc(a, float(k), k * dt, rk - pos, pos, u, r_f, r_i, band_abs, amp)
             if record:
                 Y[p, k] = pos
                 U[p, k] = u
-            for i in range(nx):
-                s = 0.0
-                for j in range(nx):
-                    s += A[i, j] * x[j]
-                xn[i] = s + B[i, 0] * (u + dk)
-            for i in range(nx):
-                x[i] = xn[i]
+            if _over(a, w, lim):
+                pruned = True
+                break
+            _df2t(x, num[0], den, u + dk, pos)
+            if measured:
+                _df2t(x1, num[1], den, u + dk, vel)
+        _store(f, a, dt, diverged, pruned)
 
 
 @dataclass(frozen=True)
@@ -430,6 +467,9 @@ def simulate_batch(template: PID | CascadePID, params, plant, reference, *,
     n = r.size
     dt = template.dt
     A, B, C, D = discrete_ss(plant, dt) if realization is None else realization
+    from servotune.tune.criteria import polys_from_ss
+
+    nums, den = polys_from_ss(A, B, C, D)
     if B.shape[1] != 1:
         raise ValueError(f"plant: the batched kernels need one input, got {B.shape[1]}")
     P = np.ascontiguousarray(np.atleast_2d(np.asarray(params, dtype=float)))
@@ -450,7 +490,7 @@ def simulate_batch(template: PID | CascadePID, params, plant, reference, *,
         if measured and C.shape[0] < 2:
             raise ValueError("plant: velocity='measured' needs outputs [position, velocity]")
         nv = -1.0 if template.nv is None else float(template.nv)
-        _cascade_kernel(A, B, C, D, r, dl, P, _loop_cfg(template.outer),
+        _cascade_kernel(nums, den, r, dl, P, _loop_cfg(template.outer),
                         _loop_cfg(template.inner), nv, measured, dt, r_f, float(initial),
                         float(band), skip, w, lim, record, Y, U, F)
     elif isinstance(template, PID):
@@ -458,7 +498,7 @@ def simulate_batch(template: PID | CascadePID, params, plant, reference, *,
             raise ValueError(f"params: a PID needs 3 gains per row, got {P.shape[1]}")
         if C.shape[0] != 1:
             raise ValueError(f"plant: a PID needs one output, got {C.shape[0]}")
-        _pid_kernel(A, B, C, D, r, dl, P, _loop_cfg(template), dt, r_f, float(initial),
+        _pid_kernel(nums, den, r, dl, P, _loop_cfg(template), dt, r_f, float(initial),
                     float(band), skip, w, lim, record, Y, U, F)
     else:
         raise TypeError("template: expected a PID or CascadePID")

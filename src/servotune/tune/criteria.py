@@ -36,7 +36,7 @@ from scipy.optimize import minimize_scalar
 __all__ = ["ise", "iae", "itae", "itse", "effort", "overshoot", "settling_time", "rise_time",
            "Performance", "performance", "Robustness", "robustness", "loop_tf",
            "parse_criterion", "CRITERIA", "plant_polys", "pid_polys", "cascade_char_polys",
-           "schur_stable", "ms_batch", "pid_basis", "pid_ms_batch"]
+           "schur_stable", "ms_batch", "pid_basis", "pid_ms_batch", "polys_from_ss"]
 
 #: criteria that can be weighted in a cost; the first five are monotone sums
 CRITERIA = ("ise", "iae", "itae", "itse", "effort", "overshoot", "settling", "rise")
@@ -306,18 +306,22 @@ def robustness(controller, plant: ct.LTI, *, n_grid: int = 4000) -> Robustness:
 def plant_polys(plant: ct.LTI, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Common-denominator polynomials of a one-input plant: ``(nums (ny, n+1), den (n+1,))``.
 
-    From the realization of :func:`servotune.sim.loop.discrete_ss`:
-    ``G_i(z) = [det(zI - A + B C_i) - det(zI - A)] / det(zI - A) + D_i``.
+    From the realization of :func:`servotune.sim.loop.discrete_ss` (see :func:`polys_from_ss`).
     """
     from servotune.sim.loop import discrete_ss
 
-    A, B, C, D = discrete_ss(plant, dt)
+    return polys_from_ss(*discrete_ss(plant, dt))
+
+
+def polys_from_ss(A, B, C, D) -> tuple[np.ndarray, np.ndarray]:
+    """``G_i(z) = [det(zI - A + B C_i) - det(zI - A)] / det(zI - A) + D_i`` (one input)."""
+    A = np.atleast_2d(np.asarray(A, dtype=float)) if np.size(A) else np.zeros((0, 0))
     den = np.real(np.poly(A)) if A.size else np.array([1.0])
     nums = []
     for i in range(C.shape[0]):
         pi = np.real(np.poly(A - B @ C[i:i + 1])) if A.size else np.array([1.0])
         nums.append(pi - den + D[i, 0] * den)
-    return np.array(nums), den
+    return np.ascontiguousarray(nums, dtype=float), np.ascontiguousarray(den, dtype=float)
 
 
 def pid_polys(gains: np.ndarray, dt: float, n: float | None) -> tuple[np.ndarray, np.ndarray]:
