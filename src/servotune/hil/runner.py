@@ -219,9 +219,13 @@ class RunResult:
         axes[1].set_ylabel("volts")
         axes[1].set_xlabel("t (s)")
         axes[1].legend(loc="best")
-        axes[2].hist(self.lateness * 1e6, bins=100, log=True)
+        if self.samples and np.any(self.lateness > 0):
+            axes[2].hist(self.lateness * 1e6, bins=100, log=True)
+            axes[2].set_ylabel("ticks")
+        else:
+            axes[2].text(0.5, 0.5, "simulated clock: no lateness", ha="center",
+                         va="center", transform=axes[2].transAxes)
         axes[2].set_xlabel("lateness (us)")
-        axes[2].set_ylabel("ticks")
         return fig
 
 
