@@ -140,8 +140,8 @@ def main() -> None:
     it_1pct = next(i + 1 for i, (_, f) in enumerate(stamps) if f <= final * 1.01)
     evs = res.swarm.nfev / res.swarm.elapsed
 
-    # raw kernel throughput without pruning, same budget per iteration
-    raw = tune_pid(G, n_particles=args.particles, max_iter=100, patience=None,
+    # throughput without pruning: the first 500 iterations of the same run
+    raw = tune_pid(G, n_particles=args.particles, max_iter=500, patience=None,
                    seed=args.seed, prune=False)
     evs_raw = raw.swarm.nfev / raw.swarm.elapsed
 
@@ -168,7 +168,7 @@ def main() -> None:
           f" settling {res.settling_time * 1e3:.0f} ms")
     print(f"  within 1 % of the final best after {t_1pct:.2f} s (iteration {it_1pct})")
     print(f"  gains kp {res.gains['kp']:.5g}, ki {res.gains['ki']:.5g}, kd {res.gains['kd']:.5g}")
-    print(f"  kernel without pruning: {evs_raw:,.0f} evaluations/s")
+    print(f"  without pruning (first 500 iterations): {evs_raw:,.0f} evaluations/s")
     print(f"pyswarms GlobalBestPSO {args.peer_particles} x {args.peer_iterations}, "
           f"per-particle Python loop: {peer_t:.2f} s, {evs_peer:,.1f} evaluations/s, "
           f"best {peer_best:.4g}")
