@@ -89,7 +89,9 @@ def hinf_norm(sys, *, tol: float = 1e-10, return_frequency: bool = False):
     Returns
     -------
     float or (float, float)
-        ``inf`` when ``sys`` is unstable (H-infinity, not L-infinity), with frequency nan.
+        ``inf`` when ``sys`` is unstable (H-infinity, not L-infinity), with frequency nan;
+        also when a mode lies within rounding of the stability boundary (a non-minimal
+        realization with a hidden integrator is not internally stable: minimize it first).
 
     Notes
     -----
@@ -103,7 +105,10 @@ def hinf_norm(sys, *, tol: float = 1e-10, return_frequency: bool = False):
     if m == 0 or p == 0:
         return (0.0, 0.0) if return_frequency else 0.0
     Ab, Bb, Cb, _ = balance(A, B, C)
-    if n and not is_stable(Ab, dt):
+    # a mode within rounding of the stability boundary (e.g. a plant integrator left in a
+    # non-minimal realization of a stable product) makes AB13DD return garbage: say inf
+    margin = 1e-12 if dt else 1e-12 * max(1.0, float(np.max(np.abs(Ab)))) if n else 0.0
+    if n and not is_stable(Ab, dt, margin=margin):
         return (np.inf, np.nan) if return_frequency else np.inf
     if n == 0:
         g, f = float(np.linalg.norm(D, 2)), 0.0

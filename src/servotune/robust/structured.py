@@ -21,7 +21,13 @@ How the swarm's cost is made fast without being fooled (issue #5):
    with ``S = (I + Gs Kinf)^-1``: T_zw has rank p, so a p x p eigenvalue suffices;
 3. every particle whose estimate would become the swarm's best is re-evaluated exactly
    (SLICOT ``AB13DD``) before the swarm sees it, so the swarm's best is always exact, and
-   the reported ``eps`` is exact.
+   the reported ``eps`` is exact;
+4. after the swarm, bounded Nelder-Mead searches from the best distinct particles it saw
+   run in lockstep (one batched call per round) with successive halving; the winner is
+   checked exactly. ``StructuredResult.stages`` says what each stage contributed.
+
+The per-particle work of steps 1-2 is one fused numba kernel (``cache=True``): the first
+call in a fresh environment compiles it (tens of seconds), later runs load it from cache.
 """
 
 from __future__ import annotations
@@ -501,6 +507,67 @@ def _s2_at(w, gs, w1, w2, mu, Ckv, Bkv, Dk):
 
 
 @numba.njit(cache=True)
+def _brent_peak(a, b, x, fx0, maxiter, gs, w1, w2, mu, Ckv, Bkv, Dk):
+    """Brent's parabolic/golden search for the peak in log-frequency ``(a, b)`` around the
+    sample ``x`` (value ``fx0`` known). Returns the largest value seen."""
+    cg = 0.3819660112501051
+    best = fx0
+    fx = -fx0
+    w = v = x
+    fw = fv = fx
+    d = 0.0
+    e = 0.0
+    for _ in range(maxiter):
+        xm = 0.5 * (a + b)
+        tol1 = 1e-5 * abs(x) + 1e-6
+        tol2 = 2.0 * tol1
+        if abs(x - xm) <= tol2 - 0.5 * (b - a):
+            break
+        golden = True
+        if abs(e) > tol1:
+            r = (x - w) * (fx - fv)
+            q = (x - v) * (fx - fw)
+            p = (x - v) * q - (x - w) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            etemp = e
+            e = d
+            if not (abs(p) >= abs(0.5 * q * etemp) or p <= q * (a - x) or p >= q * (b - x)):
+                d = p / q
+                u = x + d
+                if u - a < tol2 or b - u < tol2:
+                    d = tol1 if xm >= x else -tol1
+                golden = False
+        if golden:
+            e = (a - x) if x >= xm else (b - x)
+            d = cg * e
+        u = x + (d if abs(d) >= tol1 else (tol1 if d > 0 else -tol1))
+        fu = -_s2_at(np.exp(u), gs, w1, w2, mu, Ckv, Bkv, Dk)
+        best = max(best, -fu)
+        if fu <= fx:
+            if u >= x:
+                a = x
+            else:
+                b = x
+            v, w, x = w, x, u
+            fv, fw, fx = fw, fx, fu
+        else:
+            if u < x:
+                a = u
+            else:
+                b = u
+            if fu <= fw or w == x:
+                v, w = w, u
+                fv, fw = fw, fu
+            elif fu <= fv or v == x or v == w:
+                v = u
+                fv = fu
+    return best
+
+
+@numba.njit(cache=True)
 def _estimate_kernel(w_grid, Gs_g, W1_g, W2_g, gs, w1, w2, MU, CKV, BKV, DK, WP, w_lo, w_hi,
                      n_golden, n_peaks, peak_ratio):
     n = MU.shape[0]
@@ -509,7 +576,6 @@ def _estimate_kernel(w_grid, Gs_g, W1_g, W2_g, gs, w1, w2, MU, CKV, BKV, DK, WP,
     out = np.empty(n)
     ws = np.empty(F + npole)
     vs = np.empty(F + npole)
-    gr = 0.5 * (np.sqrt(5.0) - 1.0)
     sep = np.log(3.0)
     for i in range(n):
         mu, Ckv, Bkv, Dk = MU[i], CKV[i], BKV[i], DK[i]
@@ -568,6 +634,9 @@ def _estimate_kernel(w_grid, Gs_g, W1_g, W2_g, gs, w1, w2, MU, CKV, BKV, DK, WP,
             if cval[r] < 0:
                 break
             kbest = cand[r]
+            if kbest == 0 or kbest == N - 1:
+                # rising towards w -> 0 or w -> inf: the end samples are the limits already
+                continue
             wk = wsort[kbest]
             a = np.log(w_lo)
             for q in range(kbest - 1, -1, -1):
@@ -579,26 +648,8 @@ def _estimate_kernel(w_grid, Gs_g, W1_g, W2_g, gs, w1, w2, MU, CKV, BKV, DK, WP,
                 if wsort[q] > wk * (1 + 1e-9):
                     b = np.log(wsort[q])
                     break
-            c = b - gr * (b - a)
-            d = a + gr * (b - a)
-            fc = _s2_at(np.exp(c), gs, w1, w2, mu, Ckv, Bkv, Dk)
-            fd = _s2_at(np.exp(d), gs, w1, w2, mu, Ckv, Bkv, Dk)
-            best = max(best, fc, fd)
-            for _ in range(n_golden):
-                if fc > fd:
-                    b = d
-                    d = c
-                    fd = fc
-                    c = b - gr * (b - a)
-                    fc = _s2_at(np.exp(c), gs, w1, w2, mu, Ckv, Bkv, Dk)
-                    best = max(best, fc)
-                else:
-                    a = c
-                    c = d
-                    fc = fd
-                    d = a + gr * (b - a)
-                    fd = _s2_at(np.exp(d), gs, w1, w2, mu, Ckv, Bkv, Dk)
-                    best = max(best, fd)
+            best = max(best, _brent_peak(a, b, np.log(wk), cval[r], n_golden, gs, w1, w2,
+                                         mu, Ckv, Bkv, Dk))
         # s = infinity: T_zw(inf) from the feedthrough terms alone, exactly
         if two:
             G, A, B = gs[4], w1[4], w2[4]
@@ -694,11 +745,24 @@ class ShapedLoopCost:
         Log-spaced frequencies of the fixed grid, to which each particle's pole
         frequencies are added.
     refine_iter : int
-        Golden-section steps on the peak.
+        At most this many Brent (parabolic / golden) steps on each refined peak; it
+        usually stops after 5-10 at a relative frequency tolerance of 1e-7.
+    n_peaks : int
+        How many of the highest local maxima of the samples are refined (one per region
+        a factor 3 wide in frequency), so equalized peaks are all read accurately.
+
+    Notes
+    -----
+    Samples: the fixed grid (from far below the plant's slowest mode, to catch a peak at
+    w = 0, to far above its fastest), each particle's damped and natural closed-loop pole
+    frequencies, and ``s = inf`` exactly (feedthrough terms). Fixed systems (Gs, W1^-1,
+    W2^-1) are evaluated in modal form, or by a Hessenberg solve when their eigenvectors
+    are ill conditioned (repeated poles). The estimate is a lower bound on the norm, so
+    ``eps_estimate >= eps_exact``; tests check it is tight to about 1e-6.
     """
 
     def __init__(self, G, W1, W2, structure: Structure, *, n_grid: int = 48,
-                 refine_iter: int = 14, n_peaks: int = 4):
+                 refine_iter: int = 30, n_peaks: int = 4):
         G = _ss(G, "G")
         p, m = G.noutputs, G.ninputs
         if (structure.n_out, structure.n_in) != (m, p):
@@ -809,7 +873,7 @@ class ShapedLoopCost:
             Gs_g, W1_g, W2_g = self._grid_k
             best = _estimate_kernel(self.w_grid, Gs_g, W1_g, W2_g, *self._kernel, *km, wp,
                                     self._w_lo, self._w_hi, self.refine_iter, self.n_peaks,
-                                    0.8)
+                                    0.9)
         else:
             # s = infinity: T_zw(inf) from the feedthrough terms alone, exactly
             best = np.maximum(self._estimate_numpy(Ps, wp), self._sigma2_inf(Ps))
@@ -1060,8 +1124,8 @@ def loopsyn_structured(
     max_evaluations: int | None = 50_000,
     init: Any = "auto",
     refine: bool = True,
-    refine_fraction: float = 0.4,
-    n_starts: int = 8,
+    refine_fraction: float = 0.5,
+    n_starts: int = 12,
     norm: str = "refined",
     seed: int | None = None,
     progress: bool | int = False,
@@ -1089,9 +1153,9 @@ def loopsyn_structured(
         After the swarm, Nelder-Mead searches from the ``n_starts`` best distinct particles
         seen, in lockstep (one batched call per round) with successive halving, on the
         refined estimate; the winner is checked exactly.
-    refine_fraction : float, default 0.4
+    refine_fraction : float, default 0.5
         Share of ``max_evaluations`` kept for the local search.
-    n_starts : int, default 8
+    n_starts : int, default 12
     norm : "refined" or "exact"
         The swarm's per-particle estimate: refined grid (fast, see module docstring) or
         AB13DD per stable particle (about 10x slower). The reported eps is exact either way.
