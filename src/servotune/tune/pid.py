@@ -252,7 +252,6 @@ class _Cost:
         self.wvec = np.array([mono.get(k, 0.0) for k in cr._MONOTONE])
         self.prune = prune and cr.is_monotone(weights)
         self.best = np.full(nparticles, np.inf)
-        self.nsim = 0
 
     def screen(self, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(stable mask, penalty factor) of kernel gain rows."""
@@ -308,7 +307,7 @@ class _Cost:
             if k in cr._MONOTONE:
                 out += w * col[k]
             elif k == "overshoot":
-                amp = self.r[-1] - 0.0
+                amp = float(self.r[-1])   # runs start at rest at 0 (criteria module doc)
                 peak = (col["ymax"] - self.r[-1]) if amp >= 0 else (self.r[-1] - col["ymin"])
                 out += w * np.maximum(0.0, peak / max(abs(amp), 1e-300) * 100.0)
             elif k == "settling":
@@ -328,7 +327,6 @@ class _Cost:
         res = simulate_batch(self.template, G, self.plant, self.r, skip=~stable,
                              load_disturbance=self.load, weights=self.wvec, limit=limit,
                              realization=self.realization)
-        self.nsim += int(stable.sum())
         f = self.values(res.features) * pen
         f[~stable] = np.inf
         if X.shape[0] == self.best.size:
