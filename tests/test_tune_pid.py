@@ -147,3 +147,10 @@ def test_default_budget_is_the_seeds_with_early_stop(seed_case):
     assert res.swarm.nit < 5000 and "over 200 iterations" in res.swarm.message
     assert res.swarm.nfev == 200 * (res.swarm.nit + 1)
     assert res.feasible and res.value < perf.itae / 1000 and res.settling_time < 0.05
+
+
+def test_speed_profile_reference_is_a_move_from_rest():
+    res = tune_pid(G, "speed", t_end=3.0, n_particles=16, max_iter=20, seed=0)
+    r = res.simulation.r
+    assert r[0] == 0.0 and r[-1] == pytest.approx(6.0)   # 1 -> 7 cm, as a deviation
+    assert res.stable

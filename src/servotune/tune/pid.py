@@ -198,7 +198,10 @@ def _reference(reference: Any, t_end: float, dt: float) -> np.ndarray:
     from servotune import signals
 
     if isinstance(reference, str):
-        return signals.reference(reference, t_end, dt)[1]
+        r = signals.reference(reference, t_end, dt)[1]
+        # a linear model is a deviation model starting at rest at 0: profiles that start at a
+        # position (speed, multi-speed) are tuned as moves from there
+        return r - r[0] if reference in ("speed", "multi-speed") else r
     if isinstance(reference, tuple) and len(reference) == 2:
         reference = reference[1]
     r = np.asarray(reference, dtype=float)
@@ -419,7 +422,9 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
         Discrete (its ``dt`` is the control period) or continuous (then give ``dt``).
     reference : str, array or (t, r)
         ``"step"`` (unit step, default), ``"ramp"``, ``"speed"``, ``"multi-speed"``
-        (:func:`servotune.signals.reference` over ``t_end``) or samples at ``dt``.
+        (:func:`servotune.signals.reference` over ``t_end``; the profiles that start at a
+        position are shifted to start at 0, the model being a deviation model) or samples
+        at ``dt``.
     criterion : str or dict
         ``"itae"`` (default), ``"ise"``, ``"iae"``, ``"itse"``, or weighted sums such as
         ``"itae+1e-4*effort"`` / ``{"ise": 1, "overshoot": 0.01}`` (see
