@@ -96,3 +96,13 @@ def test_comparison_plot():
     matplotlib.use("Agg")
     fig = rules.compare(G).plot()
     assert fig.axes[0].get_legend() is not None
+
+
+def test_rules_that_do_not_apply_are_marked_not_applicable():
+    integrating = ct.tf([20.0], [0.05, 1.0, 0.0])
+    table = rules.compare(integrating, dt=DT)
+    for m in ("ZN open loop", "Cohen-Coon", "AMIGO", "SIMC (PI)"):
+        row = table.row(m)
+        assert not row.applicable and "FOPDT" in row.note
+    assert table.row("ZN closed loop (Ku, Pu)").applicable
+    assert "n/a" in table.summary()

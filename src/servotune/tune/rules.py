@@ -268,6 +268,7 @@ class ComparisonRow:
     overshoot: float
     settling_time: float
     note: str = ""
+    applicable: bool = True
 
 
 @dataclass(frozen=True)
@@ -298,13 +299,17 @@ class Comparison:
         def f(v, fmt):
             return "inf" if not math.isfinite(v) else format(v, fmt)
         for r in self.rows:
-            if r.stable:
+            if not r.applicable:
+                tail = f"{'n/a':>10} {'-':>6} {'-':>7} {'-':>7} {'-':>7} {'-':>7}"
+            elif r.stable:
                 tail = (f"{f(r.value, '10.4g')} {f(r.ms, '6.3f')} {f(r.gm_db, '7.2f')} "
                         f"{f(r.pm_deg, '7.1f')} {f(r.overshoot, '7.2f')} "
                         f"{f(r.settling_time, '7.3f')}")
             else:
                 tail = f"{'UNSTABLE':>10} {'-':>6} {f(r.gm_db, '7.2f')} {'-':>7} {'-':>7} {'-':>7}"
-            lines.append(f"{r.method:<24} {r.kp:9.4g} {r.ki:9.4g} {r.kd:9.4g} {tail}  {r.note}")
+            gains = f"{r.kp:9.4g} {r.ki:9.4g} {r.kd:9.4g}" if r.applicable else \
+                f"{'-':>9} {'-':>9} {'-':>9}"
+            lines.append(f"{r.method:<24} {gains} {tail}  {r.note}")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -387,7 +392,8 @@ def compare(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
     for label, g, note in methods:
         if g is None:
             rows.append(ComparisonRow(label, math.nan, math.nan, math.nan, False, math.inf,
-                                      math.inf, math.nan, math.nan, math.inf, math.inf, note))
+                                      math.inf, math.nan, math.nan, math.inf, math.inf, note,
+                                      applicable=False))
             continue
         pid = PID(*g, dt=ts, n=n, umin=umin, umax=umax)
         sim = simulate(pid, G, r, label=label, load_disturbance=load_disturbance)
