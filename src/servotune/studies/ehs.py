@@ -310,7 +310,7 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     ax.set_xlabel("iteration")
     ax.set_ylabel("stability margin eps")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    ax.legend(loc="lower right")
     fig.tight_layout()
     figs.append(save_figure(fig, out_dir, "ehs/fig6_eps_vs_iteration.png",
                             "Fig. 6: exact eps of the swarm's best per iteration (grey: "
