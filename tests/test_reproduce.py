@@ -267,3 +267,43 @@ def test_stage_failures_are_isolated(tmp_path):
     assert st["d"]["status"] == "skipped" and "needs y" in st["d"]["message"]
     # stdout of a stage (the swarms' progress) reaches the study's log, not the terminal
     assert "    swarm progress line" in lines
+
+
+def test_loop_run_stopped_by_overruns_falls_back_to_simulated_clock(tmp_path, monkeypatch):
+    """A loop run the machine keeps stalling is repeated, then run on the simulated clock,
+    and the results say so (fault injection: every real-time attempt reports an overrun)."""
+    import dataclasses
+
+    import servotune.studies.pneumatic as P
+    from servotune.controllers.pid import PID
+    from servotune.hil import runner
+    from servotune.hil.safety import Fault
+    from servotune.models.catalog import seed001_rls_model
+
+    real_run = runner.run
+    calls = []
+
+    def stalling_run(ctrl, io, r, **kw):
+        calls.append(kw["realtime_mode"])
+        if not kw["realtime_mode"]:
+            return real_run(ctrl, io, r, **kw)
+        io.lockstep = True  # fast stand-in for the wall-clock attempt
+        res = real_run(ctrl, io, r, **kw)
+        return dataclasses.replace(res, exit_reason="fault",
+                                   fault=Fault("overrun", 0.1, "10 consecutive deadlines"))
+
+    monkeypatch.setattr(runner, "run", stalling_run)
+    monkeypatch.setattr(P, "_CASES", (("step", "step", False),))
+    monkeypatch.setattr(P, "LOOP_RETRY_PAUSE", 0.0)
+    s = P._Study(tmp_path, True, 0, lambda m: None)
+    s.budget["loop_step_s"] = 0.6
+    s.data["pid"] = PID(1.7, 1.1, 0.0228, dt=0.001, umin=-5, umax=5)
+    s.data["oe"] = seed001_rls_model()
+    s.numbers["oe"] = {"fit_percent_sim": 50.0, "spectral_radius": 0.97}
+    P._stage_loop(s)
+    run = s.data["loop"]["pid/step"]
+    assert calls == [True] * (1 + P.LOOP_RETRIES) + [False]
+    assert run["clock"].startswith("simulated") and run["fault"] is None
+    assert [f["name"] for f in run["overrun_retries"]] == ["overrun"] * (1 + P.LOOP_RETRIES)
+    assert any("ran on the simulated clock" in n for n in s.notes)
+    assert (tmp_path / "pneumatic" / "loop" / "pid_step.csv").is_file()

@@ -53,7 +53,8 @@ NK = 1
 #: fraction of the PRBS record held out for validation
 VALIDATE_FRACTION = 0.3
 #: a loop run stopped by the overrun fault (the machine was late, not the controller) is run
-#: again this many times; every attempt's fault is kept in the results
+#: again this many times in real time, then once on the simulated clock (lockstep); every
+#: attempt's fault is kept in the results and the report says which clock each run used
 LOOP_RETRIES = 3
 #: seconds to wait before such a repeat
 LOOP_RETRY_PAUSE = 0.5
@@ -880,9 +881,12 @@ def _stage_loop(s: _Study) -> None:
             d = f"step:{DISTURBANCE_V}@{t_d:g}" if dist else None
             log_path = logdir / f"{ckey}_{case.replace('+', '_')}.csv"
             retried = []
-            for _attempt in range(1 + LOOP_RETRIES):
+            clock = "real time"
+            for attempt in range(2 + LOOP_RETRIES):
+                lockstep = attempt > LOOP_RETRIES
                 io = open_backend("virtual", rate_hz=1000.0, seed=s.seed + 10 + k,
-                                  position=float(r[0]) / 100.0)
+                                  position=float(r[0]) / 100.0,
+                                  mode="lockstep" if lockstep else "realtime")
                 # real-time scheduling where permitted (the runner warns otherwise): on a
                 # shared 2-core machine a plain sleep loop misses deadlines in bursts
                 with warnings.catch_warnings():
@@ -890,16 +894,19 @@ def _stage_loop(s: _Study) -> None:
                     # reported once below, not warned ten times
                     warnings.simplefilter("ignore", RuntimeWarning)
                     res = runner.run(ctrl, io, r, rate_hz=1000.0, duration=dur,
-                                     disturbance=d, log=log_path, realtime_mode=True,
+                                     disturbance=d, log=log_path, realtime_mode=not lockstep,
                                      info={"study": "pneumatic", "case": case,
                                            "controller_file": f"{ckey}.json"})
                 if res.exit_reason in ("interrupt", "terminate"):
                     raise KeyboardInterrupt
+                if lockstep:
+                    clock = "simulated (lockstep), after overruns in real time"
                 if res.fault is None or res.fault.name != "overrun":
                     break
                 # the safety layer did its job; the machine, not the controller, was late
                 retried.append(res.fault.to_dict())
-                s.log(f"    {ckey} {case}: {res.fault}; running it again")
+                s.log(f"    {ckey} {case}: {res.fault}; running it again"
+                      + (" on the simulated clock" if attempt == LOOP_RETRIES else ""))
                 time.sleep(LOOP_RETRY_PAUSE)  # let a burst of load on the machine pass
             k += 1
             st = res.stats()
@@ -912,7 +919,7 @@ def _stage_loop(s: _Study) -> None:
                 "samples": res.samples, "deadline_misses": res.missed,
                 "lateness_us": st["lateness_us"], "work_us": st["work_us"],
                 "clamped_ticks": res.clamped, "tracking": st["tracking"],
-                "realtime": st["realtime"], "overrun_retries": retried,
+                "realtime": st["realtime"], "overrun_retries": retried, "clock": clock,
                 "sim_model": cmp_lin.to_dict(), "log": log_path.relative_to(s.root).as_posix(),
                 "y_sim": cmp_lin.y_sim}
             s.log(f"    {ckey:8s} {case:24s} {res.exit_reason}"
@@ -929,13 +936,20 @@ def _stage_loop(s: _Study) -> None:
         s.notes.append(f"{n_retry} real-time loop run(s) stopped by the overrun fault (10 "
                        "consecutive missed deadlines) and were run again; see "
                        "loop[...].overrun_retries in results.json.")
+    fallback = [k for k, v in runs.items() if v["clock"] != "real time"]
+    if fallback:
+        s.notes.append(f"Stopped by overruns {1 + LOOP_RETRIES} times in real time, "
+                       f"{', '.join(fallback)} ran on the simulated clock (lockstep: the same "
+                       "controller, rig model and profile, not paced by the wall clock): this "
+                       "machine stalled the loop, the controller did not.")
     rows = [[k, v["exit_reason"] + (f" ({v['fault']['name']})" if v["fault"] else ""),
-             v["samples"], v["deadline_misses"], v["lateness_us"]["p50"],
-             v["lateness_us"]["p99"], v["work_us"]["p50"], v["tracking"]["rms_e"],
-             v["sim_model"]["rms_dy"]] for k, v in runs.items()]
+             v["clock"], len(v["overrun_retries"]), v["samples"], v["deadline_misses"],
+             v["lateness_us"]["p50"], v["lateness_us"]["p99"], v["work_us"]["p50"],
+             v["tracking"]["rms_e"], v["sim_model"]["rms_dy"]] for k, v in runs.items()]
     s.table("Real-time loop runs (1 kHz, virtual rig in wall-clock mode)",
-            ["run", "exit", "ticks", "missed", "lateness p50 (us)", "lateness p99 (us)",
-             "work p50 (us)", "rms error (cm)", "rms(loop - model sim) (cm)"], rows,
+            ["run", "exit", "clock", "repeats after overrun", "ticks", "missed",
+             "lateness p50 (us)", "lateness p99 (us)", "work p50 (us)", "rms error (cm)",
+             "rms(loop - model sim) (cm)"], rows,
             note="Logs (CSV) and summaries are in pneumatic/loop/. The rig is "
                  + _VIRTUAL + ".")
     for v in runs.values():
