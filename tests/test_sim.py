@@ -210,3 +210,20 @@ def test_mimo_feedthrough_with_lti_controller_matches_python_control():
     ref = ct.forced_response(ct.feedback(plant * K, np.eye(2)), res.t, r.T).outputs.T
     np.testing.assert_allclose(res.y, ref, atol=1e-12)
     assert res.e.shape == (500, 2)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_batch_agrees_on_random_settings(seed):
+    rng = np.random.default_rng(100 + seed)
+    gains = rng.uniform([0, 0, 0], [30, 300, 0.03], (6, 3))
+    lim = float(rng.uniform(0.5, 6.0))
+    opts = dict(umin=-lim, umax=lim, n=[None, 300.0][seed % 2], b=float(rng.uniform(0.3, 1.0)),
+                antiwindup=["clamping", "backcalc", "none", "clamping"][seed])
+    template = PID(1.0, dt=DT, **opts)
+    r = step(T, float(rng.uniform(0.2, 3.0)))
+    d = load_step(T, float(rng.uniform(-1, 1)), t0=0.25)
+    br = simulate_batch(template, gains, G, r, record=True, load_disturbance=d)
+    for row, g in enumerate(gains):
+        res = simulate(PID(*g, dt=DT, **opts), G, r, load_disturbance=d)
+        ok = np.isfinite(br.y[row]) & np.isfinite(res.y) & (np.abs(res.y) < 1e6)
+        np.testing.assert_allclose(br.y[row, ok], res.y[ok], atol=1e-9, rtol=1e-9)
