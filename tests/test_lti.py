@@ -99,3 +99,28 @@ def test_errors():
         LTIController.from_dict({"type": "lti", "D": [[1.0]], "dt": 0.1, "domain": "z"})
     with pytest.raises(TypeError, match="sys"):
         LTIController.from_system(np.eye(2), 0.1)
+
+
+def test_mimo_pi_in_sim_loop_converges_to_continuous():
+    """The eq. (14) PI as an LTIController in sim.loop on the EHS plant approaches the
+    continuous closed loop as dt -> 0 (its force loop has a pole near -6e4 rad/s, so it
+    needs dt of a few microseconds; see readme_robust.md)."""
+    from servotune.models.hydraulic import ehs_plant
+    from servotune.robust import MIMOPI, step_response
+    from servotune.sim.loop import simulate
+
+    G = ehs_plant()
+    p = [0.2515, 60.0, 0.1724, 38.97, 1.392, 60.0, -0.5541, 7.523]
+    K = MIMOPI().to_ss(p)
+    errs = []
+    for dt in (1e-5, 5e-6):
+        c = LTIController.from_system(K, dt)
+        n = int(round(0.02 / dt))
+        r = np.zeros((n, 2))
+        r[:, 1] = 1.0                       # unit step on the position command
+        y = np.asarray(simulate(c, G, r).y)
+        ref = step_response(G, K, np.arange(n) * dt, reference=[0.0, 1.0])
+        errs.append(np.max(np.abs(y - ref.y.T), axis=0))
+    assert errs[1][1] < 5e-4                # position (cm), peak about 1.35
+    assert errs[1][0] < 0.05                # force (kN), peak about 0.39
+    assert np.all(errs[1] < 0.7 * errs[0])  # first-order convergence in dt

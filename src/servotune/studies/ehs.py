@@ -162,6 +162,12 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     seed_pi = {"as printed (positive feedback)": shaped_margin(G, -Kseed, W1, W2),
                "sign flipped (negative feedback)": shaped_margin(G, Kseed, W1, W2)}
 
+    # the fastest closed-loop pole of each design says how fast it must be sampled
+    from servotune.robust import closed_loop
+
+    fastest = {name: float(np.max(np.abs(np.linalg.eigvals(np.asarray(
+        closed_loop(G, K).A))))) for name, K in controllers.items()}
+
     figures: list[dict[str, str]] = []
     st.run("figures", lambda: figures.extend(_figures(out_dir, G, res["Gs"], full, design,
                                                       runs, plants, table,
@@ -229,7 +235,11 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "notes": [stand_in, "all controllers and PI parameters are for negative feedback "
                   "u = K (r - y); the paper writes positive feedback",
                   f"Figs. 9-10 perturbed plant: {FIG9_CASE}; input disturbance "
-                  f"{SEED_DISTURBANCE} u(t) on both valve commands from t = 0"],
+                  f"{SEED_DISTURBANCE} u(t) on both valve commands from t = 0",
+                  "fastest closed-loop pole |s|: " + ", ".join(
+                      f"{k} {v:.3g} rad/s" for k, v in fastest.items())
+                  + " (the stand-in's force loop is very fast: a discrete implementation "
+                    "needs a period of a few microseconds, far below the HIL's 1 ms)"],
         "status": "ok" if all(s["status"] == "ok" for s in st.items) else "partial",
         "stages": st.items,
         "figures": figures,
@@ -238,6 +248,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "seeds": {"eps": eps_runs.tolist(), "best": float(eps_runs.max()),
                   "median": float(np.median(eps_runs)), "worst": float(eps_runs.min())},
         "seed_pi_on_stand_in": seed_pi,
+        "fastest_closed_loop_pole": fastest,
         "stages_eps": design.stages,
     })
     return out
