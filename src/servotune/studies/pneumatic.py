@@ -412,9 +412,6 @@ def _stage_ident_oe(s: _Study) -> None:
                     "stages": [{"name": st.name, "cost": st.cost, "fit_percent": st.fit_percent,
                                 "elapsed_s": st.elapsed} for st in est.stages_]}
     num["cost_eq_3_1"] = float(est.cost_)
-    s.compare("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
-              int(est.result_.nit), "swarm started from the SRIV estimate; early stop when "
-              "the best cost stalls")
     s.numbers["oe"] = num
     s.data["oe"] = est.model_
     s.data["oe_history"] = np.asarray(est.result_.history, float)
@@ -495,6 +492,10 @@ def _stage_models(s: _Study) -> None:
                   _VIRTUAL)
         s.compare(f"validation fit (%), {label}", None, n["fit_percent_sim"],
                   "simulation fit on held-out data; the seed prints no fit")
+    if "oe" in s.numbers:
+        s.compare("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
+                  s.numbers["oe"]["swarm"]["nit"], "swarm started from the SRIV estimate; "
+                  "early stop when the best cost stalls")
     s.table("Table 5.2: poles and zeros, gain and phase margins",
             ["model", "poles", "zeros", "GM (dB)", "PM (deg)"], rows,
             note="Margins of the model itself under unity negative feedback, as sec. 5.5 "
