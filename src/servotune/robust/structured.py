@@ -1324,8 +1324,15 @@ def _auto_init(G, cost: ShapedLoopCost, structure: Structure, bounds) -> np.ndar
     ev = ev[ev > 0]
     w_lo, w_hi = np.min(ev) / 10, np.max(ev) * 10
     rows = []
-    for top in np.logspace(np.log10(w_lo * 10), np.log10(w_hi), 6):
-        p = structure.fit(full.K, np.logspace(np.log10(w_lo), np.log10(top), 60))
-        if p is not None and np.all(np.isfinite(p)):
-            rows.append(np.clip(p, bounds[:, 0], bounds[:, 1]))
+    # bands from the slowest mode (and 1, 2 decades higher) up to 30x the bottom .. 10x the
+    # fastest mode. On the EHS, fits starting higher (about 1 rad/s) reach eps 0.21 but pull
+    # the swarm into a poorer basin (10 seeds: best 0.3152, median 0.3116, against 0.3157
+    # and 0.3144 with these), so they are not used.
+    for bottom in (w_lo, w_lo * 10, w_lo * 100):
+        for top in np.logspace(np.log10(bottom * 30), np.log10(w_hi), 6):
+            if top <= bottom * 3:
+                continue
+            p = structure.fit(full.K, np.logspace(np.log10(bottom), np.log10(top), 60))
+            if p is not None and np.all(np.isfinite(p)):
+                rows.append(np.clip(p, bounds[:, 0], bounds[:, 1]))
     return np.array(rows) if rows else None

@@ -204,8 +204,10 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                                               "by the weights in K = W1 Kinf W2"},
         {"quantity": "PI eps (eq. (14))", "published": PUBLISHED["eps_pi"],
          "this_run": round(design.eps, 4),
-         "note": "exact (AB13DD); stand-in plant; a 480,000-evaluation differential "
-                 "evolution reaches 0.3155 on it (issue #5)"},
+         "note": f"exact (AB13DD), seed {seed}; best of {len(runs)} seeds "
+                 f"{eps_runs.max():.4f} (median {np.median(eps_runs):.4f}); stand-in "
+                 "plant; a 480,000-evaluation differential evolution reaches 0.3155 on "
+                 "it (issue #5)"},
         {"quantity": "PSO iterations to the best", "published": PUBLISHED["iterations"],
          "this_run": last_gain,
          "note": f"of {design.iterations} swarm iterations, then local refinement; "
