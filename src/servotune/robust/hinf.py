@@ -97,6 +97,12 @@ def hinf_norm(sys, *, tol: float = 1e-10, return_frequency: bool = False):
     -----
     The realization is balanced by ``TB01ID`` first (see module docstring); ``AB13DD``'s
     own equilibration is kept on as well.
+
+    Examples
+    --------
+    >>> import control as ct
+    >>> round(hinf_norm(ct.tf([100.0], [1.0, 2.0, 100.0])), 6)   # 1 / (2 zeta sqrt(1-zeta^2))
+    5.025189
     """
     A, B, C, D, dt = ss_data(sys)
     if not 0 <= tol < 1:

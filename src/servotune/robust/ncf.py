@@ -134,6 +134,15 @@ def eps_max(Gs) -> float:
     -------
     float
         In (0, 1); values above about 0.25 say the weights suit robust stabilization.
+
+    Examples
+    --------
+    S&P Example 9.3, ``gamma_min = 2.34``:
+
+    >>> import control as ct
+    >>> G = ct.tf(200, [1]) * ct.tf(1, [10, 1]) * ct.tf(1, [0.05, 1]) ** 2
+    >>> round(1 / eps_max(shape_plant(G, ct.tf([1, 2], [1, 0]))), 2)
+    2.34
     """
     return 1.0 / gamma_min(Gs)
 

@@ -1145,7 +1145,8 @@ def loopsyn_structured(
         c1 = c2 = 2.1, inertia 0.9 -> 0.6, speed 0 .. 0.2 of the range).
     max_evaluations : int or None, default 50_000
         Total budget of margin evaluations (swarm + refinement + exact checks); the swarm's
-        iterations are cut so that this holds (``None``: ``max_iter`` decides).
+        iterations are cut so that this holds (``None``: ``max_iter`` decides and the local
+        search gets ``refine_fraction / (1 - refine_fraction)`` times the swarm's count).
     init : "auto", None or array (k, n_params)
         "auto" seeds the swarm with the structure's least-squares fit to the full-order
         loop-shaping controller (:func:`servotune.robust.ncf.ncfsyn`) over several bands.
@@ -1156,11 +1157,31 @@ def loopsyn_structured(
     refine_fraction : float, default 0.5
         Share of ``max_evaluations`` kept for the local search.
     n_starts : int, default 12
+        Local searches started (successive halving keeps the better half at each quarter
+        of their budget).
     norm : "refined" or "exact"
         The swarm's per-particle estimate: refined grid (fast, see module docstring) or
-        AB13DD per stable particle (about 10x slower). The reported eps is exact either way.
+        AB13DD per stable particle (about 20x slower). The reported eps is exact either way.
     seed : int, optional
+        Same seed, same result.
     progress : bool or int
+        Print the swarm's progress (see :func:`servotune.optim.pso.minimize`).
+
+    Notes
+    -----
+    Seed 000 eq. (12) maximizes ``eps = 1/||T_zw||``; the swarm minimizes ``-eps`` (stable)
+    or the graded instability penalty. On the EHS stand-in with the seed's weights and
+    bounds, 10 seeds give eps best 0.3157, median 0.3144 (README); a 900,000-evaluation
+    differential evolution reaches 0.3160.
+
+    Examples
+    --------
+    >>> from servotune.models.hydraulic import ehs_plant, ehs_weights
+    >>> G = ehs_plant(); W1, W2 = ehs_weights()
+    >>> r = loopsyn_structured(G, W1, W2, MIMOPI(), n_particles=40, max_evaluations=2000,
+    ...                        seed=1)
+    >>> bool(r.eps > 0.2 and r.evaluations <= 2000)
+    True
 
     Returns
     -------
