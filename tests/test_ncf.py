@@ -15,10 +15,10 @@ from servotune.robust.ncf import (
     from_positive_feedback,
     gamma_min,
     lncf,
-    ncf,
     ncf_margin,
     ncfsyn,
     nugap,
+    rncf,
     shape_plant,
     shaped_margin,
     to_positive_feedback,
@@ -31,7 +31,7 @@ W = np.logspace(-3, 4, 400)
 
 def _hankel_eps(Gs):
     """Independent eps_max: sqrt(1 - ||[N; M]||_H^2) from the graph symbol's gramians."""
-    N, M = ncf(Gs)
+    N, M = rncf(Gs)
     A = np.asarray(N.A)
     B = np.asarray(N.B)
     C = np.vstack([N.C, M.C])
@@ -59,7 +59,7 @@ def test_coprime_factors_are_normalized():
     G = ehs_plant()
     W1, _ = ehs_weights()
     Gs = shape_plant(G, W1)
-    N, M = ncf(Gs)
+    N, M = rncf(Gs)
     n, m = freqresp(N, W), freqresp(M, W)
     gram = np.conj(np.swapaxes(n, 1, 2)) @ n + np.conj(np.swapaxes(m, 1, 2)) @ m
     assert np.allclose(gram, np.eye(2), atol=1e-8)

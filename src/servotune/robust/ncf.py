@@ -31,7 +31,7 @@ from servotune.robust.hinf import (
     ss_data,
 )
 
-__all__ = ["FEEDBACK", "ncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSynResult",
+__all__ = ["FEEDBACK", "rncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSynResult",
            "ncf_margin", "shaped_margin", "four_block", "nugap", "to_positive_feedback",
            "from_positive_feedback", "shape_plant"]
 
@@ -80,7 +80,7 @@ def _balanced(sys, name):
     return Ab, Bb, Cb, D
 
 
-def ncf(G) -> tuple[ct.StateSpace, ct.StateSpace]:
+def rncf(G) -> tuple[ct.StateSpace, ct.StateSpace]:
     """Normalized right coprime factors ``G = N M^-1`` with ``N~N + M~M = I``.
 
     S&P eq. (4.119) for general ``D``: with ``R = I + D'D`` and ``X`` the stabilizing
@@ -390,8 +390,8 @@ def nugap(G1, G2, *, n_grid: int = 4000) -> float:
     if (G1.noutputs, G1.ninputs) != (G2.noutputs, G2.ninputs):
         raise ValueError(f"G2: expected {G1.noutputs}x{G1.ninputs} like G1, got "
                          f"{G2.noutputs}x{G2.ninputs}")
-    N1, M1 = ncf(G1)
-    N2, M2 = ncf(G2)
+    N1, M1 = rncf(G1)
+    N2, M2 = rncf(G2)
     Nt2, Mt2 = lncf(G2)
     # Psi = -M~2 N1 + N~2 M1 as one state space: [N1; M1] stacked, then [-M~2, N~2]
     R1 = ct.ss(N1.A, N1.B, np.vstack([N1.C, M1.C]), np.vstack([N1.D, M1.D]))
