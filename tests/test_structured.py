@@ -201,3 +201,21 @@ def test_issue_goal_best_of_10_seeds():
         assert r.evaluations <= 50_000
         eps.append(r.eps)
     assert max(eps) >= 0.3155
+
+
+def test_badly_scaled_plant_same_margins(cost, stable_particles):
+    """Issue #5: the same transfer function in a deliberately worse realization."""
+    S = np.diag([1e-5, 1e3, 1e7, 1e-4])
+    A, B, C = (np.asarray(m) for m in (G.A, G.B, G.C))
+    Gb = ct.ss(np.linalg.solve(S, A @ S), np.linalg.solve(S, B), C @ S, G.D)
+    cb = ShapedLoopCost(Gb, W1, W2, MIMOPI())
+    X = stable_particles[:20]
+    assert np.allclose(cb.eps_estimate(X), cost.eps_estimate(X), rtol=1e-7)
+    for p in X[:3]:
+        assert cb.eps_exact(p) == pytest.approx(cost.eps_exact(p), rel=1e-7)
+    from servotune.robust import step_response
+    t = np.linspace(0, 0.1, 201)
+    K = MIMOPI().to_ss(X[0])
+    ya = step_response(G, K, t, reference=[0.0, 1.0]).y
+    yb = step_response(Gb, K, t, reference=[0.0, 1.0]).y
+    assert np.allclose(ya, yb, rtol=1e-6, atol=1e-9)
