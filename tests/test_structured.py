@@ -219,3 +219,27 @@ def test_badly_scaled_plant_same_margins(cost, stable_particles):
     ya = step_response(G, K, t, reference=[0.0, 1.0]).y
     yb = step_response(Gb, K, t, reference=[0.0, 1.0]).y
     assert np.allclose(ya, yb, rtol=1e-6, atol=1e-9)
+
+
+def test_closed_loop_against_python_control_feedback():
+    from servotune.robust import closed_loop, robustness_table
+
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((3, 3)) - 3 * np.eye(3)
+    Gd = ct.ss(A, rng.standard_normal((3, 2)), rng.standard_normal((2, 3)),
+               0.1 * rng.standard_normal((2, 2)))
+    Kd = ct.ss(-np.eye(2), np.eye(2), 0.5 * np.eye(2), 0.2 * np.eye(2))
+    cl = closed_loop(Gd, Kd)
+    w = np.logspace(-1, 2, 7)
+    fr = freqresp(cl, w)
+    ry = freqresp(ct.feedback(ct.series(Kd, Gd), np.eye(2)), w)
+    dy = freqresp(ct.feedback(Gd, Kd), w)
+    assert np.allclose(fr[:, :2, :2], ry, rtol=1e-9, atol=1e-12)
+    assert np.allclose(fr[:, :2, 2:], dy, rtol=1e-9, atol=1e-12)
+    tab = robustness_table(G, {"nominal": G, "heavy": ehs_plant(M=60.0)},
+                           {"PI": MIMOPI().to_ss([0.25, 60, 0.17, 38, 1.39, 60, -0.55, 6.7])},
+                           W1, W2)
+    assert tab.nu_gap[0] < 1e-8 and 0 < tab.nu_gap[1] < 1
+    assert tab.margins[0, 0] == pytest.approx(tab.nominal[0])
+    assert len(tab.rows()[0]) == len(tab.columns())
+    assert "nu-gap" in tab.summary()
