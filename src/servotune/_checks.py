@@ -65,3 +65,22 @@ def check_1d_finite(name: str, value: Any, *, min_len: int = 1) -> np.ndarray:
     if bad.size:
         raise ValueError(f"{name}: non-finite value at index {bad[0]}")
     return a
+
+
+def read_json_file(path: Any, what: str) -> Any:
+    """Parse a JSON file; a missing file or malformed JSON gets a one-line error naming it.
+
+    ``what`` names the file's role in the message ("plant file not found: ...").
+    """
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{what} file not found: {p}")
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{p}: not a text (UTF-8) JSON file") from None

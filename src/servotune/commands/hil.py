@@ -137,7 +137,6 @@ def _load_plant_arg(spec: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import json
 
     from servotune.controllers.base import load_controller
     from servotune.hil.io import open_backend, parse_spec
@@ -166,13 +165,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         reference = profile_reference(args.profile, duration, 1.0 / rate)
     safety = None
     if args.safety:
-        p = Path(args.safety)
-        if not p.is_file():
-            raise FileNotFoundError(f"safety file not found: {p}")
-        try:
-            safety = SafetyConfig.from_dict(json.loads(p.read_text()))
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+        from servotune._checks import read_json_file
+
+        safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
     kw = {}
     if args.calibration and kind == "virtual":
         raise ValueError("--calibration: the virtual rig has its own (RIG_CALIBRATION)")

@@ -46,13 +46,10 @@ def _controller_file(K, dt: float, **extra) -> dict:
 def _load_continuous_controller(path: str):
     import control as ct
 
+    from servotune._checks import read_json_file
+
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"controller file not found: {p}")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    d = read_json_file(p, "controller")
     if not isinstance(d, dict):
         raise ValueError(f"{p}: expected a JSON object")
     if d.get("type") == "lti":

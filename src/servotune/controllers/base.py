@@ -13,6 +13,8 @@ import json
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+from servotune._checks import read_json_file
+
 __all__ = ["Controller", "controller_from_dict", "load_controller", "save_controller",
            "CONTROLLER_TYPES"]
 
@@ -56,14 +58,7 @@ def controller_from_dict(d: dict[str, Any]) -> Controller:
 
 def load_controller(path: str | Path) -> Controller:
     """Read a controller JSON file (``pid.json``, ``cascade.json``, ``lti.json``)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"controller file not found: {p}")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
-    return controller_from_dict(d)
+    return controller_from_dict(read_json_file(path, "controller"))
 
 
 def save_controller(controller: Controller, path: str | Path, **extra: Any) -> Path:

@@ -20,6 +20,8 @@ from typing import Any
 import control as ct
 import numpy as np
 
+from servotune._checks import read_json_file
+
 __all__ = ["plant_from_dict", "plant_to_dict", "load_plant", "save_plant"]
 
 
@@ -95,14 +97,7 @@ def plant_to_dict(sys: ct.LTI, **extra: Any) -> dict[str, Any]:
 
 def load_plant(path: str | Path) -> ct.LTI:
     """Read a plant JSON file (see module docstring)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"plant file not found: {p}")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
-    return plant_from_dict(d)
+    return plant_from_dict(read_json_file(path, "plant"))
 
 
 def save_plant(sys: ct.LTI, path: str | Path, **extra: Any) -> Path:
