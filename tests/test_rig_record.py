@@ -139,3 +139,54 @@ def test_cli_serve_user_errors(tmp_path, capsys):
     assert rc == 2 and "cannot bind" in err and len(err.strip().splitlines()) == 1
     rc = main(["rig", "serve", "--params", str(tmp_path / "none.json"), "--port", "0"])
     assert rc == 2 and "none.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--settle", "-1"], "settle: expected a non-negative number"),
+    (["--seed", "-1"], "seed: expected an integer >= 0"),
+    (["--dt", "10"], "duration: 2 s at dt = 10 s gives 0 samples"),
+    (["--reference", "50"], "reference: expected a position inside the stroke (0, 10) cm"),
+    (["--rig", "udp://127.0.0.1:1"], "--rig: rig server 127.0.0.1:1: connection refused"),
+    (["--plot", "fig.txt"], "--plot: expected a figure file"),
+])
+def test_cli_record_more_user_errors(tmp_path, capsys, argv, needle):
+    argv = [a.replace("fig.txt", str(tmp_path / "fig.txt")) for a in argv]
+    rc = main(["rig", "record", "--duration", "2", *argv, "--out", str(tmp_path / "x.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert needle in err
+
+
+def test_cli_record_and_info_output_under_a_file(tmp_path, capsys):
+    f = tmp_path / "f.json"
+    f.write_text("{}")
+    for argv, flag in ((["rig", "record", "--duration", "0.1", "--out", str(f / "x.csv")],
+                        "--out"),
+                       (["rig", "info", "--write-params", str(f / "p.json")], "--write-params"),
+                       (["rig", "info", "--plot", str(f / "p.png")], "--plot")):
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1
+        assert f"{flag}: cannot write" in err and "is a file, not a directory" in err
+
+
+@pytest.mark.parametrize("content, needle", [
+    (None, "rig params file not found"),
+    ("{bad", "malformed JSON"),
+    ("dir", "is a directory"),
+])
+def test_cli_info_bad_params_file(tmp_path, capsys, content, needle):
+    p = tmp_path / "params.json"
+    if content == "dir":
+        p.mkdir()
+    elif content is not None:
+        p.write_text(content)
+    rc = main(["rig", "info", "--params", str(p)])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err
+
+
+def test_cli_info_position_in_cm(capsys):
+    rc = main(["rig", "info", "--position", "50"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--position: expected a position inside the stroke (0, 10) cm" in err

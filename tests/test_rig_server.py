@@ -252,3 +252,19 @@ def test_server_in_process_and_argument_errors():
     assert parse_udp_url("udp://[::1]:6000") == ("::1", 6000)
     with pytest.raises(ValueError, match="kind"):
         RigClient("127.0.0.1", 9).request(42)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--rate", "0"], "rate: expected a positive number, got 0.0"),
+    (["--rate", "-5"], "rate: expected a positive number, got -5.0"),
+    (["--duration", "-1"], "duration: expected a positive number"),
+    (["--duration", "nan"], "duration: expected a finite number"),
+    (["--seed", "-1"], "seed: expected an integer >= 0"),
+])
+def test_cli_serve_bad_numbers_one_line_exit_2(capsys, argv, needle):
+    from servotune.cli import main
+
+    rc = main(["rig", "serve", "--port", "0", "--quiet", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert needle in err

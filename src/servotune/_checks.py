@@ -76,6 +76,8 @@ def read_json_file(path: Any, what: str) -> Any:
     from pathlib import Path
 
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{what} file: {p} is a directory, expected a JSON file")
     if not p.is_file():
         raise FileNotFoundError(f"{what} file not found: {p}")
     try:
@@ -84,3 +86,47 @@ def read_json_file(path: Any, what: str) -> Any:
         raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
     except UnicodeDecodeError:
         raise ValueError(f"{p}: not a text (UTF-8) JSON file") from None
+
+
+#: figure formats ``Figure.savefig`` writes with the Agg backend
+FIGURE_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff",
+                  "webp", "pgf")
+
+
+def check_output_path(name: str, path: Any, *, figure: bool = False, mkdir: bool = True):
+    """Return ``path`` as a Path whose directory exists (created when ``mkdir``).
+
+    Raises ValueError naming ``name`` (the flag) when the path is a directory, a file
+    stands where a parent directory should be, the directory cannot be created or is not
+    writable, or (``figure=True``) the suffix is not a figure format. Called before any
+    long computation so a bad ``--out`` fails at once, not after the run.
+    """
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    if figure:
+        ext = p.suffix.lower().lstrip(".")
+        if ext not in FIGURE_FORMATS:
+            raise ValueError(f"{name}: expected a figure file ending in "
+                             f".{', .'.join(FIGURE_FORMATS[:3])} (or another matplotlib "
+                             f"format), got {str(p)!r}")
+    if p.is_dir():
+        raise ValueError(f"{name}: {p} is a directory, expected a file name")
+    parent = p.parent
+    for q in (parent, *parent.parents):
+        if q.exists():
+            if not q.is_dir():
+                raise ValueError(f"{name}: cannot write {p}: {q} is a file, not a directory")
+            break
+    if not parent.exists():
+        if not mkdir:
+            raise ValueError(f"{name}: directory {parent} does not exist")
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"{name}: cannot create directory {parent} "
+                             f"({e.strerror or e})") from None
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"{name}: directory {parent} is not writable")
+    return p

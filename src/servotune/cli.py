@@ -18,7 +18,7 @@ COMMANDS = ("identify", "tune", "robust", "rig", "hil", "reproduce")
 
 #: exceptions that mean "the user asked for something wrong", not a bug
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, PermissionError,
-               json.JSONDecodeError, KeyError)
+               NotADirectoryError, FileExistsError, json.JSONDecodeError, KeyError)
 
 
 class UsageError(Exception):

@@ -31,7 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from servotune._checks import check_finite_float, check_positive_float
+from servotune._checks import (
+    check_finite_float,
+    check_nonneg_float,
+    check_output_path,
+    check_positive_float,
+    check_positive_int,
+)
 
 __all__ = ["register", "record", "RecordResult", "SIGNALS"]
 
@@ -157,7 +163,9 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
     if kp < 0:
         raise ValueError(f"kp: expected >= 0 (negative feedback), got {kp}")
     reference = check_finite_float("reference", reference)
-    settle = check_finite_float("settle", settle)
+    settle = check_nonneg_float("settle", settle)
+    if seed is not None:
+        seed = check_positive_int("seed", seed, minimum=0)
     guard = check_positive_float("guard", guard)
     if signal not in SIGNALS:
         raise ValueError(f"signal: expected one of {', '.join(SIGNALS)}, got {signal!r}")
@@ -165,6 +173,9 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
         hold = 0.2 if signal == "steps" else 0.02
     hold = check_positive_float("hold", hold)
     n = int(round(duration / dt))
+    if n < 2:
+        raise ValueError(f"duration: {duration:g} s at dt = {dt:g} s gives {n} samples; "
+                         "need at least 2")
     n_settle = max(0, int(round(settle / dt)))
     e = np.concatenate([np.zeros(n_settle), _excitation(signal, n, dt, amplitude, hold, seed)])
     cal = RIG_CALIBRATION
@@ -175,6 +186,10 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
         if params is not None and not isinstance(params, RigParams):
             params = RigParams.load(params)
         plant = PneumaticRig(params, seed=seed)
+        stroke_cm = 100.0 * plant.params.cylinder.stroke
+        if not 0.0 < reference < stroke_cm:
+            raise ValueError(f"reference: expected a position inside the stroke (0, "
+                             f"{stroke_cm:g}) cm, got {reference:g}")
         cal = _calibration_for(params)
         y = plant.reset() if reset else plant.y
         t0 = time.perf_counter()
@@ -296,12 +311,18 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if not out.parent.exists():
-        raise FileNotFoundError(f"--out: directory {out.parent} does not exist")
-    res = record(args.rig, args.signal, args.duration, dt=args.dt, amplitude=args.amplitude,
-                 kp=args.kp, reference=args.reference, hold=args.hold, settle=args.settle,
-                 seed=args.seed, params=args.params, reset=not args.no_reset)
+    out = check_output_path("--out", args.out, mkdir=False)
+    if args.plot:
+        check_output_path("--plot", args.plot, figure=True)
+    from servotune.hil.io.base import LinkLost
+
+    try:
+        res = record(args.rig, args.signal, args.duration, dt=args.dt,
+                     amplitude=args.amplitude, kp=args.kp, reference=args.reference,
+                     hold=args.hold, settle=args.settle, seed=args.seed,
+                     params=args.params, reset=not args.no_reset)
+    except LinkLost as e:  # no server at --rig, or it stopped answering
+        raise ValueError(f"--rig: {e}") from None
     res.to_csv(out)
     print(res.summary())
     print(f"wrote {out} (columns t,u,u_volts,y,y_volts,e; for servotune identify: "
@@ -317,7 +338,16 @@ def _record(args: argparse.Namespace) -> int:
 def _info(args: argparse.Namespace) -> int:
     from servotune.models.pneumatic import PneumaticRig, RigParams
 
+    if args.write_params:
+        check_output_path("--write-params", args.write_params)
+    if args.plot:
+        check_output_path("--plot", args.plot, figure=True)
     params = RigParams.load(args.params) if args.params else RigParams()
+    stroke_cm = 100.0 * params.cylinder.stroke
+    pos = check_finite_float("--position", args.position)
+    if not 0.0 < pos < stroke_cm:
+        raise ValueError(f"--position: expected a position inside the stroke (0, "
+                         f"{stroke_cm:g}) cm, got {pos:g}")
     rig = PneumaticRig(params, seed=0)
     print(params.describe())
     lin = rig.linearize(args.position / 100.0, dt=0.001)

@@ -430,7 +430,10 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
 
     if params is not None and not isinstance(params, RigParams):
         params = RigParams.load(params)
+    rate = check_positive_float("rate", rate)
     watchdog = check_positive_float("watchdog", watchdog)
+    if duration is not None:
+        duration = check_positive_float("duration", duration)
     rig = PneumaticRig(params, seed=seed)
     rig.step(5.0, 1.0 / rate)  # compile/load the jitted kernel before the clock starts
     rig.reset()

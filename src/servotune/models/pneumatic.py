@@ -38,7 +38,12 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from servotune._checks import check_finite_float, check_positive_float
+from servotune._checks import (
+    check_finite_float,
+    check_positive_float,
+    check_positive_int,
+    read_json_file,
+)
 from servotune.hil.io.base import Calibration
 
 __all__ = [
@@ -247,8 +252,7 @@ class RigParams:
     @classmethod
     def load(cls, path: str | Path) -> RigParams:
         """Read a JSON parameter file (see :meth:`to_dict`)."""
-        with open(path, encoding="utf-8") as fh:
-            return cls.from_dict(json.load(fh))
+        return cls.from_dict(read_json_file(path, "rig params"))
 
     def save(self, path: str | Path) -> None:
         """Write the JSON parameter file."""
@@ -655,7 +659,7 @@ class PneumaticRig:
         if not isinstance(params, RigParams):
             raise TypeError(f"params: expected RigParams, got {type(params).__name__}")
         self.params = params
-        self.seed = seed
+        self.seed = None if seed is None else check_positive_int("seed", seed, minimum=0)
         L = params.cylinder.stroke
         self.x0 = 0.5 * L if position is None else check_finite_float("position", position)
         if not 0.0 <= self.x0 <= L:
