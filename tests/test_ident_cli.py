@@ -88,6 +88,23 @@ def test_identify_user_errors_one_line_exit_2(rig_csv, extra, msg, capsys):
     assert len(err.splitlines()) == 1 and msg in err
 
 
+@pytest.mark.parametrize("flag, target, msg", [
+    ("--out", "{file}/m.json", "--out: cannot write"),
+    ("--out", "{dir}", "is a directory, expected a file name"),
+    ("--plot", "{tmp}/fig.txt", "--plot: expected a figure file"),
+    ("--plot", "{file}/fig.png", "--plot: cannot write"),
+])
+def test_identify_bad_output_path_fails_first(rig_csv, tmp_path, capsys, flag, target, msg):
+    (tmp_path / "f").write_text("x")
+    (tmp_path / "d").mkdir()
+    target = target.format(file=tmp_path / "f", dir=tmp_path / "d", tmp=tmp_path)
+    rc = main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
+               flag, target])
+    cap = capsys.readouterr()
+    assert rc == 2 and len(cap.err.strip().splitlines()) == 1 and msg in cap.err
+    assert cap.out == ""  # refused before the fit, not after it
+
+
 def test_identify_offset_hint_and_detrend(tmp_path, capsys):
     rng = np.random.default_rng(2)
     u = prbs(600, hold=3, seed=2)

@@ -75,10 +75,26 @@ def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
     (["tune", "pid", "--plant", "{plant}", "--ms-max", "abc", "--out", "x.json"], "ms-max"),
     (["tune", "cascade", "--plant", "{plant}", "--mode", "x", "--out", "x.json"], "mode"),
     (["tune", "pid", "--plant", "{plant}", "--load", "big", "--out", "x.json"], "--load"),
+    (["tune", "pid", "--plant", "{plant}", "--load", "0.5@nan", "--out", "x.json"],
+     "--load: expected a finite VOLTS and 0 <= T0 < --t-end"),
+    (["tune", "pid", "--plant", "{plant}", "--load", "0.5@5", "--out", "x.json"],
+     "0 <= T0 < --t-end (2 s)"),
+    (["tune", "pid", "--plant", "{plant}", "--out", "{file}/x.json"],
+     "--out: cannot write"),
+    (["tune", "pid", "--plant", "{plant}", "--out", "sub"], "--out: sub is a directory"),
+    (["tune", "pid", "--plant", "{plant}", "--out", "x.json", "--plot", "x.txt"],
+     "--plot: expected a figure file"),
+    (["tune", "rules", "--plant", "{plant}", "--no-pso", "--json", "{file}/t.json"],
+     "--json: cannot write"),
+    (["tune", "cascade", "--plant", "{plant}", "--out", "x.json", "--plot", "{file}/p.png"],
+     "--plot: cannot write"),
+    (["tune", "pid", "--plant", "sub", "--out", "x.json"], "plant file: sub is a directory"),
 ])
 def test_user_errors_are_one_line(argv, msg, plant_file, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    argv = [a.replace("{plant}", plant_file) for a in argv]
+    (tmp_path / "file").write_text("{}")
+    (tmp_path / "sub").mkdir()
+    argv = [a.replace("{plant}", plant_file).replace("{file}", "file") for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert msg in err and len(err.splitlines()) == 1

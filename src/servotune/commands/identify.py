@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from servotune._checks import check_positive_float
+from servotune._checks import check_output_path, check_positive_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,6 +62,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.ts is not None:
         check_positive_float("--ts", args.ts)
+    if args.out:
+        check_output_path("--out", args.out)
+    if args.plot:
+        check_output_path("--plot", args.plot, figure=True)
     data = load_data(args.data, u=args.u, y=args.y, t=args.tcol, ts=args.ts)
     if args.detrend == "none" and abs(data.y.mean()) > 3 * data.y.std():
         print(f"note: y has mean {data.y.mean():.4g}, {abs(data.y.mean()) / data.y.std():.0f} "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 
@@ -43,6 +44,9 @@ def _load_disturbance(args, dt: float):
         t0_v = float(t0) if t0 else 0.5 * args.t_end
     except ValueError:
         raise ValueError(f"--load: expected VOLTS[@T0], got {args.load!r}") from None
+    if not (math.isfinite(amp_v) and math.isfinite(t0_v) and 0 <= t0_v < args.t_end):
+        raise ValueError(f"--load: expected a finite VOLTS and 0 <= T0 < --t-end "
+                         f"({args.t_end:g} s), got {args.load!r}")
     return load_step(time_vector(args.t_end, dt), amp_v, t0_v)
 
 
@@ -104,8 +108,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _load(args):
+    from servotune._checks import check_output_path
     from servotune.models.io import load_plant
 
+    # a bad output path fails before the (long) tuning run, not after it
+    for flag in ("out", "json", "plot"):
+        if getattr(args, flag, None):
+            check_output_path(f"--{flag}", getattr(args, flag), figure=flag == "plot")
     return load_plant(args.plant)
 
 
