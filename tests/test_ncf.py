@@ -198,3 +198,33 @@ def test_cli_robust(tmp_path, capsys):
                  str(k)]) == 2
     assert "factor" in capsys.readouterr().err
     assert main(["robust", "eps-max"]) == 2
+
+
+def test_cli_user_errors_one_line(tmp_path, capsys):
+    from servotune.cli import main
+
+    (tmp_path / "f").write_text("{}")
+    pid = tmp_path / "pid.json"
+    pid.write_text(json.dumps({"type": "pid", "kp": 1, "ki": 0, "kd": 0, "dt": 0.001}))
+    bad = tmp_path / "badA.json"
+    bad.write_text(json.dumps({"type": "lti", "domain": "continuous", "A": "x",
+                               "B": [[1]], "C": [[1]], "D": [[0]]}))
+    out = str(tmp_path / "k.json")
+    cases = [
+        (["ncfsyn", "--plant", "ehs", "--w1", "ehs", "--dt", "0", "--out", out],
+         "--dt: expected a positive number, got 0.0"),
+        (["structured", "--plant", "ehs", "--dt", "-1", "--out", out],
+         "--dt: expected a positive number, got -1.0"),
+        (["ncfsyn", "--plant", "ehs", "--out", str(tmp_path / "f" / "k.json")],
+         "--out: cannot write"),
+        (["structured", "--plant", "ehs", "--out", str(tmp_path)], "is a directory"),
+        (["margin", "--plant", "ehs", "--controller", str(pid)],
+         "expected a continuous controller (type 'lti'"),
+        (["margin", "--plant", "ehs", "--controller", str(bad)],
+         "lti controller: bad A, B, C, D matrices"),
+    ]
+    for argv, msg in cases:
+        assert main(["robust", *argv]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], (argv, err)
+    assert not (tmp_path / "k.json").exists()

@@ -56,8 +56,16 @@ def _load_continuous_controller(path: str):
         if d.get("domain") != "continuous":
             raise ValueError(f"{p}: margins need a continuous controller "
                              f"(\"domain\": \"continuous\")")
-        K = ct.ss(d.get("A", []), d.get("B", []), d.get("C", []), d["D"])
+        if "D" not in d:
+            raise ValueError(f"{p}: lti controller: missing key 'D'")
+        try:
+            K = ct.ss(d.get("A", []), d.get("B", []), d.get("C", []), d["D"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{p}: lti controller: bad A, B, C, D matrices ({e})") from None
         return -K if d.get("feedback") == "positive" else K
+    if d.get("type") not in ("tf", "ss"):
+        raise ValueError(f"{p}: --controller: expected a continuous controller (type 'lti', "
+                         f"or a 'tf'/'ss' plant-format file), got type {d.get('type')!r}")
     from servotune.models.io import plant_from_dict
 
     return plant_from_dict(d)
@@ -122,9 +130,17 @@ def run_eps_max(args) -> int:
     return 0
 
 
+def _check_out(args) -> None:
+    from servotune._checks import check_output_path, check_positive_float
+
+    check_positive_float("--dt", args.dt)
+    check_output_path("--out", args.out)
+
+
 def run_ncfsyn(args) -> int:
     from servotune.robust import ncfsyn
 
+    _check_out(args)
     r = ncfsyn(_plant(args.plant), _weight(args.w1, 1), _weight(args.w2, 2),
                factor=args.factor)
     out = Path(args.out)
@@ -140,6 +156,7 @@ def run_ncfsyn(args) -> int:
 def run_structured(args) -> int:
     from servotune.robust import MIMOPI, PIDF, DecentralizedPI, loopsyn_structured
 
+    _check_out(args)
     G = _plant(args.plant)
     if args.structure == "mimo-pi":
         st = MIMOPI(G.ninputs, G.noutputs, pole=args.pole)
