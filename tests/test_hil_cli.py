@@ -245,3 +245,33 @@ def test_reference_from_a_csv_file(tmp_path, pid_json, capsys):
     assert main(["hil", "run", "--fast", "--controller", str(pid_json), "--reference",
                  str(bad)]) == 2
     assert "columns t and r" in _one_line(capsys.readouterr().err)
+
+
+def test_bad_output_paths_and_numbers_fail_before_the_run(tmp_path, pid_json, capsys):
+    f = tmp_path / "f"
+    f.write_text("x")
+    log = str(tmp_path / "run.csv")
+    safety = tmp_path / "s.json"
+    safety.write_text("[1, 2]")
+    cases = [
+        (["--log", str(f / "run.csv")], "--log: cannot write"),
+        (["--log", str(tmp_path)], "--log: " + str(tmp_path) + " is a directory"),
+        (["--log", log, "--plot", str(tmp_path / "fig.txt")], "--plot: expected a figure"),
+        (["--log", log, "--plot", str(f / "fig.png")], "--plot: cannot write"),
+        (["--log", log, "--rate", "nan"], "--rate: expected a finite number"),
+        (["--log", log, "--duration", "nan"], "--duration: expected a finite number"),
+        (["--log", log, "--seed", "-1"], "--seed: expected an integer >= 0"),
+        (["--log", log, "--safety", str(safety)], "safety: expected a JSON object"),
+    ]
+    for argv, needle in cases:
+        rc = main(["hil", "run", "--controller", str(pid_json), "--fast", "--no-status",
+                   *argv])
+        assert rc == 2, argv
+        assert needle in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "run.csv").exists()
+    log_file = tmp_path / "l.csv"
+    log_file.write_text("t,r,y,u\n0,1,0,5\n0.001,1,0,5\n")
+    for argv, needle in ((["--seed", "-1"], "--seed: expected an integer >= 0"),
+                         (["--plot", str(f / "c.png")], "--plot: cannot write")):
+        rc = main(["hil", "compare", str(log_file), "--controller", str(pid_json), *argv])
+        assert rc == 2 and needle in _one_line(capsys.readouterr().err)

@@ -138,20 +138,25 @@ def _load_plant_arg(spec: str):
 
 def cmd_run(args: argparse.Namespace) -> int:
 
+    from servotune._checks import check_output_path, check_positive_float, check_positive_int
     from servotune.controllers.base import load_controller
     from servotune.hil.io import open_backend, parse_spec
     from servotune.hil.runner import compare, read_log_columns, run
     from servotune.hil.safety import SafetyConfig
 
     controller = load_controller(args.controller)
-    rate = args.rate if args.rate is not None else 1.0 / controller.dt
-    if rate <= 0:
-        raise ValueError(f"--rate: expected a positive number, got {rate}")
+    rate = (check_positive_float("--rate", args.rate) if args.rate is not None
+            else 1.0 / controller.dt)
+    # output paths first: a bad --log or --plot must not surface after the run
+    check_output_path("--log", args.log)
+    if args.plot:
+        check_output_path("--plot", args.plot, figure=True)
     kind, _ = parse_spec(args.rig)
     if args.fast and kind != "virtual":
         raise ValueError("--fast: only with --rig virtual (a real rig runs in real time)")
-    if args.duration is not None and args.duration <= 0:
-        raise ValueError(f"--duration: expected a positive number, got {args.duration}")
+    if args.duration is not None:
+        check_positive_float("--duration", args.duration)
+    check_positive_int("--seed", args.seed, minimum=0)
     if args.reference:
         cols = read_log_columns_tr(args.reference)
         reference = (cols["t"], cols["r"])
@@ -228,12 +233,15 @@ def read_log_columns_tr(path: str):
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from servotune._checks import check_output_path, check_positive_int
     from servotune.controllers.base import load_controller
     from servotune.hil.log import read_summary, summary_path_for
     from servotune.hil.runner import compare
 
     controller = load_controller(args.controller)
-    seed = args.seed
+    seed = None if args.seed is None else check_positive_int("--seed", args.seed, minimum=0)
+    if args.plot:
+        check_output_path("--plot", args.plot, figure=True)
     safe, v_min, v_max = 5.0, 0.0, 10.0
     rig_kw = None
     sp = summary_path_for(args.log)

@@ -116,6 +116,9 @@ class SafetyConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> SafetyConfig:
+        if not isinstance(d, dict):
+            raise ValueError(f"safety: expected a JSON object of limits, got "
+                             f"{type(d).__name__}")
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"safety: unknown keys {sorted(unknown)}")
