@@ -307,3 +307,12 @@ def test_loop_run_stopped_by_overruns_falls_back_to_simulated_clock(tmp_path, mo
     assert [f["name"] for f in run["overrun_retries"]] == ["overrun"] * (1 + P.LOOP_RETRIES)
     assert any("ran on the simulated clock" in n for n in s.notes)
     assert (tmp_path / "pneumatic" / "loop" / "pid_step.csv").is_file()
+
+
+def test_out_under_a_file_is_one_line(tmp_path, capsys):
+    f = tmp_path / "f"
+    f.write_text("x")
+    rc = main(["reproduce", "ehs", "--quick", "--quiet", "--out", str(f / "sub")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert f"--out: cannot create directory {f / 'sub'}" in err[0]

@@ -70,7 +70,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out: cannot create directory {out} ({e.strerror or e})") from None
     names = list(STUDIES) if args.study == "all" else [args.study]
 
     def log(msg: str) -> None:
