@@ -227,3 +227,18 @@ def test_batch_agrees_on_random_settings(seed):
         res = simulate(PID(*g, dt=DT, **opts), G, r, load_disturbance=d)
         ok = np.isfinite(br.y[row]) & np.isfinite(res.y) & (np.abs(res.y) < 1e6)
         np.testing.assert_allclose(br.y[row, ok], res.y[ok], atol=1e-9, rtol=1e-9)
+
+
+def test_simulate_bad_reference_and_swapped_arguments():
+    g = ct.tf([0.1], [1, -0.9], 0.01)
+    pid = PID(1.0, 0.0, 0.0, dt=0.01)
+    with pytest.raises(ValueError, match=r"reference: expected an array of samples .*'stepp'"):
+        simulate(pid, g, "stepp")
+    with pytest.raises(ValueError, match=r"reference: a \(t, r\) pair needs t and r of the "
+                                         r"same length, got shapes \(5,\) and \(4,\)"):
+        simulate(pid, g, (np.arange(5) * 0.01, np.ones(4)))
+    with pytest.raises(ValueError, match="reference: expected an array of numbers"):
+        simulate(pid, g, [1.0, "x", 2.0])
+    with pytest.raises(TypeError, match=r"controller: expected a controller with dt, reset\(\)"
+                                        r".*got TransferFunction"):
+        simulate(g, pid, np.ones(10))

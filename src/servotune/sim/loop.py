@@ -268,12 +268,28 @@ def simulate(controller, plant, reference, *, dt: float | None = None,
     ``[position, velocity]``; with ``velocity="derivative"`` the plant's first output is the
     position and the controller differentiates it.
     """
+    if not (callable(getattr(controller, "step", None))
+            and callable(getattr(controller, "reset", None)) and hasattr(controller, "dt")):
+        raise TypeError(f"controller: expected a controller with dt, reset() and step(r, y) "
+                        f"(simulate(controller, plant, reference)), got "
+                        f"{type(controller).__name__}")
     dt = controller.dt if dt is None else check_positive_float("dt", dt)
     if abs(dt - controller.dt) > 1e-12 * dt:
         raise ValueError(f"dt: {dt:g} differs from the controller's dt {controller.dt:g}")
     if isinstance(reference, tuple) and len(reference) == 2:
+        n_t, n_r = np.shape(reference[0]), np.shape(reference[1])
+        if len(n_t) != 1 or not n_r or n_r[0] != n_t[0]:
+            raise ValueError(f"reference: a (t, r) pair needs t and r of the same length, "
+                             f"got shapes {n_t} and {n_r}")
         reference = reference[1]
-    r = np.asarray(reference, dtype=float)
+    if isinstance(reference, str):
+        raise ValueError(f"reference: expected an array of samples (e.g. from "
+                         f"signals.reference({reference!r}, ...)), got the string "
+                         f"{reference!r}")
+    try:
+        r = np.asarray(reference, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("reference: expected an array of numbers") from None
     if r.ndim not in (1, 2) or r.shape[0] < 2:
         raise ValueError(f"reference: expected an array of >= 2 samples, got shape {r.shape}")
     if not np.all(np.isfinite(r)):
