@@ -175,3 +175,16 @@ def test_fir_special_case_na_zero():
     np.testing.assert_allclose(ARX(0, 2, 1).fit(u, y).params_, [0.5, 0.2], atol=1e-12)
     np.testing.assert_allclose(RLS(0, 2, 1, p0=1e12).fit(u, y).params_, [0.5, 0.2], atol=1e-9)
     assert ARX(0, 2, 1).fit(u, y).model_.poles().size == 2  # two poles at z = 0
+
+
+def test_rls_update_refuses_non_finite_samples_and_keeps_the_estimate():
+    rls = RLS(2, 2, 1, dt=0.01)
+    for k in range(20):
+        rls.update(np.sin(k), np.cos(k))
+    theta = rls.params_.copy()
+    with pytest.raises(ValueError, match="u_k: expected a finite sample, got nan"):
+        rls.update(float("nan"), 1.0)
+    with pytest.raises(ValueError, match="y_k: expected a finite sample, got inf"):
+        rls.update(1.0, float("inf"))
+    np.testing.assert_array_equal(rls.params_, theta)
+    assert np.all(np.isfinite(rls.P_))

@@ -18,6 +18,8 @@ Parameter vector ``params_ = [a_1 .. a_na, b_0 .. b_{nb-1}]``; regressor
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -410,8 +412,13 @@ class RLS(ARX):
         error of the estimate before this sample (the prediction is ``y_k - e``). The
         estimate in ``params_`` is updated in place.
         """
+        u_k, y_k = float(u_k), float(y_k)
+        if not (math.isfinite(u_k) and math.isfinite(y_k)):
+            # one NaN would poison theta and P for good: refuse it, keep the estimate
+            bad = "u_k" if not math.isfinite(u_k) else "y_k"
+            raise ValueError(f"{bad}: expected a finite sample, got {u_k if bad == 'u_k' else y_k}")
         e = _rls_update(self._theta, self.P_, self._phi, self._k, self._pphi, self._ubuf,
-                        float(u_k), float(y_k), self.forgetting, self.na, self.nb, self.nk)
+                        u_k, y_k, self.forgetting, self.na, self.nb, self.nk)
         self.n_updates_ += 1
         return e
 
