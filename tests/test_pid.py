@@ -178,3 +178,12 @@ def test_cascade_dict_roundtrip():
         CascadePID(PID(1.0, dt=DT), PID(1.0, dt=0.002))
     with pytest.raises(TypeError):
         CascadePID(PID(1.0, dt=DT), "inner")
+
+
+def test_pid_file_without_gains_is_refused():
+    with pytest.raises(ValueError, match=r"pid: no gains, expected at least one of 'kp', "
+                                         r"'ki', 'kd' \(keys are lower case: got 'Ki', 'Kp'\)"):
+        PID.from_dict({"type": "pid", "Kp": 1.0, "Ki": 2.0, "dt": 0.001})
+    with pytest.raises(ValueError, match="pid: no gains"):
+        controller_from_dict({"type": "pid", "dt": 0.001})
+    assert PID.from_dict({"type": "pid", "kp": 2.0, "dt": 0.001}).kp == 2.0

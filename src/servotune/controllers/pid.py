@@ -273,6 +273,11 @@ class PID:
             raise ValueError(f"pid: type must be 'pid', got {d.get('type')!r}")
         if "dt" not in d:
             raise ValueError("pid: missing key 'dt'")
+        if not any(k in d for k in ("kp", "ki", "kd")):
+            # all three would default to 0: a controller that does nothing, silently
+            near = sorted(k for k in d if isinstance(k, str) and k.lower() in ("kp", "ki", "kd"))
+            hint = f" (keys are lower case: got {', '.join(map(repr, near))})" if near else ""
+            raise ValueError(f"pid: no gains, expected at least one of 'kp', 'ki', 'kd'{hint}")
         kw = {k: d[k] for k in ("n", "b", "umin", "umax", "antiwindup", "kt", "bias",
                                  "derivative") if k in d}
         if d.get("derivative", "error") != "measurement" and "c" in d:
