@@ -98,3 +98,18 @@ def test_user_errors_are_one_line(argv, msg, plant_file, capsys, tmp_path, monke
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert msg in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("plant, msg", [
+    ({"type": "tf", "num": [], "den": [1, 1], "dt": 0.001}, "plant: num must have a nonzero"),
+    ({"type": "tf", "num": [0, 0], "den": [1, 1], "dt": 0.001}, "plant: num must have a nonzero"),
+    ({"type": "tf", "num": [1, 2, 3], "den": [1, 1], "dt": 0.001}, "plant: improper"),
+    ({"type": "tf", "num": [1], "den": [0, 0], "dt": 0.001}, "plant: den must not be all zeros"),
+    ([1, 2], "plant: expected a JSON object"),
+])
+def test_bad_plant_files_are_one_line(plant, msg, tmp_path, capsys):
+    p = tmp_path / "p.json"
+    p.write_text(json.dumps(plant))
+    rc = main(["tune", "pid", "--plant", str(p), "--out", str(tmp_path / "c.json")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and msg in err

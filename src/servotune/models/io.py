@@ -61,6 +61,9 @@ def plant_from_dict(d: dict[str, Any]) -> ct.LTI:
         den = _matrix(d, "den").ravel()
         if not np.any(den):
             raise ValueError("plant: den must not be all zeros")
+        if not np.any(num):
+            raise ValueError("plant: num must have a nonzero coefficient (the plant would be "
+                             "G = 0)")
         if np.flatnonzero(num).size and np.flatnonzero(den)[0] > np.flatnonzero(num)[0] + (
             den.size - num.size
         ):
