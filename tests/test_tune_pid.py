@@ -154,3 +154,12 @@ def test_speed_profile_reference_is_a_move_from_rest():
     r = res.simulation.r
     assert r[0] == 0.0 and r[-1] == pytest.approx(6.0)   # 1 -> 7 cm, as a deviation
     assert res.stable
+
+
+def test_horizon_shorter_than_ten_samples_is_refused():
+    import control as ct
+
+    g = ct.tf([0.001], [1, -1.9, 0.9], 0.001)
+    with pytest.raises(ValueError, match=r"t_end: 0.0005 s is 0 samples at dt = 0.001 s; the "
+                                         r"criterion needs at least 10 \(t_end >= 0.01 s\)"):
+        tune_pid(g, "step", t_end=0.0005, n_particles=4, max_iter=2)

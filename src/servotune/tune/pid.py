@@ -194,10 +194,19 @@ def parse_bounds(bounds: Any, defaults: dict[str, tuple[float, float]]) -> np.nd
     return b
 
 
+#: shortest tuning horizon, in samples, for a named reference profile
+_MIN_SAMPLES = 10
+
+
 def _reference(reference: Any, t_end: float, dt: float) -> np.ndarray:
     from servotune import signals
 
     if isinstance(reference, str):
+        n = int(round(t_end / dt))
+        if n < _MIN_SAMPLES:
+            raise ValueError(f"t_end: {t_end:g} s is {n} samples at dt = {dt:g} s; the "
+                             f"criterion needs at least {_MIN_SAMPLES} (t_end >= "
+                             f"{_MIN_SAMPLES * dt:g} s)")
         r = signals.reference(reference, t_end, dt)[1]
         # a linear model is a deviation model starting at rest at 0: profiles that start at a
         # position (speed, multi-speed) are tuned as moves from there
