@@ -275,3 +275,8 @@ def test_bad_output_paths_and_numbers_fail_before_the_run(tmp_path, pid_json, ca
                          (["--plot", str(f / "c.png")], "--plot: cannot write")):
         rc = main(["hil", "compare", str(log_file), "--controller", str(pid_json), *argv])
         assert rc == 2 and needle in _one_line(capsys.readouterr().err)
+
+
+def test_compare_directory_instead_of_log(tmp_path, pid_json, capsys):
+    assert main(["hil", "compare", str(tmp_path), "--controller", str(pid_json)]) == 2
+    assert f"log file: {tmp_path} is a directory" in _one_line(capsys.readouterr().err)

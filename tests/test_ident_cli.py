@@ -151,3 +151,9 @@ def test_identify_with_separate_step_validation_record(rig_csv, tmp_path, capsys
     assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "time",
                  "--validate-data", str(step)]) == 2
     assert "sampling period" in capsys.readouterr().err
+
+
+def test_identify_directory_instead_of_data_file(tmp_path, capsys):
+    assert main(["identify", str(tmp_path), "--ts", "0.001"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"data file: {tmp_path} is a directory" in err

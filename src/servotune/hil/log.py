@@ -160,6 +160,8 @@ def read_log(path: str | Path) -> dict[str, np.ndarray]:
     Returns a dict column name -> float array. A spool is read up to its last complete chunk.
     """
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"log file: {p} is a directory, expected a .csv or .parquet log")
     if not p.is_file():
         raise FileNotFoundError(f"log file not found: {p}")
     name = p.name.lower()

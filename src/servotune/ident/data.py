@@ -156,6 +156,8 @@ def load_data(path: str | Path, u: str = "u", y: str = "y", t: str | None = None
         (first bad row, header = row 1), non-uniform time, both or neither of ``t``/``ts``.
     """
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"data file: {p} is a directory, expected a CSV file")
     if not p.is_file():
         raise FileNotFoundError(f"data file not found: {p}")
     if (t is None) == (ts is None):
