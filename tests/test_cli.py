@@ -47,3 +47,18 @@ def test_console_script_user_error_has_no_traceback():
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1
     assert "invalid int value" in proc.stderr
+
+
+def test_warnings_are_one_line(monkeypatch, capsys):
+    import warnings
+
+    import servotune.commands.reproduce as reproduce
+
+    def fake_run(args):
+        warnings.warn("--realtime: CPU pinning not granted", RuntimeWarning, stacklevel=1)
+        return 0
+
+    monkeypatch.setattr(reproduce, "run", fake_run)
+    assert main(["reproduce", "ehs"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["servotune: warning: --realtime: CPU pinning not granted"]

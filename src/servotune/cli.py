@@ -10,6 +10,7 @@ import argparse
 import importlib
 import json
 import sys
+import warnings
 
 from servotune import __version__
 
@@ -48,7 +49,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # a warning on the command line is one line too, without the source line under it
+    print(f"servotune: warning: {message}", file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line_warning
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
