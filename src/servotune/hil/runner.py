@@ -474,6 +474,11 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     rt_status = RealtimeStatus(requested=realtime_mode)
     ident_error: str | None = None
     perf_ns = time.perf_counter_ns
+    # plain floats per tick: numpy scalars make every later operation (the command sum,
+    # the limit, the backend's write, the log row) several times slower
+    # (ndarray.item returns a Python float and keeps no per-sample list in memory)
+    r_at = r_arr.item
+    d_at = d_arr.item
     controller.reset()
     t_start = time.perf_counter()
     with _Signals(handle_signals) as sigs:
@@ -507,11 +512,14 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                     fault = monitor.check_timing(tk, tick.missed)
                     if fault:
                         break
-                    rk = r_arr[k]
-                    dk = d_arr[k]
+                    rk = r_at(k)
+                    dk = d_at(k)
                     t_io = perf_ns()
                     try:
-                        meas = np.asarray(io.read(), dtype=float).reshape(-1)
+                        meas = io.read()
+                        if type(meas) is not np.ndarray or meas.ndim != 1 or \
+                                meas.dtype != np.float64:
+                            meas = np.asarray(meas, dtype=float).reshape(-1)
                     except LinkLost as e:
                         fault = monitor.check_link_lost(tk, e)
                         if fault:

@@ -188,15 +188,27 @@ class SafetyMonitor:
         ``y`` is the measurement vector in engineering units, ``v_prev`` the command that was
         on the valve during the last period (what moves the piston into this sample).
         """
-        if not np.all(np.isfinite(y)):
-            return Fault("sensor_nan", t, f"non-finite measurement {y.tolist()}")
         cal = self.calibration
-        volts = cal.to_volts(y)
-        if not cal.in_range(volts):
-            return Fault("sensor_range", t, f"sensor reads {np.round(volts, 4).tolist()} V, "
-                         f"outside the calibrated range [{cal.v_min}, {cal.v_max}] V")
+        if type(y) is np.ndarray and y.size == 1 and type(cal) is Calibration \
+                and y.dtype.kind == "f" and cal.gain != 0:
+            # the common one-channel case in plain floats (the same IEEE operations as
+            # Calibration.to_volts / in_range, without five numpy calls per tick); any
+            # failure goes through the general checks below for the fault and its message
+            pos = float(y.item())
+            volts = (pos - cal.offset) / cal.gain
+            fast_ok = math.isfinite(pos) and math.isfinite(volts) and \
+                volts >= cal.v_min and volts <= cal.v_max
+        else:
+            fast_ok = False
+        if not fast_ok:
+            if not np.all(np.isfinite(y)):
+                return Fault("sensor_nan", t, f"non-finite measurement {y.tolist()}")
+            volts = cal.to_volts(y)
+            if not cal.in_range(volts):
+                return Fault("sensor_range", t, f"sensor reads {np.round(volts, 4).tolist()} "
+                             f"V, outside the calibrated range [{cal.v_min}, {cal.v_max}] V")
+            pos = float(y[0])
         c = self.config
-        pos = float(y[0])
         if c.y_min is not None and pos < c.y_min:
             return Fault("soft_limit", t, f"position {pos:.4g} {cal.unit} below the soft "
                          f"limit {c.y_min:g} {cal.unit}")
