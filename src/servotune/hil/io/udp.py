@@ -168,11 +168,16 @@ class UDPRig:
 
     def read(self) -> np.ndarray:
         """Position in engineering units (cm by default), shape ``(1,)``."""
-        return np.atleast_1d(self.calibration.to_units(self.read_volts()))
+        volts = self.read_volts()
+        cal = self.calibration
+        if type(cal) is Calibration:
+            # Calibration.to_units in plain floats: the same IEEE operations, one array
+            return np.array((cal.gain * volts + cal.offset,), dtype=float)
+        return np.atleast_1d(cal.to_units(volts))
 
     def write(self, u: float | np.ndarray) -> None:
         """Send the valve command (V, absolute; clipped to ``[u_min, u_max]``)."""
-        v = float(np.asarray(u, dtype=float).reshape(-1)[0])
+        v = u if type(u) is float else float(np.asarray(u, dtype=float).reshape(-1)[0])
         if not math.isfinite(v):
             raise ValueError(f"u: expected a finite valve command, got {u!r}")
         self._need_client().command(min(max(v, self.u_min), self.u_max))
