@@ -168,6 +168,14 @@ class RigServer:
         overrun = False
         sample = 0
         y = rig.y
+        # the applied valve volts change only in rig.step() / rig.reset(): read them there,
+        # not per answer (rig.state builds a full snapshot, several us before each reply)
+        valve = rig.state.valve_volts
+        pack = STATE_FMT.pack
+        perf = time.perf_counter
+        recvfrom = sock.recvfrom
+        sendto = sock.sendto
+        parse = self._parse
         t0 = time.perf_counter()
         t_end = math.inf if duration is None else t0 + duration
         next_tick = t0 + dt
@@ -189,6 +197,7 @@ class RigServer:
                         safe = True
                     u = self.safe_volts if safe else u_cmd
                     y = rig.step(u, dt)
+                    valve = rig.state.valve_volts
                     sample += 1
                     st.ticks += 1
                     late = now - next_tick
@@ -207,30 +216,29 @@ class RigServer:
                     continue
                 while True:
                     try:
-                        data, addr = sock.recvfrom(_RX_BUF)
+                        data, addr = recvfrom(_RX_BUF)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:  # e.g. ICMP error from a vanished client
                         break
                     st.packets += 1
-                    kind, seq, volts = self._parse(data)
+                    kind, seq, volts = parse(data)
                     if kind is None:
                         st.bad_packets += 1
                         continue
                     if kind == CMD:
                         u_cmd = volts
-                        t_last_cmd = time.perf_counter()
+                        t_last_cmd = perf()
                         safe = False
                         st.commands += 1
                     elif kind == RESET:
                         y = rig.reset()
+                        valve = rig.state.valve_volts
                     flags = (FLAG_WATCHDOG if safe else 0) | (FLAG_OVERRUN if overrun else 0)
                     overrun = False
-                    msg = STATE_FMT.pack(MAGIC, VERSION, STATE, seq, sample,
-                                         time.perf_counter() - t0, y, rig.state.valve_volts,
-                                         flags, st.bad_packets)
                     try:
-                        sock.sendto(msg, addr)
+                        sendto(pack(MAGIC, VERSION, STATE, seq, sample, perf() - t0, y, valve,
+                                    flags, st.bad_packets), addr)
                     except OSError:
                         pass  # a client that cannot be reached is the client's problem
         finally:
@@ -317,6 +325,7 @@ class RigClient:
         # "port unreachable" surfaces as ConnectionRefusedError instead of silence
         self._sock.connect((host, self.port))
         self._sock.setblocking(False)
+        self._rlist = [self._sock]  # select()'s argument, built once
 
     def _next_seq(self) -> int:
         self._seq = (self._seq + 1) & 0xFFFFFFFF
@@ -367,17 +376,22 @@ class RigClient:
     def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
         deadline = t0 + timeout
         st = self.stats
+        perf = time.perf_counter
+        rlist = self._rlist
+        recv = self._sock.recv
         while True:
-            remaining = deadline - time.perf_counter()
+            remaining = deadline - perf()
             if remaining <= 0:
                 st.lost += 1
                 raise LinkLost(f"rig server {self.host}:{self.port}: no answer within "
                                f"{1e3 * timeout:.1f} ms (request {seq})")
-            ready, _, _ = select.select([self._sock], [], [], remaining)
+            # select, not poll/epoll: their millisecond timeouts would round a 0.5 ms
+            # reply timeout up to 1 ms
+            ready, _, _ = select.select(rlist, (), (), remaining)
             if not ready:
                 continue
             try:
-                data = self._sock.recv(_RX_BUF)
+                data = recv(_RX_BUF)
             except (BlockingIOError, InterruptedError):
                 continue
             except ConnectionRefusedError:
@@ -398,7 +412,7 @@ class RigClient:
                 else:
                     st.stale += 1  # a late answer to a request that already timed out
                 continue
-            rtt = time.perf_counter() - t0
+            rtt = perf() - t0
             st.received += 1
             st.rtt_sum += rtt
             st.rtt_max = max(st.rtt_max, rtt)
