@@ -50,3 +50,17 @@ def test_load_step():
     assert d[-1] == 0
     with pytest.raises(ValueError, match="duration"):
         sg.load_step(t, 0.5, duration=0)
+
+
+def test_negative_seed_and_nan_t0_are_named():
+    import numpy as np
+    import pytest
+
+    from servotune import signals
+
+    with pytest.raises(ValueError, match="seed: expected an integer >= 0, got -1"):
+        signals.prbs(10, seed=-1)
+    with pytest.raises(ValueError, match="seed: expected an integer >= 0, got -2"):
+        signals.random_steps(100, seed=-2)
+    with pytest.raises(ValueError, match="t0: expected a finite number, got nan"):
+        signals.load_step(np.arange(10) * 0.1, 0.5, float("nan"))

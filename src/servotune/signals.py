@@ -64,7 +64,7 @@ def prbs(n: int, *, amplitude: float = 1.0, hold: int = 1, order: int = 10,
     if taps is None:
         raise ValueError(f"order: expected one of {sorted(_LFSR_TAPS)}, got {order!r}")
     amplitude = check_finite_float("amplitude", amplitude)
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed)
     state = int(rng.integers(1, 2**order))
     nbits = -(-n // hold)
     bits = np.empty(nbits, dtype=np.int8)
@@ -97,11 +97,19 @@ def multisine(t: np.ndarray, *, amplitude: float = 1.0, f_min: float = 0.1,
     k = np.arange(1, n_tones + 1)
     # Schroeder phases keep the crest factor low; the seed only rotates them
     phases = -np.pi * k * (k - 1) / n_tones
-    phases = phases + np.random.default_rng(seed).uniform(0, 2 * np.pi) if seed is not None \
+    phases = phases + _rng(seed).uniform(0, 2 * np.pi) if seed is not None \
         else phases
     x = np.sin(2 * np.pi * freqs[:, None] * t[None, :] + phases[:, None]).sum(axis=0)
     peak = np.max(np.abs(x))
     return amplitude * x / peak if peak > 0 else x
+
+
+
+def _rng(seed):
+    """numpy Generator of ``seed`` (None: fresh entropy), a negative seed named as such."""
+    if seed is not None:
+        seed = check_positive_int("seed", seed, minimum=0)
+    return np.random.default_rng(seed)
 
 
 def random_steps(n: int, *, amplitude: float = 1.0, min_hold: int = 50, max_hold: int = 500,
@@ -110,7 +118,7 @@ def random_steps(n: int, *, amplitude: float = 1.0, min_hold: int = 50, max_hold
     n = check_positive_int("n", n)
     min_hold = check_positive_int("min_hold", min_hold)
     max_hold = check_positive_int("max_hold", max_hold, minimum=min_hold)
-    rng = np.random.default_rng(seed)
+    rng = _rng(seed)
     out = np.empty(n)
     i = 0
     while i < n:
@@ -197,6 +205,7 @@ def load_step(t: np.ndarray, amplitude: float = 0.5, t0: float = 1.0,
     """
     t = np.asarray(t, dtype=float)
     amplitude = check_finite_float("amplitude", amplitude)
+    t0 = check_finite_float("t0", t0)
     on = t >= t0
     if duration is not None:
         on &= t < t0 + check_positive_float("duration", duration)
