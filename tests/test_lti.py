@@ -124,3 +124,9 @@ def test_mimo_pi_in_sim_loop_converges_to_continuous():
     assert errs[1][1] < 5e-4                # position (cm), peak about 1.35
     assert errs[1][0] < 0.05                # force (kN), peak about 0.39
     assert np.all(errs[1] < 0.7 * errs[0])  # first-order convergence in dt
+
+
+def test_inconsistent_matrix_sizes_are_named():
+    with pytest.raises(ValueError, match=r"A, B, C: sizes A\(1, 2\) B\(1, 1\) C\(1, 1\) do not "
+                                         r"fit D\(1, 1\); expected A 1x1"):
+        LTIController([[0, 1]], [[1]], [[1]], [[0]], 0.01)

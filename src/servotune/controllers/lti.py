@@ -77,9 +77,16 @@ class LTIController:
         D = _mat("D", D)
         m, p = D.shape
         n = 0 if np.asarray(A).size == 0 else _mat("A", A).shape[0]
-        A = _mat("A", A).reshape(n, n) if n else np.zeros((0, 0))
-        B = _mat("B", B).reshape(n, p) if n else np.zeros((0, p))
-        C = _mat("C", C).reshape(m, n) if n else np.zeros((m, 0))
+        try:
+            A_, B_, C_ = (_mat("A", A), _mat("B", B), _mat("C", C)) if n else (None,) * 3
+            A = A_.reshape(n, n) if n else np.zeros((0, 0))
+            B = B_.reshape(n, p) if n else np.zeros((0, p))
+            C = C_.reshape(m, n) if n else np.zeros((m, 0))
+        except ValueError as e:
+            if "reshape" not in str(e):
+                raise
+            raise ValueError(f"A, B, C: sizes A{A_.shape} B{B_.shape} C{C_.shape} do not fit "
+                             f"D{D.shape}; expected A {n}x{n}, B {n}x{p}, C {m}x{n}") from None
         if A.shape != (n, n):
             raise ValueError(f"A: expected a square matrix, got {A.shape}")
         if feedback not in ("negative", "positive"):
