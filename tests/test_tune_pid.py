@@ -163,3 +163,12 @@ def test_horizon_shorter_than_ten_samples_is_refused():
     with pytest.raises(ValueError, match=r"t_end: 0.0005 s is 0 samples at dt = 0.001 s; the "
                                          r"criterion needs at least 10 \(t_end >= 0.01 s\)"):
         tune_pid(g, "step", t_end=0.0005, n_particles=4, max_iter=2)
+
+
+def test_bounds_list_of_wrong_length_is_named():
+    import control as ct
+
+    g = ct.tf([0.1], [1, -0.9], 0.01)
+    with pytest.raises(ValueError, match=r"bounds: expected 3 \(lower, upper\) pairs, one for "
+                                         r"each of kp, ki, kd, got 1"):
+        tune_pid(g, bounds=[(0, 1)], n_particles=4, max_iter=2)

@@ -185,6 +185,10 @@ def parse_bounds(bounds: Any, defaults: dict[str, tuple[float, float]]) -> np.nd
                 raise ValueError(f"bounds: unknown gain {k!r}; expected {tuple(defaults)}")
             out[k] = tuple(v)
     else:
+        if hasattr(bounds, "__len__") and not isinstance(bounds, str) \
+                and len(bounds) != len(defaults):
+            raise ValueError(f"bounds: expected {len(defaults)} (lower, upper) pairs, one for "
+                             f"each of {', '.join(defaults)}, got {len(bounds)}")
         return as_bounds(bounds, list(defaults))
     b = as_bounds([out[k] for k in defaults], list(defaults))
     for (lo, _), name in zip(b, defaults, strict=True):
