@@ -280,3 +280,22 @@ def test_bad_output_paths_and_numbers_fail_before_the_run(tmp_path, pid_json, ca
 def test_compare_directory_instead_of_log(tmp_path, pid_json, capsys):
     assert main(["hil", "compare", str(tmp_path), "--controller", str(pid_json)]) == 2
     assert f"log file: {tmp_path} is a directory" in _one_line(capsys.readouterr().err)
+
+
+def test_reference_time_must_increase_and_controller_must_be_siso(tmp_path, pid_json, capsys):
+    ref = tmp_path / "ref.csv"
+    ref.write_text("t,r\n0,1\n0.5,2\n0.2,3\n1,3\n")
+    rc = main(["hil", "run", "--controller", str(pid_json), "--fast", "--no-status",
+               "--reference", str(ref), "--log", str(tmp_path / "run.csv")])
+    assert rc == 2
+    assert "--reference: column t must increase, got t = 0.5 then 0.2" in \
+        _one_line(capsys.readouterr().err)
+    k = tmp_path / "k.json"
+    k.write_text(json.dumps({"type": "lti", "domain": "discrete", "dt": 0.001,
+                             "A": [[0.5]], "B": [[1.0]], "C": [[1.0], [2.0]],
+                             "D": [[0.0], [0.0]]}))
+    rc = main(["hil", "run", "--controller", str(k), "--fast", "--no-status",
+               "--duration", "0.1", "--log", str(tmp_path / "run.csv")])
+    assert rc == 2
+    assert "has 2 outputs; the rig has one valve" in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "run.csv").exists()

@@ -145,6 +145,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from servotune.hil.safety import SafetyConfig
 
     controller = load_controller(args.controller)
+    n_out = getattr(controller, "n_outputs", 1)
+    if n_out != 1:
+        raise ValueError(f"--controller: {args.controller} has {n_out} outputs; the rig has "
+                         f"one valve (expected a single-output controller)")
     rate = (check_positive_float("--rate", args.rate) if args.rate is not None
             else 1.0 / controller.dt)
     # output paths first: a bad --log or --plot must not surface after the run
@@ -222,6 +226,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def read_log_columns_tr(path: str):
+    import numpy as np
+
     from servotune.hil.log import read_log
 
     cols = read_log(path)
@@ -229,6 +235,11 @@ def read_log_columns_tr(path: str):
         raise ValueError(f"{path}: --reference needs columns t and r")
     if cols["t"].size < 2:
         raise ValueError(f"{path}: --reference needs at least 2 samples")
+    bad = np.flatnonzero(~(np.diff(cols["t"]) > 0))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"{path}: --reference: column t must increase, got t = "
+                         f"{cols['t'][i]:g} then {cols['t'][i + 1]:g} (samples {i}, {i + 1})")
     return cols
 
 
