@@ -299,3 +299,12 @@ def test_reference_time_must_increase_and_controller_must_be_siso(tmp_path, pid_
     assert rc == 2
     assert "has 2 outputs; the rig has one valve" in _one_line(capsys.readouterr().err)
     assert not (tmp_path / "run.csv").exists()
+
+
+def test_disturbance_after_the_end_of_the_run(tmp_path, pid_json, capsys):
+    rc = main(["hil", "run", "--controller", str(pid_json), "--fast", "--no-status",
+               "--duration", "0.2", "--disturbance", "step:1@5",
+               "--log", str(tmp_path / "run.csv")])
+    assert rc == 2
+    assert "disturbance: T = 5 s is after the end of the run" in \
+        _one_line(capsys.readouterr().err)

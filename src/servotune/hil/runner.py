@@ -305,6 +305,9 @@ def _parse_disturbance(spec: str, n: int, period: float) -> np.ndarray:
         raise ValueError(msg)
     if not (math.isfinite(amp) and math.isfinite(t0) and t0 >= 0):
         raise ValueError(msg)
+    if t0 > (n - 1) * period:
+        raise ValueError(f"disturbance: T = {t0:g} s is after the end of the run "
+                         f"({(n - 1) * period:g} s), the disturbance would never act")
     # half a period of slack so "@0.5" switches on the tick at 0.5 s despite rounding
     on = t >= t0 - 0.5 * period
     if width is not None:
