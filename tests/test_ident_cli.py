@@ -157,3 +157,11 @@ def test_identify_directory_instead_of_data_file(tmp_path, capsys):
     assert main(["identify", str(tmp_path), "--ts", "0.001"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"data file: {tmp_path} is a directory" in err
+
+
+def test_identify_same_column_twice(rig_csv, capsys):
+    assert main(["identify", str(rig_csv), "--u", "pos", "--y", "pos", "--t", "time"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--y: column 'pos' is already the --u column" in err
+    assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "valve"]) == 2
+    assert "--t: column 'valve' is already the --u column" in capsys.readouterr().err

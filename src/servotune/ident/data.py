@@ -174,6 +174,12 @@ def load_data(path: str | Path, u: str = "u", y: str = "y", t: str | None = None
         raise ValueError(f"{p}: empty file")
     header = [h.strip() for h in rows[0][1]]
     wanted = {"u": u, "y": y} | ({"t": t} if t is not None else {})
+    roles = list(wanted)
+    for i, a in enumerate(roles):
+        for b in roles[i + 1:]:
+            if wanted[a] == wanted[b]:
+                raise ValueError(f"--{b}: column {wanted[b]!r} is already the --{a} column; "
+                                 f"expected different columns for {', '.join(roles)}")
     index = {}
     for role, col in wanted.items():
         if col not in header:
