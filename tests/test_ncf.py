@@ -228,3 +228,18 @@ def test_cli_user_errors_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], (argv, err)
     assert not (tmp_path / "k.json").exists()
+
+
+def test_cli_discrete_plant_or_weight_names_the_flag(tmp_path, capsys):
+    from servotune.cli import main
+
+    d = tmp_path / "d.json"
+    d.write_text(json.dumps({"type": "tf", "num": [1], "den": [1, -0.5], "dt": 0.01}))
+    for argv, flag in ((["eps-max", "--plant", str(d)], "--plant"),
+                       (["eps-max", "--plant", "ehs", "--w1", str(d)], "--w1"),
+                       (["nugap", "--plant", str(d), "--plant2", str(d)], "--plant"),
+                       (["margin", "--plant", "ehs", "--w2", str(d), "--controller", str(d)],
+                        "--w2")):
+        assert main(["robust", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"{flag}: {d} is discrete (dt = 0.01)" in err[0], err

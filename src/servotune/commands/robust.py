@@ -15,14 +15,18 @@ from pathlib import Path
 import numpy as np
 
 
-def _plant(arg: str):
+def _plant(arg: str, flag: str = "--plant"):
     if arg == "ehs":
         from servotune.models.hydraulic import ehs_plant
 
         return ehs_plant()
     from servotune.models.io import load_plant
 
-    return load_plant(arg)
+    G = load_plant(arg)
+    if G.dt not in (None, 0):  # loop shaping here is continuous-time (seed 000)
+        raise ValueError(f"{flag}: {arg} is discrete (dt = {G.dt:g}); robust needs a "
+                         f"continuous model (\"dt\": 0)")
+    return G
 
 
 def _weight(arg: str | None, which: int):
@@ -32,7 +36,7 @@ def _weight(arg: str | None, which: int):
         from servotune.models.hydraulic import ehs_weights
 
         return ehs_weights()[which - 1]
-    return _plant(arg)
+    return _plant(arg, f"--w{which}")
 
 
 def _controller_file(K, dt: float, **extra) -> dict:
@@ -194,5 +198,5 @@ def run_margin(args) -> int:
 def run_nugap(args) -> int:
     from servotune.robust import nugap
 
-    print(f"nu-gap = {nugap(_plant(args.plant), _plant(args.plant2)):.6g}")
+    print(f"nu-gap = {nugap(_plant(args.plant), _plant(args.plant2, '--plant2')):.6g}")
     return 0
