@@ -308,3 +308,17 @@ def test_disturbance_after_the_end_of_the_run(tmp_path, pid_json, capsys):
     assert rc == 2
     assert "disturbance: T = 5 s is after the end of the run" in \
         _one_line(capsys.readouterr().err)
+
+
+def test_negative_gains_are_refused_before_the_run(tmp_path, capsys):
+    pid = tmp_path / "pid.json"
+    pid.write_text(json.dumps({"type": "pid", "kp": -1.0, "ki": 0.0, "kd": 0.0, "dt": 0.001}))
+    cas = tmp_path / "cas.json"
+    cas.write_text(json.dumps({"type": "cascade", "dt": 0.001,
+                               "outer": {"kp": 10.0}, "inner": {"kp": 0.5, "ki": -2.0}}))
+    for path, needle in ((pid, "kp = -1; expected >= 0"), (cas, "inner ki = -2; expected >= 0")):
+        rc = main(["hil", "run", "--controller", str(path), "--fast", "--no-status",
+                   "--duration", "0.1", "--log", str(tmp_path / "run.csv")])
+        assert rc == 2
+        assert needle in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "run.csv").exists()

@@ -145,6 +145,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from servotune.hil.safety import SafetyConfig
 
     controller = load_controller(args.controller)
+    _check_gains(controller, args.controller)
     n_out = getattr(controller, "n_outputs", 1)
     if n_out != 1:
         raise ValueError(f"--controller: {args.controller} has {n_out} outputs; the rig has "
@@ -223,6 +224,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     if result.fault is not None:
         print(f"servotune: hil run stopped: {result.fault}", file=sys.stderr)
     return result.exit_code
+
+
+def _check_gains(controller, path) -> None:
+    """Negative PID gains are positive feedback on the rig (more valve volts, piston out)."""
+    from servotune.controllers import PID, CascadePID
+
+    loops = ([("", controller)] if isinstance(controller, PID) else
+             [("outer ", controller.outer), ("inner ", controller.inner)]
+             if isinstance(controller, CascadePID) else [])
+    for where, pid in loops:
+        for name in ("kp", "ki", "kd"):
+            if getattr(pid, name) < 0:
+                raise ValueError(f"--controller: {path}: {where}{name} = {getattr(pid, name):g}; "
+                                 f"expected >= 0 (a negative gain is positive feedback on "
+                                 f"the rig)")
 
 
 def read_log_columns_tr(path: str):
