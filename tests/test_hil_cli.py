@@ -322,3 +322,14 @@ def test_negative_gains_are_refused_before_the_run(tmp_path, capsys):
         assert rc == 2
         assert needle in _one_line(capsys.readouterr().err)
     assert not (tmp_path / "run.csv").exists()
+
+
+def test_compare_with_a_multi_output_controller(tmp_path, capsys):
+    k = tmp_path / "k.json"
+    k.write_text(json.dumps({"type": "lti", "domain": "discrete", "dt": 0.001,
+                             "A": [[0.5]], "B": [[1.0]], "C": [[1.0], [2.0]],
+                             "D": [[0.0], [0.0]]}))
+    log = tmp_path / "l.csv"
+    log.write_text("t,r,y,u\n0,1,0,5\n0.001,1,0,5\n")
+    assert main(["hil", "compare", str(log), "--controller", str(k)]) == 2
+    assert "has 2 outputs; the rig has one valve" in _one_line(capsys.readouterr().err)

@@ -146,10 +146,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     controller = load_controller(args.controller)
     _check_gains(controller, args.controller)
-    n_out = getattr(controller, "n_outputs", 1)
-    if n_out != 1:
-        raise ValueError(f"--controller: {args.controller} has {n_out} outputs; the rig has "
-                         f"one valve (expected a single-output controller)")
+    _check_one_output(controller, args.controller)
     rate = (check_positive_float("--rate", args.rate) if args.rate is not None
             else 1.0 / controller.dt)
     # output paths first: a bad --log or --plot must not surface after the run
@@ -226,6 +223,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
+def _check_one_output(controller, path) -> None:
+    n_out = getattr(controller, "n_outputs", 1)
+    if n_out != 1:
+        raise ValueError(f"--controller: {path} has {n_out} outputs; the rig has one valve "
+                         f"(expected a single-output controller)")
+
+
 def _check_gains(controller, path) -> None:
     """Negative PID gains are positive feedback on the rig (more valve volts, piston out)."""
     from servotune.controllers import PID, CascadePID
@@ -266,6 +270,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from servotune.hil.runner import compare
 
     controller = load_controller(args.controller)
+    _check_one_output(controller, args.controller)
     seed = None if args.seed is None else check_positive_int("--seed", args.seed, minimum=0)
     if args.plot:
         check_output_path("--plot", args.plot, figure=True)
