@@ -333,3 +333,10 @@ def test_compare_with_a_multi_output_controller(tmp_path, capsys):
     log.write_text("t,r,y,u\n0,1,0,5\n0.001,1,0,5\n")
     assert main(["hil", "compare", str(log), "--controller", str(k)]) == 2
     assert "has 2 outputs; the rig has one valve" in _one_line(capsys.readouterr().err)
+
+
+def test_compare_binary_log(tmp_path, pid_json, capsys):
+    p = tmp_path / "bin.csv"
+    p.write_bytes(b"\x7fELF\x02\x01\x01\x00\xf0\x9f\xff\xfe" * 20)
+    assert main(["hil", "compare", str(p), "--controller", str(pid_json)]) == 2
+    assert "not a text (CSV) log file" in _one_line(capsys.readouterr().err)

@@ -165,3 +165,11 @@ def test_identify_same_column_twice(rig_csv, capsys):
     assert len(err.splitlines()) == 1 and "--y: column 'pos' is already the --u column" in err
     assert main(["identify", str(rig_csv), "--u", "valve", "--y", "pos", "--t", "valve"]) == 2
     assert "--t: column 'valve' is already the --u column" in capsys.readouterr().err
+
+
+def test_identify_binary_file(tmp_path, capsys):
+    p = tmp_path / "bin.csv"
+    p.write_bytes(b"\x7fELF\x02\x01\x01\x00\xf0\x9f\xff\xfe" * 20)
+    assert main(["identify", str(p), "--ts", "0.001"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a text (UTF-8) CSV file" in err

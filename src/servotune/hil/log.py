@@ -186,8 +186,11 @@ def read_log(path: str | Path) -> dict[str, np.ndarray]:
                              "pip install 'servotune[parquet]'") from None
         table = pq.read_table(str(p))
         return {c: table.column(c).to_numpy() for c in table.column_names}
-    with open(p, encoding="ascii") as fh:
-        header = fh.readline().strip()
+    try:
+        with open(p, encoding="ascii") as fh:
+            header = fh.readline().strip()
+    except UnicodeDecodeError:
+        raise ValueError(f"{p}: not a text (CSV) log file") from None
     if not header:
         raise ValueError(f"{p}: empty log file")
     cols = [c.strip() for c in header.split(",")]

@@ -162,7 +162,10 @@ def load_data(path: str | Path, u: str = "u", y: str = "y", t: str | None = None
         raise FileNotFoundError(f"data file not found: {p}")
     if (t is None) == (ts is None):
         raise ValueError("ts: give exactly one of a time column (t) or a sampling period (ts)")
-    text = p.read_text(encoding="utf-8-sig")
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise ValueError(f"{p}: not a text (UTF-8) CSV file") from None
     try:
         dialect = csv.Sniffer().sniff(text[:4096], delimiters=",;\t")
     except csv.Error:
