@@ -172,3 +172,12 @@ def test_bounds_list_of_wrong_length_is_named():
     with pytest.raises(ValueError, match=r"bounds: expected 3 \(lower, upper\) pairs, one for "
                                          r"each of kp, ki, kd, got 1"):
         tune_pid(g, bounds=[(0, 1)], n_particles=4, max_iter=2)
+
+
+def test_load_disturbance_of_the_wrong_length_is_named():
+    import control as ct
+
+    g = ct.tf([0.1], [1, -0.9], 0.01)
+    with pytest.raises(ValueError, match=r"load_disturbance: expected a scalar or 201 samples "
+                                         r"\(one per reference sample\), got shape \(3,\)"):
+        tune_pid(g, load_disturbance=np.ones(3), n_particles=4, max_iter=2)

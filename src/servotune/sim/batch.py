@@ -473,8 +473,16 @@ def simulate_batch(template: PID | CascadePID, params, plant, reference, *,
     if B.shape[1] != 1:
         raise ValueError(f"plant: the batched kernels need one input, got {B.shape[1]}")
     P = np.ascontiguousarray(np.atleast_2d(np.asarray(params, dtype=float)))
-    dl = np.zeros(n) if load_disturbance is None else np.broadcast_to(
-        np.asarray(load_disturbance, dtype=float), (n,)).copy()
+    if load_disturbance is None:
+        dl = np.zeros(n)
+    else:
+        dl = np.asarray(load_disturbance, dtype=float)
+        if dl.ndim > 1 or (dl.ndim == 1 and dl.size != n):
+            raise ValueError(f"load_disturbance: expected a scalar or {n} samples (one per "
+                             f"reference sample), got shape {dl.shape}")
+        if not np.all(np.isfinite(dl)):
+            raise ValueError("load_disturbance: non-finite values")
+        dl = np.broadcast_to(dl, (n,)).copy()
     skip = np.zeros(P.shape[0], dtype=np.bool_) if skip is None else np.asarray(skip, bool)
     Y = np.full((P.shape[0], n) if record else (1, 1), np.nan)
     U = np.full((P.shape[0], n) if record else (1, 1), np.nan)
