@@ -141,3 +141,12 @@ def test_compare_seed_models_on_a_step():
     assert len(fig.axes[0].lines) == 3
     with pytest.raises(ValueError, match="models"):
         compare({}, u, y)
+
+
+def test_order_scan_refuses_an_order_the_record_cannot_determine_up_front():
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal(300)
+    y = np.convolve(u, [0, 0.5, 0.2])[:300]
+    with pytest.raises(ValueError, match=r"orders: order 3000 needs at least 9000 estimation "
+                                         r"samples, got 210; orders up to 70 fit"):
+        order_scan(u, y, "1..3000", dt=0.01)

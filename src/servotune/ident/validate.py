@@ -455,7 +455,17 @@ def order_scan(u, y, orders: Iterable[int] | str = "1..8", *, nk: int = 1, dt: f
     u_val = check_1d_finite("u_val", u_val)
     y_val = check_1d_finite("y_val", y_val)
     rows = []
-    for n in parse_orders(orders):
+    candidates = list(parse_orders(orders))
+    # refuse up front an order the record cannot determine (instead of fitting every
+    # order below it first, which for a typo like 1..3000 takes minutes)
+    hi = max(candidates)
+    need = n_start(hi, hi, nk) + 2 * hi
+    if u.size < need:
+        fit_ok = [k for k in candidates if u.size >= n_start(k, k, nk) + 2 * k]
+        top = f"; orders up to {max(fit_ok)} fit" if fit_ok else ""
+        raise ValueError(f"orders: order {hi} needs at least {need} estimation samples, got "
+                         f"{u.size}{top}")
+    for n in candidates:
         if method == "oe":
             m = OutputErrorPSO(n, n, nk, dt=dt, **(oe_options or {})).fit(u, y)
             e = y - m.simulate(u)
