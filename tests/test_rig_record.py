@@ -190,3 +190,8 @@ def test_cli_info_position_in_cm(capsys):
     rc = main(["rig", "info", "--position", "50"])
     err = capsys.readouterr().err
     assert rc == 2 and "--position: expected a position inside the stroke (0, 10) cm" in err
+
+
+def test_multisine_with_a_too_long_period_names_dt():
+    with pytest.raises(ValueError, match=r"dt: the multisine excitation needs dt < 2 s"):
+        record("virtual", "multisine", 30.0, dt=3.0)

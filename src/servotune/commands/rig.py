@@ -108,6 +108,9 @@ def _excitation(signal: str, n: int, dt: float, amplitude: float, hold: float,
         return signals.prbs(n, amplitude=amplitude, hold=max(1, round(hold / dt)), order=10,
                             seed=seed)
     if signal == "multisine":
+        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a tenth of the sampling rate
+            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
+                             f"to 0.2/dt), got {dt:g}")
         t = np.arange(n) * dt
         return signals.multisine(t, amplitude=amplitude, f_min=0.1, f_max=min(20.0, 0.2 / dt),
                                  n_tones=24, seed=seed)
