@@ -262,14 +262,6 @@ def _root_locus(sys_, gains: np.ndarray) -> np.ndarray:
     return out
 
 
-def _stats(x: np.ndarray) -> list[float]:
-    x = np.asarray(x, dtype=float)
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return [math.nan] * 4
-    return [float(x.min()), float(x.max()), float(x.mean()), float(x.std())]
-
-
 # --------------------------------------------------------------------------------------
 # stages
 
