@@ -165,14 +165,27 @@ def test_nidaqmx_falls_back_to_on_demand_or_refuses(fake_daq):
 def test_nidaqmx_safe_state_never_raises(fake_daq):
     b = NIDAQmxBackend("Dev1/ai0", "Dev1/ao0", task_factory=fake_daq)
     b.open()
+    ao, ai = fake_daq.registry
+    attempts = []
 
     def broken(v):
+        attempts.append(v)
         raise OSError("cable pulled")
 
-    b._ao_task.write = broken
+    def stuck():
+        raise OSError("task wedged")
+
+    ao.write = broken
+    ai.stop = stuck
     b.safe_state()
+    assert attempts == [5.0]
     b.close()
+    # the centring was still attempted and a wedged stop did not keep either task open
+    assert attempts == [5.0, 5.0]
+    assert ai.closed and ao.closed and b._ai_task is None and b._ao_task is None
+    n_tasks = len(fake_daq.registry)
     NIDAQmxBackend("Dev1/ai0", "Dev1/ao0", task_factory=fake_daq).safe_state()  # not open
+    assert len(fake_daq.registry) == n_tasks
 
 
 def test_nidaqmx_argument_errors():
