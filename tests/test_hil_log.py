@@ -99,7 +99,7 @@ def test_log_errors(tmp_path):
         LogWriter(tmp_path / "a.csv", ["t"], rate_hz=1, fmt="xlsx")
     with pytest.raises(ValueError, match="rate_hz"):
         LogWriter(tmp_path / "a.csv", ["t"], rate_hz=0)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="log file not found: .*missing.csv"):
         read_log(tmp_path / "missing.csv")
     (tmp_path / "empty.csv").write_text("")
     with pytest.raises(ValueError, match="empty"):
@@ -129,5 +129,5 @@ def test_summary_json_is_strict_and_sits_next_to_the_log(tmp_path):
     d = json.loads(text)
     assert d == {"a": None, "b": 2.5, "c": [3, None], "p": str(tmp_path)}
     assert read_summary(sp) == d
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="summary file not found: .*nope.json"):
         read_summary(tmp_path / "nope.json")

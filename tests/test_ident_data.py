@@ -69,7 +69,7 @@ def test_t_and_ts_exclusive_and_missing_file(tmp_path):
         load_data(p, t="t", ts=1.0)
     with pytest.raises(ValueError, match="exactly one"):
         load_data(p)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="data file not found: .*nope.csv"):
         load_data(tmp_path / "nope.csv", ts=1)
 
 

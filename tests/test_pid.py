@@ -176,7 +176,7 @@ def test_cascade_dict_roundtrip():
         controller_from_dict({"type": "cascade", "inner": {}})
     with pytest.raises(ValueError, match="dt"):
         CascadePID(PID(1.0, dt=DT), PID(1.0, dt=0.002))
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="outer, inner: expected PID objects"):
         CascadePID(PID(1.0, dt=DT), "inner")
 
 
