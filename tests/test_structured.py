@@ -115,14 +115,20 @@ def test_numpy_path_agrees_with_kernel(cost, stable_particles):
 
 
 def test_unstable_gets_graded_penalty(cost):
-    X = np.array([[60.0] * 8, [-60.0] * 8, [1.0] * 8])
+    X = np.array([[60.0] * 8, [-60.0] * 8, [-20.0] * 8, [-5.0] * 8, [-1.0] * 8, [1.0] * 8])
     f = cost(X)
-    poles = cost.closed_loop_poles(X)
-    unstable = np.max(poles.real, axis=1) >= 0
-    assert np.all(f[unstable] > 0)
-    a = np.max(poles.real, axis=1)
+    # growth rate of each closed loop from python-control, not the cost's own pole path
+    a = np.array([np.max(ct.poles(ct.feedback(ct.series(MIMOPI().to_ss(p), G), np.eye(2))).real)
+                  for p in X])
+    unstable = a >= 0
+    assert unstable.tolist() == [False, True, True, True, True, False]
+    np.testing.assert_allclose(f[unstable], np.log1p(1e3 * a[unstable] / cost.bandwidth),
+                               rtol=1e-6)
+    # graded: a faster-growing loop costs strictly more, and any unstable loop more than
+    # any stable one (whose cost is -eps <= 0)
     order = np.argsort(a[unstable])
-    assert np.all(np.diff(f[unstable][order]) >= 0)
+    assert np.all(np.diff(f[unstable][order]) > 0)
+    assert f[~unstable].max() <= 0 < f[unstable].min()
 
 
 def test_siso_general_path():
