@@ -92,7 +92,9 @@ def test_nonlinear_plant_object_matches_lti():
 
 def test_actuator_limits_and_divergence_flag():
     res = simulate(PID(14, 6, 0.2, dt=DT), G, R, umin=-5, umax=5)
-    assert np.max(np.abs(res.u)) <= 5.0
+    # the limit is reached (not merely respected by a loop that never asks for more)
+    assert np.max(np.abs(res.u)) == 5.0 and np.sum(np.abs(res.u) == 5.0) > 100
+    assert not res.diverged and np.all(np.isfinite(res.y))
     wild = simulate(PID(14, 6, 0.2, dt=DT), G, time_vector(3.0, DT) * 0 + 1)
     assert wild.diverged and np.isnan(wild.y[-1])
 
