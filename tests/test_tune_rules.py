@@ -94,8 +94,15 @@ def test_comparison_plot():
     import matplotlib
 
     matplotlib.use("Agg")
-    fig = rules.compare(G).plot()
-    assert fig.axes[0].get_legend() is not None
+    table = rules.compare(G)
+    fig = table.plot()
+    # one curve per stable row (its simulated step response), then the reference
+    stable = [r.method for r in table.rows if r.stable and r.method in table.simulations]
+    lines = fig.axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == stable + ["reference"]
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == stable + ["reference"]
+    for ln, m in zip(lines, stable, strict=False):
+        np.testing.assert_array_equal(ln.get_ydata(), table.simulations[m].y)
 
 
 def test_rules_that_do_not_apply_are_marked_not_applicable():
