@@ -185,8 +185,14 @@ def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout():
             assert io.last_reply.valve_volts == pytest.approx(5.8, abs=1e-3)
             with pytest.raises(ValueError, match="finite"):
                 io.write(float("nan"))
-            io.write(99.0)  # clipped to the valve's 10 V
-            assert io.read() is not None
+            for _ in range(250):  # the reply reports the valve at the server's last tick
+                io.write(99.0)
+                y = io.read()
+                if io.last_reply.valve_volts > 9.0:
+                    break
+                time.sleep(0.002)
+            assert io.last_reply.valve_volts == pytest.approx(10.0, abs=1e-3)  # clipped
+            assert y.shape == (1,) and np.isfinite(y[0])
             proc.kill()
             proc.wait(10)
             t0 = time.perf_counter()
