@@ -7,9 +7,12 @@ one line (ARCHITECTURE.md, "Errors").
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from pathlib import Path
 
 
 def check_positive_int(name: str, value: Any, *, minimum: int = 1) -> int:
@@ -93,7 +96,8 @@ FIGURE_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif"
                   "webp", "pgf")
 
 
-def check_output_path(name: str, path: Any, *, figure: bool = False, mkdir: bool = True):
+def check_output_path(name: str, path: Any, *, figure: bool = False,
+                      mkdir: bool = True) -> Path:
     """Return ``path`` as a Path whose directory exists (created when ``mkdir``).
 
     Raises ValueError naming ``name`` (the flag) when the path is a directory, a file

@@ -38,13 +38,15 @@ def time_vector(duration: float, dt: float) -> np.ndarray:
     return np.arange(n) * dt
 
 
-def step(t: np.ndarray, amplitude: float = 1.0, t0: float = 0.0, initial: float = 0.0):
+def step(t: np.ndarray, amplitude: float = 1.0, t0: float = 0.0,
+         initial: float = 0.0) -> np.ndarray:
     """``initial`` before ``t0``, ``initial + amplitude`` from ``t0`` on."""
     t = np.asarray(t, dtype=float)
     return np.where(t >= t0, initial + amplitude, initial)
 
 
-def ramp(t: np.ndarray, slope: float = 1.0, t0: float = 0.0, initial: float = 0.0):
+def ramp(t: np.ndarray, slope: float = 1.0, t0: float = 0.0,
+         initial: float = 0.0) -> np.ndarray:
     """``initial + slope (t - t0)`` after ``t0``."""
     t = np.asarray(t, dtype=float)
     return initial + slope * np.clip(t - t0, 0.0, None)

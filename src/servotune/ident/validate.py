@@ -15,6 +15,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import stats
 
 from servotune._checks import check_1d_finite, check_positive_int
@@ -24,7 +25,7 @@ __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
            "pole_zero_table", "parse_orders", "compare"]
 
 
-def fit_percent(y, yhat) -> float:
+def fit_percent(y: ArrayLike, yhat: ArrayLike) -> float:
     r"""Normalized RMSE fit in percent, MATLAB ``compare``:
     :math:`100\,(1 - \|y - \hat y\| / \|y - \bar y\|)`.
 
@@ -40,7 +41,7 @@ def fit_percent(y, yhat) -> float:
     return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den))
 
 
-def mse(y, yhat) -> float:
+def mse(y: ArrayLike, yhat: ArrayLike) -> float:
     """Mean squared error."""
     e = check_1d_finite("y", y) - check_1d_finite("yhat", yhat)
     return float(e @ e / e.size)

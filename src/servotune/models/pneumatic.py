@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit
+from numpy.typing import ArrayLike
 
 from servotune._checks import (
     check_finite_float,
@@ -155,7 +156,7 @@ class SensorParams:
     dac_bits: int = _p(16, "bit", "issue #6; NI E-series analog output")
     dac_range: float = _p(10.0, "V", "NI E-series analog output (+/-10 V)")
 
-    def volts(self, x, stroke: float):
+    def volts(self, x: ArrayLike, stroke: float) -> np.ndarray | float:
         """Noise-free potentiometer voltage at position ``x`` (m)."""
         r = self.r_start + (self.r_end - self.r_start) * np.asarray(x, dtype=float) / stroke
         return self.supply_volts * r / self.r_track
@@ -500,7 +501,7 @@ def sensor_calibration(params: RigParams | None = None) -> Calibration:
 RIG_CALIBRATION: Calibration = sensor_calibration()
 
 
-def sensor_volts_to_cm(volts):
+def sensor_volts_to_cm(volts: ArrayLike) -> np.ndarray | float:
     """Position (cm) of the default rig from its sensor volts (``RIG_CALIBRATION``)."""
     return RIG_CALIBRATION.to_units(volts)
 

@@ -73,7 +73,8 @@ def is_stable(A: np.ndarray, dt: float = 0.0, *, margin: float = 0.0) -> bool:
     return bool(np.all(ev.real < -margin))
 
 
-def hinf_norm(sys, *, tol: float = 1e-10, return_frequency: bool = False):
+def hinf_norm(sys: ct.LTI, *, tol: float = 1e-10,
+              return_frequency: bool = False) -> float | tuple[float, float]:
     """Exact H-infinity norm by SLICOT ``AB13DD`` on a balanced realization.
 
     Parameters

@@ -39,12 +39,12 @@ __all__ = ["FEEDBACK", "rncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSyn
 FEEDBACK = "negative"
 
 
-def to_positive_feedback(K):
+def to_positive_feedback(K: ct.LTI) -> ct.LTI:
     """Negative-feedback controller -> the same loop written with positive feedback."""
     return -K
 
 
-def from_positive_feedback(K):
+def from_positive_feedback(K: ct.LTI) -> ct.LTI:
     """Positive-feedback controller (seed 000, S&P, MATLAB ``ncfsyn``) -> negative feedback."""
     return -K
 

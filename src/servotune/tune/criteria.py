@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import control as ct
 import numba as nb
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
 
 __all__ = ["ise", "iae", "itae", "itse", "effort", "overshoot", "settling_time", "rise_time",
@@ -50,37 +51,37 @@ def _dt(t: np.ndarray) -> float:
     return float(t[1] - t[0])
 
 
-def ise(t, e) -> float:
+def ise(t: ArrayLike, e: ArrayLike) -> float:
     """Integral of squared error (rectangle rule)."""
     e = np.asarray(e, dtype=float)
     return float(np.sum(e * e) * _dt(t))
 
 
-def iae(t, e) -> float:
+def iae(t: ArrayLike, e: ArrayLike) -> float:
     """Integral of absolute error."""
     return float(np.sum(np.abs(np.asarray(e, dtype=float))) * _dt(t))
 
 
-def itae(t, e) -> float:
+def itae(t: ArrayLike, e: ArrayLike) -> float:
     """Integral of time-weighted absolute error."""
     t = np.asarray(t, dtype=float)
     return float(np.sum(t * np.abs(np.asarray(e, dtype=float))) * _dt(t))
 
 
-def itse(t, e) -> float:
+def itse(t: ArrayLike, e: ArrayLike) -> float:
     """Integral of time-weighted squared error."""
     t = np.asarray(t, dtype=float)
     e = np.asarray(e, dtype=float)
     return float(np.sum(t * e * e) * _dt(t))
 
 
-def effort(t, u) -> float:
+def effort(t: ArrayLike, u: ArrayLike) -> float:
     """Control effort ``sum u^2 dt`` (V^2 s)."""
     u = np.asarray(u, dtype=float)
     return float(np.sum(u * u) * _dt(t))
 
 
-def overshoot(y, r_final: float, initial: float = 0.0) -> float:
+def overshoot(y: ArrayLike, r_final: float, initial: float = 0.0) -> float:
     """Peak beyond ``r_final`` in percent of the step ``r_final - initial`` (>= 0)."""
     y = np.asarray(y, dtype=float)
     amp = float(r_final) - float(initial)
@@ -90,7 +91,8 @@ def overshoot(y, r_final: float, initial: float = 0.0) -> float:
     return float(max(0.0, peak / abs(amp) * 100.0))
 
 
-def settling_time(t, y, r_final: float, band: float = 0.02, initial: float = 0.0) -> float:
+def settling_time(t: ArrayLike, y: ArrayLike, r_final: float, band: float = 0.02,
+                  initial: float = 0.0) -> float:
     """First time after which ``|y - r_final| <= band |r_final - initial|`` for good."""
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -101,7 +103,7 @@ def settling_time(t, y, r_final: float, band: float = 0.02, initial: float = 0.0
     return math.inf if k + 1 >= t.size else float(t[k + 1])
 
 
-def rise_time(t, y, r_final: float, initial: float = 0.0, lo: float = 0.1,
+def rise_time(t: ArrayLike, y: ArrayLike, r_final: float, initial: float = 0.0, lo: float = 0.1,
               hi: float = 0.9) -> float:
     """Time from ``lo`` to ``hi`` of the step (first crossings); inf if never reached."""
     t = np.asarray(t, dtype=float)
@@ -365,13 +367,17 @@ def _add(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return pa + pb
 
 
-def pid_char_polys(gains, dt, n, plant_num, plant_den):
+def pid_char_polys(gains: ArrayLike, dt: float, n: float | None, plant_num: np.ndarray,
+                   plant_den: np.ndarray) -> np.ndarray:
     """Characteristic polynomials ``den_C den_G + num_C num_G`` of PID loops, row-wise."""
     cn, cd = pid_polys(gains, dt, n)
     return _add(_mul(cd, plant_den), _mul(cn, plant_num))
 
 
-def cascade_char_polys(gains, dt, n_outer, n_inner, nv, plant_nums, plant_den, measured):
+def cascade_char_polys(gains: ArrayLike, dt: float, n_outer: float | None,
+                       n_inner: float | None, nv: float | None,
+                       plant_nums: Sequence[np.ndarray], plant_den: np.ndarray,
+                       measured: bool) -> np.ndarray:
     """Characteristic polynomials of cascade loops (gains ``(P, 6)``), row-wise."""
     g = np.atleast_2d(np.asarray(gains, dtype=float))
     on, od = pid_polys(g[:, :3], dt, n_outer)

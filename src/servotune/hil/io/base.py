@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["IOBackend", "Calibration", "LinkLost"]
 
@@ -30,13 +31,13 @@ class Calibration:
     v_max: float = 10.0
     unit: str = "V"
 
-    def to_units(self, volts):
+    def to_units(self, volts: ArrayLike) -> np.ndarray | float:
         return self.gain * np.asarray(volts, dtype=float) + self.offset
 
-    def to_volts(self, units):
+    def to_volts(self, units: ArrayLike) -> np.ndarray | float:
         return (np.asarray(units, dtype=float) - self.offset) / self.gain
 
-    def in_range(self, volts) -> bool:
+    def in_range(self, volts: ArrayLike) -> bool:
         v = np.asarray(volts, dtype=float)
         return bool(np.all(np.isfinite(v)) and np.all(v >= self.v_min) and np.all(v <= self.v_max))
 
