@@ -106,6 +106,22 @@ def test_output_noise_arx_biased_oe_consistent():
     assert "swarm" in oe.summary() and oe.init_ == "sriv"
 
 
+@pytest.mark.slow
+def test_output_noise_all_poles_within_2_percent_on_a_long_record():
+    # Reference check (b) of issue 3 as worded: every pole within 2 %. The fast pair
+    # 0.0976 +/- 0.3837i carries little output power, so at 20 dB its output-error estimate
+    # scatters by 4-16 % on 20,000 samples (the test above); the scatter falls as 1/sqrt(N),
+    # and 2,000,000 samples (33 min of rig data at 1 kHz) bring it below 2 %. The SRIV start
+    # does the work here, so a short swarm keeps this under a minute.
+    g = seed001_rls_model()
+    num, den = g.num[0][0], g.den[0][0]
+    u = prbs(2_000_000, hold=1, order=16, seed=1)
+    y = noisy(sig.lfilter(num, den, u), 20, 102)
+    oe = OutputErrorPSO(4, 4, 0, dt=TS, seed=1, n_particles=10, max_iter=3).fit(u, y)
+    err, _ = match(oe.model_.poles(), g.poles())
+    assert np.all(err < 0.02), err
+
+
 # ---- fast sampling: lightly damped third order at 1 kHz, 20 dB output noise
 
 
