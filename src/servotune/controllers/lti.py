@@ -18,12 +18,16 @@ and MATLAB's ``ncfsyn``).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.signal import cont2discrete
 
 from servotune._checks import check_positive_float
+
+if TYPE_CHECKING:
+    import control as ct
 
 __all__ = ["LTIController"]
 
@@ -117,7 +121,7 @@ class LTIController:
         return cls(Ad, Bd, Cd, Dd, dt, feedback=feedback, method=method)
 
     @classmethod
-    def from_system(cls, sys, dt: float | None = None, *, method: str = "tustin",
+    def from_system(cls, sys: ct.LTI, dt: float | None = None, *, method: str = "tustin",
                     feedback: str = "negative") -> LTIController:
         """From a python-control system: continuous ones are discretized at ``dt``;
         discrete ones are used as they are (``dt`` must then match or be None)."""
@@ -141,7 +145,7 @@ class LTIController:
         """Zero the state."""
         self.x = np.zeros(self.n_states)
 
-    def step(self, r, y):
+    def step(self, r: ArrayLike, y: ArrayLike) -> float | np.ndarray:
         """One period: ``u_k = Cd x_k + Dd e_k``, then ``x_{k+1} = Ad x_k + Bd e_k``.
 
         ``r`` and ``y`` are scalars for a single-input controller, length-``p`` vectors
@@ -189,7 +193,7 @@ class LTIController:
                              f"{d.get('domain')!r}")
         return cls(A, B, C, d["D"], d["dt"], feedback=feedback, method=d.get("method"))
 
-    def to_system(self):
+    def to_system(self) -> ct.StateSpace:
         """The discrete python-control ``StateSpace`` (negative-feedback sign applied)."""
         import control as ct
 

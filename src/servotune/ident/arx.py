@@ -19,11 +19,16 @@ Parameter vector ``params_ = [a_1 .. a_na, b_0 .. b_{nb-1}]``; regressor
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
+from numpy.typing import ArrayLike
 
 from servotune._checks import check_nonneg_float, check_positive_float, check_positive_int
+
+if TYPE_CHECKING:
+    import control as ct
 
 __all__ = ["ARX", "RLS", "regressors", "arx_tf", "n_start"]
 
@@ -53,7 +58,7 @@ def regressors(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int,
     return np.column_stack(cols) if cols else np.empty((rows.size, 0))
 
 
-def arx_tf(a: np.ndarray, b: np.ndarray, nk: int, dt: float):
+def arx_tf(a: np.ndarray, b: np.ndarray, nk: int, dt: float) -> ct.TransferFunction:
     """Discrete ``TransferFunction`` in descending powers of z from ARX polynomials.
 
     ``G(z) = z^{-nk} (b_0 + .. + b_{nb-1} z^{-nb+1}) / (1 + a_1 z^{-1} + ..)`` multiplied
@@ -175,7 +180,7 @@ class ARX:
         self.na, self.nb, self.nk = _check_orders(na, nb, nk)
         self.dt = check_positive_float("dt", dt)
 
-    def fit(self, u, y, *, dt: float | None = None) -> ARX:
+    def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> ARX:
         """Estimate ``params_`` from input ``u`` and output ``y`` (1-D, same length)."""
         if dt is not None:
             self.dt = check_positive_float("dt", dt)
@@ -208,11 +213,11 @@ class ARX:
             raise ValueError(f"{type(self).__name__}: call fit() first")
 
     @property
-    def model_(self):
+    def model_(self) -> ct.TransferFunction:
         self._fitted()
         return arx_tf(self.params_[:self.na], self.params_[self.na:], self.nk, self.dt)
 
-    def predict(self, u, y) -> np.ndarray:
+    def predict(self, u: ArrayLike, y: ArrayLike) -> np.ndarray:
         """One-step-ahead prediction :math:`\\hat y(t|t-1) = \\varphi(t)^T \\theta`.
 
         Same length as ``u``; samples before the record are taken as zero.
@@ -226,7 +231,7 @@ class ARX:
             raise ValueError(f"y: expected {u.size} samples like u, got {y.size}")
         return regressors(u, y, self.na, self.nb, self.nk, 0) @ self.params_
 
-    def simulate(self, u) -> np.ndarray:
+    def simulate(self, u: ArrayLike) -> np.ndarray:
         """Simulated (free-run) output :math:`B/A\\, u` from zero initial conditions."""
         self._fitted()
         import scipy.signal as sig
@@ -381,7 +386,7 @@ class RLS(ARX):
         # params_ is the live estimate itself, so update() never copies
         self.params_ = self._theta
 
-    def fit(self, u, y, *, dt: float | None = None) -> RLS:
+    def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> RLS:
         """Reset, then run the recursion over the record.
 
         The first ``max(na, nk + nb - 1)`` samples only fill the regressor, so the result is

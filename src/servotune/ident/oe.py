@@ -44,15 +44,20 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 import scipy.signal as sig
+from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
 from servotune.ident.arx import ARX, arx_tf, n_start, regressors
 from servotune.optim.pso import SwarmResult, as_bounds, minimize
+
+if TYPE_CHECKING:
+    import control as ct
 
 __all__ = ["OutputErrorPSO", "OEStage", "sriv", "oe_cost"]
 
@@ -347,7 +352,7 @@ def _simulate(f: np.ndarray, b: np.ndarray, nk: int, u: np.ndarray) -> np.ndarra
     return sig.lfilter(np.concatenate([np.zeros(nk), b]), np.concatenate([[1.0], f]), u)
 
 
-def oe_cost(f: np.ndarray, b: np.ndarray, nk: int, u, y) -> float:
+def oe_cost(f: np.ndarray, b: np.ndarray, nk: int, u: ArrayLike, y: ArrayLike) -> float:
     """Seed 001 eq. (3.1): ``sqrt(sum (y - B/F u)^2)`` for one model (inf if it diverges)."""
     with np.errstate(over="ignore", invalid="ignore"):
         e = np.asarray(y, float) - _simulate(np.asarray(f, float), np.asarray(b, float), nk,
@@ -384,8 +389,9 @@ def _delta_lstsq(A: np.ndarray, rhs: np.ndarray, blocks: list[int], Z: np.ndarra
     return T @ (th / s)
 
 
-def sriv(u, y, nf: int, nb: int, nk: int = 1, *, max_iter: int = 20, tol: float = 1e-9,
-         start: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+def sriv(u: ArrayLike, y: ArrayLike, nf: int, nb: int, nk: int = 1, *, max_iter: int = 20,
+         tol: float = 1e-9, start: tuple[np.ndarray, np.ndarray] | None = None,
+         ) -> tuple[np.ndarray, np.ndarray, int]:
     r"""Simplified refined instrumental-variable estimate of an output-error model.
 
     Steiglitz-McBride iterations (Steiglitz & McBride 1965) with instrumental variables
@@ -599,7 +605,7 @@ class OutputErrorPSO:
             return e if np.all(np.isfinite(e)) else np.full(y.size, big)
         return res
 
-    def fit(self, u, y, *, dt: float | None = None) -> OutputErrorPSO:
+    def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> OutputErrorPSO:
         """Estimate ``B/F`` from input ``u`` and output ``y`` (1-D, same length)."""
         if dt is not None:
             self.dt = check_positive_float("dt", dt)
@@ -696,17 +702,17 @@ class OutputErrorPSO:
             raise ValueError("OutputErrorPSO: call fit() first")
 
     @property
-    def model_(self):
+    def model_(self) -> ct.TransferFunction:
         self._fitted()
         # B/F has the same z-form as ARX with a = f
         return arx_tf(self.f_, self.b_, self.nk, self.dt)
 
-    def simulate(self, u) -> np.ndarray:
+    def simulate(self, u: ArrayLike) -> np.ndarray:
         """Simulated output ``B/F u`` from rest."""
         self._fitted()
         return _simulate(self.f_, self.b_, self.nk, check_1d_finite("u", u))
 
-    def predict(self, u, y=None) -> np.ndarray:
+    def predict(self, u: ArrayLike, y: ArrayLike | None = None) -> np.ndarray:
         """For an output-error model the one-step prediction is the simulation."""
         return self.simulate(u)
 
