@@ -87,12 +87,12 @@ def test_cascade_modes(mode):
     assert isinstance(res.controller, CascadePID)
     assert res.mode == mode
     assert set(res.gains) == {"outer", "inner"}
-    if mode == "sequential":
-        assert res.inner_swarm is not None
-    if res.stable:
-        rob = robustness(res.controller, G)
-        assert rob.ms == pytest.approx(res.ms)
-        assert math.isfinite(res.value)
+    # only the sequential design runs a separate swarm for the inner loop
+    assert (res.inner_swarm is not None) == (mode == "sequential")
+    assert res.stable
+    rob = robustness(res.controller, G)
+    assert rob.stable and rob.ms == pytest.approx(res.ms)
+    assert math.isfinite(res.value)
 
 
 def test_bounds_parsing_and_errors():
