@@ -88,6 +88,7 @@ def test_batched_pid_screens_match_python_control(n):
     gains[:5, 1] = 0.0
     nums, den = cr.plant_polys(G, DT)
     stable = cr.schur_stable(cr.pid_char_polys(gains, DT, n, nums[0], den))
+    assert 0 < (~stable).sum() and stable.sum() > 20  # both branches below are exercised
     w = cr.grid(DT, 400)
     z = np.exp(1j * w * DT)
     gz = G(z)
