@@ -62,3 +62,13 @@ def test_warnings_are_one_line(monkeypatch, capsys):
     assert main(["reproduce", "ehs"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["servotune: warning: --realtime: CPU pinning not granted"]
+
+
+def test_closed_stdout_pipe_is_not_a_traceback():
+    # `servotune --help | head -1`: the reader closes the pipe before the help is written
+    proc = subprocess.Popen([sys.executable, "-m", "servotune.cli", "tune", "rules", "--help"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=60)
+    assert "Traceback" not in err and "BrokenPipe" not in err

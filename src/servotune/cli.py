@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import warnings
 
@@ -81,6 +82,12 @@ def _main(argv: list[str] | None) -> int:
     except KeyboardInterrupt:
         print("servotune: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (``servotune ... | head``): not an error worth a traceback;
+        # point stdout at /dev/null so the interpreter's final flush does not raise again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
