@@ -65,10 +65,10 @@ def test_warnings_are_one_line(monkeypatch, capsys):
 
 
 def test_closed_stdout_pipe_is_not_a_traceback():
-    # `servotune --help | head -1`: the reader closes the pipe before the help is written
-    proc = subprocess.Popen([sys.executable, "-m", "servotune.cli", "tune", "rules", "--help"],
+    # `servotune rig info | head -1`: the reader closes the pipe while the table is written
+    proc = subprocess.Popen([sys.executable, "-m", "servotune.cli", "rig", "info"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()
     err = proc.stderr.read().decode()
-    proc.wait(timeout=60)
+    assert proc.wait(timeout=60) == 141
     assert "Traceback" not in err and "BrokenPipe" not in err
