@@ -13,6 +13,10 @@ import math
 import sys
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 PROFILES = ("step", "ramp", "speed", "multi-speed")
 
@@ -245,7 +249,7 @@ def _check_gains(controller, path) -> None:
                                  f"the rig)")
 
 
-def read_log_columns_tr(path: str):
+def read_log_columns_tr(path: str) -> dict[str, np.ndarray]:
     import numpy as np
 
     from servotune.hil.log import read_log

@@ -124,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
-def run_eps_max(args) -> int:
+def run_eps_max(args: argparse.Namespace) -> int:
     from servotune.robust import eps_max, shape_plant
 
     G = _plant(args.plant)
@@ -141,7 +141,7 @@ def _check_out(args) -> None:
     check_output_path("--out", args.out)
 
 
-def run_ncfsyn(args) -> int:
+def run_ncfsyn(args: argparse.Namespace) -> int:
     from servotune.robust import ncfsyn
 
     _check_out(args)
@@ -157,7 +157,7 @@ def run_ncfsyn(args) -> int:
     return 0
 
 
-def run_structured(args) -> int:
+def run_structured(args: argparse.Namespace) -> int:
     from servotune.robust import MIMOPI, PIDF, DecentralizedPI, loopsyn_structured
 
     _check_out(args)
@@ -184,7 +184,7 @@ def run_structured(args) -> int:
     return 0
 
 
-def run_margin(args) -> int:
+def run_margin(args: argparse.Namespace) -> int:
     from servotune.robust import shaped_margin
 
     G = _plant(args.plant)
@@ -195,7 +195,7 @@ def run_margin(args) -> int:
     return 0
 
 
-def run_nugap(args) -> int:
+def run_nugap(args: argparse.Namespace) -> int:
     from servotune.robust import nugap
 
     print(f"nu-gap = {nugap(_plant(args.plant), _plant(args.plant2, '--plant2')):.6g}")
