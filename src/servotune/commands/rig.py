@@ -28,6 +28,7 @@ import csv
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,9 @@ from servotune._checks import (
     check_positive_float,
     check_positive_int,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["register", "record", "RecordResult", "SIGNALS"]
 
@@ -84,7 +88,7 @@ class RecordResult:
                 w.writerow([f"{row[0]:.6f}", f"{row[1]:.6f}", f"{row[2]:.6f}",
                             f"{row[3]:.6f}", f"{row[4]:.6f}", f"{row[5]:.6f}"])
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Valve deviation and position versus time."""
         import matplotlib.pyplot as plt
 

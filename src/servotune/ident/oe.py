@@ -58,6 +58,7 @@ from servotune.optim.pso import SwarmResult, as_bounds, minimize
 
 if TYPE_CHECKING:
     import control as ct
+    from matplotlib.figure import Figure
 
 __all__ = ["OutputErrorPSO", "OEStage", "sriv", "oe_cost"]
 
@@ -726,7 +727,7 @@ class OutputErrorPSO:
         lines += ["  " + s.line() for s in self.stages_]
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Swarm best cost per iteration, with the cost after each stage marked."""
         self._fitted()
         fig = self.result_.plot(label="swarm best")

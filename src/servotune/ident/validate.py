@@ -13,12 +13,16 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy import stats
 
 from servotune._checks import check_1d_finite, check_positive_int
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
            "ValidationReport", "simulate_ic", "order_scan", "OrderScan", "margins",
@@ -93,7 +97,7 @@ class ResidualTest:
                 f"({out_c} of {self.ccf.size} cross-correlation lags outside), "
                 f"{100 * self.confidence:g} % bounds")
 
-    def plot(self, axes=None):
+    def plot(self, axes=None) -> Figure:
         import matplotlib.pyplot as plt
 
         if axes is None:
@@ -228,7 +232,7 @@ class ValidationReport:
             self.residuals.summary(),
         ])
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map."""
         import control as ct
         import matplotlib.pyplot as plt
@@ -395,7 +399,7 @@ class OrderScan:
                      f"by FPE: n = {self.best_fpe}")
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Figure:
         import matplotlib.pyplot as plt
 
         n = [r["n"] for r in self.rows]

@@ -34,6 +34,7 @@ import math
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
@@ -46,6 +47,9 @@ from servotune._checks import (
     read_json_file,
 )
 from servotune.hil.io.base import Calibration
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = [
     "CylinderParams", "GasParams", "ValveParams", "FrictionParams", "SensorParams",
@@ -581,7 +585,7 @@ class RigLinearization:
                          f"{s.real:.1f} {s.imag:+.1f}j 1/s")
         return "\n".join(lines)
 
-    def plot(self, dt: float = 0.001):
+    def plot(self, dt: float = 0.001) -> Figure:
         """Bode magnitude/phase of this model (with delay) and seed 001's G1 and G2."""
         import control as ct
         import matplotlib.pyplot as plt

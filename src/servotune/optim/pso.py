@@ -11,11 +11,14 @@ import multiprocessing
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_int
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds"]
 
@@ -85,7 +88,7 @@ class SwarmResult:
         lines += [f"  {n:<{width}} = {v:.6g}" for n, v in zip(names, self.x, strict=True)]
         return "\n".join(lines)
 
-    def plot(self, ax=None, *, maximize: bool = False, label: str | None = None):
+    def plot(self, ax=None, *, maximize: bool = False, label: str | None = None) -> Figure:
         """Best cost versus iteration; ``maximize=True`` plots ``-history`` (e.g. eps)."""
         import matplotlib.pyplot as plt
 

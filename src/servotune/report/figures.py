@@ -10,9 +10,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["new_figure", "save_figure", "plot_time_series", "plot_pzmap", "plot_bode",
            "plot_convergence"]
@@ -70,7 +73,8 @@ def save_figure(fig, out_dir: str | Path, rel_path: str, caption: str) -> dict[s
 
 def plot_time_series(t: np.ndarray, series: Mapping[str, np.ndarray], *, title: str = "",
                      xlabel: str = "time (s)", ylabel: str = "",
-                     lower: Mapping[str, np.ndarray] | None = None, lower_ylabel: str = ""):
+                     lower: Mapping[str, np.ndarray] | None = None,
+                     lower_ylabel: str = "") -> Figure:
     """Signals against time; optional second panel (error, speed, command) below.
 
     ``series`` maps a legend label to samples on ``t``; a label starting with ``"--"`` is
@@ -95,7 +99,7 @@ def plot_time_series(t: np.ndarray, series: Mapping[str, np.ndarray], *, title: 
 
 
 def plot_pzmap(poles: Sequence[complex], zeros: Sequence[complex], *, title: str = "",
-               locus: np.ndarray | None = None, view: float | None = 1.6):
+               locus: np.ndarray | None = None, view: float | None = 1.6) -> Figure:
     """Pole-zero map in the z-plane with the unit circle (seed 001 Figs. 5.8-5.9).
 
     ``locus`` (optional, complex array of shape (n_gains, n_poles)) adds the root-locus
@@ -136,7 +140,7 @@ def plot_pzmap(poles: Sequence[complex], zeros: Sequence[complex], *, title: str
 
 def plot_bode(omega: np.ndarray, mag: np.ndarray, phase_deg: np.ndarray, *, title: str = "",
               gm_db: float | None = None, pm_deg: float | None = None,
-              labels: Sequence[str] | None = None):
+              labels: Sequence[str] | None = None) -> Figure:
     """Bode magnitude (dB) and phase (deg) against rad/s, margins in the title.
 
     ``mag`` and ``phase_deg`` are 1-D (one system) or 2-D (one row per system, with
@@ -165,7 +169,7 @@ def plot_bode(omega: np.ndarray, mag: np.ndarray, phase_deg: np.ndarray, *, titl
 
 
 def plot_convergence(histories: Mapping[str, Sequence[float]], *, title: str = "",
-                     ylabel: str = "best cost"):
+                     ylabel: str = "best cost") -> Figure:
     """Best cost per swarm iteration, log scale where all values are positive."""
     fig, ax = new_figure()
     all_pos = True

@@ -8,12 +8,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import control as ct
 import numpy as np
 
 from servotune.robust.hinf import balance, is_stable, ss_data
 from servotune.robust.ncf import _ss, nugap, shape_plant, shaped_margin
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["closed_loop", "step_response", "StepResponse", "robustness_table",
            "RobustnessTable"]
@@ -64,7 +68,7 @@ class StepResponse:
             lines.append(f"  y{i + 1}: final {yi[-1]:.4g}, peak {yi[np.argmax(np.abs(yi))]:.4g}")
         return "\n".join(lines)
 
-    def plot(self, axes=None, names=None, **kw):
+    def plot(self, axes=None, names=None, **kw) -> Figure:
         import matplotlib.pyplot as plt
 
         p = self.y.shape[0]
@@ -144,7 +148,7 @@ class RobustnessTable:
         lines += [" | ".join(str(v) for v in row) for row in self.rows()]
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Figure:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(7, 3.5))

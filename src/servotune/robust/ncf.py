@@ -16,6 +16,7 @@ All routines accept badly scaled realizations: they balance the state first
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import control as ct
 import numpy as np
@@ -30,6 +31,9 @@ from servotune.robust.hinf import (
     is_stable,
     ss_data,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["FEEDBACK", "rncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSynResult",
            "ncf_margin", "shaped_margin", "four_block", "nugap", "to_positive_feedback",
@@ -305,7 +309,7 @@ class NCFSynResult:
             f"  controller order {self.order}, {self.feedback} feedback",
         ])
 
-    def plot(self, G=None, w=None):
+    def plot(self, G=None, w=None) -> Figure:
         """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given)."""
         import matplotlib.pyplot as plt
 

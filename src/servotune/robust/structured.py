@@ -35,7 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control as ct
 import numba
@@ -55,6 +55,9 @@ from servotune.robust.ncf import (
     ncfsyn,
     shape_plant,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["Structure", "MIMOPI", "DecentralizedPI", "PIDF", "LeadLag", "CallableStructure",
            "StructuredResult", "ShapedLoopCost", "loopsyn_structured"]
@@ -1005,7 +1008,7 @@ class StructuredResult:
         lines.append(f"  ({self.feedback} feedback)")
         return "\n".join(lines)
 
-    def plot(self, ax=None, label: str | None = None):
+    def plot(self, ax=None, label: str | None = None) -> Figure:
         """Best eps versus iteration (seed 000 Fig. 6)."""
         import matplotlib.pyplot as plt
 

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control as ct
 import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_float
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["SimResult", "simulate", "discrete_ss", "is_lti"]
 
@@ -65,7 +68,7 @@ class SimResult:
             head += " (DIVERGED)"
         return head + "\n" + perf.summary()
 
-    def plot(self, fig=None, *, title: str | None = None):
+    def plot(self, fig=None, *, title: str | None = None) -> Figure:
         """Output and reference, command, error: three stacked axes; returns the Figure."""
         import matplotlib.pyplot as plt
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control as ct
 import numpy as np
@@ -32,6 +32,9 @@ from servotune.optim.pso import SwarmResult, as_bounds, minimize
 from servotune.sim.batch import FEATURES, simulate_batch
 from servotune.sim.loop import SimResult, discrete_ss, is_lti, simulate
 from servotune.tune import criteria as cr
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["TuningResult", "tune_pid", "tune_cascade", "DEFAULT_PID_BOUNDS",
            "DEFAULT_OUTER_BOUNDS", "DEFAULT_INNER_BOUNDS", "parse_bounds"]
@@ -135,7 +138,7 @@ class TuningResult:
                              f"{sw.elapsed:.2f} s ({sw.message})")
         return "\n".join(lines)
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Response (output, command) and the swarm's best cost per iteration."""
         import matplotlib.pyplot as plt
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control as ct
 import numpy as np
@@ -30,6 +30,9 @@ from servotune._checks import check_nonneg_float, check_positive_float
 from servotune.controllers.pid import PID
 from servotune.sim.loop import simulate
 from servotune.tune import criteria as cr
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["ultimate_gain", "RelayResult", "relay_experiment", "FOPDT", "fit_fopdt",
            "zn_closed_loop", "zn_open_loop", "cohen_coon", "amigo", "simc", "Comparison",
@@ -110,7 +113,7 @@ class RelayResult:
                 f"{self.amplitude:.4g}, period {self.pu:.4g} s over {self.periods} periods "
                 f"-> Ku {self.ku:.4g}")
 
-    def plot(self):
+    def plot(self) -> Figure:
         import matplotlib.pyplot as plt
 
         fig, (a0, a1) = plt.subplots(2, 1, sharex=True, figsize=(7, 4.5))
@@ -319,7 +322,7 @@ class Comparison:
                 "rows": [{k: (num(v) if isinstance(v, float) else v)
                           for k, v in r.__dict__.items()} for r in self.rows]}
 
-    def plot(self):
+    def plot(self) -> Figure:
         """Step responses of the stable rows."""
         import matplotlib.pyplot as plt
 
