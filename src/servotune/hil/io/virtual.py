@@ -149,10 +149,11 @@ class VirtualRig:
 class DeviationPlant:
     """The loop as the controller sees it, for off-line simulation of a HIL run.
 
-    ``step(u, dt)`` applies ``clip(safe_volts + u + d, v_min, v_max)`` to the rig model and
+    ``step(u, dt)`` applies ``clip(safe_volts + u, v_min, v_max)`` to the rig model and
     returns the calibrated measurement, i.e. exactly what :func:`servotune.hil.runner.run`
-    does between ``controller.step`` and the next ``read()``; ``d`` is the load
-    disturbance set by :meth:`set_disturbance` before each step.
+    does between ``controller.step`` and the next ``read()``. A load disturbance is not
+    held here: :func:`servotune.sim.simulate` adds its ``load_disturbance`` to ``u``
+    before the call, as the runner adds ``d_k`` to the command.
     """
 
     def __init__(self, plant: Any, calibration: Calibration, *, safe_volts: float = 5.0,
@@ -162,15 +163,10 @@ class DeviationPlant:
         self.safe_volts = float(safe_volts)
         self.v_min = float(v_min)
         self.v_max = float(v_max)
-        self.d = 0.0
 
     def reset(self) -> float:
-        self.d = 0.0
         return float(self.calibration.to_units(_initial_volts(self.plant, self.plant.reset())))
 
-    def set_disturbance(self, d: float) -> None:
-        self.d = float(d)
-
     def step(self, u: float, dt: float) -> float:
-        v = min(max(self.safe_volts + float(u) + self.d, self.v_min), self.v_max)
+        v = min(max(self.safe_volts + float(u), self.v_min), self.v_max)
         return float(self.calibration.to_units(self.plant.step(v, dt)))
