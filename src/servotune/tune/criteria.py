@@ -132,9 +132,6 @@ class Performance:
     rise_time: float
     steady_state_error: float
 
-    def as_dict(self) -> dict[str, float]:
-        return dict(self.__dict__)
-
     def value(self, criterion: Any) -> float:
         """Weighted criterion (see :func:`parse_criterion`) from these figures."""
         weights = parse_criterion(criterion)
