@@ -265,8 +265,6 @@ class _Cost:
         self.gz = np.polyval(nums[0], self.z) / np.polyval(den, self.z)
         self.basis = cr.pid_basis(self.gz, self.z, dt, template.n if stage != "cascade"
                                   else None)
-        if stage == "cascade" and template.velocity == "measured":
-            self.gvz = np.polyval(nums[1], self.z) / np.polyval(den, self.z)
         mono = {k: v for k, v in weights.items() if k in cr._MONOTONE}
         self.wvec = np.array([mono.get(k, 0.0) for k in cr._MONOTONE])
         self.prune = prune and cr.is_monotone(weights)
