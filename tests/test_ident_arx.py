@@ -54,7 +54,7 @@ def test_arx_equals_normal_equations_on_noisy_data():
     ref = np.linalg.solve(phi.T @ phi, phi.T @ y[4:])
     np.testing.assert_allclose(m.params_, ref, rtol=1e-7)
     e = y[4:] - phi @ ref
-    assert m.loss_ == pytest.approx(e @ e / e.size)
+    assert m.loss_ == pytest.approx(e @ e / e.size) and m.n_samples_ == e.size
 
 
 def test_rls_equals_batch_arx_on_noise_free_data():
@@ -74,6 +74,15 @@ def test_rls_equals_regularized_least_squares_for_default_p0():
     np.testing.assert_allclose(rls.params_, ref, rtol=1e-6, atol=1e-9)
     P = np.linalg.inv(phi.T @ phi + np.eye(8) / 1e4)
     np.testing.assert_allclose(rls.P_, P, rtol=1e-5, atol=1e-12)
+    # errors_ are the a-priori errors: sample 4 + j against the estimate from the j
+    # samples before it (zero before the first regressor row)
+    assert rls.n_samples_ == rls.n_updates_ == u.size - 4
+    np.testing.assert_array_equal(rls.errors_[:4], 0.0)
+    for j in (0, 1, 10, 200, phi.shape[0] - 1):
+        th = np.linalg.solve(phi[:j].T @ phi[:j] + np.eye(8) / 1e4, phi[:j].T @ y[4:4 + j])
+        assert rls.errors_[4 + j] == pytest.approx(y[4 + j] - phi[j] @ th, rel=1e-8, abs=1e-12)
+    e = rls.errors_[4:]
+    assert rls.loss_ == pytest.approx(e @ e / e.size)
 
 
 def test_rls_update_continues_fit_and_returns_a_priori_error():
