@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import control as ct
 import numpy as np
+from numpy.typing import ArrayLike
 from slycot import ab13dd, tb01id
 
 __all__ = ["balance", "ss_data", "hinf_norm", "hinf_norm_bisection", "hinf_norm_grid",
            "freqresp", "sigma", "is_stable", "default_grid"]
 
 
-def ss_data(sys) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+def ss_data(sys: ct.LTI) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """``(A, B, C, D, dt)`` of a python-control LTI object (``dt`` = 0 for continuous)."""
     if not isinstance(sys, ct.LTI):
         raise TypeError(f"sys: expected a python-control StateSpace or TransferFunction, "
@@ -128,7 +129,7 @@ def hinf_norm(sys: ct.LTI, *, tol: float = 1e-10,
     return (g, f) if return_frequency else g
 
 
-def freqresp(sys, w) -> np.ndarray:
+def freqresp(sys: ct.LTI, w: ArrayLike) -> np.ndarray:
     """Frequency response ``G(j w)`` (or ``G(e^{j w dt})``), shape ``(len(w), p, m)``.
 
     Evaluated on the balanced realization through a Hessenberg reduction, so a badly
@@ -154,12 +155,12 @@ def _freqresp_data(A, B, C, D, dt, w) -> np.ndarray:
     return Ch[None] @ X + D[None]
 
 
-def sigma(sys, w) -> np.ndarray:
+def sigma(sys: ct.LTI, w: ArrayLike) -> np.ndarray:
     """Singular values of ``G(jw)``, shape ``(len(w), min(p, m))``, largest first."""
     return np.linalg.svd(freqresp(sys, w), compute_uv=False)
 
 
-def default_grid(sys, n: int = 2000) -> np.ndarray:
+def default_grid(sys: ct.LTI, n: int = 2000) -> np.ndarray:
     """Log grid covering the poles and zeros of ``sys`` two decades either side."""
     A, B, C, D, dt = ss_data(sys)
     Ab, _, _, _ = balance(A, B, C)
@@ -174,7 +175,8 @@ def default_grid(sys, n: int = 2000) -> np.ndarray:
     return np.logspace(np.log10(lo), np.log10(hi), n)
 
 
-def hinf_norm_grid(sys, w=None, *, n: int = 2000) -> tuple[float, float]:
+def hinf_norm_grid(sys: ct.LTI, w: ArrayLike | None = None, *,
+                   n: int = 2000) -> tuple[float, float]:
     """Largest singular value on a frequency grid: ``(peak, frequency)``, a lower bound.
 
     Use only to check :func:`hinf_norm`; a grid can miss a sharp resonance.
@@ -203,7 +205,7 @@ def _imag_axis_frequencies(H, tol=1e-7) -> np.ndarray:
     return np.sort(np.abs(ev[on].imag))
 
 
-def hinf_norm_bisection(sys, *, rtol: float = 1e-9, max_iter: int = 200) -> float:
+def hinf_norm_bisection(sys: ct.LTI, *, rtol: float = 1e-9, max_iter: int = 200) -> float:
     """H-infinity norm of a stable continuous system by Hamiltonian bisection.
 
     An implementation independent of SLICOT, used to cross-check :func:`hinf_norm`.

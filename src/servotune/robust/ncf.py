@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import control as ct
 import numpy as np
 import scipy.linalg as sla
+from numpy.typing import ArrayLike
 
 from servotune._checks import check_finite_float
 from servotune.robust.hinf import (
@@ -84,7 +85,7 @@ def _balanced(sys, name):
     return Ab, Bb, Cb, D
 
 
-def rncf(G) -> tuple[ct.StateSpace, ct.StateSpace]:
+def rncf(G: ct.LTI) -> tuple[ct.StateSpace, ct.StateSpace]:
     """Normalized right coprime factors ``G = N M^-1`` with ``N~N + M~M = I``.
 
     S&P eq. (4.119) for general ``D``: with ``R = I + D'D`` and ``X`` the stabilizing
@@ -102,7 +103,7 @@ def rncf(G) -> tuple[ct.StateSpace, ct.StateSpace]:
     return N, M
 
 
-def lncf(G) -> tuple[ct.StateSpace, ct.StateSpace]:
+def lncf(G: ct.LTI) -> tuple[ct.StateSpace, ct.StateSpace]:
     """Normalized left coprime factors ``G = M~^-1 N~`` with ``N~N~* + M~M~* = I``.
 
     S&P eq. (4.122): ``H = -(BD' + ZC') Rt^-1``, ``Rt = I + DD'``,
@@ -118,7 +119,7 @@ def lncf(G) -> tuple[ct.StateSpace, ct.StateSpace]:
     return Nt, Mt
 
 
-def gamma_min(Gs) -> float:
+def gamma_min(Gs: ct.LTI) -> float:
     """``gamma_min = sqrt(1 + rho(X Z))`` of the shaped plant (S&P eq. (9.66))."""
     A, B, C, D = _balanced(Gs, "Gs")
     X, Z, _, _ = _riccati(A, B, C, D)
@@ -126,7 +127,7 @@ def gamma_min(Gs) -> float:
     return float(np.sqrt(1.0 + rho))
 
 
-def eps_max(Gs) -> float:
+def eps_max(Gs: ct.LTI) -> float:
     """Optimal stability margin ``eps_max = 1 / gamma_min`` (seed 000 eq. (4), S&P eq. (9.66)).
 
     Parameters
@@ -151,7 +152,7 @@ def eps_max(Gs) -> float:
     return 1.0 / gamma_min(Gs)
 
 
-def four_block(G, K) -> ct.StateSpace:
+def four_block(G: ct.LTI, K: ct.LTI) -> ct.StateSpace:
     """``[I; K] (I + G K)^-1 [I, G]`` (negative feedback), the T_zw of seed 000 eq. (7).
 
     Inputs ``[w1 (output disturbance), w2 (input disturbance)]``, outputs ``[v, K v]``; the
@@ -186,7 +187,7 @@ def four_block(G, K) -> ct.StateSpace:
     return ct.ss(A, B, C, D, dtg)
 
 
-def ncf_margin(G, K, *, feedback: str = FEEDBACK) -> float:
+def ncf_margin(G: ct.LTI, K: ct.LTI, *, feedback: str = FEEDBACK) -> float:
     """Stability margin ``b(G, K) = 1 / ||[I; K](I + GK)^-1 [I, G]||_inf``; 0 if unstable.
 
     Seed 000 eqs. (7), (12) with ``Gs, Kinf``. ``feedback="positive"`` reads ``K`` as a
@@ -229,7 +230,8 @@ def _minreal(sys, tol=1e-9) -> ct.StateSpace:
     return ct.ss(Ar[:nr, :nr], Br[:nr, :m], Cr[:p, :nr], D, dt)
 
 
-def shape_plant(G, W1, W2=None) -> ct.StateSpace:
+def shape_plant(G: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike,
+                W2: ct.LTI | ArrayLike | None = None) -> ct.StateSpace:
     """``Gs = W2 G W1`` (seed 000 eq. (2)) as a minimal state space."""
     G = _ss(G, "G")
     W1 = _ss(W1, "W1")
@@ -251,7 +253,8 @@ def _inverse(W, name) -> ct.StateSpace:
     return ct.ss(A - B @ Di @ C, B @ Di, -Di @ C, Di, dt)
 
 
-def shaped_margin(G, K, W1, W2=None) -> float:
+def shaped_margin(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike,
+                  W2: ct.LTI | ArrayLike | None = None) -> float:
     """Margin of a final controller ``K`` in the shaped loop: ``b(Gs, W1^-1 K W2^-1)``.
 
     Seed 000 eq. (12); ``K`` negative feedback. Cancellations between ``W1^-1`` and ``K``
@@ -327,7 +330,8 @@ class NCFSynResult:
         return fig
 
 
-def ncfsyn(G, W1=None, W2=None, factor: float = 1.1) -> NCFSynResult:
+def ncfsyn(G: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike | None = None,
+           W2: ct.LTI | ArrayLike | None = None, factor: float = 1.1) -> NCFSynResult:
     """McFarlane-Glover H-infinity loop-shaping controller (seed 000 eqs. (2)-(6)).
 
     Parameters
@@ -379,7 +383,7 @@ def ncfsyn(G, W1=None, W2=None, factor: float = 1.1) -> NCFSynResult:
                         eps_max=1.0 / gmin, eps=eps, order=int(K.nstates))
 
 
-def nugap(G1, G2, *, n_grid: int = 4000) -> float:
+def nugap(G1: ct.LTI | ArrayLike, G2: ct.LTI | ArrayLike, *, n_grid: int = 4000) -> float:
     """Vinnicombe nu-gap ``delta_nu(G1, G2)`` in [0, 1].
 
     ``delta_nu = ||G~2 G1||_inf`` (exact, :func:`hinf_norm`) with ``G1 = [N1; M1]`` the
