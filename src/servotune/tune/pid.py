@@ -269,6 +269,10 @@ class _Cost:
         self.wvec = np.array([mono.get(k, 0.0) for k in cr._MONOTONE])
         self.prune = prune and cr.is_monotone(weights)
         self.best = np.full(nparticles, np.inf)
+        if stage == "cascade" and template.velocity != "measured":
+            # the velocity filter is fixed for the run: build its polynomials once, not per swarm
+            vtf = template.velocity_tf()
+            self.vnum, self.vden = np.ravel(vtf.num[0][0]), np.ravel(vtf.den[0][0])
 
     def screen(self, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(stable mask, penalty factor) of kernel gain rows."""
@@ -308,8 +312,7 @@ class _Cost:
             num = cr._mul(inn, cr._add(cr._mul(on, self.nums[0]), cr._mul(od, self.nums[1])))
             den = cr._mul(cr._mul(ind, od), self.den)
             return cr.ms_batch(num, den, np.ones_like(self.z), self.z)
-        vtf = t.velocity_tf()
-        vn, vd = np.ravel(vtf.num[0][0]), np.ravel(vtf.den[0][0])
+        vn, vd = self.vnum, self.vden
         num = cr._mul(inn, cr._add(cr._mul(on, vd), cr._mul(od, vn)))
         den = cr._mul(cr._mul(ind, od), vd)
         return cr.ms_batch(num, den, self.gz, self.z)
