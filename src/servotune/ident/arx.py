@@ -133,6 +133,17 @@ def check_excitation(phi: np.ndarray, na: int, nb: int) -> None:
         )
 
 
+
+def _prepare_fit(est, u: ArrayLike, y: ArrayLike, dt: float | None):
+    """Shared start of ARX.fit and RLS.fit: checked data, first usable sample, regressors."""
+    if dt is not None:
+        est.dt = check_positive_float("dt", dt)
+    u, y = _check_io(u, y, est.na, est.nb, est.nk)
+    s = n_start(est.na, est.nb, est.nk)
+    phi = regressors(u, y, est.na, est.nb, est.nk, s)
+    check_excitation(phi, est.na, est.nb)
+    return u, y, s, phi
+
 class ARX:
     """ARX model estimated by linear least squares, seed 001 eqs. (5.1)-(5.3).
 
@@ -182,12 +193,7 @@ class ARX:
 
     def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> ARX:
         """Estimate ``params_`` from input ``u`` and output ``y`` (1-D, same length)."""
-        if dt is not None:
-            self.dt = check_positive_float("dt", dt)
-        u, y = _check_io(u, y, self.na, self.nb, self.nk)
-        s = n_start(self.na, self.nb, self.nk)
-        phi = regressors(u, y, self.na, self.nb, self.nk, s)
-        check_excitation(phi, self.na, self.nb)
+        u, y, s, phi = _prepare_fit(self, u, y, dt)
         theta, *_ = np.linalg.lstsq(phi, y[s:], rcond=None)
         self._set(theta)
         e = y[s:] - phi @ theta
@@ -392,12 +398,7 @@ class RLS(ARX):
         The first ``max(na, nk + nb - 1)`` samples only fill the regressor, so the result is
         comparable with :meth:`ARX.fit` on the same data.
         """
-        if dt is not None:
-            self.dt = check_positive_float("dt", dt)
-        u, y = _check_io(u, y, self.na, self.nb, self.nk)
-        s = n_start(self.na, self.nb, self.nk)
-        phi = regressors(u, y, self.na, self.nb, self.nk, s)
-        check_excitation(phi, self.na, self.nb)
+        u, y, s, phi = _prepare_fit(self, u, y, dt)
         self.reset()
         err = np.zeros(u.size)
         _rls_run(self._theta, self.P_, self._phi, self._k, self._pphi, self._ubuf, u, y, s,
