@@ -68,6 +68,17 @@ class Tick:
     missed: int
 
 
+
+def _skip_to_latest(clock, k: int, late_ns: int) -> Tick:
+    """The overrun policy shared by the wall clocks: a tick ``late_ns`` after deadline ``k``
+    skips to the latest deadline that has passed (run it, not a burst of stale ones)."""
+    missed = late_ns // clock._period_ns
+    if missed:
+        k += missed
+        late_ns -= missed * clock._period_ns
+    clock._next = k + 1
+    return Tick(k, k * clock.period, late_ns * 1e-9, int(missed))
+
 class Ticker:
     """Wall-clock ticks at a fixed period: sleep until ``spin`` before the deadline, then spin.
 
@@ -109,14 +120,7 @@ class Ticker:
             now = time.perf_counter_ns()
             if now >= deadline:
                 break
-        late_ns = now - deadline
-        missed = late_ns // self._period_ns
-        if missed:
-            # skip to the latest deadline that has passed: run it, not a burst of stale ones
-            k += missed
-            late_ns -= missed * self._period_ns
-        self._next = k + 1
-        return Tick(k, k * self.period, late_ns * 1e-9, int(missed))
+        return _skip_to_latest(self, k, now - deadline)
 
     def now(self) -> float:
         """Seconds since ``start()`` on the monotonic clock."""
@@ -162,12 +166,8 @@ class ExternalClock:
 
     def wait(self) -> Tick:
         k = self._next
-        late_ns = max(0, time.perf_counter_ns() - (self._t0 + k * self._period_ns))
-        missed = late_ns // self._period_ns
-        k += missed
-        late_ns -= missed * self._period_ns
-        self._next = k + 1
-        return Tick(k, k * self.period, late_ns * 1e-9, int(missed))
+        return _skip_to_latest(self, k, max(0, time.perf_counter_ns()
+                                            - (self._t0 + k * self._period_ns)))
 
     def now(self) -> float:
         return (time.perf_counter_ns() - self._t0) * 1e-9
