@@ -15,7 +15,11 @@ loop (sampled once per second). Goals (issue #7): lateness p99 <= 200 us without
 flat. Safety thresholds are relaxed (overruns and link losses counted, not stopping) so a
 loaded machine is measured rather than stopped.
 
+The UDP link runs in push mode (the server sends each tick's sample, the loop never waits
+for it) unless ``--mode request`` asks for the READ round trip per tick.
+
     python bench/bench_hil.py                 # 3 x 60 s
+    python bench/bench_hil.py --mode request  # the same with one READ round trip per tick
     python bench/bench_hil.py --duration 600 --only realtime   # the 10-minute memory run
 """
 
@@ -89,14 +93,14 @@ def start_server(port: int, realtime: bool) -> subprocess.Popen:
                     raise SystemExit(f"rig server did not start: {proc.stderr.read()}") from None
 
 
-def one_loop(name: str, port: int, duration: float, log_dir: str) -> dict:
+def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str) -> dict:
     with RigClient("127.0.0.1", port, timeout=0.05) as c:
         c.reset()  # every loop starts from the same rest state
     n = int(round(duration * RATE)) + 1
     t = np.arange(n) / RATE
     r = 5.0 + 1.0 * np.sin(2 * np.pi * 0.2 * t)  # keeps the valve working, inside the stroke
     pid = PID(1.5, 4.7568, 0.00062219, dt=1 / RATE, umin=-5, umax=5)
-    io = UDPRig("127.0.0.1", port, reply_timeout=5e-4, link_timeout=1e-3)
+    io = UDPRig("127.0.0.1", port, mode=mode, reply_timeout=5e-4, link_timeout=1e-3)
     mem: list[tuple[float, float]] = []
     safety = SafetyConfig(max_missed=10**6, link_lost_periods=10**6, frozen_time=0.0)
     res = run(pid, io, r, rate_hz=RATE, safety=safety,
@@ -116,6 +120,7 @@ def one_loop(name: str, port: int, duration: float, log_dir: str) -> dict:
         "rss_end": mem[-1][1] if mem else float("nan"),
         "rss_max": max(m for _, m in mem) if mem else float("nan"),
         "udp_lost": link.lost, "udp_held": link.held, "rtt_mean_us": 1e6 * link.rtt_mean,
+        "udp_superseded": link.superseded, "mode": mode,
         "realtime": res.realtime.to_dict(),
     }
 
@@ -127,6 +132,8 @@ def main() -> int:
                     help="run only these loops (repeatable)")
     ap.add_argument("--server-realtime", action="store_true",
                     help="also run the rig server with --realtime")
+    ap.add_argument("--mode", choices=("push", "request"), default="push",
+                    help="UDP link mode (default push)")
     ap.add_argument("--log-dir", default="/tmp", help="where the bench logs go")
     ap.add_argument("--json", help="also write the rows as JSON")
     args = ap.parse_args()
@@ -138,7 +145,7 @@ def main() -> int:
         for name in loops:
             print(f"-- {name}: {args.duration:g} s at {RATE:g} Hz ...", flush=True)
             others = [p for p in other_realtime_processes() if "rig_server" not in p]
-            rows.append(one_loop(name, port, args.duration, args.log_dir))
+            rows.append(one_loop(name, port, args.duration, args.log_dir, args.mode))
             others += [p for p in other_realtime_processes()
                        if "rig_server" not in p and p not in others]
             rows[-1]["other_rt"] = others
@@ -147,19 +154,20 @@ def main() -> int:
     finally:
         server.terminate()
         server.wait(timeout=10)
-    print(f"\nHIL loop at {RATE:g} Hz against the UDP rig server, {args.duration:g} s each, "
+    print(f"\nHIL loop at {RATE:g} Hz against the UDP rig server ({args.mode} mode), "
+          f"{args.duration:g} s each, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     hdr = (f"{'loop':9s} {'lat p50':>8s} {'lat p99':>8s} {'lat max':>9s} {'misses':>8s} "
            f"{'miss %':>7s} {'work p50':>9s} {'work p99':>9s} {'RSS start':>10s} "
-           f"{'RSS end':>8s} {'udp lost':>9s} {'rtt':>6s} {'I/O p50':>8s} {'ctl+log p50':>11s}")
+           f"{'RSS end':>8s} {'udp lost':>9s} {'held':>6s} {'I/O p50':>8s} {'ctl+log p50':>11s}")
     print(hdr)
     print(f"{'':9s} {'us':>8s} {'us':>8s} {'us':>9s} {'':>8s} {'':>7s} {'us':>9s} {'us':>9s} "
-          f"{'MB':>10s} {'MB':>8s} {'':>9s} {'us':>6s} {'us':>8s} {'us':>11s}")
+          f"{'MB':>10s} {'MB':>8s} {'':>9s} {'':>6s} {'us':>8s} {'us':>11s}")
     for row in rows:
         print(f"{row['loop']:9s} {row['lat_p50']:8.1f} {row['lat_p99']:8.1f} "
               f"{row['lat_max']:9.1f} {row['misses']:8d} {row['miss_pct']:7.3f} "
               f"{row['work_p50']:9.1f} {row['work_p99']:9.1f} {row['rss_start']:10.1f} "
-              f"{row['rss_end']:8.1f} {row['udp_lost']:9d} {row['rtt_mean_us']:6.0f} "
+              f"{row['rss_end']:8.1f} {row['udp_lost']:9d} {row['udp_held']:6d} "
               f"{row['io_p50']:8.1f} {row['compute_p50']:11.1f}")
     by = {r["loop"]: r for r in rows}
     if "sleep" in by:

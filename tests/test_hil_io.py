@@ -23,6 +23,11 @@ DT = 0.001
 def test_parse_spec():
     assert parse_spec("virtual") == ("virtual", {})
     assert parse_spec("udp://127.0.0.1:5555") == ("udp", {"host": "127.0.0.1", "port": 5555})
+    assert parse_spec("udp://h:1?mode=request") == ("udp", {"host": "h", "port": 1,
+                                                            "mode": "request"})
+    for bad in ("udp://h:1?mode=poll", "udp://h:1?rate=5", "udp://h:1?mode=push&x=1"):
+        with pytest.raises(ValueError, match=r"rig: expected udp://HOST:PORT\?mode=push"):
+            parse_spec(bad)
     assert parse_spec("nidaqmx:Dev1/ai0,Dev1/ao0") == ("nidaqmx", {"ai": "Dev1/ai0",
                                                                     "ao": "Dev1/ao0"})
     for bad in ("", "virt", "udp://127.0.0.1", "udp://:5555", "udp://h:99999",
@@ -38,6 +43,8 @@ def test_open_backend_builds_each_kind_with_rate_defaults():
     u = open_backend("udp://127.0.0.1:5599", rate_hz=1000)
     assert (u.host, u.port) == ("127.0.0.1", 5599)
     assert u.reply_timeout == pytest.approx(5e-4) and u.link_timeout == pytest.approx(1e-3)
+    assert u.mode == "push"
+    assert open_backend("udp://127.0.0.1:5599?mode=request").mode == "request"
     n = open_backend("nidaqmx:Dev2/ai3,Dev2/ao1", rate_hz=250, task_factory=FakeTask)
     assert (n.ai, n.ao, n.rate_hz) == ("Dev2/ai3", "Dev2/ao1", 250.0)
 
@@ -273,13 +280,14 @@ def rig_server():
         proc.wait(timeout=10)
 
 
-def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path):
+@pytest.mark.parametrize("query", ["", "?mode=request"])
+def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path, query):
     from servotune.controllers.pid import PID
 
     port, proc = rig_server
     pid = PID(1.5, 4.7568, 0.00062219, dt=DT, umin=-5, umax=5)
-    res = run(pid, f"udp://127.0.0.1:{port}", np.where(np.arange(1001) > 50, 5.5, 5.0),
-              log=tmp_path / "udp.csv")
+    res = run(pid, f"udp://127.0.0.1:{port}{query}",
+              np.where(np.arange(1001) > 50, 5.5, 5.0), log=tmp_path / "udp.csv")
     assert res.exit_reason in ("completed", "fault"), res.fault
     if res.fault is not None:
         # an overloaded machine starves the server process for > 3 ms: still a safe stop
@@ -291,7 +299,7 @@ def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path
     import threading
 
     threading.Timer(0.3, proc.kill).start()
-    res = run(PID(1.0, 0.0, 0.0, dt=DT, umin=-5, umax=5), f"udp://127.0.0.1:{port}",
+    res = run(PID(1.0, 0.0, 0.0, dt=DT, umin=-5, umax=5), f"udp://127.0.0.1:{port}{query}",
               np.full(2001, 5.0), safety=SafetyConfig(max_missed=1000))
     assert res.fault is not None and res.fault.name == "link_lost", res.fault
     assert res.fault.time < 0.6 and "periods" in res.fault.detail

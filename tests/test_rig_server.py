@@ -169,10 +169,11 @@ def test_server_killed_client_times_out_clearly():
         stop(proc)
 
 
-def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout():
+@pytest.mark.parametrize("mode", ["push", "request"])
+def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout(mode):
     proc, port = start_server("--seed", "3")
     try:
-        io = UDPRig(f"udp://127.0.0.1:{port}", link_timeout=0.1)
+        io = UDPRig(f"udp://127.0.0.1:{port}", link_timeout=0.1, mode=mode)
         assert isinstance(io, IOBackend)
         with io:
             y = io.read()
@@ -202,10 +203,14 @@ def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout():
                     time.sleep(0.001)
             assert time.perf_counter() - t0 < 1.0
             s = io.stats
-            assert s.lost >= 1 and s.answered > 90  # a few may miss 2 ms on a busy machine
-            assert "lost" in s.summary()
+            assert s.answered > 90 and s.mode == mode
+            if mode == "request":  # the READs after the kill went unanswered
+                assert s.lost >= 1 and s.rtt_mean < 0.1
+            else:  # nothing more was pushed: the reads repeated the last sample for 100 ms
+                assert s.held >= 20 and s.lost == 0
+            assert f"({mode})" in s.summary() and "lost" in s.summary()
             io.safe_state()  # must not raise with the server gone
-        assert np.isfinite(io.stats.rtt_mean)
+        assert np.isfinite(io.stats.rtt_mean)  # request mode: every READ; push: SUBSCRIBE
     finally:
         stop(proc)
 
@@ -274,3 +279,183 @@ def test_cli_serve_bad_numbers_one_line_exit_2(capsys, argv, needle):
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert needle in err
+
+
+# ------------------------------------------------------------------ push mode
+
+
+def _recv_all(sock: socket.socket, wait: float) -> list[tuple]:
+    """Every STATE/SAMPLE datagram arriving within ``wait`` s, unpacked."""
+    from servotune.hil.rig_server import STATE_FMT
+
+    out, t_end = [], time.perf_counter() + wait
+    while (left := t_end - time.perf_counter()) > 0:
+        ready, _, _ = select.select([sock], [], [], left)
+        if ready:
+            out.append(STATE_FMT.unpack(sock.recv(2048)))
+    return out
+
+
+def test_push_stream_quiet_commands_and_unsubscribe(server):
+    from servotune.hil.rig_server import SAMPLE, STATE, SUBSCRIBE, UNSUBSCRIBE
+
+    _, port = server
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.connect(("127.0.0.1", port))
+    try:
+        raw.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, 7))
+        got = _recv_all(raw, 0.3)
+        assert got[0][2] == STATE and got[0][3] == 7  # the answer echoes the sequence
+        samples = [m for m in got[1:] if m[2] == SAMPLE]
+        assert len(samples) == len(got) - 1 and len(samples) > 100  # ~1 per ms
+        idx = [m[4] for m in samples]
+        assert np.all(np.diff(idx) > 0)  # one per tick, in order
+        assert all(m[3] == 0 for m in samples)
+        # a subscriber's CMD is not answered: the stream carries its effect
+        raw.send(CMD_FMT.pack(MAGIC, VERSION, CMD, 8, 6.5))
+        got = _recv_all(raw, 0.05)
+        assert got and all(m[2] == SAMPLE for m in got)
+        assert got[-1][7] == pytest.approx(6.5, abs=1e-3)  # applied valve volts
+        raw.send(HEADER.pack(MAGIC, VERSION, UNSUBSCRIBE, 9))
+        got = _recv_all(raw, 0.05)
+        assert [m[3] for m in got if m[2] == STATE] == [9]
+        assert not _recv_all(raw, 0.1)  # the stream has stopped
+    finally:
+        raw.close()
+
+
+def test_silent_subscriber_lapses_and_server_limits_subscribers(server):
+    from servotune.hil.rig_server import (
+        FLAG_REFUSED,
+        MAX_SUBSCRIBERS,
+        SUBSCRIBE,
+        SUBSCRIPTION_TIMEOUT,
+        SubscriptionRefused,
+    )
+
+    _, port = server
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(MAX_SUBSCRIBERS)]
+    try:
+        for s in socks:
+            s.connect(("127.0.0.1", port))
+            s.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, 1))
+            assert not _recv_all(s, 0.02)[0][8] & FLAG_REFUSED
+        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+            with pytest.raises(SubscriptionRefused, match="refused the subscription"):
+                c.subscribe()
+            assert not c.subscribed
+        with pytest.raises(SubscriptionRefused, match=f"{MAX_SUBSCRIBERS} subscribers"):
+            UDPRig("127.0.0.1", port).open()
+        # the raw subscribers say nothing more: after SUBSCRIPTION_TIMEOUT the pushes stop
+        time.sleep(SUBSCRIPTION_TIMEOUT + 0.3)
+        for s in socks:
+            while select.select([s], [], [], 0)[0]:
+                s.recv(2048)
+        time.sleep(0.05)
+        assert not any(select.select([s], [], [], 0)[0] for s in socks)
+        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+            assert c.subscribe().flags & FLAG_REFUSED == 0  # room again
+    finally:
+        for s in socks:
+            s.close()
+
+
+class _FakeServer:
+    """A bare UDP socket standing in for the rig server: the test writes its datagrams."""
+
+    def __init__(self):
+        from servotune.hil.rig_server import STATE_FMT
+
+        self.fmt = STATE_FMT
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.peer = None
+
+    def recv(self):
+        data, self.peer = self.sock.recvfrom(2048)
+        return HEADER.unpack_from(data)
+
+    def send(self, kind, seq, sample, volts=1.0):
+        self.sock.sendto(self.fmt.pack(MAGIC, VERSION, kind, seq, sample, 0.001 * sample,
+                                       volts, 5.0, 0, 0), self.peer)
+
+
+def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
+    from servotune.hil.rig_server import RENEW_AFTER, SAMPLE, STATE, SUBSCRIBE
+
+    fake = _FakeServer()
+    c = RigClient("127.0.0.1", fake.port, timeout=1.0)
+    try:
+        with pytest.raises(RuntimeError, match="subscribe"):
+            c.latest()
+        import threading
+
+        def answer():
+            _, _, kind, seq = fake.recv()
+            assert kind == SUBSCRIBE
+            fake.send(SAMPLE, 0, 10, 1.0)  # a push may overtake the answer
+            fake.send(STATE, seq, 10, 1.0)
+
+        th = threading.Thread(target=answer)
+        th.start()
+        assert c.subscribe().sample == 10 and c.subscribed
+        th.join()
+        assert c.latest().sample == 10  # the push that came first is kept, not lost
+        assert c.latest() is None  # nothing new: never waits
+        for k in (11, 12, 15):  # 13 and 14 dropped on the way
+            fake.send(SAMPLE, 0, k, 0.1 * k)
+        fake.send(SAMPLE, 0, 14, 9.0)  # late, older than 15
+        fake.sock.sendto(b"junk", fake.peer)
+        time.sleep(0.05)
+        r = c.latest()
+        assert r.sample == 15 and r.sensor_volts == pytest.approx(1.5)
+        st = c.stats
+        assert (st.lost, st.superseded, st.stale, st.bad) == (2, 2, 1, 1)
+        with pytest.raises(RuntimeError, match="command"):
+            c.exchange(5.0)
+        # silent for RENEW_AFTER: the next latest() renews the subscription
+        time.sleep(RENEW_AFTER + 0.05)
+        assert c.latest() is None
+        assert fake.recv()[2] == SUBSCRIBE
+        c.close()  # ends the push
+        assert fake.recv()[2] == 7  # UNSUBSCRIBE
+    finally:
+        fake.sock.close()
+
+
+def test_push_backend_holds_then_raises_when_samples_stop():
+    from servotune.hil.rig_server import SAMPLE, STATE
+
+    fake = _FakeServer()
+    io = UDPRig("127.0.0.1", fake.port, link_timeout=0.02)
+    import threading
+
+    def answer():
+        _, _, _, seq = fake.recv()
+        fake.send(STATE, seq, 1, 2.0)
+
+    th = threading.Thread(target=answer)
+    th.start()
+    io.open()
+    th.join()
+    try:
+        volts = 2.0
+        assert io.read_volts() == volts  # the answer's sample
+        fake.send(SAMPLE, 0, 2, 3.0)
+        time.sleep(0.01)
+        assert io.read_volts() == 3.0
+        t0 = time.perf_counter()
+        with pytest.raises(LinkLost, match="no new sample; no answer for 20 ms"):
+            while time.perf_counter() - t0 < 1.0:
+                assert io.read_volts() == 3.0  # held while within link_timeout
+        assert 0.015 < time.perf_counter() - t0 < 0.5
+        assert io.stats.held >= 1
+        fake.send(SAMPLE, 0, 3, 4.0)  # the link comes back: the next read takes it
+        time.sleep(0.01)
+        assert io.read_volts() == 4.0
+    finally:
+        io.close()
+        fake.sock.close()
+    with pytest.raises(ValueError, match="mode: expected 'push' or 'request'"):
+        UDPRig("127.0.0.1", 1, mode="poll")

@@ -6,21 +6,37 @@ the rig may be real or virtual. :class:`RigServer` plays the real target: it ste
 whether or not anybody listens, so a late client sees the plant move on without it. A
 drive-style watchdog puts the valve in its safe centre when commands stop arriving.
 
-Protocol (all little-endian, one datagram per message; see ``readme_rig.md``)::
+Protocol (all little-endian, one datagram per message; README "UDP rig protocol")::
 
     header   "<2sBBI"  magic b"ST", version 1, type, sequence number (uint32)
     CMD  1   header + "<d" valve volts            client -> server (feeds the watchdog)
     READ 3   header                               client -> server
     RESET 4  header                               client -> server (rig back to rest)
+    SUBSCRIBE 5    header                         client -> server (start/renew the push)
+    UNSUBSCRIBE 7  header                         client -> server (end the push)
     STATE 2  header + "<QdddII"                   server -> client, echoes the sequence
              sample index, server time (s since start), sensor volts, applied valve volts,
-             flags (bit 0: watchdog safe state, bit 1: deadline missed since last STATE),
-             count of malformed packets received so far
+             flags (bit 0: watchdog safe state, bit 1: deadline missed since last STATE,
+             bit 2: subscription refused), count of malformed packets received so far
+    SAMPLE 6 same layout as STATE, sequence 0     server -> subscriber, once per tick
 
-Every request is answered by one STATE carrying the latest sample. A CMD takes effect at
-the next tick of the server clock (like a D/A write before the next conversion).
-Anything else (wrong size, magic, version or type, non-finite volts) is counted and
-dropped.
+Two ways to read the rig:
+
+* request/answer: every request (CMD, READ, RESET) is answered by one STATE carrying the
+  latest sample. One round trip per read: the client waits for the server process.
+* push (the HIL default): after SUBSCRIBE the server sends a SAMPLE to the subscriber at
+  every tick of its clock, right after stepping the plant, and stops answering that
+  client's CMDs (the next SAMPLE carries their effect). The client never waits: it takes
+  the newest SAMPLE in its socket buffer. The same information as a READ (the latest
+  sample, 0-1 ms old because the server runs on its own clock) at one send per tick
+  instead of two plus a wait. A subscription lapses after
+  :data:`SUBSCRIPTION_TIMEOUT` s without any datagram from the subscriber (a CMD or a
+  renewed SUBSCRIBE), so a vanished client is not pushed to forever; at most
+  :data:`MAX_SUBSCRIBERS` at a time, further SUBSCRIBEs are answered with bit 2 set.
+
+A CMD takes effect at the next tick of the server clock (like a D/A write before the next
+conversion). Anything else (wrong size, magic, version or type, non-finite volts) is
+counted and dropped.
 
 Run it with ``python -m servotune.hil.rig_server --port 5555`` or ``servotune rig serve``.
 """
@@ -41,18 +57,25 @@ from dataclasses import dataclass
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import LinkLost
 
-__all__ = ["RigServer", "RigClient", "RigReply", "LinkStats", "serve", "main", "MAGIC",
+__all__ = ["RigServer", "RigClient", "RigReply", "LinkStats", "SubscriptionRefused",
+           "serve", "main", "MAGIC",
            "VERSION", "CMD", "STATE", "READ", "RESET", "HEADER", "STATE_FMT",
-           "FLAG_WATCHDOG", "FLAG_OVERRUN"]
+           "SUBSCRIBE", "UNSUBSCRIBE", "SAMPLE", "FLAG_WATCHDOG", "FLAG_OVERRUN",
+           "FLAG_REFUSED", "SUBSCRIPTION_TIMEOUT", "MAX_SUBSCRIBERS"]
 
 MAGIC = b"ST"
 VERSION = 1
-CMD, STATE, READ, RESET = 1, 2, 3, 4
+CMD, STATE, READ, RESET, SUBSCRIBE, SAMPLE, UNSUBSCRIBE = 1, 2, 3, 4, 5, 6, 7
 HEADER = struct.Struct("<2sBBI")
 CMD_FMT = struct.Struct("<2sBBId")
 STATE_FMT = struct.Struct("<2sBBIQdddII")
 FLAG_WATCHDOG = 1
 FLAG_OVERRUN = 2
+FLAG_REFUSED = 4
+#: seconds without any datagram from a subscriber after which its push stops
+SUBSCRIPTION_TIMEOUT = 1.0
+#: subscribers served at once (each costs the server one send per tick)
+MAX_SUBSCRIBERS = 4
 #: receive buffer: anything longer than the longest valid message is malformed anyway
 _RX_BUF = 2048
 
@@ -86,10 +109,15 @@ class ServerStats:
     watchdog_trips: int = 0
     late_ticks: int = 0
     max_lateness: float = 0.0
+    pushed: int = 0
+    subscriptions: int = 0
+    lapsed: int = 0
 
     def summary(self) -> str:
         return (f"ticks {self.ticks}, packets {self.packets}, commands {self.commands}, "
                 f"malformed {self.bad_packets}, watchdog trips {self.watchdog_trips}, "
+                f"subscriptions {self.subscriptions} (lapsed {self.lapsed}), "
+                f"samples pushed {self.pushed}, "
                 f"late ticks {self.late_ticks}, max lateness {1e3 * self.max_lateness:.3f} ms")
 
 
@@ -179,6 +207,8 @@ class RigServer:
         t0 = time.perf_counter()
         t_end = math.inf if duration is None else t0 + duration
         next_tick = t0 + dt
+        # subscriber address -> time of its last datagram (see the module doc: push mode)
+        subs: dict = {}
         self._running = True
         st = self.stats
         try:
@@ -210,6 +240,12 @@ class RigServer:
                         # more than 100 ms behind (suspended process): drop the backlog
                         # instead of running the plant at full speed to catch up
                         next_tick = now + dt
+                    if subs:
+                        flags = (FLAG_WATCHDOG if safe else 0) | \
+                            (FLAG_OVERRUN if overrun else 0)
+                        overrun = False
+                        self._push(pack(MAGIC, VERSION, SAMPLE, 0, sample, perf() - t0, y,
+                                        valve, flags, st.bad_packets), subs, now, log)
                     continue
                 ready, _, _ = select.select([sock], [], [], max(0.0, next_tick - now))
                 if not ready:
@@ -226,15 +262,32 @@ class RigServer:
                     if kind is None:
                         st.bad_packets += 1
                         continue
+                    t_rx = perf()
+                    subscribed = addr in subs
+                    if subscribed:
+                        subs[addr] = t_rx  # any datagram keeps a subscription alive
+                    refused = 0
                     if kind == CMD:
                         u_cmd = volts
-                        t_last_cmd = perf()
+                        t_last_cmd = t_rx
                         safe = False
                         st.commands += 1
+                        if subscribed:
+                            continue  # the next pushed SAMPLE is the answer
                     elif kind == RESET:
                         y = rig.reset()
                         valve = rig.state.valve_volts
-                    flags = (FLAG_WATCHDOG if safe else 0) | (FLAG_OVERRUN if overrun else 0)
+                    elif kind == SUBSCRIBE:
+                        if subscribed or len(subs) < MAX_SUBSCRIBERS:
+                            if not subscribed:
+                                st.subscriptions += 1
+                            subs[addr] = t_rx
+                        else:
+                            refused = FLAG_REFUSED
+                    elif kind == UNSUBSCRIBE:
+                        subs.pop(addr, None)
+                    flags = (FLAG_WATCHDOG if safe else 0) | \
+                        (FLAG_OVERRUN if overrun else 0) | refused
                     overrun = False
                     try:
                         sendto(pack(MAGIC, VERSION, STATE, seq, sample, perf() - t0, y, valve,
@@ -244,6 +297,24 @@ class RigServer:
         finally:
             self._running = False
         return st
+
+    def _push(self, msg: bytes, subs: dict, now: float, log) -> None:
+        """Send this tick's SAMPLE to every live subscriber; drop the lapsed ones."""
+        st = self.stats
+        sendto = self._sock.sendto
+        for addr, seen in list(subs.items()):
+            if now - seen > SUBSCRIPTION_TIMEOUT:
+                del subs[addr]
+                st.lapsed += 1
+                if log:
+                    log(f"subscription of {addr[0]}:{addr[1]} lapsed (silent for "
+                        f"{SUBSCRIPTION_TIMEOUT:g} s)")
+                continue
+            try:
+                sendto(msg, addr)
+                st.pushed += 1
+            except OSError:
+                pass  # a subscriber that cannot be reached lapses on its own
 
     @staticmethod
     def _parse(data: bytes) -> tuple[int | None, int, float]:
@@ -258,7 +329,7 @@ class RigServer:
             if not math.isfinite(volts):
                 return None, 0, 0.0
             return CMD, seq, volts
-        if kind in (READ, RESET) and len(data) == HEADER.size:
+        if kind in (READ, RESET, SUBSCRIBE, UNSUBSCRIBE) and len(data) == HEADER.size:
             return kind, seq, 0.0
         return None, 0, 0.0
 
@@ -270,7 +341,13 @@ class RigServer:
 
 @dataclass
 class LinkStats:
-    """Client-side link statistics."""
+    """Client-side link statistics.
+
+    ``received`` counts answered requests and pushed samples; ``lost`` counts requests
+    that got no answer in time and, in push mode, samples missing from the sequence of
+    sample indices (dropped on the way); ``superseded`` counts pushed samples that
+    arrived but were replaced by a newer one before anybody read them.
+    """
 
     sent: int = 0
     received: int = 0
@@ -278,29 +355,43 @@ class LinkStats:
     acks: int = 0
     stale: int = 0
     bad: int = 0
+    superseded: int = 0
     rtt_sum: float = 0.0
     rtt_max: float = 0.0
+    answers: int = 0
 
     @property
     def rtt_mean(self) -> float:
-        """Mean round-trip time of answered requests (s)."""
-        return self.rtt_sum / self.received if self.received else math.nan
+        """Mean round-trip time of answered requests (s); nan when none was awaited."""
+        return self.rtt_sum / self.answers if self.answers else math.nan
 
     @property
     def loss_rate(self) -> float:
-        """Fraction of requests that awaited an answer and got none in time."""
+        """Fraction of awaited answers and pushed samples that never arrived."""
         n = self.received + self.lost
         return self.lost / n if n else 0.0
 
     def summary(self) -> str:
-        return (f"sent {self.sent}, answered {self.received}, lost {self.lost} "
+        return (f"sent {self.sent}, received {self.received}, lost {self.lost} "
                 f"({100 * self.loss_rate:.3f} %), command acks {self.acks}, "
-                f"stale {self.stale}, malformed {self.bad}, "
+                f"stale {self.stale}, superseded {self.superseded}, malformed {self.bad}, "
                 f"rtt mean {1e6 * self.rtt_mean:.0f} us max {1e6 * self.rtt_max:.0f} us")
+
+
+class SubscriptionRefused(LinkLost):
+    """The server serves :data:`MAX_SUBSCRIBERS` subscribers already."""
+
+
+#: a subscribed client renews its subscription when it has sent nothing for this long
+RENEW_AFTER = SUBSCRIPTION_TIMEOUT / 4
 
 
 class RigClient:
     """UDP client of a :class:`RigServer` (used by :class:`servotune.hil.io.udp.UDPRig`).
+
+    Two ways to read (module doc): :meth:`read` / :meth:`exchange` ask and wait for the
+    answer; after :meth:`subscribe`, :meth:`latest` takes the newest sample the server
+    pushed, without waiting.
 
     Parameters
     ----------
@@ -319,6 +410,10 @@ class RigClient:
         self._seq = 0
         # fire-and-forget commands whose STATE answer may still arrive (bounded)
         self._pending: set[int] = set()
+        self.subscribed = False
+        self._last_sample = -1  # highest pushed sample index seen
+        self._unread: RigReply | None = None  # newest push taken while awaiting a request
+        self._t_sent = -math.inf
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         # connect(): only the server's datagrams arrive, and a dead server's ICMP
@@ -337,26 +432,36 @@ class RigClient:
         except OSError:
             pass  # counted as a loss when the answer does not come
         self.stats.sent += 1
+        self._t_sent = time.perf_counter()
 
-    def command(self, volts: float) -> int:
-        """Send a valve command without waiting; returns its sequence number."""
+    def _send_unanswered(self, kind: int, volts: float = 0.0) -> int:
         seq = self._next_seq()
         if len(self._pending) > 1024:
             self._pending.clear()
         self._pending.add(seq)
-        self._send(CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts)))
+        if kind == CMD:
+            self._send(CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts)))
+        else:
+            self._send(HEADER.pack(MAGIC, VERSION, kind, seq))
         return seq
+
+    def command(self, volts: float) -> int:
+        """Send a valve command without waiting; returns its sequence number."""
+        return self._send_unanswered(CMD, volts)
 
     def request(self, kind: int, volts: float = 0.0, *, timeout: float | None = None
                 ) -> RigReply:
-        """Send CMD/READ/RESET and wait for the STATE with the same sequence number."""
+        """Send CMD/READ/RESET/SUBSCRIBE and wait for the STATE with the same sequence."""
         seq = self._next_seq()
         if kind == CMD:
+            if self.subscribed:
+                raise RuntimeError("exchange: the server does not answer a subscriber's "
+                                   "commands; use command() and latest()")
             msg = CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts))
-        elif kind in (READ, RESET):
+        elif kind in (READ, RESET, SUBSCRIBE):
             msg = HEADER.pack(MAGIC, VERSION, kind, seq)
         else:
-            raise ValueError(f"kind: expected CMD, READ or RESET, got {kind!r}")
+            raise ValueError(f"kind: expected CMD, READ, RESET or SUBSCRIBE, got {kind!r}")
         t0 = time.perf_counter()
         self._send(msg)
         return self._await(seq, t0, self.timeout if timeout is None else timeout)
@@ -372,6 +477,87 @@ class RigClient:
     def reset(self, *, timeout: float | None = None) -> RigReply:
         """Put the server's rig back to rest (mid-stroke, valve centred)."""
         return self.request(RESET, timeout=timeout)
+
+    def subscribe(self, *, timeout: float | None = None) -> RigReply:
+        """Ask the server to push every tick's sample; returns its answer (latest sample).
+
+        Raises :class:`SubscriptionRefused` when the server is full, :class:`LinkLost`
+        when it does not answer.
+        """
+        reply = self.request(SUBSCRIBE, timeout=timeout)
+        if reply.flags & FLAG_REFUSED:
+            raise SubscriptionRefused(
+                f"rig server {self.host}:{self.port} refused the subscription: it serves "
+                f"{MAX_SUBSCRIBERS} subscribers already")
+        self.subscribed = True
+        return reply
+
+    def unsubscribe(self) -> None:
+        """End the push (fire-and-forget; the subscription would lapse anyway)."""
+        if self.subscribed:
+            self.subscribed = False
+            self._send_unanswered(UNSUBSCRIBE)
+
+    def latest(self) -> RigReply | None:
+        """The newest pushed sample not returned before, or None; never waits.
+
+        Drains the socket: older samples found with it count as ``superseded``. Renews
+        the subscription when nothing was sent for :data:`RENEW_AFTER` s. Raises
+        :class:`LinkLost` when the server's port is closed (ICMP port unreachable).
+        """
+        if not self.subscribed:
+            raise RuntimeError("latest: call subscribe() first")
+        if time.perf_counter() - self._t_sent > RENEW_AFTER:
+            self._send_unanswered(SUBSCRIBE)
+        newest, self._unread = self._unread, None
+        recv = self._sock.recv
+        take = self._take
+        while True:
+            try:
+                data = recv(_RX_BUF)
+            except (BlockingIOError, InterruptedError):
+                return newest
+            except ConnectionRefusedError:
+                raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
+                               "(server not running)") from None
+            reply = take(data, -1)
+            if reply is not None:
+                if newest is not None:
+                    self.stats.superseded += 1
+                newest = reply
+
+    def _take(self, data: bytes, seq: int) -> RigReply | None:
+        """Sort one datagram: the awaited answer ``seq`` or a new SAMPLE is returned,
+        acks, stale answers, old samples and garbage are counted."""
+        st = self.stats
+        if len(data) != STATE_FMT.size:
+            st.bad += 1
+            return None
+        magic, ver, kind, rseq, *rest = STATE_FMT.unpack(data)
+        if magic != MAGIC or ver != VERSION:
+            st.bad += 1
+            return None
+        if kind == SAMPLE:
+            sample = rest[0]
+            if sample <= self._last_sample:
+                st.stale += 1  # reordered: older than one already taken
+                return None
+            if self._last_sample >= 0:
+                st.lost += sample - self._last_sample - 1
+            self._last_sample = sample
+            st.received += 1
+            return RigReply(rseq, *rest)
+        if kind != STATE:
+            st.bad += 1
+            return None
+        if rseq == seq:
+            return RigReply(rseq, *rest)
+        if rseq in self._pending:
+            self._pending.discard(rseq)
+            st.acks += 1  # the answer to a fire-and-forget message
+        else:
+            st.stale += 1  # a late answer to a request that already timed out
+        return None
 
     def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
         deadline = t0 + timeout
@@ -398,27 +584,26 @@ class RigClient:
                 st.lost += 1
                 raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
                                "(server not running)") from None
-            if len(data) != STATE_FMT.size:
-                st.bad += 1
+            reply = self._take(data, seq)
+            if reply is None:
                 continue
-            magic, ver, kind, rseq, *rest = STATE_FMT.unpack(data)
-            if magic != MAGIC or ver != VERSION or kind != STATE:
-                st.bad += 1
-                continue
-            if rseq != seq:
-                if rseq in self._pending:
-                    self._pending.discard(rseq)
-                    st.acks += 1  # the answer to a fire-and-forget command
-                else:
-                    st.stale += 1  # a late answer to a request that already timed out
+            if reply.seq != seq or data[3] == SAMPLE:
+                if self._unread is not None:
+                    st.superseded += 1
+                self._unread = reply  # a push that came first: keep it for latest()
                 continue
             rtt = perf() - t0
             st.received += 1
+            st.answers += 1
             st.rtt_sum += rtt
             st.rtt_max = max(st.rtt_max, rtt)
-            return RigReply(rseq, *rest)
+            return reply
 
     def close(self) -> None:
+        try:
+            self.unsubscribe()
+        except OSError:
+            pass
         self._sock.close()
 
     def __enter__(self) -> RigClient:

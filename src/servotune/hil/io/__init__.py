@@ -9,7 +9,9 @@ spec                            backend
                                 pneumatic rig model in-process (``mode="realtime"`` or
                                 ``"lockstep"`` as a keyword)
 ``udp://HOST:PORT``             :class:`~servotune.hil.io.udp.UDPRig`, a ``servotune rig
-                                serve`` process
+                                serve`` process; samples pushed by the server each tick,
+                                or ``udp://HOST:PORT?mode=request`` for one READ round
+                                trip per tick
 ``nidaqmx:AI,AO``               :class:`~servotune.hil.io.nidaqmx.NIDAQmxBackend`, e.g.
                                 ``nidaqmx:Dev1/ai0,Dev1/ao0``
 ==============================  =============================================================
@@ -42,7 +44,14 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
             port = None
         if not parts.hostname or port is None or parts.path not in ("", "/"):
             raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (bad host or port)")
-        return "udp", {"host": parts.hostname, "port": port}
+        args: dict[str, Any] = {"host": parts.hostname, "port": port}
+        if parts.query:
+            mode = parts.query.removeprefix("mode=")
+            if not parts.query.startswith("mode=") or mode not in ("push", "request"):
+                raise ValueError(f"rig: expected udp://HOST:PORT?mode=push or "
+                                 f"?mode=request, got {spec!r}")
+            args["mode"] = mode
+        return "udp", args
     if spec.startswith("nidaqmx:"):
         chans = [c.strip() for c in spec[len("nidaqmx:"):].split(",")]
         if len(chans) != 2 or not all("/" in c for c in chans):
@@ -56,10 +65,11 @@ def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBac
     """The backend a rig spec names, constructed with ``kw`` (open it with ``with``).
 
     With ``rate_hz`` the per-backend timing defaults follow the loop period ``T``:
-    the virtual rig steps its model by ``dt = T``; the UDP client waits at most ``T / 2``
-    for one answer and reports the link lost after ``T`` of silence (the runner then
-    counts further silent periods, :mod:`servotune.hil.safety`); the DAQ card's hardware
-    clock runs at ``rate_hz``. Explicit ``kw`` win.
+    the virtual rig steps its model by ``dt = T``; the UDP client (request mode) waits at
+    most ``T / 2`` for one answer, and in either mode reports the link lost after ``T``
+    without a new sample (the runner then counts further silent periods,
+    :mod:`servotune.hil.safety`); the DAQ card's hardware clock runs at ``rate_hz``.
+    Explicit ``kw`` win.
     """
     kind, args = parse_spec(spec)
     if rate_hz is not None:
@@ -77,7 +87,7 @@ def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBac
     if kind == "udp":
         from servotune.hil.io.udp import UDPRig
 
-        return UDPRig(args["host"], args["port"], **kw)
+        return UDPRig(**{**args, **kw})
     from servotune.hil.io.nidaqmx import NIDAQmxBackend
 
     return NIDAQmxBackend(args["ai"], args["ao"], **kw)

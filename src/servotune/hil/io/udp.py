@@ -1,9 +1,19 @@
 """IOBackend on top of the UDP rig server (:mod:`servotune.hil.rig_server`).
 
-``read()`` asks the server for its latest sample and returns the position in cm through
-the potentiometer calibration; ``write(u)`` sends the valve volts (5 V = closed centre).
-A single lost answer is bridged with the previous sample and counted; only when no
-answer has come for ``link_timeout`` does ``read()`` raise :class:`LinkLost`, which the
+``read()`` returns the server's latest sample as the position in cm through the
+potentiometer calibration; ``write(u)`` sends the valve volts (5 V = closed centre).
+
+Two modes (``mode=``, or ``udp://host:port?mode=request`` in a rig spec):
+
+* ``"push"`` (default): the client subscribes and the server sends every tick's sample
+  unsolicited; ``read()`` takes the newest one in the socket buffer and never waits for
+  the server process. One datagram each way per tick.
+* ``"request"``: ``read()`` sends a READ and waits up to ``reply_timeout`` for the answer
+  (one round trip per tick, for servers or networks where push is unwanted).
+
+Either way a read that finds nothing new is bridged with the previous sample and
+counted (``held``); only when reads have found nothing new for ``link_timeout``,
+measured from the first such read, does ``read()`` raise :class:`LinkLost`, which the
 HIL runner treats like a broken DAQ cable: safe state and stop.
 """
 
@@ -37,9 +47,18 @@ def parse_udp_url(url: str) -> tuple[str, int]:
     return parts.hostname, port
 
 
+MODES = ("push", "request")
+
+
 @dataclass(frozen=True)
 class UDPRigStats:
-    """Link figures of one session: the client's counters plus bridged samples."""
+    """Link figures of one session: the client's counters plus bridged samples.
+
+    ``answered`` counts received samples (pushed ones and answers); ``lost`` the ones
+    that never came (unanswered requests, gaps in the pushed sample indices); ``held``
+    the reads that found nothing new and repeated the previous sample; ``superseded``
+    pushed samples replaced by a newer one before a read took them.
+    """
 
     sent: int
     answered: int
@@ -50,12 +69,17 @@ class UDPRigStats:
     rtt_mean: float
     rtt_max: float
     last_sample: int
+    mode: str = "push"
+    superseded: int = 0
 
     def summary(self) -> str:
         n = self.answered + self.lost
         rate = self.lost / n if n else 0.0
-        return (f"udp link: {self.answered} answered, {self.lost} lost ({100 * rate:.3f} %), "
-                f"{self.held} samples held, rtt mean {1e6 * self.rtt_mean:.0f} us, "
+        text = (f"udp link ({self.mode}): {self.answered} received, {self.lost} lost "
+                f"({100 * rate:.3f} %), {self.held} samples held")
+        if self.mode == "push":
+            return f"{text}, {self.superseded} superseded"
+        return (f"{text}, rtt mean {1e6 * self.rtt_mean:.0f} us, "
                 f"max {1e6 * self.rtt_max:.0f} us")
 
 
@@ -71,10 +95,14 @@ class UDPRig:
     calibration : Calibration, optional
         Sensor volts -> engineering units; default the virtual rig's
         :data:`~servotune.models.pneumatic.RIG_CALIBRATION` (cm).
+    mode : {"push", "request"}
+        How samples come (module doc); push by default.
     reply_timeout : float
-        Wait for one answer (s); a miss is bridged with the last sample. Default 2 ms.
+        Wait for one answer (s) in request mode; a miss is bridged with the last sample.
+        Default 2 ms.
     link_timeout : float
-        No answer for this long (s) raises :class:`LinkLost`. Default 50 ms.
+        Reads finding no new sample for this long (s) raise :class:`LinkLost`.
+        Default 50 ms.
     safe_volts : float
         Valve command of the safe state (5 V, closed centre).
     u_min, u_max : float
@@ -82,11 +110,14 @@ class UDPRig:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 5555, *,
-                 calibration: Calibration | None = None, reply_timeout: float = 0.002,
-                 link_timeout: float = 0.05, safe_volts: float = 5.0, u_min: float = 0.0,
-                 u_max: float = 10.0) -> None:
+                 calibration: Calibration | None = None, mode: str = "push",
+                 reply_timeout: float = 0.002, link_timeout: float = 0.05,
+                 safe_volts: float = 5.0, u_min: float = 0.0, u_max: float = 10.0) -> None:
         if host.startswith("udp://"):
             host, port = parse_udp_url(host)
+        if mode not in MODES:
+            raise ValueError(f"mode: expected 'push' or 'request', got {mode!r}")
+        self.mode = mode
         self.host = host
         self.port = int(port)
         if calibration is None:
@@ -116,14 +147,22 @@ class UDPRig:
 
     def open(self) -> None:
         """Connect and check that the server answers (within ``max(link_timeout, 0.5 s)``)."""
-        from servotune.hil.rig_server import RigClient
+        from servotune.hil.rig_server import RigClient, SubscriptionRefused
 
         if self._client is not None:
             return
         self._client = RigClient(self.host, self.port, timeout=self.reply_timeout)
         self._link_stats = self._client.stats
+        timeout = max(self.link_timeout, self.OPEN_TIMEOUT)
         try:
-            reply = self._client.read(timeout=max(self.link_timeout, self.OPEN_TIMEOUT))
+            if self.mode == "push":
+                reply = self._client.subscribe(timeout=timeout)
+            else:
+                reply = self._client.read(timeout=timeout)
+        except SubscriptionRefused:
+            self._client.close()
+            self._client = None
+            raise
         except LinkLost as e:
             self._client.close()
             self._client = None
@@ -156,14 +195,25 @@ class UDPRig:
         client = self._need_client()
         t_req = time.perf_counter()
         try:
-            self._accept(client.read())
+            if self.mode == "push":
+                reply = client.latest()
+                if reply is None:
+                    return self._hold(t_req, None)
+            else:
+                reply = client.read()
         except LinkLost as e:
-            if self._t_miss is None:
-                self._t_miss = t_req
-            if time.perf_counter() - self._t_miss > self.link_timeout:
-                raise LinkLost(f"{e}; no answer for {1e3 * self.link_timeout:.0f} ms") \
-                    from None
-            self._held += 1
+            return self._hold(t_req, e)
+        self._accept(reply)
+        return self._y_volts
+
+    def _hold(self, t_req: float, error: LinkLost | None) -> float:
+        """Repeat the previous sample, or raise LinkLost after ``link_timeout``."""
+        if self._t_miss is None:
+            self._t_miss = t_req
+        if time.perf_counter() - self._t_miss > self.link_timeout:
+            why = error or f"rig server {self.host}:{self.port}: no new sample"
+            raise LinkLost(f"{why}; no answer for {1e3 * self.link_timeout:.0f} ms")
+        self._held += 1
         return self._y_volts
 
     def read(self) -> np.ndarray:
@@ -203,10 +253,11 @@ class UDPRig:
         """Loss and timing figures so far."""
         s = self._link_stats
         if s is None:
-            return UDPRigStats(0, 0, 0, 0, 0, 0, math.nan, math.nan, -1)
+            return UDPRigStats(0, 0, 0, 0, 0, 0, math.nan, math.nan, -1, self.mode)
         return UDPRigStats(s.sent, s.received, s.lost, self._held, s.acks, s.stale,
                            s.rtt_mean, s.rtt_max,
-                           self.last_reply.sample if self.last_reply else -1)
+                           self.last_reply.sample if self.last_reply else -1,
+                           self.mode, s.superseded)
 
     def __enter__(self) -> UDPRig:
         self.open()
