@@ -33,6 +33,10 @@ Two ways to read the rig:
   :data:`SUBSCRIPTION_TIMEOUT` s without any datagram from the subscriber (a CMD or a
   renewed SUBSCRIBE), so a vanished client is not pushed to forever; at most
   :data:`MAX_SUBSCRIBERS` at a time, further SUBSCRIBEs are answered with bit 2 set.
+  While it has subscribers the server sleeps to each tick and handles the datagrams
+  queued by then just before stepping the plant (one wake-up per tick; a subscriber's
+  CMD costs it no wake-up of the server process), so a request from another client is
+  answered within one period instead of at once.
 
 A CMD takes effect at the next tick of the server clock (like a D/A write before the next
 conversion). Anything else (wrong size, magic, version or type, non-finite volts) is
@@ -201,6 +205,7 @@ class RigServer:
         valve = rig.state.valve_volts
         pack = STATE_FMT.pack
         perf = time.perf_counter
+        sleep = time.sleep
         recvfrom = sock.recvfrom
         sendto = sock.sendto
         parse = self._parse
@@ -216,84 +221,93 @@ class RigServer:
                 now = time.perf_counter()
                 if now >= t_end:
                     break
-                if now >= next_tick:
-                    # watchdog first: a silent client must not keep the valve open
-                    if now - t_last_cmd > self.watchdog:
-                        if not safe:
-                            st.watchdog_trips += 1
-                            if log:
-                                log(f"watchdog: no command for {1e3 * self.watchdog:.0f} ms,"
-                                    f" valve to safe {self.safe_volts} V")
-                        safe = True
-                    u = self.safe_volts if safe else u_cmd
-                    y = rig.step(u, dt)
-                    valve = rig.state.valve_volts
-                    sample += 1
-                    st.ticks += 1
-                    late = now - next_tick
-                    if late > dt:
-                        st.late_ticks += 1
-                        overrun = True
-                    st.max_lateness = max(st.max_lateness, late)
-                    next_tick += dt
-                    if now - next_tick > 0.1:
-                        # more than 100 ms behind (suspended process): drop the backlog
-                        # instead of running the plant at full speed to catch up
-                        next_tick = now + dt
+                due = now >= next_tick
+                if not due:
                     if subs:
-                        flags = (FLAG_WATCHDOG if safe else 0) | \
-                            (FLAG_OVERRUN if overrun else 0)
-                        overrun = False
-                        self._push(pack(MAGIC, VERSION, SAMPLE, 0, sample, perf() - t0, y,
-                                        valve, flags, st.bad_packets), subs, now, log)
-                    continue
-                ready, _, _ = select.select([sock], [], [], max(0.0, next_tick - now))
-                if not ready:
-                    continue
-                while True:
-                    try:
-                        data, addr = recvfrom(_RX_BUF)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:  # e.g. ICMP error from a vanished client
-                        break
-                    st.packets += 1
-                    kind, seq, volts = parse(data)
-                    if kind is None:
-                        st.bad_packets += 1
+                        # subscribers get their samples pushed: sleep to the tick and
+                        # take the datagrams then, so a CMD costs its sender no wake-up
+                        # of this process (one wake-up per tick, not two)
+                        sleep(next_tick - now)
                         continue
-                    t_rx = perf()
-                    subscribed = addr in subs
-                    if subscribed:
-                        subs[addr] = t_rx  # any datagram keeps a subscription alive
-                    refused = 0
-                    if kind == CMD:
-                        u_cmd = volts
-                        t_last_cmd = t_rx
-                        safe = False
-                        st.commands += 1
+                    ready, _, _ = select.select([sock], [], [], next_tick - now)
+                    if not ready:
+                        continue
+                if not due or subs:
+                    while True:
+                        try:
+                            data, addr = recvfrom(_RX_BUF)
+                        except (BlockingIOError, InterruptedError):
+                            break
+                        except OSError:  # e.g. ICMP error from a vanished client
+                            break
+                        st.packets += 1
+                        kind, seq, volts = parse(data)
+                        if kind is None:
+                            st.bad_packets += 1
+                            continue
+                        t_rx = perf()
+                        subscribed = addr in subs
                         if subscribed:
-                            continue  # the next pushed SAMPLE is the answer
-                    elif kind == RESET:
-                        y = rig.reset()
-                        valve = rig.state.valve_volts
-                    elif kind == SUBSCRIBE:
-                        if subscribed or len(subs) < MAX_SUBSCRIBERS:
-                            if not subscribed:
-                                st.subscriptions += 1
-                            subs[addr] = t_rx
-                        else:
-                            refused = FLAG_REFUSED
-                    elif kind == UNSUBSCRIBE:
-                        subs.pop(addr, None)
+                            subs[addr] = t_rx  # any datagram keeps a subscription alive
+                        refused = 0
+                        if kind == CMD:
+                            u_cmd = volts
+                            t_last_cmd = t_rx
+                            safe = False
+                            st.commands += 1
+                            if subscribed:
+                                continue  # the next pushed SAMPLE is the answer
+                        elif kind == RESET:
+                            y = rig.reset()
+                            valve = rig.state.valve_volts
+                        elif kind == SUBSCRIBE:
+                            if subscribed or len(subs) < MAX_SUBSCRIBERS:
+                                if not subscribed:
+                                    st.subscriptions += 1
+                                subs[addr] = t_rx
+                            else:
+                                refused = FLAG_REFUSED
+                        elif kind == UNSUBSCRIBE:
+                            subs.pop(addr, None)
+                        flags = (FLAG_WATCHDOG if safe else 0) | \
+                            (FLAG_OVERRUN if overrun else 0) | refused
+                        overrun = False
+                        try:
+                            sendto(pack(MAGIC, VERSION, STATE, seq, sample, perf() - t0, y, valve,
+                                        flags, st.bad_packets), addr)
+                        except OSError:
+                            pass  # a client that cannot be reached is the client's problem
+                if not due:
+                    continue
+                # watchdog first: a silent client must not keep the valve open
+                if now - t_last_cmd > self.watchdog:
+                    if not safe:
+                        st.watchdog_trips += 1
+                        if log:
+                            log(f"watchdog: no command for {1e3 * self.watchdog:.0f} ms,"
+                                f" valve to safe {self.safe_volts} V")
+                    safe = True
+                u = self.safe_volts if safe else u_cmd
+                y = rig.step(u, dt)
+                valve = rig.state.valve_volts
+                sample += 1
+                st.ticks += 1
+                late = now - next_tick
+                if late > dt:
+                    st.late_ticks += 1
+                    overrun = True
+                st.max_lateness = max(st.max_lateness, late)
+                next_tick += dt
+                if now - next_tick > 0.1:
+                    # more than 100 ms behind (suspended process): drop the backlog
+                    # instead of running the plant at full speed to catch up
+                    next_tick = now + dt
+                if subs:
                     flags = (FLAG_WATCHDOG if safe else 0) | \
-                        (FLAG_OVERRUN if overrun else 0) | refused
+                        (FLAG_OVERRUN if overrun else 0)
                     overrun = False
-                    try:
-                        sendto(pack(MAGIC, VERSION, STATE, seq, sample, perf() - t0, y, valve,
-                                    flags, st.bad_packets), addr)
-                    except OSError:
-                        pass  # a client that cannot be reached is the client's problem
+                    self._push(pack(MAGIC, VERSION, SAMPLE, 0, sample, perf() - t0, y,
+                                    valve, flags, st.bad_packets), subs, now, log)
         finally:
             self._running = False
         return st

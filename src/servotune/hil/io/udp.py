@@ -195,14 +195,11 @@ class UDPRig:
         client = self._need_client()
         t_req = time.perf_counter()
         try:
-            if self.mode == "push":
-                reply = client.latest()
-                if reply is None:
-                    return self._hold(t_req, None)
-            else:
-                reply = client.read()
+            reply = client.latest() if self.mode == "push" else client.read()
         except LinkLost as e:
             return self._hold(t_req, e)
+        if reply is None:  # push: nothing new since the last read
+            return self._hold(t_req, None)
         self._accept(reply)
         return self._y_volts
 
