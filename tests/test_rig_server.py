@@ -261,6 +261,11 @@ def test_server_in_process_and_argument_errors():
         with pytest.raises((ValueError, TypeError), match="url"):
             parse_udp_url(bad)
     assert parse_udp_url("udp://[::1]:6000") == ("::1", 6000)
+    assert parse_udp_url("udp://h:6000?mode=request") == ("h", 6000)
+    with pytest.raises(ValueError, match=r"url: expected udp://HOST:PORT\?mode=push"):
+        parse_udp_url("udp://h:6000?mode=fast")
+    assert UDPRig("udp://h:6000?mode=request").mode == "request"
+    assert UDPRig("udp://h:6000", mode="request").mode == "request"
     with pytest.raises(ValueError, match="kind"):
         RigClient("127.0.0.1", 9).request(42)
 

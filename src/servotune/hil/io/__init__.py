@@ -44,12 +44,14 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
             port = None
         if not parts.hostname or port is None or parts.path not in ("", "/"):
             raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (bad host or port)")
+        from servotune.hil.io.udp import udp_url_mode
+
         args: dict[str, Any] = {"host": parts.hostname, "port": port}
-        if parts.query:
-            mode = parts.query.removeprefix("mode=")
-            if not parts.query.startswith("mode=") or mode not in ("push", "request"):
-                raise ValueError(f"rig: expected udp://HOST:PORT?mode=push or "
-                                 f"?mode=request, got {spec!r}")
+        try:
+            mode = udp_url_mode(spec)
+        except ValueError as e:
+            raise ValueError(f"rig: {str(e).removeprefix('url: ')}") from None
+        if mode is not None:
             args["mode"] = mode
         return "udp", args
     if spec.startswith("nidaqmx:"):

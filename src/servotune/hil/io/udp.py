@@ -29,11 +29,14 @@ import numpy as np
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import Calibration, LinkLost
 
-__all__ = ["UDPRig", "UDPRigStats", "parse_udp_url"]
+__all__ = ["UDPRig", "UDPRigStats", "parse_udp_url", "udp_url_mode", "MODES"]
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
-    """``"udp://host:port"`` -> ``(host, port)``; IPv6 hosts in brackets."""
+    """``"udp://host:port[?mode=...]"`` -> ``(host, port)``; IPv6 hosts in brackets.
+
+    The mode query, if any, is checked here and read with :func:`udp_url_mode`.
+    """
     if not isinstance(url, str):
         raise TypeError(f"url: expected a string like udp://127.0.0.1:5555, got {url!r}")
     parts = urlsplit(url)
@@ -44,7 +47,20 @@ def parse_udp_url(url: str) -> tuple[str, int]:
     if parts.scheme != "udp" or not parts.hostname or port is None:
         raise ValueError(f"url: expected udp://HOST:PORT (e.g. udp://127.0.0.1:5555), "
                          f"got {url!r}")
+    udp_url_mode(url)
     return parts.hostname, port
+
+
+def udp_url_mode(url: str) -> str | None:
+    """The ``mode`` of ``udp://HOST:PORT?mode=push|request``, None without a query."""
+    query = urlsplit(url).query
+    if not query:
+        return None
+    mode = query.removeprefix("mode=")
+    if not query.startswith("mode=") or mode not in MODES:
+        raise ValueError(f"url: expected udp://HOST:PORT?mode=push or ?mode=request, "
+                         f"got {url!r}")
+    return mode
 
 
 MODES = ("push", "request")
@@ -89,7 +105,8 @@ class UDPRig:
     Parameters
     ----------
     host : str
-        Server host, or a ``udp://host:port`` URL (then ``port`` is ignored).
+        Server host, or a ``udp://host:port[?mode=push|request]`` URL (then ``port`` is
+        ignored, and a mode in the URL wins over ``mode``).
     port : int
         Server UDP port.
     calibration : Calibration, optional
@@ -114,6 +131,7 @@ class UDPRig:
                  reply_timeout: float = 0.002, link_timeout: float = 0.05,
                  safe_volts: float = 5.0, u_min: float = 0.0, u_max: float = 10.0) -> None:
         if host.startswith("udp://"):
+            mode = udp_url_mode(host) or mode
             host, port = parse_udp_url(host)
         if mode not in MODES:
             raise ValueError(f"mode: expected 'push' or 'request', got {mode!r}")
