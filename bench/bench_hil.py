@@ -5,7 +5,8 @@ process on loopback, same logging, same duration:
 
 1. ``sleep``   -- the plain ``time.sleep`` loop a user would write (sleep to each deadline,
                   no spin), through the same runner (``spin=0``);
-2. ``hybrid``  -- servotune's scheduler: sleep, then spin the last 200 us;
+2. ``hybrid``  -- servotune's scheduler: sleep, then spin the last 200-500 us (the margin
+                  adapts to the measured sleep overshoot, ``Ticker``);
 3. ``realtime``-- hybrid plus ``--realtime`` (SCHED_FIFO, pinned CPU, GC off).
 
 Printed per loop: lateness p50 / p99 / max, deadline misses, work per tick (read +
@@ -93,7 +94,8 @@ def start_server(port: int, realtime: bool) -> subprocess.Popen:
                     raise SystemExit(f"rig server did not start: {proc.stderr.read()}") from None
 
 
-def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str) -> dict:
+def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
+             spin: float, spin_max: float | None) -> dict:
     with RigClient("127.0.0.1", port, timeout=0.05) as c:
         c.reset()  # every loop starts from the same rest state
     n = int(round(duration * RATE)) + 1
@@ -105,7 +107,8 @@ def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str) -> 
     safety = SafetyConfig(max_missed=10**6, link_lost_periods=10**6, frozen_time=0.0)
     res = run(pid, io, r, rate_hz=RATE, safety=safety,
               log=os.path.join(log_dir, f"bench_{name}.csv"),
-              spin=0.0 if name == "sleep" else 200e-6, realtime_mode=name == "realtime",
+              spin=0.0 if name == "sleep" else spin, spin_max=spin_max,
+              realtime_mode=name == "realtime",
               status=lambda *a: mem.append((a[0], rss_mb())), status_every=1.0)
     s = res.stats()
     link = io.stats
@@ -134,6 +137,12 @@ def main() -> int:
                     help="also run the rig server with --realtime")
     ap.add_argument("--mode", choices=("push", "request"), default="push",
                     help="UDP link mode (default push)")
+    ap.add_argument("--spin", type=float, default=200.0,
+                    help="smallest spin margin before each deadline of the hybrid/realtime "
+                         "loops, us (200)")
+    ap.add_argument("--spin-max", type=float, default=None,
+                    help="largest (adaptive) spin margin, us (default half a period; "
+                         "= --spin for a fixed margin)")
     ap.add_argument("--log-dir", default="/tmp", help="where the bench logs go")
     ap.add_argument("--json", help="also write the rows as JSON")
     args = ap.parse_args()
@@ -145,7 +154,9 @@ def main() -> int:
         for name in loops:
             print(f"-- {name}: {args.duration:g} s at {RATE:g} Hz ...", flush=True)
             others = [p for p in other_realtime_processes() if "rig_server" not in p]
-            rows.append(one_loop(name, port, args.duration, args.log_dir, args.mode))
+            rows.append(one_loop(name, port, args.duration, args.log_dir, args.mode,
+                                 1e-6 * args.spin,
+                                 None if args.spin_max is None else 1e-6 * args.spin_max))
             others += [p for p in other_realtime_processes()
                        if "rig_server" not in p and p not in others]
             rows[-1]["other_rt"] = others
@@ -155,7 +166,8 @@ def main() -> int:
         server.terminate()
         server.wait(timeout=10)
     print(f"\nHIL loop at {RATE:g} Hz against the UDP rig server ({args.mode} mode), "
-          f"{args.duration:g} s each, "
+          f"{args.duration:g} s each, spin {args.spin:g}-"
+          f"{0.5e6 / RATE if args.spin_max is None else args.spin_max:g} us, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     hdr = (f"{'loop':9s} {'lat p50':>8s} {'lat p99':>8s} {'lat max':>9s} {'misses':>8s} "
            f"{'miss %':>7s} {'work p50':>9s} {'work p99':>9s} {'RSS start':>10s} "

@@ -157,3 +157,69 @@ def test_overrun_policy_invariants_on_a_fake_clock(monkeypatch):
         assert prev == ran + skipped - 1
 
     check()
+
+
+def _fake_time(monkeypatch, oversleep_ns):
+    """Patch the clock module's ``time``: sleeps overshoot by ``oversleep_ns[0]``."""
+    import servotune.hil.clock as clock_mod
+
+    now = [10**9]
+
+    class FakeTime:
+        @staticmethod
+        def perf_counter_ns():
+            now[0] += 50
+            return now[0]
+
+        @staticmethod
+        def sleep(s):
+            now[0] += int(s * 1e9) + oversleep_ns[0]
+
+    monkeypatch.setattr(clock_mod, "time", FakeTime)
+    return now
+
+
+def test_spin_margin_follows_the_sleep_overshoot_within_its_bounds(monkeypatch):
+    over = [0]
+    _fake_time(monkeypatch, over)
+    tk = Ticker(0.001)  # spin 200 us .. spin_max 500 us (half the period)
+    assert (tk.spin, tk.spin_max, tk.margin) == (200e-6, 500e-6, 200e-6)
+    tk.start()
+    over[0] = 120_000  # the kernel wakes 120 us late: margin 1.5 x 120 us = 180 < 200 us
+    for _ in range(5):
+        assert tk.wait().lateness < 1e-6
+    assert tk.margin == pytest.approx(200e-6)
+    over[0] = 300_000  # 300 us late: the margin grows to 450 us and the ticks stay on time
+    ticks = [tk.wait() for _ in range(5)]
+    assert tk.margin == pytest.approx(450e-6, abs=2e-6)
+    assert all(t.lateness < 1e-6 for t in ticks[1:])
+    over[0] = 2_000_000  # a 2 ms stall: that tick is late, the margin stops at spin_max
+    assert tk.wait().missed >= 1
+    assert tk.margin == pytest.approx(500e-6)
+    over[0] = 0  # quiet again: the peak decays (time constant 1000 ticks) back to spin,
+    for _ in range(500):  # from what spin_max absorbs (333 us), not from the 2 ms stall
+        tk.wait()
+    assert tk.margin == pytest.approx(500e-6 * 0.999**500, rel=0.01)  # 1.5 x 333 us x decay
+    for _ in range(1000):
+        tk.wait()
+    assert tk.margin == pytest.approx(200e-6)
+
+
+def test_fixed_margin_and_plain_sleep_do_not_adapt(monkeypatch):
+    over = [300_000]
+    _fake_time(monkeypatch, over)
+    fixed = Ticker(0.001, spin=200e-6, spin_max=200e-6)
+    plain = Ticker(0.001, spin=0.0)
+    assert plain.spin_max == 0.0
+    for tk in (fixed, plain):
+        tk.start()
+        late = [tk.wait().lateness for _ in range(20)]
+        assert tk.margin == tk.spin
+        # 300 us oversleep against a 200 us (or no) margin: every tick after the first late
+        assert min(late[1:]) >= (100e-6 if tk is fixed else 300e-6) - 1e-6
+    with pytest.raises(ValueError, match=r"spin_max: expected >= spin \(0.0002\)"):
+        Ticker(0.001, spin_max=1e-4)
+    with pytest.raises(ValueError, match=r"spin_max: expected < period \(0.001\)"):
+        Ticker(0.001, spin_max=0.001)
+    with pytest.raises(ValueError, match="spin_max"):
+        Ticker(0.001, spin_max=-1.0)

@@ -5,8 +5,9 @@ servotune runs the same loop from Python on an ordinary Linux kernel. Three cloc
 interface (``start()``, ``wait() -> Tick``, ``period``):
 
 - :class:`Ticker` -- wall-clock ticks on the monotonic clock, *hybrid sleep then spin*:
-  ``time.sleep`` until ``spin`` seconds before the deadline (the kernel's wake-up jitter is
-  tens of microseconds), then a busy wait on ``time.perf_counter_ns`` up to the deadline.
+  ``time.sleep`` until a margin before the deadline, then a busy wait on
+  ``time.perf_counter_ns`` up to the deadline. The margin adapts to the kernel's wake-up
+  latency (below).
 - :class:`SimulatedClock` -- no waiting at all: tick ``k`` is at ``k * period`` and is never
   late. With the virtual rig in lockstep mode this runs a HIL session as fast as the CPU
   allows, sample for sample what the real-time loop does when it keeps its deadlines.
@@ -20,6 +21,18 @@ jumps to the latest deadline that has passed, ``Tick.missed`` says how many were
 ``Tick.index`` keeps counting periods since ``start()`` so the reference stays aligned with
 wall time. The safety layer turns a run of consecutive misses into a fault
 (:mod:`servotune.hil.safety`).
+
+Adaptive margin: the margin must exceed how late ``time.sleep`` wakes, and that varies a
+lot: tens of microseconds on an idle bare-metal kernel, but on the 2-core development VM
+(whose idle vCPU halts and is woken by the host) a SCHED_FIFO task's sleep overshot by
+41 us median, 324 us at p99 and 3 ms at p99.9 (20,000 sleeps; README, "HIL loop"). A
+fixed 200 us margin then makes about 1 % of the ticks late. So the Ticker
+measures each sleep's overshoot and keeps the margin at ``1.5 x`` a peak-hold of recent
+overshoots (the peak decays by 0.1 % per tick, a time constant of 1000 ticks), never below
+``spin`` and never above ``spin_max`` (half a period by default, so the loop still sleeps at
+least half of each period: a SCHED_FIFO task that never sleeps would run into the kernel's
+real-time throttling, and a normal task would be preempted as a CPU hog). ``spin_max =
+spin`` gives a fixed margin; ``spin = 0`` the plain sleep loop.
 
 :func:`realtime` asks the kernel for SCHED_FIFO, pins the process to one CPU and keeps the
 garbage collector out of the loop; where the process is not permitted to, it warns and goes
@@ -39,11 +52,17 @@ from dataclasses import dataclass, field
 from servotune._checks import check_nonneg_float, check_positive_float
 
 __all__ = ["Tick", "Ticker", "SimulatedClock", "ExternalClock", "RealtimeStatus", "realtime",
-           "DEFAULT_SPIN"]
+           "DEFAULT_SPIN", "SPIN_MAX_FRACTION"]
 
 #: default busy-wait margin before each deadline (s); Linux wakes ``time.sleep`` 50-100 us
 #: late on an idle, non-real-time kernel, so 200 us covers the common case with margin
 DEFAULT_SPIN = 200e-6
+#: default upper bound of the adaptive margin, as a fraction of the period
+SPIN_MAX_FRACTION = 0.5
+#: the adaptive margin is this many times the recent peak sleep overshoot
+_SPIN_GAIN = 1.5
+#: per-tick decay of that peak (time constant 1000 ticks)
+_PEAK_DECAY = 0.999
 
 
 @dataclass(frozen=True)
@@ -80,25 +99,50 @@ def _skip_to_latest(clock, k: int, late_ns: int) -> Tick:
     return Tick(k, k * clock.period, late_ns * 1e-9, int(missed))
 
 class Ticker:
-    """Wall-clock ticks at a fixed period: sleep until ``spin`` before the deadline, then spin.
+    """Wall-clock ticks at a fixed period: sleep until a margin before the deadline, then spin.
 
     Parameters
     ----------
     period : float
         Tick period (s), e.g. 0.001 for the seed's 1 kHz loop.
     spin : float
-        Busy-wait margin (s) before each deadline; 0 means sleep only (the plain
-        ``time.sleep`` loop the benchmark compares against).
+        Smallest busy-wait margin (s) before each deadline; 0 with the default ``spin_max``
+        means sleep only, no spin and no adaptation (the plain ``time.sleep`` loop the
+        benchmark compares against).
+    spin_max : float, optional
+        Largest margin (s) the adaptation may reach (module doc); default
+        ``SPIN_MAX_FRACTION * period`` (0 when ``spin`` is 0), at least ``spin``.
+        ``spin_max = spin`` fixes the margin.
+
+    Attributes
+    ----------
+    margin : float
+        The current margin (s).
     """
 
-    def __init__(self, period: float, *, spin: float = DEFAULT_SPIN) -> None:
+    def __init__(self, period: float, *, spin: float = DEFAULT_SPIN,
+                 spin_max: float | None = None) -> None:
         self.period = check_positive_float("period", period)
         self.spin = check_nonneg_float("spin", spin)
+        if spin_max is None:  # no spin: the plain sleep loop, unless asked to adapt
+            spin_max = max(self.spin, SPIN_MAX_FRACTION * self.period) if self.spin else 0.0
+        self.spin_max = check_nonneg_float("spin_max", spin_max)
+        if self.spin_max < self.spin:
+            raise ValueError(f"spin_max: expected >= spin ({self.spin}), got {spin_max}")
+        if self.spin_max >= self.period:
+            raise ValueError(f"spin_max: expected < period ({self.period}), got {spin_max}")
         self._period_ns = int(round(self.period * 1e9))
         self._spin_ns = int(round(self.spin * 1e9))
+        self._spin_max_ns = int(round(self.spin_max * 1e9))
+        self._margin_ns = self._spin_ns
+        self._peak_ns = 0.0
         self._t0 = 0
         self._next = 0
         self._started = False
+
+    @property
+    def margin(self) -> float:
+        return self._margin_ns * 1e-9
 
     def start(self) -> None:
         """Make *now* tick 0; the first ``wait()`` returns it immediately."""
@@ -113,14 +157,28 @@ class Ticker:
         k = self._next
         deadline = self._t0 + k * self._period_ns
         now = time.perf_counter_ns()
+        margin = self._margin_ns
         remaining = deadline - now
-        if remaining > self._spin_ns:
-            time.sleep((remaining - self._spin_ns) * 1e-9)
+        if remaining > margin:
+            time.sleep((remaining - margin) * 1e-9)
+            if self._spin_max_ns > self._spin_ns:
+                self._adapt(time.perf_counter_ns() - (deadline - margin))
         while True:
             now = time.perf_counter_ns()
             if now >= deadline:
                 break
         return _skip_to_latest(self, k, now - deadline)
+
+    def _adapt(self, overshoot_ns: int) -> None:
+        """Margin = 1.5 x the decaying peak of sleep overshoots, within [spin, spin_max]."""
+        peak = self._peak_ns * _PEAK_DECAY
+        if overshoot_ns > peak:
+            # held no higher than what spin_max can absorb: a long stall must not keep
+            # the margin at its maximum for longer than a stall at the limit would
+            peak = min(float(overshoot_ns), self._spin_max_ns / _SPIN_GAIN)
+        self._peak_ns = peak
+        m = int(_SPIN_GAIN * peak)
+        self._margin_ns = min(max(m, self._spin_ns), self._spin_max_ns)
 
     def now(self) -> float:
         """Seconds since ``start()`` on the monotonic clock."""

@@ -339,18 +339,19 @@ class _Signals:
             signal.signal(sig, old)
 
 
-def _choose_clock(clock: Any, io: Any, period: float, spin: float):
+def _choose_clock(clock: Any, io: Any, period: float, spin: float,
+                  spin_max: float | None = None):
     if clock is None:
         if getattr(io, "lockstep", False):
             return SimulatedClock(period)
         if getattr(io, "paces_loop", False):
             return ExternalClock(period)
-        return Ticker(period, spin=spin)
+        return Ticker(period, spin=spin, spin_max=spin_max)
     if isinstance(clock, str):
         if clock == "simulated":
             return SimulatedClock(period)
         if clock == "realtime":
-            return Ticker(period, spin=spin)
+            return Ticker(period, spin=spin, spin_max=spin_max)
         if clock == "external":
             return ExternalClock(period)
         raise ValueError(f"clock: expected 'realtime', 'simulated' or 'external', got {clock!r}")
@@ -363,6 +364,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         duration: float | None = None, safety: SafetyConfig | dict | None = None,
         log: str | Path | None = None, online_ident: Any = None, disturbance: Any = None,
         clock: Any = None, realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
+        spin_max: float | None = None,
         status: Callable[[float, float, float, float, float], None] | None = None,
         status_every: float = 0.25, handle_signals: bool = True,
         info: dict | None = None) -> RunResult:
@@ -402,8 +404,10 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     realtime_mode : bool
         SCHED_FIFO, CPU pinning and GC off for the loop (:func:`servotune.hil.clock.realtime`);
         warns and continues where not permitted.
-    spin : float
-        Busy-wait margin of the Ticker (s).
+    spin, spin_max : float
+        Smallest and largest busy-wait margin of the Ticker (s); the margin adapts to the
+        kernel's wake-up latency in between (:class:`servotune.hil.clock.Ticker`; default
+        200 us and half a period). ``spin = 0``: plain sleep.
     status : callable, optional
         ``status(t, r, y, u, lateness)`` every ``status_every`` seconds of profile (the CLI's
         live status line).
@@ -462,7 +466,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         calibration = Calibration()
     safe = float(io.safe_volts)
     monitor = SafetyMonitor(cfg, calibration, period, safe)
-    tick_clock = _choose_clock(clock, io, period, spin)
+    tick_clock = _choose_clock(clock, io, period, spin, spin_max)
     log_path = Path(log) if log is not None else None
     n_status = max(1, int(round(status_every * rate_hz)))
 
