@@ -98,7 +98,9 @@ class RunResult:
         The on-line RLS estimate at the end of the run.
     realtime : RealtimeStatus
     info : dict
-        Controller, backend, safety configuration, reference/disturbance descriptions.
+        Controller, backend, safety configuration, reference/disturbance descriptions, and
+        for a network backend its link figures (``"link"``: received, lost, held, ... and
+        the one-line ``"text"``).
     """
 
     t: np.ndarray
@@ -193,6 +195,9 @@ class RunResult:
             f"    |e|     {te['min']:10.5g} {te['max']:10.5g} {te['mean']:10.5g} "
             f"{te['std']:10.5g}",
         ]
+        link = self.info.get("link")
+        if isinstance(link, dict) and link.get("text"):
+            lines.append(f"  {link['text']}")
         if self.log_path:
             lines.append(f"  log {self.log_path}")
         if self.summary_path:
@@ -619,6 +624,9 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
                 "disturbance": disturbance if isinstance(disturbance, str | None) else "array"}
     if ident_error:
         run_info["ident_error"] = ident_error
+    link = _link_stats(io)
+    if link is not None:
+        run_info["link"] = link
     run_info.update(info or {})
     result = RunResult(t=T[:i].copy(), r=R[:i].copy(), y=Y[:i].copy(), u=U[:i].copy(),
                        v=V[:i].copy(), d=D[:i].copy(), lateness=L[:i].copy(), work=W[:i].copy(),
@@ -631,6 +639,19 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         sp = write_summary(summary_path_for(log_path), result.stats())
         result = _replace(result, summary_path=sp)
     return result
+
+
+def _link_stats(io: Any) -> dict | None:
+    """A network backend's link figures (``io.stats``, e.g. UDPRigStats) for the summary."""
+    from dataclasses import asdict, is_dataclass
+
+    stats = getattr(io, "stats", None)
+    if stats is None or not is_dataclass(stats) or not callable(getattr(stats, "summary", None)):
+        return None
+    try:
+        return {**asdict(stats), "text": stats.summary()}
+    except Exception:  # figures of a stand-in backend must not lose the run
+        return None
 
 
 def _replace(result: RunResult, **kw: Any) -> RunResult:
