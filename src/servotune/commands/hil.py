@@ -29,7 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     r = hs.add_parser("run", help="run a controller file against a rig in real time")
     r.add_argument("--rig", default="virtual",
-                   help="virtual | udp://HOST:PORT | nidaqmx:DEV/aiN,DEV/aoN (default virtual)")
+                   help="virtual | udp://HOST:PORT[?mode=request] | nidaqmx:DEV/aiN,DEV/aoN "
+                        "(default virtual; UDP samples are pushed by the server unless "
+                        "?mode=request)")
     r.add_argument("--controller", required=True, help="controller JSON (pid, cascade, lti)")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--profile", choices=PROFILES, default="step",

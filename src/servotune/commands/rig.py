@@ -280,7 +280,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps.set_defaults(func=_serve)
 
     pr = rs.add_parser("record", help="record identification data (CSV)")
-    pr.add_argument("--rig", default="virtual", help="virtual or udp://HOST:PORT")
+    pr.add_argument("--rig", default="virtual",
+                    help="virtual or udp://HOST:PORT[?mode=request]")
     pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation")
     pr.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
     pr.add_argument("--dt", type=float, default=0.001, help="sampling period s (0.001)")
