@@ -13,6 +13,8 @@ the end stops: a speed profile 1 -> 7 cm at up to 5 cm/s, a multi-speed profile 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
 from servotune._checks import (
@@ -21,6 +23,9 @@ from servotune._checks import (
     check_positive_float,
     check_positive_int,
 )
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
 
 __all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "random_steps", "trapezoid",
            "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
@@ -171,9 +176,10 @@ def speed_profile(t: np.ndarray, *, start: float = 1.0, end: float = 7.0, v_max:
     return trapezoid(t, start, end, v_max=v_max, a_max=a_max, t0=t0)
 
 
-def multi_speed_profile(t: np.ndarray, *, waypoints=(1.0, 4.0, 7.0, 2.0),
-                        speeds=(3.0, 6.0, 8.0), a_max: float = 50.0, dwell: float = 0.5,
-                        t0: float = 0.5) -> np.ndarray:
+def multi_speed_profile(t: np.ndarray, *,
+                        waypoints: Sequence[float] = (1.0, 4.0, 7.0, 2.0),
+                        speeds: Sequence[float] = (3.0, 6.0, 8.0), a_max: float = 50.0,
+                        dwell: float = 0.5, t0: float = 0.5) -> np.ndarray:
     """Seed 001 Fig. 5.24 multi-speed profile: moves between ``waypoints`` at ``speeds``.
 
     Each move is a :func:`trapezoid` at its own top speed, followed by ``dwell`` seconds of
@@ -231,7 +237,8 @@ def _check_stroke(name: str, value: float) -> None:
 REFERENCES = ("step", "ramp", "speed", "multi-speed")
 
 
-def reference(name: str, duration: float, dt: float, **options) -> tuple[np.ndarray, np.ndarray]:
+def reference(name: str, duration: float, dt: float,
+              **options: Any) -> tuple[np.ndarray, np.ndarray]:
     """A named reference sampled at ``dt`` over ``duration``: ``(t, r)``.
 
     ``"step"`` (``amplitude=1.0, t0=0.0, initial=0.0``: the seed's unit step),

@@ -43,6 +43,8 @@ from servotune._checks import (
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from servotune.models.pneumatic import RigParams
+
 __all__ = ["register", "record", "RecordResult", "SIGNALS"]
 
 SIGNALS = ("prbs", "multisine", "steps")
@@ -128,7 +130,8 @@ def _excitation(signal: str, n: int, dt: float, amplitude: float, hold: float,
 def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *,
            dt: float = 0.001, amplitude: float = 0.5, kp: float = 0.5,
            reference: float = 5.0, hold: float | None = None, settle: float = 1.0,
-           guard: float = 4.0, seed: int | None = 0, params=None,
+           guard: float = 4.0, seed: int | None = 0,
+           params: RigParams | str | Path | None = None,
            reset: bool = True) -> RecordResult:
     """Excite the rig around ``reference`` and record valve deviation and position.
 

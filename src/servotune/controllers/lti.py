@@ -75,8 +75,8 @@ class LTIController:
     2.005
     """
 
-    def __init__(self, A, B, C, D, dt: float, *, feedback: str = "negative",
-                 method: str | None = None):
+    def __init__(self, A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, dt: float, *,
+                 feedback: str = "negative", method: str | None = None) -> None:
         self.dt = check_positive_float("dt", dt)
         D = _mat("D", D)
         m, p = D.shape
@@ -104,7 +104,8 @@ class LTIController:
 
     # -- construction ------------------------------------------------------------------
     @classmethod
-    def from_continuous(cls, A, B, C, D, dt: float, *, method: str = "tustin",
+    def from_continuous(cls, A: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike,
+                        dt: float, *, method: str = "tustin",
                         feedback: str = "negative") -> LTIController:
         """Discretize continuous matrices at ``dt`` (``method`` "tustin" or "zoh")."""
         dt = check_positive_float("dt", dt)

@@ -187,7 +187,7 @@ class ARX:
     array([-0.8,  0.5])
     """
 
-    def __init__(self, na: int, nb: int, nk: int = 1, dt: float = 1.0):
+    def __init__(self, na: int, nb: int, nk: int = 1, dt: float = 1.0) -> None:
         self.na, self.nb, self.nk = _check_orders(na, nb, nk)
         self.dt = check_positive_float("dt", dt)
 
@@ -367,7 +367,7 @@ class RLS(ARX):
     """
 
     def __init__(self, na: int, nb: int, nk: int = 1, forgetting: float = 1.0,
-                 p0: float = 1e4, dt: float = 1.0):
+                 p0: float = 1e4, dt: float = 1.0) -> None:
         super().__init__(na, nb, nk, dt=dt)
         lam = check_nonneg_float("forgetting", forgetting)
         if not 0.0 < lam <= 1.0:

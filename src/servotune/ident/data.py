@@ -12,10 +12,14 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from servotune._checks import check_1d_finite, check_positive_float
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["IdentData", "load_data", "as_data", "UNIFORM_TOL"]
 
@@ -109,7 +113,8 @@ def _check_uniform(t: np.ndarray, name: str) -> float:
     return ts
 
 
-def as_data(u, y, *, ts: float | None = None, t=None) -> IdentData:
+def as_data(u: ArrayLike, y: ArrayLike, *, ts: float | None = None,
+            t: ArrayLike | None = None) -> IdentData:
     """Build an :class:`IdentData` from arrays (the API path of :func:`load_data`)."""
     u = check_1d_finite("u", u, min_len=2)
     y = check_1d_finite("y", y, min_len=2)

@@ -518,11 +518,13 @@ class OutputErrorPSO:
     """
 
     def __init__(self, nf: int, nb: int, nk: int = 1, *, parametrization: str = "auto",
-                 init: str | None = "sriv", polish: bool = True, bounds=None,
-                 n_particles: int = 500, max_iter: int = 100, c1: float = 2.0,
-                 c2: float = 2.0, inertia=(0.9, 0.4), v_max: float | None = 0.2,
-                 seed: int | None = None, patience: int | str | None = "auto",
-                 tol: float = 1e-6, dt: float = 1.0):
+                 init: str | None = "sriv", polish: bool = True,
+                 bounds: ArrayLike | None = None, n_particles: int = 500,
+                 max_iter: int = 100, c1: float = 2.0, c2: float = 2.0,
+                 inertia: float | tuple[float, float] = (0.9, 0.4),
+                 v_max: float | None = 0.2, seed: int | None = None,
+                 patience: int | str | None = "auto", tol: float = 1e-6,
+                 dt: float = 1.0) -> None:
         self.nf = check_positive_int("nf", nf)
         self.nb = check_positive_int("nb", nb)
         self.nk = check_positive_int("nk", nk, minimum=0)

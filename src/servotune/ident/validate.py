@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -22,6 +22,10 @@ from scipy import stats
 from servotune._checks import check_1d_finite, check_positive_int
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    import control as ct
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
@@ -97,7 +101,7 @@ class ResidualTest:
                 f"({out_c} of {self.ccf.size} cross-correlation lags outside), "
                 f"{100 * self.confidence:g} % bounds")
 
-    def plot(self, axes=None) -> Figure:
+    def plot(self, axes: Sequence[Axes] | None = None) -> Figure:
         import matplotlib.pyplot as plt
 
         if axes is None:
@@ -113,7 +117,8 @@ class ResidualTest:
         return fig
 
 
-def residual_test(e, u, *, max_lag: int = 25, confidence: float = 0.99) -> ResidualTest:
+def residual_test(e: ArrayLike, u: ArrayLike, *, max_lag: int = 25,
+                  confidence: float = 0.99) -> ResidualTest:
     """Whiteness and input-independence tests of residuals ``e`` (MATLAB ``resid``).
 
     Under the null hypothesis each normalized correlation is approximately
@@ -135,7 +140,7 @@ def residual_test(e, u, *, max_lag: int = 25, confidence: float = 0.99) -> Resid
                         bool(np.all(np.abs(ccf) <= bound)))
 
 
-def margins(sys) -> tuple[float, float, float, float]:
+def margins(sys: ct.LTI) -> tuple[float, float, float, float]:
     """Gain margin (dB), phase margin (deg) and their crossover frequencies (rad/s).
 
     Of the loop gain ``sys`` itself under unity negative feedback (python-control
@@ -153,7 +158,7 @@ def margins(sys) -> tuple[float, float, float, float]:
     return gm_db, float(pm), float(wg), float(wp)
 
 
-def pole_zero_table(sys, decimals: int = 4) -> str:
+def pole_zero_table(sys: ct.LTI, decimals: int = 4) -> str:
     """Poles and zeros as seed 001 Table 5.2 prints them."""
     def fmt(v):
         v = np.sort_complex(np.asarray(v))[::-1]
@@ -168,7 +173,8 @@ def pole_zero_table(sys, decimals: int = 4) -> str:
     return f"poles: {fmt(sys.poles())}\nzeros: {fmt(sys.zeros())}"
 
 
-def simulate_ic(sys, u, y=None) -> np.ndarray:
+def simulate_ic(sys: ct.TransferFunction, u: ArrayLike,
+                y: ArrayLike | None = None) -> np.ndarray:
     """Free-run output of the discrete SISO ``sys`` for input ``u``.
 
     With ``y`` given, the initial state is the least-squares fit of the free response to
@@ -278,8 +284,8 @@ class ValidationReport:
         return fig
 
 
-def validate(model, u, y, *, t=None, max_lag: int = 25,
-             initial: str = "estimate") -> ValidationReport:
+def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = None,
+             max_lag: int = 25, initial: str = "estimate") -> ValidationReport:
     """Validate ``model`` (an ident estimator or a discrete python-control system) on u, y.
 
     For an ARX/RLS estimator the one-step prediction uses its ``predict``; for an
@@ -317,7 +323,9 @@ def validate(model, u, y, *, t=None, max_lag: int = 25,
                             gm, pm, wg, wp, res, tt, u, y, y_sim, y_pred, sys)
 
 
-def compare(models: dict, u, y, *, t=None, initial: str = "estimate", ax=None):
+def compare(models: dict, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = None,
+            initial: str = "estimate",
+            ax: Axes | None = None) -> tuple[Figure, dict[str, float]]:
     """Measured output and each model's simulated output with its fit %, MATLAB ``compare``.
 
     ``models`` maps a label to an ident estimator or a discrete python-control system, e.g.
@@ -350,7 +358,7 @@ def compare(models: dict, u, y, *, t=None, initial: str = "estimate", ax=None):
     return fig, fits
 
 
-def parse_orders(spec) -> list[int]:
+def parse_orders(spec: Iterable[int] | str | int) -> list[int]:
     """``"1..8"``, ``"2,4,6"``, an int or an iterable of ints -> sorted unique orders >= 1."""
     if isinstance(spec, str):
         s = spec.strip()
@@ -415,9 +423,10 @@ class OrderScan:
         return fig
 
 
-def order_scan(u, y, orders: Iterable[int] | str = "1..8", *, nk: int = 1, dt: float = 1.0,
-               method: str = "arx", validate_fraction: float = 0.3,
-               u_val=None, y_val=None, oe_options: dict | None = None) -> OrderScan:
+def order_scan(u: ArrayLike, y: ArrayLike, orders: Iterable[int] | str = "1..8", *,
+               nk: int = 1, dt: float = 1.0, method: str = "arx",
+               validate_fraction: float = 0.3, u_val: ArrayLike | None = None,
+               y_val: ArrayLike | None = None, oe_options: dict | None = None) -> OrderScan:
     r"""Fit na = nb = n for each order and rank them.
 
     Parameters

@@ -66,7 +66,7 @@ class EHSParameters:
     Kqp: float = 3e-3
     Kqf: float = 3e-3
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.name in ("Ctp", "Ctf", "Bf"):

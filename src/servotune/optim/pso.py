@@ -18,6 +18,9 @@ import numpy as np
 from servotune._checks import check_nonneg_float, check_positive_int
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds"]
@@ -72,7 +75,7 @@ class SwarmResult:
     success: bool
     names: tuple[str, ...] | None = field(default=None)
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[np.ndarray | float]:
         # unpack like python-control's results: ``x, fun = minimize(...)``
         return iter((self.x, self.fun))
 
@@ -88,7 +91,8 @@ class SwarmResult:
         lines += [f"  {n:<{width}} = {v:.6g}" for n, v in zip(names, self.x, strict=True)]
         return "\n".join(lines)
 
-    def plot(self, ax=None, *, maximize: bool = False, label: str | None = None) -> Figure:
+    def plot(self, ax: Axes | None = None, *, maximize: bool = False,
+             label: str | None = None) -> Figure:
         """Best cost versus iteration; ``maximize=True`` plots ``-history`` (e.g. eps)."""
         import matplotlib.pyplot as plt
 

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["new_figure", "save_figure", "plot_time_series", "plot_pzmap", "plot_bode",
@@ -26,7 +27,7 @@ DPI = 110
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None,
-               sharex: bool = False):
+               sharex: bool = False) -> tuple[Figure, Axes | np.ndarray]:
     """A non-interactive Figure and its axes (Agg canvas, never a GUI window)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -41,7 +42,8 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] |
     return fig, (axes[0, 0] if nrows * ncols == 1 else axes.ravel())
 
 
-def save_figure(fig, out_dir: str | Path, rel_path: str, caption: str) -> dict[str, str]:
+def save_figure(fig: Figure, out_dir: str | Path, rel_path: str,
+                caption: str) -> dict[str, str]:
     """Write ``fig`` to ``out_dir/rel_path`` (PNG) and return its report entry.
 
     Parameters

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import control as ct
 import numpy as np
@@ -17,13 +17,17 @@ from servotune.robust.hinf import balance, is_stable, ss_data
 from servotune.robust.ncf import _ss, nugap, shape_plant, shaped_margin
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from numpy.typing import ArrayLike
 
 __all__ = ["closed_loop", "step_response", "StepResponse", "robustness_table",
            "RobustnessTable"]
 
 
-def closed_loop(G, K) -> ct.StateSpace:
+def closed_loop(G: ct.LTI, K: ct.LTI) -> ct.StateSpace:
     """Loop ``u = K (r - y) + d``, ``y = G u``: inputs ``[r; d]``, outputs ``[y; u]``.
 
     Both realizations are balanced first, so SI-unit plants integrate accurately.
@@ -68,7 +72,8 @@ class StepResponse:
             lines.append(f"  y{i + 1}: final {yi[-1]:.4g}, peak {yi[np.argmax(np.abs(yi))]:.4g}")
         return "\n".join(lines)
 
-    def plot(self, axes=None, names=None, **kw) -> Figure:
+    def plot(self, axes: Axes | Sequence[Axes] | None = None,
+             names: Sequence[str] | None = None, **kw: Any) -> Figure:
         import matplotlib.pyplot as plt
 
         p = self.y.shape[0]
@@ -83,8 +88,9 @@ class StepResponse:
         return axes[0].figure
 
 
-def step_response(G, K, t, *, reference=None, disturbance=None, t_disturbance: float = 0.0,
-                  label: str = "") -> StepResponse:
+def step_response(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, t: ArrayLike, *,
+                  reference: ArrayLike | None = None, disturbance: ArrayLike | None = None,
+                  t_disturbance: float = 0.0, label: str = "") -> StepResponse:
     """Response to step references and an input-disturbance step (seed 000 Figs. 7-10).
 
     Parameters
@@ -164,8 +170,9 @@ class RobustnessTable:
         return fig
 
 
-def robustness_table(G, plants: Mapping[str, object], controllers: Mapping[str, object],
-                     W1=None, W2=None) -> RobustnessTable:
+def robustness_table(G: ct.LTI | ArrayLike, plants: Mapping[str, object],
+                     controllers: Mapping[str, object], W1: ct.LTI | ArrayLike | None = None,
+                     W2: ct.LTI | ArrayLike | None = None) -> RobustnessTable:
     """Margins ``b(Gs_i, W1^-1 K W2^-1)`` of final controllers on perturbed plants ``G_i``
     and the nu-gap ``delta_nu(Gs, Gs_i)`` of the shaped plants (all exact norms)."""
     if not plants or not controllers:

@@ -34,6 +34,8 @@ from servotune.robust.hinf import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from matplotlib.figure import Figure
 
 __all__ = ["FEEDBACK", "rncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSynResult",
@@ -300,7 +302,7 @@ class NCFSynResult:
     order: int
     feedback: str = FEEDBACK
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[ct.StateSpace | float]:
         return iter((self.K, self.Kinf, self.gamma, self.eps))
 
     def summary(self) -> str:
@@ -312,7 +314,7 @@ class NCFSynResult:
             f"  controller order {self.order}, {self.feedback} feedback",
         ])
 
-    def plot(self, G=None, w=None) -> Figure:
+    def plot(self, G: ct.LTI | None = None, w: ArrayLike | None = None) -> Figure:
         """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given)."""
         import matplotlib.pyplot as plt
 

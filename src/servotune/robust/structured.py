@@ -57,7 +57,11 @@ from servotune.robust.ncf import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from numpy.typing import ArrayLike
 
 __all__ = ["Structure", "MIMOPI", "DecentralizedPI", "PIDF", "LeadLag", "CallableStructure",
            "StructuredResult", "ShapedLoopCost", "loopsyn_structured"]
@@ -80,7 +84,7 @@ class Structure:
     def n_params(self) -> int:
         return len(self.names)
 
-    def ss_batch(self, P: np.ndarray):
+    def ss_batch(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(Ak, Bk, Ck, Dk)`` with leading dimension ``len(P)``."""
         raise NotImplementedError
 
@@ -94,7 +98,9 @@ class Structure:
         X = np.linalg.solve(M, np.broadcast_to(Bk[:, None], (*s.shape, *Bk.shape[1:])))
         return Ck[:, None] @ X + Dk[:, None]
 
-    def modal_batch(self, P: np.ndarray):
+    def modal_batch(
+        self, P: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """``(mu, C V, V^-1 B, D)`` of every particle's controller, or None if defective."""
         Ak, Bk, Ck, Dk = self.ss_batch(P)
         n = Ak.shape[0]
@@ -118,7 +124,7 @@ class Structure:
         """For structures linear in ``p``: ``s -> Phi(s)`` of shape ``(F, n_params, m, p)``."""
         return None
 
-    def fit(self, K, w: np.ndarray) -> np.ndarray | None:
+    def fit(self, K: ct.LTI, w: np.ndarray) -> np.ndarray | None:
         """Least-squares fit of ``p`` to the frequency response of ``K`` on ``w`` (rad/s).
 
         Used to seed the swarm with the structure closest to the full-order controller;
@@ -150,7 +156,8 @@ class MIMOPI(Structure):
     with ``pole = 0``). ``mask`` (m x p booleans) keeps only some entries (decentralized).
     """
 
-    def __init__(self, n_out: int = 2, n_in: int = 2, pole: float = 0.001, mask=None):
+    def __init__(self, n_out: int = 2, n_in: int = 2, pole: float = 0.001,
+                 mask: ArrayLike | None = None) -> None:
         self.n_out = check_positive_int("n_out", n_out)
         self.n_in = check_positive_int("n_in", n_in)
         self.pole = check_nonneg_float("pole", pole)
@@ -173,7 +180,7 @@ class MIMOPI(Structure):
         b[:, self._ii, self._jj] = P[:, 1::2]
         return a, b
 
-    def ss_batch(self, P):
+    def ss_batch(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         a, b = self._gains(P)
         n = a.shape[0]
         # one state per input channel: x_j' = -pole x_j + e_j; K = a + (b - pole a)/(s + pole)
@@ -181,11 +188,11 @@ class MIMOPI(Structure):
         Bk = np.broadcast_to(np.eye(self.n_in), (n, self.n_in, self.n_in)).copy()
         return Ak, Bk, b - self.pole * a, a
 
-    def freqresp(self, P, s):
+    def freqresp(self, P: np.ndarray, s: np.ndarray) -> np.ndarray:
         a, b = self._gains(P)
         return (a[:, None] * s[..., None, None] + b[:, None]) / (s + self.pole)[..., None, None]
 
-    def modal_batch(self, P):
+    def modal_batch(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         # already modal: K = a + (b - pole a) I (s + pole)^-1
         a, b = self._gains(P)
         n = a.shape[0]
@@ -194,7 +201,7 @@ class MIMOPI(Structure):
         return (mu, (b - self.pole * a).astype(complex), np.ascontiguousarray(Bv),
                 a.astype(complex))
 
-    def basis(self):
+    def basis(self) -> Callable[[np.ndarray], np.ndarray]:
         d, m, p = self.n_params, self.n_out, self.n_in
 
         def phi(s):
@@ -210,7 +217,7 @@ class MIMOPI(Structure):
 class DecentralizedPI(MIMOPI):
     """Diagonal PI ``K_ii = (a_i s + b_i)/(s + pole)``: parameters ``[a_1, b_1, a_2, b_2, ...]``."""
 
-    def __init__(self, n: int = 2, pole: float = 0.001):
+    def __init__(self, n: int = 2, pole: float = 0.001) -> None:
         n = check_positive_int("n", n)
         super().__init__(n, n, pole, mask=np.eye(n, dtype=bool))
         self.names = tuple(x for i in range(n) for x in (f"kp{i + 1}", f"ki{i + 1}"))
@@ -222,7 +229,7 @@ class PIDF(Structure):
     Parameters ``[kp_1, ki_1, kd_1, kp_2, ...]``; ``tf`` fixed (seconds).
     """
 
-    def __init__(self, n: int = 2, tf: float = 1e-3, pole: float = 0.001):
+    def __init__(self, n: int = 2, tf: float = 1e-3, pole: float = 0.001) -> None:
         self.n_in = self.n_out = check_positive_int("n", n)
         self.tf = check_nonneg_float("tf", tf)
         if self.tf <= 0:
@@ -231,7 +238,7 @@ class PIDF(Structure):
         self.names = tuple(x for i in range(n) for x in (f"kp{i + 1}", f"ki{i + 1}",
                                                        f"kd{i + 1}"))
 
-    def ss_batch(self, P):
+    def ss_batch(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         P = np.asarray(P, dtype=float)
         n, c = P.shape[0], self.n_in
         kp, ki, kd = P[:, 0::3], P[:, 1::3], P[:, 2::3]
@@ -250,7 +257,7 @@ class PIDF(Structure):
             Dk[:, i, i] = kp[:, i] + kd[:, i] / self.tf
         return Ak, Bk, Ck, Dk
 
-    def freqresp(self, P, s):
+    def freqresp(self, P: np.ndarray, s: np.ndarray) -> np.ndarray:
         P = np.asarray(P, dtype=float)
         kp, ki, kd = (P[:, k::3][:, None, :] for k in range(3))
         sv = s[..., None]
@@ -260,7 +267,7 @@ class PIDF(Structure):
         out[..., idx, idx] = diag
         return out
 
-    def basis(self):
+    def basis(self) -> Callable[[np.ndarray], np.ndarray]:
         def phi(s):
             c = self.n_in
             out = np.zeros((s.size, 3 * c, c, c), complex)
@@ -279,12 +286,12 @@ class LeadLag(Structure):
     ``p`` must stay positive (bounds) for a stable controller.
     """
 
-    def __init__(self, n: int = 1):
+    def __init__(self, n: int = 1) -> None:
         self.n_in = self.n_out = check_positive_int("n", n)
         self.names = tuple(x for i in range(n) for x in (f"k{i + 1}", f"z{i + 1}",
                                                        f"p{i + 1}"))
 
-    def ss_batch(self, P):
+    def ss_batch(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         P = np.asarray(P, dtype=float)
         n, c = P.shape[0], self.n_in
         k, z, p = P[:, 0::3], P[:, 1::3], P[:, 2::3]
@@ -304,7 +311,7 @@ class LeadLag(Structure):
 class CallableStructure(Structure):
     """Any ``fn(p) -> control.StateSpace`` (or TransferFunction); evaluated particle by particle."""
 
-    def __init__(self, fn: Callable[[np.ndarray], Any], names: Sequence[str]):
+    def __init__(self, fn: Callable[[np.ndarray], Any], names: Sequence[str]) -> None:
         if not callable(fn):
             raise TypeError("fn: expected a callable p -> control system")
         self.fn = fn
@@ -316,7 +323,7 @@ class CallableStructure(Structure):
         self.n_out, self.n_in = K0.noutputs, K0.ninputs
         self._nk = K0.nstates
 
-    def ss_batch(self, P):
+    def ss_batch(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         mats = []
         for p in np.asarray(P, dtype=float):
             K = _ss(self.fn(p), "fn(p)")
@@ -764,8 +771,9 @@ class ShapedLoopCost:
     ``eps_estimate >= eps_exact``; tests check it is tight to about 1e-6.
     """
 
-    def __init__(self, G, W1, W2, structure: Structure, *, n_grid: int = 48,
-                 refine_iter: int = 30, n_peaks: int = 4):
+    def __init__(self, G: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike | None,
+                 W2: ct.LTI | ArrayLike | None, structure: Structure, *, n_grid: int = 48,
+                 refine_iter: int = 30, n_peaks: int = 4) -> None:
         G = _ss(G, "G")
         p, m = G.noutputs, G.ninputs
         if (structure.n_out, structure.n_in) != (m, p):
@@ -836,7 +844,7 @@ class ShapedLoopCost:
         A2 = np.conj(np.swapaxes(S, -1, -2)) @ S + np.conj(np.swapaxes(KS, -1, -2)) @ KS
         return _lam_max_psd_product(np.broadcast_to(A1, A2.shape), A2)
 
-    def closed_loop_poles(self, P):
+    def closed_loop_poles(self, P: np.ndarray) -> np.ndarray:
         """Eigenvalues of the loop (G, K(p)), negative feedback, shape ``(n, ng + nk)``."""
         Ak, Bk, Ck, Dk = self.structure.ss_batch(P)
         Ag, Bg, Cg, Dg = self.Ag, self.Bg, self.Cg, self.Dg
@@ -857,7 +865,7 @@ class ShapedLoopCost:
         return np.clip(wp, self._w_lo, self._w_hi)
 
 
-    def eps_estimate(self, P, poles=None) -> np.ndarray:
+    def eps_estimate(self, P: ArrayLike, poles: np.ndarray | None = None) -> np.ndarray:
         """Refined lower bound on ``||T_zw||`` turned into eps (an upper bound) per particle.
 
         Unstable particles get 0.
@@ -927,12 +935,12 @@ class ShapedLoopCost:
             best = np.maximum(best, fx)
         return best
 
-    def kinf(self, p) -> ct.StateSpace:
+    def kinf(self, p: ArrayLike) -> ct.StateSpace:
         """``Kinf = W1^-1 K(p) W2^-1`` (minimal) for one parameter vector."""
         K = self.structure.to_ss(p)
         return _minreal(ct.series(self.W2inv, K, self.W1inv))
 
-    def eps_exact(self, p) -> float:
+    def eps_exact(self, p: ArrayLike) -> float:
         """Exact margin of one parameter vector (AB13DD on the balanced four-block)."""
         self.n_exact += 1
         P = np.atleast_2d(np.asarray(p, dtype=float))
@@ -944,11 +952,11 @@ class ShapedLoopCost:
         g = hinf_norm(T)
         return float(1.0 / g) if np.isfinite(g) and g > 0 else 0.0
 
-    def penalty(self, poles) -> np.ndarray:
+    def penalty(self, poles: np.ndarray) -> np.ndarray:
         alpha = np.max(poles.real, axis=1) / self.bandwidth
         return np.log1p(np.maximum(alpha, 0.0) * 1e3) + 1e-12
 
-    def __call__(self, P) -> np.ndarray:
+    def __call__(self, P: ArrayLike) -> np.ndarray:
         P = np.atleast_2d(np.asarray(P, dtype=float))
         poles = self.closed_loop_poles(P)
         eps = self.eps_estimate(P, poles)
@@ -996,7 +1004,7 @@ class StructuredResult:
     feedback: str = FEEDBACK
     exact_checks: int = 0
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[np.ndarray | float]:
         return iter((self.params, self.eps))
 
     def summary(self) -> str:
@@ -1008,7 +1016,7 @@ class StructuredResult:
         lines.append(f"  ({self.feedback} feedback)")
         return "\n".join(lines)
 
-    def plot(self, ax=None, label: str | None = None) -> Figure:
+    def plot(self, ax: Axes | None = None, label: str | None = None) -> Figure:
         """Best eps versus iteration (seed 000 Fig. 6)."""
         import matplotlib.pyplot as plt
 
@@ -1112,9 +1120,9 @@ def _local_search(cost, starts, fstarts, bounds, budget):
 
 
 def loopsyn_structured(
-    G,
-    W1=None,
-    W2=None,
+    G: ct.LTI | ArrayLike,
+    W1: ct.LTI | ArrayLike | None = None,
+    W2: ct.LTI | ArrayLike | None = None,
     structure: Structure | None = None,
     bounds: Any = None,
     *,

@@ -18,12 +18,17 @@ through the kernels; nonlinear plants use the object path.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 
 from servotune.controllers.pid import PID, CascadePID
 from servotune.sim.loop import discrete_ss
+
+if TYPE_CHECKING:
+    import control as ct
+    from numpy.typing import ArrayLike
 
 __all__ = ["BatchResult", "simulate_batch", "FEATURES"]
 
@@ -427,10 +432,13 @@ class BatchResult:
         return self.features[:, FEATURES.index(name)]
 
 
-def simulate_batch(template: PID | CascadePID, params, plant, reference, *,
-                   load_disturbance=None, record: bool = False, band: float = 0.02,
-                   initial: float = 0.0, skip=None, weights=None, limit=None,
-                   realization=None) -> BatchResult:
+def simulate_batch(template: PID | CascadePID, params: ArrayLike, plant: ct.LTI,
+                   reference: ArrayLike | tuple[ArrayLike, ArrayLike], *,
+                   load_disturbance: ArrayLike | None = None, record: bool = False,
+                   band: float = 0.02, initial: float = 0.0, skip: ArrayLike | None = None,
+                   weights: ArrayLike | None = None, limit: ArrayLike | None = None,
+                   realization: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+                   | None = None) -> BatchResult:
     """Simulate ``template`` with each row of ``params`` as its gains, all at once.
 
     Parameters

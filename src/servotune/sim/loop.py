@@ -17,7 +17,12 @@ import numpy as np
 from servotune._checks import check_nonneg_float, check_positive_float
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from matplotlib.figure import Figure
+    from numpy.typing import ArrayLike
+
+    from servotune.controllers.base import Controller
 
 __all__ = ["SimResult", "simulate", "discrete_ss", "is_lti"]
 
@@ -56,7 +61,7 @@ class SimResult:
     diverged: bool = False
     label: str = field(default="")
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[np.ndarray]:
         return iter((self.t, self.y, self.u))
 
     def summary(self) -> str:
@@ -68,7 +73,7 @@ class SimResult:
             head += " (DIVERGED)"
         return head + "\n" + perf.summary()
 
-    def plot(self, fig=None, *, title: str | None = None) -> Figure:
+    def plot(self, fig: Figure | None = None, *, title: str | None = None) -> Figure:
         """Output and reference, command, error: three stacked axes; returns the Figure."""
         import matplotlib.pyplot as plt
 
@@ -217,7 +222,8 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
     raise RuntimeError("algebraic loop (plant feedthrough) did not converge")
 
 
-def simulate(controller, plant, reference, *, dt: float | None = None,
+def simulate(controller: Controller, plant: Any,
+             reference: ArrayLike | tuple[ArrayLike, ArrayLike], *, dt: float | None = None,
              umin: float | None = None, umax: float | None = None,
              load_disturbance: Any = None, output_disturbance: Any = None,
              noise_std: float = 0.0, seed: int | None = None, x0: Any = None,

@@ -26,13 +26,16 @@ import math
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control as ct
 import numba as nb
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
+
+if TYPE_CHECKING:
+    from servotune.sim.loop import SimResult
 
 __all__ = ["ise", "iae", "itae", "itse", "effort", "overshoot", "settling_time", "rise_time",
            "Performance", "performance", "Robustness", "robustness", "loop_tf",
@@ -147,7 +150,9 @@ class Performance:
                 f"  rise {self.rise_time:.4g} s  final error {self.steady_state_error:.3g}")
 
 
-def performance(result=None, *, t=None, r=None, y=None, u=None, band: float = 0.02,
+def performance(result: SimResult | None = None, *, t: ArrayLike | None = None,
+                r: ArrayLike | None = None, y: ArrayLike | None = None,
+                u: ArrayLike | None = None, band: float = 0.02,
                 initial: float = 0.0) -> Performance:
     """Figures of a :class:`~servotune.sim.loop.SimResult` (or of explicit arrays)."""
     if result is not None:
@@ -234,7 +239,7 @@ def _discrete(plant: ct.LTI, dt: float) -> ct.LTI:
     return plant
 
 
-def loop_tf(controller, plant: ct.LTI) -> ct.TransferFunction:
+def loop_tf(controller: Any, plant: ct.LTI) -> ct.TransferFunction:
     """Loop gain at the plant input ``L(z) = C_fb(z) G(z)`` of a PID or cascade.
 
     A cascade with a derived velocity has ``C_fb = Ci (Co + Dv)``; with a measured velocity
@@ -260,7 +265,7 @@ def loop_tf(controller, plant: ct.LTI) -> ct.TransferFunction:
     raise TypeError("controller: loop_tf needs a PID, a CascadePID or an object with tf()")
 
 
-def robustness(controller, plant: ct.LTI, *, n_grid: int = 4000) -> Robustness:
+def robustness(controller: Any, plant: ct.LTI, *, n_grid: int = 4000) -> Robustness:
     """Ms, gain margin (dB) and phase margin (deg) of ``controller`` on ``plant``.
 
     ``Ms`` is the peak of ``|S(e^{jw dt})|`` over a log grid from ``1e-4/dt`` up to the
@@ -312,7 +317,8 @@ def plant_polys(plant: ct.LTI, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return polys_from_ss(*discrete_ss(plant, dt))
 
 
-def polys_from_ss(A, B, C, D) -> tuple[np.ndarray, np.ndarray]:
+def polys_from_ss(A: ArrayLike, B: np.ndarray, C: np.ndarray,
+                  D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``G_i(z) = [det(zI - A + B C_i) - det(zI - A)] / det(zI - A) + D_i`` (one input)."""
     A = np.atleast_2d(np.asarray(A, dtype=float)) if np.size(A) else np.zeros((0, 0))
     den = np.real(np.poly(A)) if A.size else np.array([1.0])

@@ -34,6 +34,8 @@ from servotune.sim.loop import SimResult, discrete_ss, is_lti, simulate
 from servotune.tune import criteria as cr
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from matplotlib.figure import Figure
 
 __all__ = ["TuningResult", "tune_pid", "tune_cascade", "DEFAULT_PID_BOUNDS",
@@ -95,7 +97,7 @@ class TuningResult:
     mode: str = "single"
     inner_swarm: SwarmResult | None = field(default=None)
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[Any]:
         return iter((self.controller, self.value))
 
     def report(self) -> dict[str, Any]:
@@ -422,9 +424,10 @@ def _common(criterion, ms_max, penalty, n_particles, max_iter, patience):
     return weights, name, ms_max, penalty, n_particles, max_iter, patience
 
 
-def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: float = 2.0,
-             dt: float | None = None, bounds: Any = None, umin: float | None = -5.0,
-             umax: float | None = 5.0, ms_max: float | None = 1.6, penalty: float = 100.0,
+def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
+             t_end: float = 2.0, dt: float | None = None, bounds: Any = None,
+             umin: float | None = -5.0, umax: float | None = 5.0,
+             ms_max: float | None = 1.6, penalty: float = 100.0,
              n: float | None = None, derivative: str = "error", antiwindup: str = "clamping",
              load_disturbance: Any = None, n_particles: int = 200, max_iter: int = 5000,
              patience: int | None = 200, tol: float = 1e-6, c1: float = 2.0,
@@ -501,7 +504,7 @@ def tune_pid(plant, reference: Any = "step", *, criterion: Any = "itae", t_end: 
                    "single", load_disturbance)
 
 
-def tune_cascade(plant, reference: Any = "step", *, mode: str = "sequential",
+def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequential",
                  criterion: Any = "itae", t_end: float = 2.0, dt: float | None = None,
                  bounds_outer: Any = None, bounds_inner: Any = None,
                  umin: float | None = -5.0, umax: float | None = 5.0,

@@ -34,6 +34,8 @@ from servotune.tune import criteria as cr
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from servotune.tune.pid import TuningResult
+
 __all__ = ["ultimate_gain", "RelayResult", "relay_experiment", "FOPDT", "fit_fopdt",
            "zn_closed_loop", "zn_open_loop", "cohen_coon", "amigo", "simc", "Comparison",
            "ComparisonRow", "compare", "SEED001_GAINS"]
@@ -128,8 +130,9 @@ class RelayResult:
         return fig
 
 
-def relay_experiment(plant, *, d: float = 1.0, eps: float = 0.0, duration: float | None = None,
-                     dt: float | None = None, setpoint: float = 0.0) -> RelayResult:
+def relay_experiment(plant: Any, *, d: float = 1.0, eps: float = 0.0,
+                     duration: float | None = None, dt: float | None = None,
+                     setpoint: float = 0.0) -> RelayResult:
     """Simulate the Astrom-Hagglund relay test and estimate ``Ku`` and ``Pu``.
 
     The relay (amplitude ``d`` volts, hysteresis ``eps``) replaces the controller; after
@@ -345,7 +348,8 @@ class Comparison:
 def compare(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
             criterion: Any = "itae", umin: float | None = -5.0, umax: float | None = 5.0,
             n: float | None = None, extra: dict[str, tuple[float, float, float]] | None = None,
-            tuned=None, relay: dict | None = None, dt: float | None = None,
+            tuned: TuningResult | None = None, relay: dict | None = None,
+            dt: float | None = None,
             load_disturbance: Any = None) -> Comparison:
     """Tune ``plant`` by every rule and evaluate all of them, plus ``extra`` gains and a
     ``tuned`` :class:`~servotune.tune.pid.TuningResult`, in one table.
