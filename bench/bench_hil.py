@@ -10,11 +10,13 @@ process on loopback, same logging, same duration:
 3. ``realtime``-- hybrid plus ``--realtime`` (SCHED_FIFO, pinned CPU, GC off).
 
 Printed per loop: lateness p50 / p99 / max, deadline misses, work per tick (read +
-controller + write + log) median / p99, and resident memory at the start and end of the
-loop (sampled once per second). Goals (issue #7): lateness p99 <= 200 us without
---realtime and <= 50 us with it, misses <= 0.5 %, work per tick <= 100 us median, memory
-flat. Safety thresholds are relaxed (overruns and link losses counted, not stopping) so a
-loaded machine is measured rather than stopped.
+controller + write + log) median / p99, resident memory at the start and end of the loop
+(sampled once per second), and the link: samples lost on the way, reads that repeated the
+previous sample ("held"), and ticks without a measurement ("no y": the backend raised
+LinkLost, the runner held the command and logged y = nan).
+Goals (issue #7): lateness p99 <= 200 us without --realtime and <= 50 us with it, misses <=
+0.5 %, work per tick <= 100 us median, memory flat. Safety thresholds are relaxed (overruns
+and link losses counted, not stopping) so a loaded machine is measured rather than stopped.
 
 The UDP link runs in push mode (the server sends each tick's sample, the loop never waits
 for it) unless ``--mode request`` asks for the READ round trip per tick.
@@ -107,7 +109,8 @@ def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
     safety = SafetyConfig(max_missed=10**6, link_lost_periods=10**6, frozen_time=0.0)
     res = run(pid, io, r, rate_hz=RATE, safety=safety,
               log=os.path.join(log_dir, f"bench_{name}.csv"),
-              spin=0.0 if name == "sleep" else spin, spin_max=spin_max,
+              spin=0.0 if name == "sleep" else spin,
+              spin_max=None if name == "sleep" else spin_max,
               realtime_mode=name == "realtime",
               status=lambda *a: mem.append((a[0], rss_mb())), status_every=1.0)
     s = res.stats()
@@ -124,6 +127,7 @@ def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
         "rss_max": max(m for _, m in mem) if mem else float("nan"),
         "udp_lost": link.lost, "udp_held": link.held, "rtt_mean_us": 1e6 * link.rtt_mean,
         "udp_superseded": link.superseded, "mode": mode,
+        "link_lost_ticks": int(np.isnan(res.y).sum()),
         "realtime": res.realtime.to_dict(),
     }
 
@@ -171,15 +175,17 @@ def main() -> int:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     hdr = (f"{'loop':9s} {'lat p50':>8s} {'lat p99':>8s} {'lat max':>9s} {'misses':>8s} "
            f"{'miss %':>7s} {'work p50':>9s} {'work p99':>9s} {'RSS start':>10s} "
-           f"{'RSS end':>8s} {'udp lost':>9s} {'held':>6s} {'I/O p50':>8s} {'ctl+log p50':>11s}")
+           f"{'RSS end':>8s} {'udp lost':>9s} {'held':>6s} {'no y':>5s} {'I/O p50':>8s} "
+           f"{'ctl+log p50':>11s}")
     print(hdr)
     print(f"{'':9s} {'us':>8s} {'us':>8s} {'us':>9s} {'':>8s} {'':>7s} {'us':>9s} {'us':>9s} "
-          f"{'MB':>10s} {'MB':>8s} {'':>9s} {'':>6s} {'us':>8s} {'us':>11s}")
+          f"{'MB':>10s} {'MB':>8s} {'':>9s} {'':>6s} {'':>5s} {'us':>8s} {'us':>11s}")
     for row in rows:
         print(f"{row['loop']:9s} {row['lat_p50']:8.1f} {row['lat_p99']:8.1f} "
               f"{row['lat_max']:9.1f} {row['misses']:8d} {row['miss_pct']:7.3f} "
               f"{row['work_p50']:9.1f} {row['work_p99']:9.1f} {row['rss_start']:10.1f} "
               f"{row['rss_end']:8.1f} {row['udp_lost']:9d} {row['udp_held']:6d} "
+              f"{row['link_lost_ticks']:5d} "
               f"{row['io_p50']:8.1f} {row['compute_p50']:11.1f}")
     by = {r["loop"]: r for r in rows}
     if "sleep" in by:

@@ -219,7 +219,31 @@ def test_fixed_margin_and_plain_sleep_do_not_adapt(monkeypatch):
         assert min(late[1:]) >= (100e-6 if tk is fixed else 300e-6) - 1e-6
     with pytest.raises(ValueError, match=r"spin_max: expected >= spin \(0.0002\)"):
         Ticker(0.001, spin_max=1e-4)
-    with pytest.raises(ValueError, match=r"spin_max: expected < period \(0.001\)"):
-        Ticker(0.001, spin_max=0.001)
     with pytest.raises(ValueError, match="spin_max"):
         Ticker(0.001, spin_max=-1.0)
+
+
+def test_margin_decays_when_work_leaves_no_time_to_sleep(monkeypatch):
+    """A stall raises the margin to spin_max; if the work then fills the rest of every
+    period the loop never sleeps, and the margin must still come back down."""
+    over = [2_000_000]
+    now = _fake_time(monkeypatch, over)
+    tk = Ticker(0.001)
+    tk.start()
+    tk.wait()
+    tk.wait()  # the 2 ms oversleep: margin to spin_max
+    assert tk.margin == pytest.approx(500e-6)
+    over[0] = 0
+    for _ in range(3000):
+        tk.wait()
+        now[0] += 600_000  # 0.6 ms of work: 0.4 ms left < the 0.5 ms margin, no sleep
+    assert tk.margin < 450e-6  # decayed although no tick slept
+
+
+def test_fast_rates_spin_without_adapting():
+    tk = Ticker(1 / 5000)  # 200 us period = the default spin: spin the whole period
+    assert tk.spin_max == tk.spin == 200e-6
+    tk.start()
+    ticks = [tk.wait() for _ in range(50)]
+    assert [t.index for t in ticks][-1] == 49 + sum(t.missed for t in ticks)
+    assert tk.margin == 200e-6

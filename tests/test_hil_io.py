@@ -298,7 +298,7 @@ def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path
     mode = "request" if query else "push"
     link = res.info["link"]  # the link figures reach the result, its summary and the JSON
     assert link["mode"] == mode and f"udp link ({mode})" in res.summary()
-    assert link["answered"] >= res.samples // 2 and link["held"] >= 0
+    assert link["answered"] >= res.samples // 2 and link["lost"] <= link["answered"] // 10
     import json
 
     assert json.loads(res.summary_path.read_text())["link"]["mode"] == mode

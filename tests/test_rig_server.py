@@ -197,7 +197,8 @@ def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout(mode):
             proc.kill()
             proc.wait(10)
             t0 = time.perf_counter()
-            with pytest.raises(LinkLost, match="no answer for 100 ms"):
+            msg = "no answer for 100 ms" if mode == "request" else "no new sample for 100 ms"
+            with pytest.raises(LinkLost, match=msg):
                 while time.perf_counter() - t0 < 2.0:  # bridged for link_timeout, then lost
                     io.read()
                     time.sleep(0.001)
@@ -318,7 +319,7 @@ def test_push_stream_quiet_commands_and_unsubscribe(server):
         assert all(m[3] == 0 for m in samples)
         # a subscriber's CMD is not answered: the stream carries its effect
         raw.send(CMD_FMT.pack(MAGIC, VERSION, CMD, 8, 6.5))
-        got = _recv_all(raw, 0.05)
+        got = _recv_all(raw, 0.02)  # well inside the 50 ms watchdog
         assert got and all(m[2] == SAMPLE for m in got)
         assert got[-1][7] == pytest.approx(6.5, abs=1e-3)  # applied valve volts
         raw.send(HEADER.pack(MAGIC, VERSION, UNSUBSCRIBE, 9))
@@ -406,7 +407,8 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
         th.start()
         assert c.subscribe().sample == 10 and c.subscribed
         th.join()
-        assert c.latest().sample == 10  # the push that came first is kept, not lost
+        # the push that came first carries the answer's sample, not newer: dropped, so a
+        # RESET's answer is never followed by the pre-reset sample
         assert c.latest() is None  # nothing new: never waits
         for k in (11, 12, 15):  # 13 and 14 dropped on the way
             fake.send(SAMPLE, 0, k, 0.1 * k)
@@ -416,7 +418,9 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
         r = c.latest()
         assert r.sample == 15 and r.sensor_volts == pytest.approx(1.5)
         st = c.stats
-        assert (st.lost, st.superseded, st.stale, st.bad) == (2, 2, 1, 1)
+        # 13 never came (lost), 14 came late (stale, no longer lost); 11 and 12 superseded
+        # by 15 in the same drain, 10 by the answer
+        assert (st.lost, st.superseded, st.stale, st.bad) == (1, 3, 1, 1)
         with pytest.raises(RuntimeError, match="command"):
             c.exchange(5.0)
         # silent for RENEW_AFTER: the next latest() renews the subscription
@@ -451,7 +455,7 @@ def test_push_backend_holds_then_raises_when_samples_stop():
         time.sleep(0.01)
         assert io.read_volts() == 3.0
         t0 = time.perf_counter()
-        with pytest.raises(LinkLost, match="no new sample; no answer for 20 ms"):
+        with pytest.raises(LinkLost, match="no new sample for 20 ms"):
             while time.perf_counter() - t0 < 1.0:
                 assert io.read_volts() == 3.0  # held while within link_timeout
         assert 0.015 < time.perf_counter() - t0 < 0.5
@@ -464,3 +468,135 @@ def test_push_backend_holds_then_raises_when_samples_stop():
         fake.sock.close()
     with pytest.raises(ValueError, match="mode: expected 'push' or 'request'"):
         UDPRig("127.0.0.1", 1, mode="poll")
+
+
+def test_reset_while_subscribed_never_returns_the_pre_reset_sample(server):
+    _, port = server
+    with RigClient("127.0.0.1", port, timeout=0.5) as c:
+        c.subscribe()
+        for _ in range(10):
+            t_end = time.perf_counter() + 0.06
+            while time.perf_counter() < t_end:  # drive the piston out
+                c.command(8.0)
+                time.sleep(0.002)
+            c.latest()
+            ans = c.reset()
+            assert RIG_CALIBRATION.to_units(ans.sensor_volts) == pytest.approx(5.0, abs=0.05)
+            r = c.latest()  # whatever comes next is newer than the reset and at rest
+            assert r is None or (r.sample > ans.sample and RIG_CALIBRATION.to_units(
+                r.sensor_volts) == pytest.approx(5.0, abs=0.2))
+
+
+def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(server):
+    from servotune.hil.rig_server import FLAG_WATCHDOG, SUBSCRIBE
+
+    _, port = server
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.connect(("127.0.0.1", port))
+    try:
+        raw.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, 1))
+        raw.send(CMD_FMT.pack(MAGIC, VERSION, CMD, 2, 6.5))
+        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+            c.read()  # the first may wait for the tick; from then on the server answers now
+            rtt = []
+            for _ in range(60):
+                t0 = time.perf_counter()
+                c.read(timeout=0.05)
+                rtt.append(time.perf_counter() - t0)
+                time.sleep(0.0013)
+            # answered at the tick, the round trip would be uniform on 0-1 ms (median 0.5)
+            assert np.median(rtt) < 0.35e-3, np.median(rtt)
+        # the subscriber fell silent after its one CMD: the watchdog puts the valve safe
+        got = _recv_all(raw, 0.15)
+        assert got[-1][8] & FLAG_WATCHDOG and got[-1][7] == 5.0
+    finally:
+        raw.close()
+
+
+def test_samples_left_behind_by_a_long_pause_are_not_taken_as_current(server):
+    from servotune.hil.rig_server import MAX_SAMPLE_AGE
+
+    _, port = server
+    with RigClient("127.0.0.1", port, timeout=0.5) as c, \
+            RigClient("127.0.0.1", port, timeout=0.5) as probe:
+        c.subscribe()
+        c.command(5.0)  # (keeps the subscription alive: any datagram does)
+        time.sleep(0.8)  # the socket buffer fills up; the kernel drops the newer samples
+        t_end = time.perf_counter() + 0.5
+        r = c.latest()
+        while r is None and time.perf_counter() < t_end:
+            time.sleep(0.0005)
+            r = c.latest()
+        now = probe.read().sample
+        assert c.stats.stale > 50  # the buffered ones were recognised as old ...
+        assert r is not None and now - r.sample < 1000 * MAX_SAMPLE_AGE  # ... and skipped
+
+
+def _answering(fake, handler, n):
+    """Run ``handler(kind, seq)`` on the fake server for ``n`` received datagrams."""
+    import threading
+
+    def loop():
+        for _ in range(n):
+            _, _, kind, seq = fake.recv()
+            handler(kind, seq)
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    return th
+
+
+def test_client_resubscribes_when_its_commands_get_answered_and_reports_refusal():
+    from servotune.hil.rig_server import (
+        FLAG_REFUSED,
+        STATE,
+        STATE_FMT,
+        SUBSCRIBE,
+        SubscriptionRefused,
+    )
+
+    fake = _FakeServer()
+    c = RigClient("127.0.0.1", fake.port, timeout=1.0)
+    try:
+        th = _answering(fake, lambda kind, seq: fake.send(STATE, seq, 5), 1)
+        c.subscribe()
+        th.join()
+        seq = c.command(5.5)
+        assert fake.recv()[2] == CMD
+        fake.send(STATE, seq, 6)  # a subscriber's CMD answered: the server forgot us
+        time.sleep(0.02)
+        assert c.latest() is None
+        _, _, kind, sub_seq = fake.recv()
+        assert kind == SUBSCRIBE  # asked again at once
+        fake.sock.sendto(STATE_FMT.pack(MAGIC, VERSION, STATE, sub_seq, 7, 0.007, 1.0, 5.0,
+                                        FLAG_REFUSED, 0), fake.peer)  # ... and refused
+        time.sleep(0.02)
+        assert c.latest() is None  # the refusal is read with this drain
+        with pytest.raises(SubscriptionRefused, match="refused to renew"):
+            c.latest()
+    finally:
+        c.close()
+        fake.sock.close()
+
+
+def test_push_mode_falls_back_to_requests_on_a_server_without_push():
+    from servotune.hil.rig_server import STATE, SUBSCRIBE
+
+    fake = _FakeServer()
+
+    def old_server(kind, seq):  # answers READ, drops SUBSCRIBE (malformed to it)
+        if kind != SUBSCRIBE:
+            fake.send(STATE, seq, 3, 2.0)
+
+    th = _answering(fake, old_server, 3)
+    io = UDPRig("127.0.0.1", fake.port, link_timeout=0.05)
+    io.OPEN_TIMEOUT = 0.1
+    try:
+        with pytest.warns(RuntimeWarning, match="does not push samples"):
+            io.open()
+        assert io.mode == "request" and io.read_volts() == 2.0
+        assert io.stats.mode == "request"
+    finally:
+        io.close()
+        th.join(1)
+        fake.sock.close()

@@ -29,8 +29,8 @@ lot: tens of microseconds on an idle bare-metal kernel, but on the 2-core develo
 fixed 200 us margin then makes about 1 % of the ticks late. So the Ticker
 measures each sleep's overshoot and keeps the margin at ``1.5 x`` a peak-hold of recent
 overshoots (the peak decays by 0.1 % per tick, a time constant of 1000 ticks), never below
-``spin`` and never above ``spin_max`` (half a period by default, so the loop still sleeps at
-least half of each period: a SCHED_FIFO task that never sleeps would run into the kernel's
+``spin`` and never above ``spin_max`` (half a period by default, so the spin takes at most
+half of each period: a SCHED_FIFO task that never sleeps would run into the kernel's
 real-time throttling, and a normal task would be preempted as a CPU hog). ``spin_max =
 spin`` gives a fixed margin; ``spin = 0`` the plain sleep loop.
 
@@ -112,7 +112,9 @@ class Ticker:
     spin_max : float, optional
         Largest margin (s) the adaptation may reach (module doc); default
         ``SPIN_MAX_FRACTION * period`` (0 when ``spin`` is 0), at least ``spin``.
-        ``spin_max = spin`` fixes the margin.
+        ``spin_max = spin`` fixes the margin; a margin of a period or more never sleeps
+        (at rates above 2.5 kHz the default 200 us ``spin`` is already half a period or
+        more: no adaptation there).
 
     Attributes
     ----------
@@ -129,8 +131,6 @@ class Ticker:
         self.spin_max = check_nonneg_float("spin_max", spin_max)
         if self.spin_max < self.spin:
             raise ValueError(f"spin_max: expected >= spin ({self.spin}), got {spin_max}")
-        if self.spin_max >= self.period:
-            raise ValueError(f"spin_max: expected < period ({self.period}), got {spin_max}")
         self._period_ns = int(round(self.period * 1e9))
         self._spin_ns = int(round(self.spin * 1e9))
         self._spin_max_ns = int(round(self.spin_max * 1e9))
@@ -159,10 +159,13 @@ class Ticker:
         now = time.perf_counter_ns()
         margin = self._margin_ns
         remaining = deadline - now
+        adaptive = self._spin_max_ns > self._spin_ns
         if remaining > margin:
             time.sleep((remaining - margin) * 1e-9)
-            if self._spin_max_ns > self._spin_ns:
+            if adaptive:
                 self._adapt(time.perf_counter_ns() - (deadline - margin))
+        elif adaptive:
+            self._adapt(0)  # no sleep this tick (work ran long): the peak still decays
         while True:
             now = time.perf_counter_ns()
             if now >= deadline:
@@ -170,7 +173,8 @@ class Ticker:
         return _skip_to_latest(self, k, now - deadline)
 
     def _adapt(self, overshoot_ns: int) -> None:
-        """Margin = 1.5 x the decaying peak of sleep overshoots, within [spin, spin_max]."""
+        """Margin = 1.5 x the decaying peak of sleep overshoots, within [spin, spin_max];
+        called once per tick, with 0 when the tick did not sleep."""
         peak = self._peak_ns * _PEAK_DECAY
         if overshoot_ns > peak:
             # held no higher than what spin_max can absorb: a long stall must not keep

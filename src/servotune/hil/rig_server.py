@@ -33,10 +33,13 @@ Two ways to read the rig:
   :data:`SUBSCRIPTION_TIMEOUT` s without any datagram from the subscriber (a CMD or a
   renewed SUBSCRIBE), so a vanished client is not pushed to forever; at most
   :data:`MAX_SUBSCRIBERS` at a time, further SUBSCRIBEs are answered with bit 2 set.
-  While it has subscribers the server sleeps to each tick and handles the datagrams
-  queued by then just before stepping the plant (one wake-up per tick; a subscriber's
-  CMD costs it no wake-up of the server process), so a request from another client is
-  answered within one period instead of at once.
+  While all its clients are subscribers the server sleeps to each tick and handles the
+  datagrams queued by then just before stepping the plant (one wake-up per tick; a
+  subscriber's CMD costs it no wake-up of the server process); for
+  :data:`SUBSCRIPTION_TIMEOUT` s after a datagram from a client that is not subscribed it
+  waits on the socket again, so requests are answered at once. The client side
+  (:meth:`RigClient.latest`) drops samples left behind in a full socket buffer and
+  re-subscribes when the server answers its CMDs (README, "UDP rig protocol").
 
 A CMD takes effect at the next tick of the server clock (like a D/A write before the next
 conversion). Anything else (wrong size, magic, version or type, non-finite volts) is
@@ -65,7 +68,7 @@ __all__ = ["RigServer", "RigClient", "RigReply", "LinkStats", "SubscriptionRefus
            "serve", "main", "MAGIC",
            "VERSION", "CMD", "STATE", "READ", "RESET", "HEADER", "STATE_FMT",
            "SUBSCRIBE", "UNSUBSCRIBE", "SAMPLE", "FLAG_WATCHDOG", "FLAG_OVERRUN",
-           "FLAG_REFUSED", "SUBSCRIPTION_TIMEOUT", "MAX_SUBSCRIBERS"]
+           "FLAG_REFUSED", "SUBSCRIPTION_TIMEOUT", "MAX_SUBSCRIBERS", "MAX_SAMPLE_AGE"]
 
 MAGIC = b"ST"
 VERSION = 1
@@ -197,7 +200,8 @@ class RigServer:
         u_cmd = self.safe_volts
         t_last_cmd = -math.inf
         safe = True
-        overrun = False
+        overrun = False  # a tick was late since the last STATE answer
+        overrun_push = False  # ... since the last pushed SAMPLE
         sample = 0
         y = rig.y
         # the applied valve volts change only in rig.step() / rig.reset(): read them there,
@@ -214,6 +218,7 @@ class RigServer:
         next_tick = t0 + dt
         # subscriber address -> time of its last datagram (see the module doc: push mode)
         subs: dict = {}
+        t_other = -math.inf  # last datagram from a client that is not subscribed
         self._running = True
         st = self.stats
         try:
@@ -223,10 +228,11 @@ class RigServer:
                     break
                 due = now >= next_tick
                 if not due:
-                    if subs:
-                        # subscribers get their samples pushed: sleep to the tick and
-                        # take the datagrams then, so a CMD costs its sender no wake-up
-                        # of this process (one wake-up per tick, not two)
+                    if subs and now - t_other > SUBSCRIPTION_TIMEOUT:
+                        # only subscribers: sleep to the tick and take the datagrams then,
+                        # so a CMD costs its sender no wake-up of this process (one
+                        # wake-up per tick, not two); a client that asks and waits keeps
+                        # the prompt select below for SUBSCRIPTION_TIMEOUT after it spoke
                         sleep(next_tick - now)
                         continue
                     ready, _, _ = select.select([sock], [], [], next_tick - now)
@@ -269,6 +275,8 @@ class RigServer:
                                 refused = FLAG_REFUSED
                         elif kind == UNSUBSCRIBE:
                             subs.pop(addr, None)
+                        if addr not in subs:
+                            t_other = t_rx
                         flags = (FLAG_WATCHDOG if safe else 0) | \
                             (FLAG_OVERRUN if overrun else 0) | refused
                         overrun = False
@@ -295,7 +303,7 @@ class RigServer:
                 late = now - next_tick
                 if late > dt:
                     st.late_ticks += 1
-                    overrun = True
+                    overrun = overrun_push = True
                 st.max_lateness = max(st.max_lateness, late)
                 next_tick += dt
                 if now - next_tick > 0.1:
@@ -304,8 +312,8 @@ class RigServer:
                     next_tick = now + dt
                 if subs:
                     flags = (FLAG_WATCHDOG if safe else 0) | \
-                        (FLAG_OVERRUN if overrun else 0)
-                    overrun = False
+                        (FLAG_OVERRUN if overrun_push else 0)
+                    overrun_push = False
                     self._push(pack(MAGIC, VERSION, SAMPLE, 0, sample, perf() - t0, y,
                                     valve, flags, st.bad_packets), subs, now, log)
         finally:
@@ -398,6 +406,11 @@ class SubscriptionRefused(LinkLost):
 
 #: a subscribed client renews its subscription when it has sent nothing for this long
 RENEW_AFTER = SUBSCRIPTION_TIMEOUT / 4
+#: a pushed sample older than this (s) on arrival was left behind in a full socket buffer
+#: (the kernel drops the newer ones) and is not taken as the rig's present state
+MAX_SAMPLE_AGE = 0.05
+#: allowed drift of the server's clock against the client's (s/s) in that age estimate
+_CLOCK_DRIFT = 1e-3
 
 
 class RigClient:
@@ -422,12 +435,19 @@ class RigClient:
         self.timeout = check_positive_float("timeout", timeout)
         self.stats = LinkStats()
         self._seq = 0
-        # fire-and-forget commands whose STATE answer may still arrive (bounded)
-        self._pending: set[int] = set()
+        # fire-and-forget messages whose STATE answer may still arrive: seq -> type
+        self._pending: dict[int, int] = {}
         self.subscribed = False
-        self._last_sample = -1  # highest pushed sample index seen
+        self._last_sample = -1  # highest sample index seen (pushed or answered)
+        self._last_server_time = -math.inf
         self._unread: RigReply | None = None  # newest push taken while awaiting a request
         self._t_sent = -math.inf
+        self._t_resubscribed = -math.inf
+        self._refusal: str | None = None  # why the server stopped pushing to us, if it did
+        self._conn_refused = False  # an ICMP refusal seen by a send
+        # min over samples of (local arrival time - server time): the age reference
+        self._offset = math.inf
+        self._t_offset = 0.0
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         # connect(): only the server's datagrams arrive, and a dead server's ICMP
@@ -443,6 +463,8 @@ class RigClient:
     def _send(self, data: bytes) -> None:
         try:
             self._sock.send(data)
+        except ConnectionRefusedError:
+            self._conn_refused = True  # reported by the next latest()
         except OSError:
             pass  # counted as a loss when the answer does not come
         self.stats.sent += 1
@@ -452,7 +474,7 @@ class RigClient:
         seq = self._next_seq()
         if len(self._pending) > 1024:
             self._pending.clear()
-        self._pending.add(seq)
+        self._pending[seq] = kind
         if kind == CMD:
             self._send(CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts)))
         else:
@@ -504,6 +526,10 @@ class RigClient:
                 f"rig server {self.host}:{self.port} refused the subscription: it serves "
                 f"{MAX_SUBSCRIBERS} subscribers already")
         self.subscribed = True
+        self._refusal = None
+        # a fresh answer: the reference of the pushed samples' age (see latest())
+        self._t_offset = time.perf_counter()
+        self._offset = self._t_offset - reply.server_time
         return reply
 
     def unsubscribe(self) -> None:
@@ -515,13 +541,24 @@ class RigClient:
     def latest(self) -> RigReply | None:
         """The newest pushed sample not returned before, or None; never waits.
 
-        Drains the socket: older samples found with it count as ``superseded``. Renews
-        the subscription when nothing was sent for :data:`RENEW_AFTER` s. Raises
-        :class:`LinkLost` when the server's port is closed (ICMP port unreachable).
+        Drains the socket: older samples found with it count as ``superseded``, samples
+        older than :data:`MAX_SAMPLE_AGE` on arrival (left behind by a pause that filled
+        the socket buffer) as ``stale``. Renews the subscription when nothing was sent for
+        :data:`RENEW_AFTER` s, and at once when the server shows it no longer pushes to
+        this client (it answered a CMD). Raises :class:`LinkLost` when the server's port is
+        closed (ICMP port unreachable), :class:`SubscriptionRefused` when a renewal was
+        refused.
         """
         if not self.subscribed:
             raise RuntimeError("latest: call subscribe() first")
-        if time.perf_counter() - self._t_sent > RENEW_AFTER:
+        if self._refusal is not None:
+            raise SubscriptionRefused(self._refusal)
+        if self._conn_refused:
+            self._conn_refused = False
+            raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
+                           "(server not running)")
+        perf = time.perf_counter
+        if perf() - self._t_sent > RENEW_AFTER:
             self._send_unanswered(SUBSCRIBE)
         newest, self._unread = self._unread, None
         recv = self._sock.recv
@@ -535,10 +572,21 @@ class RigClient:
                 raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
                                "(server not running)") from None
             reply = take(data, -1)
-            if reply is not None:
-                if newest is not None:
-                    self.stats.superseded += 1
-                newest = reply
+            if reply is None:
+                continue
+            # age on arrival against the least (arrival - server time) seen, allowed to
+            # creep by _CLOCK_DRIFT so a slowly drifting server clock is not "old"
+            now = perf()
+            d = now - reply.server_time
+            ref = self._offset + _CLOCK_DRIFT * (now - self._t_offset)
+            if d < ref:
+                self._offset, self._t_offset, ref = d, now, d
+            if d - ref > MAX_SAMPLE_AGE:
+                self.stats.stale += 1
+                continue
+            if newest is not None:
+                self.stats.superseded += 1
+            newest = reply
 
     def _take(self, data: bytes, seq: int) -> RigReply | None:
         """Sort one datagram: the awaited answer ``seq`` or a new SAMPLE is returned,
@@ -552,9 +600,16 @@ class RigClient:
             st.bad += 1
             return None
         if kind == SAMPLE:
-            sample = rest[0]
+            sample, server_time = rest[0], rest[1]
+            if server_time < self._last_server_time - 0.1:
+                # the server's clock went back: a restarted server, a new sample stream
+                self._last_sample = -1
+                self._offset = math.inf
+            self._last_server_time = server_time
             if sample <= self._last_sample:
                 st.stale += 1  # reordered: older than one already taken
+                if sample < self._last_sample and st.lost > 0:
+                    st.lost -= 1  # ... and counted as lost in a gap: it came after all
                 return None
             if self._last_sample >= 0:
                 st.lost += sample - self._last_sample - 1
@@ -566,11 +621,27 @@ class RigClient:
             return None
         if rseq == seq:
             return RigReply(rseq, *rest)
-        if rseq in self._pending:
-            self._pending.discard(rseq)
-            st.acks += 1  # the answer to a fire-and-forget message
-        else:
+        sent = self._pending.pop(rseq, None)
+        if sent is None:
             st.stale += 1  # a late answer to a request that already timed out
+            return None
+        st.acks += 1  # the answer to a fire-and-forget message
+        if self.subscribed:
+            if sent == SUBSCRIBE:
+                if rest[4] & FLAG_REFUSED:
+                    self._refusal = (f"rig server {self.host}:{self.port} refused to renew "
+                                     f"the subscription: it serves {MAX_SUBSCRIBERS} "
+                                     "subscribers already")
+                else:  # pushes resume after this sample: no gap to count before it
+                    self._last_sample = max(self._last_sample, rest[0])
+            elif sent == CMD:
+                # a subscriber's CMDs are not answered: the server has lost the
+                # subscription (lapsed, restarted); ask again, at most every 10 ms
+                now = time.perf_counter()
+                if now - self._t_resubscribed > 0.01:
+                    self._t_resubscribed = now
+                    self._last_sample = max(self._last_sample, rest[0])
+                    self._send_unanswered(SUBSCRIBE)
         return None
 
     def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
@@ -606,6 +677,13 @@ class RigClient:
                     st.superseded += 1
                 self._unread = reply  # a push that came first: keep it for latest()
                 continue
+            # the answer carries the latest sample (after a RESET: the reset state); an
+            # earlier push is older, and a later push of the same index must not win
+            if self._unread is not None and self._unread.sample <= reply.sample:
+                self._unread = None
+                st.superseded += 1
+            if self.subscribed:
+                self._last_sample = max(self._last_sample, reply.sample)
             rtt = perf() - t0
             st.received += 1
             st.answers += 1

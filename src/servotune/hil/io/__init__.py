@@ -89,7 +89,7 @@ def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBac
     if kind == "udp":
         from servotune.hil.io.udp import UDPRig
 
-        return UDPRig(**{**args, **kw})
+        return UDPRig(**{**kw, **args})  # the spec's ?mode= wins, as in UDPRig
     from servotune.hil.io.nidaqmx import NIDAQmxBackend
 
     return NIDAQmxBackend(args["ai"], args["ao"], **kw)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
@@ -174,7 +175,12 @@ class UDPRig:
         timeout = max(self.link_timeout, self.OPEN_TIMEOUT)
         try:
             if self.mode == "push":
-                reply = self._client.subscribe(timeout=timeout)
+                try:
+                    reply = self._client.subscribe(timeout=timeout)
+                except SubscriptionRefused:
+                    raise
+                except LinkLost:
+                    reply = self._fall_back_to_request(timeout)
             else:
                 reply = self._client.read(timeout=timeout)
         except SubscriptionRefused:
@@ -187,6 +193,18 @@ class UDPRig:
             raise LinkLost(f"{e}; is `servotune rig serve --port {self.port}` running?") \
                 from None
         self._accept(reply)
+
+    def _fall_back_to_request(self, timeout: float):
+        """A server that answers READ but not SUBSCRIBE predates push mode: use requests.
+
+        Raises LinkLost (from the READ) when the server does not answer at all.
+        """
+        reply = self._client.read(timeout=timeout)
+        warnings.warn(f"rig server {self.host}:{self.port} does not push samples (an older "
+                      "servotune rig server?): using request mode, one READ round trip per "
+                      "tick", RuntimeWarning, stacklevel=3)
+        self.mode = "request"
+        return reply
 
     def _accept(self, reply) -> None:
         self.last_reply = reply
@@ -226,8 +244,11 @@ class UDPRig:
         if self._t_miss is None:
             self._t_miss = t_req
         if time.perf_counter() - self._t_miss > self.link_timeout:
-            why = error or f"rig server {self.host}:{self.port}: no new sample"
-            raise LinkLost(f"{why}; no answer for {1e3 * self.link_timeout:.0f} ms")
+            ms = f"{1e3 * self.link_timeout:g} ms"
+            if self.mode == "request":
+                raise LinkLost(f"{error}; no answer for {ms}")
+            raise LinkLost(f"rig server {self.host}:{self.port}: no new sample for {ms}"
+                           + (f" ({error})" if error else ""))
         self._held += 1
         return self._y_volts
 
