@@ -39,8 +39,8 @@ import time
 import numpy as np
 
 from servotune.controllers.pid import PID
+from servotune.hil.io import open_backend
 from servotune.hil.io.base import LinkLost
-from servotune.hil.io.udp import UDPRig
 from servotune.hil.rig_server import RigClient
 from servotune.hil.runner import run
 from servotune.hil.safety import SafetyConfig
@@ -104,7 +104,8 @@ def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
     t = np.arange(n) / RATE
     r = 5.0 + 1.0 * np.sin(2 * np.pi * 0.2 * t)  # keeps the valve working, inside the stroke
     pid = PID(1.5, 4.7568, 0.00062219, dt=1 / RATE, umin=-5, umax=5)
-    io = UDPRig("127.0.0.1", port, mode=mode, reply_timeout=5e-4, link_timeout=1e-3)
+    # the backend exactly as `hil run --rig udp://...` builds it (timeouts from the rate)
+    io = open_backend(f"udp://127.0.0.1:{port}?mode={mode}", rate_hz=RATE)
     mem: list[tuple[float, float]] = []
     safety = SafetyConfig(max_missed=10**6, link_lost_periods=10**6, frozen_time=0.0)
     res = run(pid, io, r, rate_hz=RATE, safety=safety,

@@ -42,9 +42,12 @@ def test_open_backend_builds_each_kind_with_rate_defaults():
     assert isinstance(v, IOBackend)
     u = open_backend("udp://127.0.0.1:5599", rate_hz=1000)
     assert (u.host, u.port) == ("127.0.0.1", 5599)
-    assert u.reply_timeout == pytest.approx(5e-4) and u.link_timeout == pytest.approx(1e-3)
+    assert u.reply_timeout == pytest.approx(5e-4) and u.link_timeout == pytest.approx(2e-3)
     assert u.mode == "push"
-    assert open_backend("udp://127.0.0.1:5599?mode=request").mode == "request"
+    for spec, kw in (("udp://127.0.0.1:5599?mode=request", {}),
+                     ("udp://127.0.0.1:5599", {"mode": "request"})):
+        q = open_backend(spec, rate_hz=1000, **kw)
+        assert q.mode == "request" and q.link_timeout == pytest.approx(1e-3)
     n = open_backend("nidaqmx:Dev2/ai3,Dev2/ao1", rate_hz=250, task_factory=FakeTask)
     assert (n.ai, n.ao, n.rate_hz) == ("Dev2/ai3", "Dev2/ao1", 250.0)
 

@@ -67,18 +67,22 @@ def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBac
     """The backend a rig spec names, constructed with ``kw`` (open it with ``with``).
 
     With ``rate_hz`` the per-backend timing defaults follow the loop period ``T``:
-    the virtual rig steps its model by ``dt = T``; the UDP client (request mode) waits at
-    most ``T / 2`` for one answer, and in either mode reports the link lost after ``T``
-    without a new sample (the runner then counts further silent periods,
-    :mod:`servotune.hil.safety`); the DAQ card's hardware clock runs at ``rate_hz``.
-    Explicit ``kw`` win.
+    the virtual rig steps its model by ``dt = T``; the UDP client reports the link lost
+    after ``2 T`` without a new sample in push mode, and in request mode waits at most
+    ``T / 2`` for one answer and reports the link lost after ``T`` (the runner then counts
+    further silent periods, :mod:`servotune.hil.safety`); the DAQ card's hardware clock
+    runs at ``rate_hz``. Explicit ``kw`` win.
     """
     kind, args = parse_spec(spec)
     if rate_hz is not None:
         period = 1.0 / float(rate_hz)
         defaults: dict[str, Any] = {
             "virtual": {"dt": period},
-            "udp": {"reply_timeout": min(0.5 * period, 0.002), "link_timeout": period},
+            "udp": {"reply_timeout": min(0.5 * period, 0.002),
+                    # push: a sample may arrive just after the read that wanted it, so a
+                    # read finding nothing new is bridged for two periods, not one
+                    "link_timeout": period if (args.get("mode") or kw.get("mode"))
+                    == "request" else 2 * period},
             "nidaqmx": {"rate_hz": float(rate_hz)},
         }[kind]
         kw = {**defaults, **kw}
