@@ -293,8 +293,10 @@ def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path
               np.where(np.arange(1001) > 50, 5.5, 5.0), log=tmp_path / "udp.csv")
     assert res.exit_reason in ("completed", "fault"), res.fault
     if res.fault is not None:
-        # an overloaded machine starves the server process for > 3 ms: still a safe stop
+        # an overloaded machine starves the server process for > 3 ms: still a safe stop,
+        # but only after the link had worked (a broken link would stop within ticks)
         assert res.fault.name in ("overrun", "link_lost")
+        assert res.fault.time > 0.05 and np.isfinite(res.y[:50]).all()
     else:
         assert res.samples + res.missed == 1001
         assert abs(res.y[-1] - 5.5) < 0.3
