@@ -247,3 +247,41 @@ def test_fast_rates_spin_without_adapting():
     ticks = [tk.wait() for _ in range(50)]
     assert [t.index for t in ticks][-1] == 49 + sum(t.missed for t in ticks)
     assert tk.margin == 200e-6
+
+
+def test_dodge_moves_the_grid_off_a_periodic_disturbance(monkeypatch):
+    """A 10 ms disturbance phase-locked to the grid (the process is held for 400 us around
+    every 10th deadline, sleeping or spinning) makes every 10th tick late; the ticker
+    sees six in a row, shifts by half a period once, and the rest of the run is on time."""
+    import servotune.hil.clock as clock_mod
+
+    cycle, d0, length = 10_000_000, 5_000_000 - 250_000, 400_000
+    now = [10**9]
+
+    def held(t):  # inside the disturbance window: the process runs again at its end
+        ph = (t - 10**9) % cycle
+        return t - ph + d0 + length if d0 <= ph < d0 + length else t
+
+    class FakeTime:
+        @staticmethod
+        def perf_counter_ns():
+            now[0] = held(now[0] + 50)
+            return now[0]
+
+        @staticmethod
+        def sleep(s):
+            now[0] = held(now[0] + int(s * 1e9))
+
+    monkeypatch.setattr(clock_mod, "time", FakeTime)
+    for dodge in (False, True):
+        now[0] = 10**9
+        tk = Ticker(0.001, dodge=dodge)
+        tk.start()
+        late = [tk.wait().lateness > 20e-6 for _ in range(3000)]
+        if not dodge:
+            assert sum(late) == 300 and tk.phase_shifts == 0  # every 10th tick, all run
+        else:
+            assert tk.phase_shifts == 1
+            # the first late tick starts the count, six more at spacing 10 trigger it
+            assert sum(late[:100]) == 7 and sum(late[100:]) == 0
+    assert not Ticker(0.001, spin=0.0).dodge  # the plain sleep loop does no tricks

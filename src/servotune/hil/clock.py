@@ -34,6 +34,15 @@ half of each period: a SCHED_FIFO task that never sleeps would run into the kern
 real-time throttling, and a normal task would be preempted as a CPU hog). ``spin_max =
 spin`` gives a fixed margin; ``spin = 0`` the plain sleep loop.
 
+Periodic interference: on the development VM, in some runs the late ticks come exactly
+10 periods apart for the whole run, 50-220 us late each: a 10 ms disturbance outside the
+process (it shows with the bare Ticker loop too) that is phase-locked to the loop's grid
+because both derive from the same clock, so it hits the same spot before every 10th
+deadline. ``dodge=True`` (default) watches for that: seven late ticks (> 20 us) in a row
+at the same spacing of 2-50 periods shift the grid once by half a period (at most every 2 s),
+which moves the deadlines away from the disturbance. Tick indices keep counting; the period
+in which the shift happens is 1.5 periods long. ``Ticker.phase_shifts`` counts the shifts.
+
 :func:`realtime` asks the kernel for SCHED_FIFO, pins the process to one CPU and keeps the
 garbage collector out of the loop; where the process is not permitted to, it warns and goes
 on at normal priority.
@@ -63,6 +72,12 @@ SPIN_MAX_FRACTION = 0.5
 _SPIN_GAIN = 1.5
 #: per-tick decay of that peak (time constant 1000 ticks)
 _PEAK_DECAY = 0.999
+#: periodic-interference dodge: a tick later than this (ns) counts as late ...
+_DODGE_LATE_NS = 20_000
+#: ... and this many equal spacings (2..50 periods) between late ticks in a row shift the grid
+_DODGE_RUN = 6
+#: at most one shift per this many seconds
+_DODGE_EVERY_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -115,6 +130,10 @@ class Ticker:
         ``spin_max = spin`` fixes the margin; a margin of a period or more never sleeps
         (at rates above 2.5 kHz the default 200 us ``spin`` is already half a period or
         more: no adaptation there).
+    dodge : bool
+        Shift the grid by half a period when late ticks recur at a fixed spacing (module
+        doc, "Periodic interference"); default True, off for the plain sleep loop
+        (``spin = 0``).
 
     Attributes
     ----------
@@ -123,7 +142,7 @@ class Ticker:
     """
 
     def __init__(self, period: float, *, spin: float = DEFAULT_SPIN,
-                 spin_max: float | None = None) -> None:
+                 spin_max: float | None = None, dodge: bool = True) -> None:
         self.period = check_positive_float("period", period)
         self.spin = check_nonneg_float("spin", spin)
         if spin_max is None:  # no spin: the plain sleep loop, unless asked to adapt
@@ -139,6 +158,13 @@ class Ticker:
         self._t0 = 0
         self._next = 0
         self._started = False
+        self.dodge = bool(dodge) and self.spin > 0
+        self.phase_shifts = 0
+        self._late_k = -1
+        self._late_gap = 0
+        self._late_run = 0
+        self._shift_k = -(1 << 62)
+        self._dodge_every = max(1, int(round(_DODGE_EVERY_S / self.period)))
 
     @property
     def margin(self) -> float:
@@ -170,7 +196,24 @@ class Ticker:
             now = time.perf_counter_ns()
             if now >= deadline:
                 break
-        return _skip_to_latest(self, k, now - deadline)
+        tick = _skip_to_latest(self, k, now - deadline)
+        if self.dodge and now - deadline > _DODGE_LATE_NS:
+            self._watch_periodic(tick.index)
+        return tick
+
+    def _watch_periodic(self, k: int) -> None:
+        """Shift the grid by half a period when late ticks recur at a fixed spacing."""
+        gap = k - self._late_k
+        self._late_k = k
+        if 2 <= gap <= 50 and gap == self._late_gap:
+            self._late_run += 1
+        else:
+            self._late_gap, self._late_run = gap, 1
+        if self._late_run >= _DODGE_RUN and k - self._shift_k >= self._dodge_every:
+            self._t0 += self._period_ns // 2
+            self._shift_k = k
+            self._late_run = 0
+            self.phase_shifts += 1
 
     def _adapt(self, overshoot_ns: int) -> None:
         """Margin = 1.5 x the decaying peak of sleep overshoots, within [spin, spin_max];

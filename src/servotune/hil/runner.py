@@ -195,6 +195,9 @@ class RunResult:
             f"    |e|     {te['min']:10.5g} {te['max']:10.5g} {te['mean']:10.5g} "
             f"{te['std']:10.5g}",
         ]
+        if self.info.get("phase_shifts"):
+            lines.append(f"  grid shifted by half a period {self.info['phase_shifts']} time(s) "
+                         "off a periodic disturbance (servotune.hil.clock)")
         link = self.info.get("link")
         if isinstance(link, dict) and link.get("text"):
             lines.append(f"  {link['text']}")
@@ -627,6 +630,9 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     link = _link_stats(io)
     if link is not None:
         run_info["link"] = link
+    shifts = getattr(tick_clock, "phase_shifts", 0)
+    if shifts:  # the Ticker moved its grid off a periodic disturbance (hil.clock)
+        run_info["phase_shifts"] = int(shifts)
     run_info.update(info or {})
     result = RunResult(t=T[:i].copy(), r=R[:i].copy(), y=Y[:i].copy(), u=U[:i].copy(),
                        v=V[:i].copy(), d=D[:i].copy(), lateness=L[:i].copy(), work=W[:i].copy(),
