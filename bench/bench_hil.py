@@ -129,6 +129,7 @@ def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
         "udp_lost": link.lost, "udp_held": link.held, "rtt_mean_us": 1e6 * link.rtt_mean,
         "udp_superseded": link.superseded, "mode": mode,
         "link_lost_ticks": int(np.isnan(res.y).sum()),
+        "phase_shifts": int(res.info.get("phase_shifts", 0)),
         "realtime": res.realtime.to_dict(),
     }
 
@@ -194,6 +195,10 @@ def main() -> int:
             if name in by and by[name]["lat_p99"] > 0:
                 print(f"lateness p99, sleep loop / {name}: "
                       f"{by['sleep']['lat_p99'] / by[name]['lat_p99']:.1f}x")
+    for row in rows:
+        if row["phase_shifts"]:
+            print(f"{row['loop']}: grid shifted by half a period {row['phase_shifts']} time(s) "
+                  "off a periodic disturbance")
     for row in rows:
         if row["realtime"]["warnings"]:
             print(f"{row['loop']}: {'; '.join(row['realtime']['warnings'])}")

@@ -39,7 +39,7 @@ Periodic interference: on the development VM, in some runs the late ticks come e
 process (it shows with the bare Ticker loop too) that is phase-locked to the loop's grid
 because both derive from the same clock, so it hits the same spot before every 10th
 deadline. ``dodge=True`` (default) watches for that: seven late ticks (> 20 us) in a row
-at the same spacing of 2-50 periods shift the grid once by half a period (at most every 2 s),
+at the same spacing of 2-50 periods shift the grid by half a period (at most every 0.25 s),
 which moves the deadlines away from the disturbance. Tick indices keep counting; the period
 in which the shift happens is 1.5 periods long. ``Ticker.phase_shifts`` counts the shifts.
 
@@ -77,7 +77,7 @@ _DODGE_LATE_NS = 20_000
 #: ... and this many equal spacings (2..50 periods) between late ticks in a row shift the grid
 _DODGE_RUN = 6
 #: at most one shift per this many seconds
-_DODGE_EVERY_S = 2.0
+_DODGE_EVERY_S = 0.25
 
 
 @dataclass(frozen=True)
