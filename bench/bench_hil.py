@@ -97,7 +97,7 @@ def start_server(port: int, realtime: bool) -> subprocess.Popen:
 
 
 def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
-             spin: float, spin_max: float | None) -> dict:
+             spin: float, spin_max: float | None, dodge: bool) -> dict:
     with RigClient("127.0.0.1", port, timeout=0.05) as c:
         c.reset()  # every loop starts from the same rest state
     n = int(round(duration * RATE)) + 1
@@ -111,7 +111,7 @@ def one_loop(name: str, port: int, duration: float, log_dir: str, mode: str,
     res = run(pid, io, r, rate_hz=RATE, safety=safety,
               log=os.path.join(log_dir, f"bench_{name}.csv"),
               spin=0.0 if name == "sleep" else spin,
-              spin_max=None if name == "sleep" else spin_max,
+              spin_max=None if name == "sleep" else spin_max, dodge=dodge,
               realtime_mode=name == "realtime",
               status=lambda *a: mem.append((a[0], rss_mb())), status_every=1.0)
     s = res.stats()
@@ -149,6 +149,8 @@ def main() -> int:
     ap.add_argument("--spin-max", type=float, default=None,
                     help="largest (adaptive) spin margin, us (default half a period; "
                          "= --spin for a fixed margin)")
+    ap.add_argument("--dodge", action="store_true",
+                    help="let the Ticker shift its grid off a periodic disturbance")
     ap.add_argument("--log-dir", default="/tmp", help="where the bench logs go")
     ap.add_argument("--json", help="also write the rows as JSON")
     args = ap.parse_args()
@@ -162,7 +164,8 @@ def main() -> int:
             others = [p for p in other_realtime_processes() if "rig_server" not in p]
             rows.append(one_loop(name, port, args.duration, args.log_dir, args.mode,
                                  1e-6 * args.spin,
-                                 None if args.spin_max is None else 1e-6 * args.spin_max))
+                                 None if args.spin_max is None else 1e-6 * args.spin_max,
+                                 args.dodge))
             others += [p for p in other_realtime_processes()
                        if "rig_server" not in p and p not in others]
             rows[-1]["other_rt"] = others

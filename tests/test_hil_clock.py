@@ -284,4 +284,13 @@ def test_dodge_moves_the_grid_off_a_periodic_disturbance(monkeypatch):
             assert tk.phase_shifts == 1
             # the first late tick starts the count, six more at spacing 10 trigger it
             assert sum(late[:100]) == 7 and sum(late[100:]) == 0
-    assert not Ticker(0.001, spin=0.0).dodge  # the plain sleep loop does no tricks
+    assert not Ticker(0.001).dodge  # opt-in
+    assert not Ticker(0.001, spin=0.0, dodge=True).dodge  # the plain sleep loop: no tricks
+
+
+def test_runner_passes_the_margin_bounds_and_dodge_to_its_ticker():
+    from servotune.hil.runner import _choose_clock
+
+    tk = _choose_clock(None, object(), 0.001, 150e-6, 300e-6, True)
+    assert isinstance(tk, Ticker) and (tk.spin, tk.spin_max, tk.dodge) == (150e-6, 300e-6, True)
+    assert not _choose_clock("realtime", object(), 0.001, 200e-6).dodge

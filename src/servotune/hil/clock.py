@@ -38,10 +38,14 @@ Periodic interference: on the development VM, in some runs the late ticks come e
 10 periods apart for the whole run, 50-220 us late each: a 10 ms disturbance outside the
 process (it shows with the bare Ticker loop too) that is phase-locked to the loop's grid
 because both derive from the same clock, so it hits the same spot before every 10th
-deadline. ``dodge=True`` (default) watches for that: seven late ticks (> 20 us) in a row
+deadline. ``dodge=True`` (opt-in) watches for that: seven late ticks (> 20 us) in a row
 at the same spacing of 2-50 periods shift the grid by half a period (at most every 0.25 s),
 which moves the deadlines away from the disturbance. Tick indices keep counting; the period
 in which the shift happens is 1.5 periods long. ``Ticker.phase_shifts`` counts the shifts.
+It is off by default because on that VM the disturbance often came back at the new phase
+(up to 28 shifts a minute, each a 1.5-period sample) and the measured p99 was better in some
+runs and worse in others (README, "HIL loop"); a clean phase-locked disturbance it removes
+(tests/test_hil_clock.py).
 
 :func:`realtime` asks the kernel for SCHED_FIFO, pins the process to one CPU and keeps the
 garbage collector out of the loop; where the process is not permitted to, it warns and goes
@@ -132,7 +136,7 @@ class Ticker:
         more: no adaptation there).
     dodge : bool
         Shift the grid by half a period when late ticks recur at a fixed spacing (module
-        doc, "Periodic interference"); default True, off for the plain sleep loop
+        doc, "Periodic interference"); off by default, and never for the plain sleep loop
         (``spin = 0``).
 
     Attributes
@@ -142,7 +146,7 @@ class Ticker:
     """
 
     def __init__(self, period: float, *, spin: float = DEFAULT_SPIN,
-                 spin_max: float | None = None, dodge: bool = True) -> None:
+                 spin_max: float | None = None, dodge: bool = False) -> None:
         self.period = check_positive_float("period", period)
         self.spin = check_nonneg_float("spin", spin)
         if spin_max is None:  # no spin: the plain sleep loop, unless asked to adapt

@@ -348,18 +348,18 @@ class _Signals:
 
 
 def _choose_clock(clock: Any, io: Any, period: float, spin: float,
-                  spin_max: float | None = None):
+                  spin_max: float | None = None, dodge: bool = False):
     if clock is None:
         if getattr(io, "lockstep", False):
             return SimulatedClock(period)
         if getattr(io, "paces_loop", False):
             return ExternalClock(period)
-        return Ticker(period, spin=spin, spin_max=spin_max)
+        return Ticker(period, spin=spin, spin_max=spin_max, dodge=dodge)
     if isinstance(clock, str):
         if clock == "simulated":
             return SimulatedClock(period)
         if clock == "realtime":
-            return Ticker(period, spin=spin, spin_max=spin_max)
+            return Ticker(period, spin=spin, spin_max=spin_max, dodge=dodge)
         if clock == "external":
             return ExternalClock(period)
         raise ValueError(f"clock: expected 'realtime', 'simulated' or 'external', got {clock!r}")
@@ -372,7 +372,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         duration: float | None = None, safety: SafetyConfig | dict | None = None,
         log: str | Path | None = None, online_ident: Any = None, disturbance: Any = None,
         clock: Any = None, realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
-        spin_max: float | None = None,
+        spin_max: float | None = None, dodge: bool = False,
         status: Callable[[float, float, float, float, float], None] | None = None,
         status_every: float = 0.25, handle_signals: bool = True,
         info: dict | None = None) -> RunResult:
@@ -416,6 +416,9 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         Smallest and largest busy-wait margin of the Ticker (s); the margin adapts to the
         kernel's wake-up latency in between (:class:`servotune.hil.clock.Ticker`; default
         200 us and half a period). ``spin = 0``: plain sleep.
+    dodge : bool
+        Let the Ticker shift its grid by half a period off a periodic disturbance
+        (:class:`servotune.hil.clock.Ticker`, opt-in; shifts in ``info["phase_shifts"]``).
     status : callable, optional
         ``status(t, r, y, u, lateness)`` every ``status_every`` seconds of profile (the CLI's
         live status line).
@@ -474,7 +477,7 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         calibration = Calibration()
     safe = float(io.safe_volts)
     monitor = SafetyMonitor(cfg, calibration, period, safe)
-    tick_clock = _choose_clock(clock, io, period, spin, spin_max)
+    tick_clock = _choose_clock(clock, io, period, spin, spin_max, dodge)
     log_path = Path(log) if log is not None else None
     n_status = max(1, int(round(status_every * rate_hz)))
 
