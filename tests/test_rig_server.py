@@ -302,14 +302,22 @@ def _recv_all(sock: socket.socket, wait: float) -> list[tuple]:
     return out
 
 
-def test_push_stream_quiet_commands_and_unsubscribe(server):
-    from servotune.hil.rig_server import SAMPLE, STATE, SUBSCRIBE, UNSUBSCRIBE
+def _raw_subscriber(port: int, seq: int) -> socket.socket:
+    """A bare UDP socket that has sent SUBSCRIBE (sequence ``seq``) to the server."""
+    from servotune.hil.rig_server import SUBSCRIBE
 
-    _, port = server
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     raw.connect(("127.0.0.1", port))
+    raw.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, seq))
+    return raw
+
+
+def test_push_stream_quiet_commands_and_unsubscribe(server):
+    from servotune.hil.rig_server import SAMPLE, STATE, UNSUBSCRIBE
+
+    _, port = server
+    raw = _raw_subscriber(port, 7)
     try:
-        raw.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, 7))
         got = _recv_all(raw, 0.3)
         assert got[0][2] == STATE and got[0][3] == 7  # the answer echoes the sequence
         samples = [m for m in got[1:] if m[2] == SAMPLE]
@@ -334,18 +342,16 @@ def test_silent_subscriber_lapses_and_server_limits_subscribers(server):
     from servotune.hil.rig_server import (
         FLAG_REFUSED,
         MAX_SUBSCRIBERS,
-        SUBSCRIBE,
         SUBSCRIPTION_TIMEOUT,
         SubscriptionRefused,
     )
 
     _, port = server
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(MAX_SUBSCRIBERS)]
+    socks = []
     try:
-        for s in socks:
-            s.connect(("127.0.0.1", port))
-            s.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, 1))
-            assert not _recv_all(s, 0.02)[0][8] & FLAG_REFUSED
+        for _ in range(MAX_SUBSCRIBERS):
+            socks.append(_raw_subscriber(port, 1))
+            assert not _recv_all(socks[-1], 0.02)[0][8] & FLAG_REFUSED
         with RigClient("127.0.0.1", port, timeout=0.5) as c:
             with pytest.raises(SubscriptionRefused, match="refused the subscription"):
                 c.subscribe()
@@ -488,13 +494,11 @@ def test_reset_while_subscribed_never_returns_the_pre_reset_sample(server):
 
 
 def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(server):
-    from servotune.hil.rig_server import FLAG_WATCHDOG, SUBSCRIBE
+    from servotune.hil.rig_server import FLAG_WATCHDOG
 
     _, port = server
-    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    raw.connect(("127.0.0.1", port))
+    raw = _raw_subscriber(port, 1)
     try:
-        raw.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, 1))
         raw.send(CMD_FMT.pack(MAGIC, VERSION, CMD, 2, 6.5))
         with RigClient("127.0.0.1", port, timeout=0.5) as c:
             c.read()  # the first may wait for the tick; from then on the server answers now
