@@ -534,6 +534,14 @@ def test_samples_left_behind_by_a_long_pause_are_not_taken_as_current(server):
         now = probe.read().sample
         assert c.stats.stale > 50  # the buffered ones were recognised as old ...
         assert r is not None and now - r.sample < 1000 * MAX_SAMPLE_AGE  # ... and skipped
+        assert c.stats.received < 50  # (and not counted as received)
+        # a new subscription after a pause counts no gap: nothing was pushed meanwhile
+        c.unsubscribe()
+        time.sleep(0.3)
+        c.subscribe()
+        lost = c.stats.lost
+        time.sleep(0.02)
+        assert c.latest() is not None and c.stats.lost == lost
 
 
 def _answering(fake, handler, n):
@@ -596,7 +604,7 @@ def test_push_mode_falls_back_to_requests_on_a_server_without_push():
     io = UDPRig("127.0.0.1", fake.port, link_timeout=0.05)
     io.OPEN_TIMEOUT = 0.1
     try:
-        with pytest.warns(RuntimeWarning, match="does not push samples"):
+        with pytest.warns(RuntimeWarning, match="did not answer SUBSCRIBE"):
             io.open()
         assert io.mode == "request" and io.read_volts() == 2.0
         assert io.stats.mode == "request"

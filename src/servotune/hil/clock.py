@@ -164,7 +164,7 @@ class Ticker:
         self._started = False
         self.dodge = bool(dodge) and self.spin > 0
         self.phase_shifts = 0
-        self._late_k = -1
+        self._late_k: int | None = None
         self._late_gap = 0
         self._late_run = 0
         self._shift_k = -(1 << 62)
@@ -207,7 +207,7 @@ class Ticker:
 
     def _watch_periodic(self, k: int) -> None:
         """Shift the grid by half a period when late ticks recur at a fixed spacing."""
-        gap = k - self._late_k
+        gap = 0 if self._late_k is None else k - self._late_k
         self._late_k = k
         if 2 <= gap <= 50 and gap == self._late_gap:
             self._late_run += 1

@@ -65,6 +65,7 @@ from servotune._checks import check_positive_float
 from servotune.hil.io.base import LinkLost
 
 __all__ = ["RigServer", "RigClient", "RigReply", "LinkStats", "SubscriptionRefused",
+           "ServerNotRunning",
            "serve", "main", "MAGIC",
            "VERSION", "CMD", "STATE", "READ", "RESET", "HEADER", "STATE_FMT",
            "SUBSCRIBE", "UNSUBSCRIBE", "SAMPLE", "FLAG_WATCHDOG", "FLAG_OVERRUN",
@@ -303,7 +304,8 @@ class RigServer:
                 late = now - next_tick
                 if late > dt:
                     st.late_ticks += 1
-                    overrun = overrun_push = True
+                    overrun = True
+                    overrun_push = bool(subs)
                 st.max_lateness = max(st.max_lateness, late)
                 next_tick += dt
                 if now - next_tick > 0.1:
@@ -404,6 +406,10 @@ class SubscriptionRefused(LinkLost):
     """The server serves :data:`MAX_SUBSCRIBERS` subscribers already."""
 
 
+class ServerNotRunning(LinkLost):
+    """Nothing listens on the server's port (ICMP port unreachable)."""
+
+
 #: a subscribed client renews its subscription when it has sent nothing for this long
 RENEW_AFTER = SUBSCRIPTION_TIMEOUT / 4
 #: a pushed sample older than this (s) on arrival was left behind in a full socket buffer
@@ -438,6 +444,7 @@ class RigClient:
         # fire-and-forget messages whose STATE answer may still arrive: seq -> type
         self._pending: dict[int, int] = {}
         self.subscribed = False
+        self._subscribing = False  # a SUBSCRIBE awaits its answer: pushes are welcome
         self._last_sample = -1  # highest sample index seen (pushed or answered)
         self._last_server_time = -math.inf
         self._unread: RigReply | None = None  # newest push taken while awaiting a request
@@ -520,13 +527,21 @@ class RigClient:
         Raises :class:`SubscriptionRefused` when the server is full, :class:`LinkLost`
         when it does not answer.
         """
-        reply = self.request(SUBSCRIBE, timeout=timeout)
+        self._subscribing = True
+        try:
+            reply = self.request(SUBSCRIBE, timeout=timeout)
+        finally:
+            self._subscribing = False
         if reply.flags & FLAG_REFUSED:
             raise SubscriptionRefused(
                 f"rig server {self.host}:{self.port} refused the subscription: it serves "
                 f"{MAX_SUBSCRIBERS} subscribers already")
         self.subscribed = True
         self._refusal = None
+        # the stream starts after this answer: no gap to count before it, nothing older kept
+        self._last_sample = reply.sample
+        self._last_server_time = reply.server_time
+        self._unread = None
         # a fresh answer: the reference of the pushed samples' age (see latest())
         self._t_offset = time.perf_counter()
         self._offset = self._t_offset - reply.server_time
@@ -555,7 +570,7 @@ class RigClient:
             raise SubscriptionRefused(self._refusal)
         if self._conn_refused:
             self._conn_refused = False
-            raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
+            raise ServerNotRunning(f"rig server {self.host}:{self.port}: connection refused "
                            "(server not running)")
         perf = time.perf_counter
         if perf() - self._t_sent > RENEW_AFTER:
@@ -569,7 +584,7 @@ class RigClient:
             except (BlockingIOError, InterruptedError):
                 return newest
             except ConnectionRefusedError:
-                raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
+                raise ServerNotRunning(f"rig server {self.host}:{self.port}: connection refused "
                                "(server not running)") from None
             reply = take(data, -1)
             if reply is None:
@@ -583,6 +598,7 @@ class RigClient:
                 self._offset, self._t_offset, ref = d, now, d
             if d - ref > MAX_SAMPLE_AGE:
                 self.stats.stale += 1
+                self.stats.received -= 1  # counted by _take, but not taken
                 continue
             if newest is not None:
                 self.stats.superseded += 1
@@ -600,6 +616,14 @@ class RigClient:
             st.bad += 1
             return None
         if kind == SAMPLE:
+            if not (self.subscribed or self._subscribing):
+                # the server still pushes to us (an answer to SUBSCRIBE was lost and we went
+                # on without push): tell it to stop, at most every 10 ms; not a sample of ours
+                now = time.perf_counter()
+                if now - self._t_resubscribed > 0.01:
+                    self._t_resubscribed = now
+                    self._send_unanswered(UNSUBSCRIBE)
+                return None
             sample, server_time = rest[0], rest[1]
             if server_time < self._last_server_time - 0.1:
                 # the server's clock went back: a restarted server, a new sample stream
@@ -667,7 +691,7 @@ class RigClient:
                 continue
             except ConnectionRefusedError:
                 st.lost += 1
-                raise LinkLost(f"rig server {self.host}:{self.port}: connection refused "
+                raise ServerNotRunning(f"rig server {self.host}:{self.port}: connection refused "
                                "(server not running)") from None
             reply = self._take(data, seq)
             if reply is None:

@@ -654,10 +654,11 @@ def _link_stats(io: Any) -> dict | None:
     """A network backend's link figures (``io.stats``, e.g. UDPRigStats) for the summary."""
     from dataclasses import asdict, is_dataclass
 
-    stats = getattr(io, "stats", None)
-    if stats is None or not is_dataclass(stats) or not callable(getattr(stats, "summary", None)):
-        return None
     try:
+        stats = getattr(io, "stats", None)
+        if stats is None or not is_dataclass(stats) or \
+                not callable(getattr(stats, "summary", None)):
+            return None
         return {**asdict(stats), "text": stats.summary()}
     except Exception:  # figures of a stand-in backend must not lose the run
         return None

@@ -29,6 +29,7 @@ import numpy as np
 
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import Calibration, LinkLost
+from servotune.hil.rig_server import ServerNotRunning, SubscriptionRefused
 
 __all__ = ["UDPRig", "UDPRigStats", "parse_udp_url", "udp_url_mode", "MODES"]
 
@@ -166,7 +167,7 @@ class UDPRig:
 
     def open(self) -> None:
         """Connect and check that the server answers (within ``max(link_timeout, 0.5 s)``)."""
-        from servotune.hil.rig_server import RigClient, SubscriptionRefused
+        from servotune.hil.rig_server import RigClient
 
         if self._client is not None:
             return
@@ -177,9 +178,9 @@ class UDPRig:
             if self.mode == "push":
                 try:
                     reply = self._client.subscribe(timeout=timeout)
-                except SubscriptionRefused:
+                except (SubscriptionRefused, ServerNotRunning):
                     raise
-                except LinkLost:
+                except LinkLost:  # no answer: perhaps a server without push
                     reply = self._fall_back_to_request(timeout)
             else:
                 reply = self._client.read(timeout=timeout)
@@ -199,10 +200,14 @@ class UDPRig:
 
         Raises LinkLost (from the READ) when the server does not answer at all.
         """
+        from servotune.hil.rig_server import UNSUBSCRIBE
+
+        # if only the answer was lost, the server does push: stop it before going on
+        self._client._send_unanswered(UNSUBSCRIBE)
         reply = self._client.read(timeout=timeout)
-        warnings.warn(f"rig server {self.host}:{self.port} does not push samples (an older "
-                      "servotune rig server?): using request mode, one READ round trip per "
-                      "tick", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"rig server {self.host}:{self.port} answers READ but did not answer "
+                      "SUBSCRIBE (an older servotune rig server?): using request mode, one "
+                      "READ round trip per tick", RuntimeWarning, stacklevel=3)
         self.mode = "request"
         return reply
 
@@ -232,6 +237,8 @@ class UDPRig:
         t_req = time.perf_counter()
         try:
             reply = client.latest() if self.mode == "push" else client.read()
+        except SubscriptionRefused:
+            raise  # permanent: nothing to bridge
         except LinkLost as e:
             return self._hold(t_req, e)
         if reply is None:  # push: nothing new since the last read
