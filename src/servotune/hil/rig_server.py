@@ -449,7 +449,7 @@ class RigClient:
         self._last_server_time = -math.inf
         self._unread: RigReply | None = None  # newest push taken while awaiting a request
         self._t_sent = -math.inf
-        self._t_resubscribed = -math.inf
+        self._t_nudged = -math.inf
         self._refusal: str | None = None  # why the server stopped pushing to us, if it did
         self._conn_refused = False  # an ICMP refusal seen by a send
         # min over samples of (local arrival time - server time): the age reference
@@ -604,6 +604,14 @@ class RigClient:
                 self.stats.superseded += 1
             newest = reply
 
+    def _nudge(self, kind: int) -> None:
+        """Send SUBSCRIBE/UNSUBSCRIBE to correct the server's view of us, at most every 10 ms
+        (every datagram that shows the mismatch would otherwise trigger one)."""
+        now = time.perf_counter()
+        if now - self._t_nudged > 0.01:
+            self._t_nudged = now
+            self._send_unanswered(kind)
+
     def _take(self, data: bytes, seq: int) -> RigReply | None:
         """Sort one datagram: the awaited answer ``seq`` or a new SAMPLE is returned,
         acks, stale answers, old samples and garbage are counted."""
@@ -619,10 +627,7 @@ class RigClient:
             if not (self.subscribed or self._subscribing):
                 # the server still pushes to us (an answer to SUBSCRIBE was lost and we went
                 # on without push): tell it to stop, at most every 10 ms; not a sample of ours
-                now = time.perf_counter()
-                if now - self._t_resubscribed > 0.01:
-                    self._t_resubscribed = now
-                    self._send_unanswered(UNSUBSCRIBE)
+                self._nudge(UNSUBSCRIBE)
                 return None
             sample, server_time = rest[0], rest[1]
             if server_time < self._last_server_time - 0.1:
@@ -661,11 +666,8 @@ class RigClient:
             elif sent == CMD:
                 # a subscriber's CMDs are not answered: the server has lost the
                 # subscription (lapsed, restarted); ask again, at most every 10 ms
-                now = time.perf_counter()
-                if now - self._t_resubscribed > 0.01:
-                    self._t_resubscribed = now
-                    self._last_sample = max(self._last_sample, rest[0])
-                    self._send_unanswered(SUBSCRIBE)
+                self._last_sample = max(self._last_sample, rest[0])
+                self._nudge(SUBSCRIBE)
         return None
 
     def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
