@@ -1,0 +1,584 @@
+"""The loop side of the workbench: observers, the command bridge and the web process.
+
+:class:`WorkbenchSession` puts three things around one :class:`~servotune.hil.engine.Engine`:
+
+- a :class:`~servotune.web.ring.Publisher` observer writing every tick into the shared-memory
+  ring the web process reads (bounded, drop-oldest, never blocks);
+- a :class:`Recorder` observer that writes a log (CSV or Parquet) while a recording is on,
+  with the seed 001 Table 5.7 statistics kept as running sums (no re-reading of the file);
+- a bridge thread that takes the web process's requests from a queue, checks them
+  (:mod:`servotune.web.validate`), turns valid ones into engine commands
+  (``CommandChannel.put``, applied at a tick boundary) and answers. It blocks only on the
+  queue, outside the tick's path.
+
+The web process (``python -m servotune.web.server``) is a fresh interpreter with its own
+lock, so the page's traffic costs the loop nothing but the ring stores; it talks to the
+bridge over a socket pair (JSON lines). If it dies, the loop goes on (a warning says so); Ctrl-C stops the loop as in
+``hil run`` (safe state, logs flushed) and then the web process.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import json
+import math
+import secrets
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from servotune.web import validate as V
+from servotune.web.ring import Publisher, SampleRing
+
+__all__ = ["WorkbenchSession", "Recorder", "LOCAL_HOSTS"]
+
+#: hosts that keep the page on this machine (anything else gets a warning)
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+#: commands `hil run --scope` accepts (the run's profile and log are fixed)
+SCOPE_COMMANDS = ("gains", "estop", "reset")
+#: seconds the bridge waits for a command to be applied at a tick
+APPLY_TIMEOUT = 2.0
+
+
+class _Running:
+    """Running min, max, mean and std of the finite values (Table 5.7 columns), O(1) a tick."""
+
+    __slots__ = ("n", "lo", "hi", "shift", "s1", "s2")
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.lo = math.inf
+        self.hi = -math.inf
+        self.shift = 0.0
+        self.s1 = 0.0
+        self.s2 = 0.0
+
+    def add(self, x: float) -> None:
+        if x != x or x in (math.inf, -math.inf):
+            return
+        if self.n == 0:
+            self.shift = x  # shifted sums: no cancellation for values far from zero
+        self.n += 1
+        if x < self.lo:
+            self.lo = x
+        if x > self.hi:
+            self.hi = x
+        d = x - self.shift
+        self.s1 += d
+        self.s2 += d * d
+
+    def stats(self) -> dict[str, float]:
+        if self.n == 0:
+            return {"min": math.nan, "max": math.nan, "mean": math.nan, "std": math.nan}
+        m = self.s1 / self.n
+        var = max(self.s2 / self.n - m * m, 0.0)
+        return {"min": self.lo, "max": self.hi, "mean": self.shift + m,
+                "std": math.sqrt(var)}
+
+
+class Recorder:
+    """Engine observer: while a recording is on, one log row per tick, plus running stats.
+
+    The log file is opened and closed outside the tick (by :meth:`start` / :meth:`stop`,
+    called from the bridge thread); the tick only appends. Columns: ``t, r, y, u, v, d,
+    lateness_us, estop`` and ``vel`` for a second measured channel.
+
+    Parameters
+    ----------
+    session_dir : Path
+    rate_hz : float
+    """
+
+    def __init__(self, session_dir: Path, rate_hz: float) -> None:
+        self.dir = Path(session_dir)
+        self.rate_hz = rate_hz
+        self.extra = 0
+        self._w: Any = None
+        self._closing = False
+        self._handed = threading.Event()
+        self._meta: dict[str, Any] = {}
+        self._lock = threading.Lock()  # start/stop from the bridge vs. on_stop at the end
+
+    @property
+    def current(self) -> str | None:
+        w = self._w
+        return w.path.name if w is not None else None
+
+    def on_start(self, info: Any) -> None:
+        names = getattr(info, "channels", None) or ()
+        self.extra = 1 if len(names) > 1 else 0
+
+    def on_tick(self, s: Any) -> None:
+        w = self._w
+        if w is None:
+            return
+        if self._closing:  # hand the writer back to the bridge thread, which closes it
+            self._w = None
+            self._handed.set()
+            return
+        row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6,
+               1.0 if s.mode == "estop" else 0.0)
+        if self.extra:
+            row += (s.extra[0] if s.extra else math.nan,)
+        w.append(row)
+        m = self._meta
+        if m["n"] == 0:
+            m["t0"] = s.t
+        m["n"] += 1
+        m["t1"] = s.t
+        m["y"].add(s.y)
+        m["e"].add(abs(s.r - s.y))
+        e = s.r - s.y
+        if e == e:
+            m["se2"] += e * e
+
+    def on_stop(self, end: Any) -> None:
+        with self._lock:
+            w, self._w = self._w, None
+            if w is not None:
+                self._finish(w)
+
+    def start(self, fmt: str, controller: dict) -> str:
+        """Open a new log ``rec-<time>.<fmt>`` in the session directory; returns its name."""
+        from servotune.hil.log import LogWriter
+
+        with self._lock:
+            if self._w is not None:
+                raise ValueError(f"already recording {self._w.path.name}")
+            stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+            name = f"rec-{stamp}.{fmt}"
+            n = 1
+            while (self.dir / name).exists():
+                n += 1
+                name = f"rec-{stamp}-{n}.{fmt}"
+            cols = ["t", "r", "y", "u", "v", "d", "lateness_us", "estop"]
+            if self.extra:
+                cols.append("vel")
+            w = LogWriter(self.dir / name, cols, rate_hz=self.rate_hz, fmt=fmt)
+            self._meta = {"n": 0, "t0": math.nan, "t1": math.nan, "y": _Running(),
+                          "e": _Running(), "se2": 0.0, "fmt": fmt, "controller": controller,
+                          "started": _dt.datetime.now().isoformat(timespec="seconds")}
+            self._closing = False
+            self._handed.clear()
+            self._w = w
+            return name
+
+    def stop(self, loop_running: bool) -> str:
+        """Stop the recording: the tick hands the writer back, then it is closed here."""
+        with self._lock:
+            w = self._w
+            if w is None:
+                raise ValueError("not recording")
+            self._closing = True
+            if not (loop_running and self._handed.wait(1.0)):
+                self._w = None  # the loop is not ticking: nobody else touches the writer
+            self._finish(w)
+            return w.path.name
+
+    def _finish(self, w: Any) -> None:
+        from servotune.hil.log import summary_path_for, write_summary
+
+        path = w.close()
+        m = self._meta
+        n = m.get("n", 0)
+        write_summary(summary_path_for(path), {
+            "recording": True, "log": path.name, "format": m.get("fmt"), "samples": n,
+            "rate_hz": self.rate_hz, "t_start": m.get("t0"), "t_end": m.get("t1"),
+            "duration_s": (m["t1"] - m["t0"]) if n else 0.0, "started": m.get("started"),
+            "controller": m.get("controller"),
+            "tracking": {"y": m["y"].stats(), "abs_e": m["e"].stats(),
+                         "rms_e": math.sqrt(m["se2"] / n) if n else math.nan},
+        })
+
+
+class WorkbenchSession:
+    """One engine with the live page: ring, recorder, command bridge, web process.
+
+    Parameters
+    ----------
+    controller : Controller
+    backend : IOBackend
+        Unopened; the engine opens and closes it.
+    rate_hz : float
+    reference : float or (t, r) pair
+        Initial reference (the workbench holds the start position; ``hil run --scope``
+        passes its profile).
+    safety : SafetyConfig, optional
+    mode : {"workbench", "scope"}
+        ``"scope"`` (``hil run --scope``) accepts only gains, E-stop and reset.
+    session_dir : path, optional
+        Controller files, reference CSVs and recordings (workbench); the events log.
+    host, port : str, int
+        Where the web process listens (port 0: any free port).
+    observers : list, optional
+        More engine observers (e.g. ``hil run``'s log writer).
+    engine_module : module, optional
+        Where Engine, CommandChannel and the commands come from (default
+        :mod:`servotune.hil.engine`; tests pass a stand-in).
+    engine_kw : dict, optional
+        More Engine arguments (``clock=``, ...).
+    frame_hz : float
+        Frames per second to each page (20-50).
+    """
+
+    def __init__(self, controller: Any, backend: Any, *, rate_hz: float, reference: Any,
+                 safety: Any = None, mode: str = "workbench",
+                 session_dir: str | Path | None = None, host: str = "127.0.0.1",
+                 port: int = 8765, observers: list | None = None, engine_module: Any = None,
+                 engine_kw: dict | None = None, frame_hz: float = 40.0,
+                 title: str | None = None) -> None:
+        from servotune.hil.safety import SafetyConfig
+
+        if mode not in ("workbench", "scope"):
+            raise ValueError(f"mode: expected 'workbench' or 'scope', got {mode!r}")
+        if not 20 <= frame_hz <= 50:
+            raise ValueError(f"frame_hz: expected 20 to 50, got {frame_hz!r}")
+        self.eng = engine_module or importlib.import_module("servotune.hil.engine")
+        self.controller = controller
+        self.backend = backend
+        self.rate_hz = float(rate_hz)
+        self.safety = safety or SafetyConfig()
+        self.mode = mode
+        self.session_dir = Path(session_dir).resolve() if session_dir is not None else None
+        self.host, self.port = host, int(port)
+        self.token = secrets.token_urlsafe(24)
+        self.frame_hz = frame_hz
+        self.title = title or ("servotune workbench" if mode == "workbench"
+                               else "servotune hil run scope")
+        self.ring = SampleRing()
+        self.channel = self.eng.CommandChannel()
+        self.recorder = Recorder(self.session_dir, self.rate_hz) if self.session_dir else None
+        obs = [Publisher(self.ring)] + ([self.recorder] if self.recorder else [])
+        self.engine = self.eng.Engine(controller, backend, reference=reference,
+                                      safety=self.safety, observers=obs + list(observers or []),
+                                      commands=self.channel, rate_hz=self.rate_hz,
+                                      **(engine_kw or {}))
+        self.url: str | None = None
+        self.proc: Any = None
+        self._bridge: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._running = False
+        self._events = (self.session_dir / "events.jsonl") if self.session_dir else None
+        self._sock = None
+
+    # -- web process -----------------------------------------------------------------
+    def start_web(self, timeout: float = 30.0) -> str:
+        """Start the web process and the bridge; returns the page's address (with token)."""
+        import os
+        import socket
+        import subprocess
+
+        if self.host not in LOCAL_HOSTS:
+            warnings.warn(f"--host {self.host}: the page is reachable from other machines; "
+                          f"anyone with the address (token) can drive the rig", stacklevel=2)
+        ours, theirs = socket.socketpair()
+        ring = self.ring.info
+        config = {"token": self.token, "mode": self.mode, "rate_hz": self.rate_hz,
+                  "session_dir": str(self.session_dir) if self.session_dir else None,
+                  "frame_hz": self.frame_hz, "title": self.title, "host": self.host,
+                  "port": self.port, "ring": {"name": ring.name, "capacity": ring.capacity,
+                                              "ncols": ring.ncols}}
+        env = dict(os.environ)
+        # the child imports this very servotune (a source checkout on sys.path included)
+        src = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join([src] + [p for p in
+                                                     env.get("PYTHONPATH", "").split(os.pathsep)
+                                                     if p])
+        # its own session: Ctrl-C in the terminal reaches the loop only, which then stops
+        # the web process itself
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "servotune.web.server", "--fd", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),), env=env, start_new_session=True,
+            stdin=subprocess.DEVNULL)
+        theirs.close()
+        self._sock = ours
+        self._rfile = ours.makefile("rb")
+        self._send_lock = threading.Lock()
+        ours.sendall(json.dumps(config).encode() + b"\n")
+        ours.settimeout(timeout)
+        try:
+            line = self._rfile.readline()
+        except (TimeoutError, OSError):
+            line = b""
+        ours.settimeout(None)
+        msg = json.loads(line) if line.strip() else {}
+        if "ready" not in msg:
+            self.close_web()
+            if "error" in msg:
+                raise ValueError(msg["error"])
+            raise RuntimeError(f"the web process did not start within {timeout:g} s")
+        self.port = int(msg["ready"])
+        shown = f"[{self.host}]" if ":" in self.host else self.host
+        self.url = f"http://{shown}:{self.port}/?token={self.token}"
+        self._bridge = threading.Thread(target=self._serve_requests, name="workbench-bridge",
+                                        daemon=True)
+        self._bridge.start()
+        return self.url
+
+    def close_web(self) -> None:
+        """Stop the bridge and the web process (by its own handle), free the socket."""
+        self._stop.set()
+        sock = getattr(self, "_sock", None)
+        if sock is not None:
+            try:
+                sock.shutdown(2)
+            except OSError:
+                pass
+        if self._bridge is not None:
+            self._bridge.join(2.0)
+        p = self.proc
+        if p is not None and p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(3.0)
+            except Exception:
+                p.kill()
+                p.wait(2.0)
+        if sock is not None:
+            self._rfile.close()
+            sock.close()
+            self._sock = None
+
+    def run(self, duration: float | None = None) -> Any:
+        """Run the engine (blocking; open-ended by default); returns its result."""
+        self._running = True
+        try:
+            return self.engine.run(duration=duration)
+        finally:
+            self._running = False
+
+    def close(self) -> None:
+        self.close_web()
+        self.ring.close()
+
+    # -- bridge ----------------------------------------------------------------------
+    def _serve_requests(self) -> None:
+        """Bridge thread: one request line in, one reply line out, until the web side ends."""
+        while not self._stop.is_set():
+            try:
+                line = self._rfile.readline()
+            except (OSError, ValueError):
+                line = b""
+            if not line:
+                break
+            try:
+                req = json.loads(line)
+                status, payload = self.handle(req["kind"], req.get("body"))
+            except Exception as e:  # a bug here must not take the bridge down
+                req = req if isinstance(req, dict) else {}
+                status, payload = 500, f"{type(e).__name__}: {e}"
+            reply = json.dumps({"id": req.get("id"), "status": status, "payload": payload},
+                               default=str).encode() + b"\n"
+            try:
+                with self._send_lock:
+                    self._sock.sendall(reply)
+            except OSError:
+                break
+        if not self._stop.is_set():
+            code = self.proc.poll() if self.proc is not None else None
+            print(f"servotune: warning: the web process exited (code {code}); the loop "
+                  f"goes on, Ctrl-C stops it", file=sys.stderr, flush=True)
+
+    def state(self) -> dict[str, Any]:
+        """``GET /api/state``: the engine's snapshot plus controller, recording, limits."""
+        s = dict(self.engine.state())
+        mode = s.get("mode")
+        if s.get("fault"):
+            mode = "fault"
+        elif mode == "run":
+            mode = "hold" if self.mode == "workbench" else "run"
+        p99 = s.pop("lateness_p99", None)
+        cfg = self.safety
+        out = {
+            "t": s.get("t"), "r": s.get("r"), "y": s.get("y"), "u": s.get("u"),
+            "mode": mode, "fault": str(s["fault"]) if s.get("fault") else None,
+            "ticks": s.get("ticks", 0), "missed": s.get("missed", 0),
+            "lateness_p99_us": None if p99 is None or p99 != p99 else p99 * 1e6,
+            "controller": _controller_dict(self.controller),
+            "recording": self.recorder.current if self.recorder else None,
+            "session": self.mode, "rate_hz": self.rate_hz,
+            "limits": {"y_min": cfg.y_min, "y_max": cfg.y_max, "v_min": cfg.v_min,
+                       "v_max": cfg.v_max},
+            "safe_volts": float(getattr(self.backend, "safe_volts", 5.0)),
+            "link": _link_text(self.backend), "running": self._running,
+        }
+        return _finite(out)
+
+    def handle(self, kind: str, body: Any) -> tuple[int, Any]:
+        """One API request -> ``(HTTP status, payload)``; 400 with the reason when refused."""
+        if kind == "state":
+            return 200, self.state()
+        if self.mode == "scope" and kind not in SCOPE_COMMANDS:
+            return 400, (f"/api/{kind} is not available in `hil run --scope` (its profile and "
+                         f"log are fixed): use `servotune workbench`")
+        arrived = self._tick_now()
+        try:
+            if kind == "record":
+                return 200, self._record(body)
+            cmd = self._command(kind, body)
+        except (ValueError, TypeError, OSError, KeyError) as e:
+            reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            self._log_event(kind, body, arrived, None, reason)
+            return 400, reason
+        if not self._running:
+            return 409, "the loop is not running"
+        self.channel.put(cmd)
+        if not cmd.wait(APPLY_TIMEOUT):
+            self._log_event(kind, body, arrived, None, "not applied in time")
+            return 504, f"the loop did not apply the command within {APPLY_TIMEOUT:g} s"
+        if cmd.error:
+            self._log_event(kind, body, arrived, cmd.applied_at, cmd.error)
+            return 400, str(cmd.error).splitlines()[0]
+        if kind == "controller":
+            self.controller = cmd.controller
+        self._log_event(kind, body, arrived, cmd.applied_at, None)
+        return 200, {"arrived_tick": arrived, "applied_at": cmd.applied_at}
+
+    def _tick_now(self) -> int | None:
+        try:
+            return int(self.engine.state().get("ticks"))
+        except Exception:
+            return None
+
+    def _command(self, kind: str, body: Any) -> Any:
+        eng = self.eng
+        if kind == "gains":
+            gains = V.check_gains(body, _controller_dict(self.controller))
+            return eng.SetGains(gains)
+        if kind == "setpoint":
+            return eng.SetPoint(V.check_setpoint(body, self.safety.y_min, self.safety.y_max))
+        if kind == "profile":
+            name, duration, path = V.check_profile(body, self.session_dir)
+            t, r = self._profile(name, duration, path)
+            return eng.StartProfile(t, r, name)
+        if kind == "stop":
+            return eng.Stop("stopped") if V.check_stop(body) else eng.StopProfile()
+        if kind == "estop":
+            V.check_fields(body, ())
+            return eng.EStop()
+        if kind == "reset":
+            V.check_fields(body, ())
+            return eng.Reset()
+        if kind == "controller":
+            body = V.check_fields(body, ("file",), ("file",))
+            path = V.check_session_file(body["file"], self.session_dir, ".json")
+            return eng.SwapController(self._load_controller(path))
+        raise ValueError(f"unknown command {kind!r}")
+
+    def _record(self, body: Any) -> dict[str, Any]:
+        on, fmt = V.check_record(body)
+        if self.recorder is None:
+            raise ValueError("recording needs a session directory")
+        if on:
+            if fmt == "parquet":
+                try:
+                    import pyarrow  # noqa: F401  (optional: the parquet extra)
+                except ImportError:
+                    raise ValueError("Parquet recordings need pyarrow: pip install "
+                                     "'servotune[parquet]'") from None
+            name = self.recorder.start(fmt, _controller_dict(self.controller))
+            self._log_event("record", body, self._tick_now(), None, None)
+            return {"recording": name}
+        name = self.recorder.stop(self._running)
+        self._log_event("record", body, self._tick_now(), None, None)
+        return {"recorded": name}
+
+    def _profile(self, name: str, duration: float | None, path: Path | None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        period = 1.0 / self.rate_hz
+        if path is None:
+            from servotune.hil.runner import profile_reference
+
+            t, r = profile_reference(name, float(duration), period)
+        else:
+            t, r = _reference_csv(path, duration)
+        lo, hi = self.safety.y_min, self.safety.y_max
+        if (lo is not None and float(np.min(r)) < lo) or \
+                (hi is not None and float(np.max(r)) > hi):
+            raise ValueError(f"profile {name}: reference {float(np.min(r)):g} .. "
+                             f"{float(np.max(r)):g} leaves the soft limits [{lo:g}, {hi:g}]")
+        return np.asarray(t, dtype=float), np.asarray(r, dtype=float)
+
+    def _load_controller(self, path: Path) -> Any:
+        from servotune.controllers.base import load_controller
+
+        c = load_controller(path)
+        dt = getattr(c, "dt", None)
+        if dt is None or abs(float(dt) * self.rate_hz - 1.0) > 1e-9:
+            raise ValueError(f"{path.name}: dt = {dt} s but the loop runs at "
+                             f"{self.rate_hz:g} Hz (dt = {1 / self.rate_hz:g} s)")
+        if getattr(c, "n_outputs", 1) != 1:
+            raise ValueError(f"{path.name}: {c.n_outputs} outputs; the rig has one valve")
+        d = _controller_dict(c)
+        loops = [d] if d.get("type") == "pid" else \
+            [d["outer"], d["inner"]] if d.get("type") == "cascade" else []
+        for loop in loops:
+            for g in ("kp", "ki", "kd"):
+                if loop.get(g, 0) < 0:
+                    raise ValueError(f"{path.name}: {g} = {loop[g]:g}; expected >= 0 (a "
+                                     f"negative gain is positive feedback on the rig)")
+        return c
+
+    def _log_event(self, kind: str, body: Any, arrived: int | None, applied: int | None,
+                   error: str | None) -> None:
+        if self._events is None:
+            return
+        rec = {"wall": time.time(), "command": kind, "body": body, "arrived_tick": arrived,
+               "applied_at": applied, "error": error}
+        try:
+            with open(self._events, "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(rec, default=str) + "\n")
+        except OSError:
+            pass  # the events log is a record, not a safety function
+
+
+def _reference_csv(path: Path, duration: float | None) -> tuple[np.ndarray, np.ndarray]:
+    from servotune.hil.log import read_log
+
+    cols = read_log(path)
+    if "t" not in cols or "r" not in cols:
+        raise ValueError(f"{path.name}: a reference needs columns t and r")
+    t, r = cols["t"], cols["r"]
+    if t.size < 2 or not np.all(np.diff(t) > 0) or not np.all(np.isfinite(r)):
+        raise ValueError(f"{path.name}: expected >= 2 rows, t increasing, r finite")
+    t = t - t[0]
+    if duration is not None:
+        keep = t <= duration
+        t, r = t[keep], r[keep]
+        if t.size < 2:
+            raise ValueError(f"{path.name}: fewer than 2 samples within {duration:g} s")
+    return t, r
+
+
+def _controller_dict(c: Any) -> dict:
+    try:
+        return c.to_dict()
+    except Exception:
+        return {"type": type(c).__name__}
+
+
+def _link_text(backend: Any) -> str | None:
+    stats = getattr(backend, "stats", None)
+    try:
+        return stats.summary() if stats is not None and callable(stats.summary) else None
+    except Exception:
+        return None
+
+
+def _finite(obj: Any) -> Any:
+    """NaN and inf -> None, recursively (JSON has neither)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return _finite(obj.item())
+    return obj
