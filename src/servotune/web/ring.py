@@ -143,9 +143,14 @@ class Publisher:
         self.ring = ring
         self._wall = time.time
         self._codes = MODE_CODES
+        self.started = False
+        self.info: Any = None
+        self.end: Any = None
 
     def on_start(self, info: Any) -> None:
-        pass
+        self.info = info
+        self.end = None
+        self.started = True
 
     def on_tick(self, s: Any) -> None:
         extra = s.extra
@@ -155,4 +160,4 @@ class Publisher:
                          self._wall()))
 
     def on_stop(self, end: Any) -> None:
-        pass
+        self.end = end

@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 
 from servotune.web import validate as V
-from servotune.web.ring import Publisher, SampleRing
+from servotune.web.ring import _K, _LATE, _MODE, _R, _T, _U, _Y, MODE_NAMES, Publisher, SampleRing
 
-__all__ = ["WorkbenchSession", "Recorder", "LOCAL_HOSTS"]
+__all__ = ["LivePage", "WorkbenchSession", "Recorder", "LOCAL_HOSTS"]
 
 #: hosts that keep the page on this machine (anything else gets a warning)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
@@ -197,41 +197,40 @@ class Recorder:
         })
 
 
-class WorkbenchSession:
-    """One engine with the live page: ring, recorder, command bridge, web process.
+class LivePage:
+    """The live page of one run, loop side: ring, recorder, command bridge, web process.
+
+    Hand :attr:`observers` and :attr:`channel` to the engine; :meth:`start_web` starts the
+    web process and the bridge. Nothing here runs in the tick except the observers'
+    ``on_tick`` (a ring store; a log row while recording).
 
     Parameters
     ----------
     controller : Controller
-    backend : IOBackend
-        Unopened; the engine opens and closes it.
+        The running controller (its gains are shown and checked; replaced on a swap).
     rate_hz : float
-    reference : float or (t, r) pair
-        Initial reference (the workbench holds the start position; ``hil run --scope``
-        passes its profile).
+    backend : IOBackend, optional
+        For its ``safe_volts`` and link figures.
     safety : SafetyConfig, optional
+        Its soft limits bound the set-points and profiles.
     mode : {"workbench", "scope"}
         ``"scope"`` (``hil run --scope``) accepts only gains, E-stop and reset.
     session_dir : path, optional
-        Controller files, reference CSVs and recordings (workbench); the events log.
+        Controller files, reference CSVs and recordings (workbench); ``events.jsonl``.
     host, port : str, int
         Where the web process listens (port 0: any free port).
-    observers : list, optional
-        More engine observers (e.g. ``hil run``'s log writer).
     engine_module : module, optional
-        Where Engine, CommandChannel and the commands come from (default
+        Where CommandChannel and the commands come from (default
         :mod:`servotune.hil.engine`; tests pass a stand-in).
-    engine_kw : dict, optional
-        More Engine arguments (``clock=``, ...).
     frame_hz : float
         Frames per second to each page (20-50).
+    title : str, optional
     """
 
-    def __init__(self, controller: Any, backend: Any, *, rate_hz: float, reference: Any,
+    def __init__(self, controller: Any, *, rate_hz: float, backend: Any = None,
                  safety: Any = None, mode: str = "workbench",
                  session_dir: str | Path | None = None, host: str = "127.0.0.1",
-                 port: int = 8765, observers: list | None = None, engine_module: Any = None,
-                 engine_kw: dict | None = None, frame_hz: float = 40.0,
+                 port: int = 8765, engine_module: Any = None, frame_hz: float = 40.0,
                  title: str | None = None) -> None:
         from servotune.hil.safety import SafetyConfig
 
@@ -250,22 +249,27 @@ class WorkbenchSession:
         self.token = secrets.token_urlsafe(24)
         self.frame_hz = frame_hz
         self.title = title or ("servotune workbench" if mode == "workbench"
-                               else "servotune hil run scope")
+                               else "servotune hil run")
         self.ring = SampleRing()
+        self.publisher = Publisher(self.ring)
         self.channel = self.eng.CommandChannel()
-        self.recorder = Recorder(self.session_dir, self.rate_hz) if self.session_dir else None
-        obs = [Publisher(self.ring)] + ([self.recorder] if self.recorder else [])
-        self.engine = self.eng.Engine(controller, backend, reference=reference,
-                                      safety=self.safety, observers=obs + list(observers or []),
-                                      commands=self.channel, rate_hz=self.rate_hz,
-                                      **(engine_kw or {}))
+        self.recorder = Recorder(self.session_dir, self.rate_hz) \
+            if self.session_dir is not None and mode == "workbench" else None
         self.url: str | None = None
         self.proc: Any = None
         self._bridge: threading.Thread | None = None
         self._stop = threading.Event()
-        self._running = False
         self._events = (self.session_dir / "events.jsonl") if self.session_dir else None
         self._sock = None
+
+    @property
+    def observers(self) -> list:
+        """The engine observers of the page (publisher, and the recorder in a workbench)."""
+        return [self.publisher] + ([self.recorder] if self.recorder else [])
+
+    @property
+    def _running(self) -> bool:
+        return self.publisher.started and self.publisher.end is None
 
     # -- web process -----------------------------------------------------------------
     def start_web(self, timeout: float = 30.0) -> str:
@@ -345,14 +349,6 @@ class WorkbenchSession:
             sock.close()
             self._sock = None
 
-    def run(self, duration: float | None = None) -> Any:
-        """Run the engine (blocking; open-ended by default); returns its result."""
-        self._running = True
-        try:
-            return self.engine.run(duration=duration)
-        finally:
-            self._running = False
-
     def close(self) -> None:
         self.close_web()
         self.ring.close()
@@ -386,28 +382,43 @@ class WorkbenchSession:
                   f"goes on, Ctrl-C stops it", file=sys.stderr, flush=True)
 
     def state(self) -> dict[str, Any]:
-        """``GET /api/state``: the engine's snapshot plus controller, recording, limits."""
-        s = dict(self.engine.state())
-        mode = s.get("mode")
-        if s.get("fault"):
+        """``GET /api/state``, from the newest ring rows (no call into the engine)."""
+        ring, pub = self.ring, self.publisher
+        n = ring.written
+        out: dict[str, Any] = {"t": None, "r": None, "y": None, "u": None, "ticks": 0,
+                               "missed": 0, "lateness_p99_us": None}
+        mode = "starting"
+        if n:
+            row = ring.rows[(n - 1) % ring.capacity].copy()
+            m = min(n, int(self.rate_hz), ring.capacity)
+            last = ring.rows[np.arange(n - m, n) % ring.capacity]
+            ticks = int(row[_K]) + 1
+            out.update(t=float(row[_T]), r=float(row[_R]), y=float(row[_Y]),
+                       u=float(row[_U]), ticks=ticks,
+                       missed=max(0, ticks - (n - (1 if pub.end is not None else 0))),
+                       lateness_p99_us=float(np.percentile(last[:, _LATE], 99)) * 1e6)
+            mode = MODE_NAMES.get(int(row[_MODE]), "run")
+            if mode == "run":
+                mode = "hold" if self.mode == "workbench" else "run"
+        end = pub.end
+        fault = getattr(end, "fault", None) if end is not None else None
+        if fault is not None:
             mode = "fault"
-        elif mode == "run":
-            mode = "hold" if self.mode == "workbench" else "run"
-        p99 = s.pop("lateness_p99", None)
+        elif end is not None:
+            mode = "stopped"
         cfg = self.safety
-        out = {
-            "t": s.get("t"), "r": s.get("r"), "y": s.get("y"), "u": s.get("u"),
-            "mode": mode, "fault": str(s["fault"]) if s.get("fault") else None,
-            "ticks": s.get("ticks", 0), "missed": s.get("missed", 0),
-            "lateness_p99_us": None if p99 is None or p99 != p99 else p99 * 1e6,
+        out.update({
+            "mode": mode, "fault": str(fault) if fault is not None else None,
+            "exit_reason": getattr(end, "exit_reason", None) if end is not None else None,
             "controller": _controller_dict(self.controller),
+            "editable_gains": list(editable_gains(self.controller)),
             "recording": self.recorder.current if self.recorder else None,
             "session": self.mode, "rate_hz": self.rate_hz,
             "limits": {"y_min": cfg.y_min, "y_max": cfg.y_max, "v_min": cfg.v_min,
                        "v_max": cfg.v_max},
             "safe_volts": float(getattr(self.backend, "safe_volts", 5.0)),
             "link": _link_text(self.backend), "running": self._running,
-        }
+        })
         return _finite(out)
 
     def handle(self, kind: str, body: Any) -> tuple[int, Any]:
@@ -441,15 +452,17 @@ class WorkbenchSession:
         return 200, {"arrived_tick": arrived, "applied_at": cmd.applied_at}
 
     def _tick_now(self) -> int | None:
-        try:
-            return int(self.engine.state().get("ticks"))
-        except Exception:
-            return None
+        """Index of the newest executed tick (the arrival time of a command)."""
+        n = self.ring.written
+        return int(self.ring.rows[(n - 1) % self.ring.capacity][_K]) if n else None
 
     def _command(self, kind: str, body: Any) -> Any:
         eng = self.eng
         if kind == "gains":
-            gains = V.check_gains(body, _controller_dict(self.controller))
+            d = _controller_dict(self.controller)
+            gains = V.check_gains(body, d, editable_gains(self.controller))
+            if d.get("type") == "cascade":  # CascadePID.set_gains(outer_kp=..., inner_ki=...)
+                gains = {f"{loop}_{g}": v for loop, sub in gains.items() for g, v in sub.items()}
             return eng.SetGains(gains)
         if kind == "setpoint":
             return eng.SetPoint(V.check_setpoint(body, self.safety.y_min, self.safety.y_max))
@@ -556,6 +569,24 @@ def _reference_csv(path: Path, duration: float | None) -> tuple[np.ndarray, np.n
     return t, r
 
 
+def editable_gains(controller: Any) -> tuple[str, ...]:
+    """The gains ``controller.set_gains`` takes while running (of each loop for a cascade)."""
+    import inspect
+
+    inner = getattr(controller, "inner", None)
+    target = inner if inner is not None else controller
+    setter = getattr(target, "set_gains", None)
+    if not callable(setter) or not callable(getattr(controller, "set_gains", None)):
+        return ()
+    try:
+        params = inspect.signature(setter).parameters
+    except (TypeError, ValueError):
+        return ()
+    if inner is not None:  # CascadePID.set_gains(outer_kp=..., inner_kd=...)
+        return ("kp", "ki", "kd")
+    return tuple(g for g in V.PID_GAINS if g in params)
+
+
 def _controller_dict(c: Any) -> dict:
     try:
         return c.to_dict()
@@ -582,3 +613,33 @@ def _finite(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return _finite(obj.item())
     return obj
+
+
+class WorkbenchSession(LivePage):
+    """A :class:`LivePage` with its own open-ended engine (``servotune workbench``).
+
+    Parameters
+    ----------
+    controller, backend
+        The controller and the unopened backend (the engine opens and closes it).
+    reference : float or None
+        The reference held at the start (None: the engine holds the first measurement).
+    engine_kw : dict, optional
+        More Engine arguments (``clock=``, ...).
+    **kw
+        :class:`LivePage` arguments (``rate_hz``, ``safety``, ``session_dir``, ``port``, ...).
+    """
+
+    def __init__(self, controller: Any, backend: Any, *, reference: Any = None,
+                 engine_kw: dict | None = None, observers: list | None = None,
+                 **kw: Any) -> None:
+        super().__init__(controller, backend=backend, **kw)
+        self.engine = self.eng.Engine(controller, backend, reference=reference,
+                                      safety=self.safety,
+                                      observers=self.observers + list(observers or []),
+                                      commands=self.channel, rate_hz=self.rate_hz,
+                                      **(engine_kw or {}))
+
+    def run(self, duration: float | None = None) -> Any:
+        """Run the engine (blocking; open-ended by default); returns its result."""
+        return self.engine.run(duration=duration)

@@ -51,14 +51,14 @@ def _number(name: str, value: Any) -> float:
     return v
 
 
-def _pid_gains(body: Any, where: str) -> dict[str, float]:
+def _pid_gains(body: Any, where: str, allowed: tuple[str, ...]) -> dict[str, float]:
     if not isinstance(body, dict) or not body:
         raise ValueError(f"{where or 'gains'}: expected an object of gain names to numbers")
     out = {}
     for key, value in body.items():
         name = f"{where}.{key}" if where else key
-        if key not in PID_GAINS:
-            raise ValueError(f"unknown gain {name!r} (expected {', '.join(PID_GAINS)})")
+        if key not in allowed:
+            raise ValueError(f"unknown gain {name!r} (expected {', '.join(allowed)})")
         v = _number(name, value)
         if v < 0:
             raise ValueError(f"{name}: expected >= 0, got {v:g} (a negative gain is positive "
@@ -69,7 +69,8 @@ def _pid_gains(body: Any, where: str) -> dict[str, float]:
     return out
 
 
-def check_gains(body: Any, controller: dict[str, Any]) -> dict[str, Any]:
+def check_gains(body: Any, controller: dict[str, Any],
+                allowed: tuple[str, ...] = PID_GAINS) -> dict[str, Any]:
     """Gains for the running controller: PID ``{"kp": ..}``; cascade ``{"outer": {..}, ..}``.
 
     Parameters
@@ -78,6 +79,8 @@ def check_gains(body: Any, controller: dict[str, Any]) -> dict[str, Any]:
         The request's JSON.
     controller : dict
         ``controller.to_dict()`` of the running controller (its ``type`` decides the shape).
+    allowed : tuple of str
+        The gains the controller can change while running (of each loop for a cascade).
 
     Returns
     -------
@@ -87,12 +90,12 @@ def check_gains(body: Any, controller: dict[str, Any]) -> dict[str, Any]:
     """
     kind = controller.get("type") if isinstance(controller, dict) else None
     if kind == "pid":
-        return _pid_gains(check_fields(body, PID_GAINS), "")
+        return _pid_gains(check_fields(body, PID_GAINS), "", allowed)
     if kind == "cascade":
         body = check_fields(body, ("outer", "inner"))
         if not body:
             raise ValueError("gains: expected 'outer' and/or 'inner' objects")
-        return {loop: _pid_gains(v, loop) for loop, v in body.items()}
+        return {loop: _pid_gains(v, loop, allowed) for loop, v in body.items()}
     raise ValueError(f"the running controller ({kind or 'unknown'}) has no editable gains "
                      f"(PID and cascade have)")
 

@@ -199,11 +199,13 @@
       (s.fault ? "; fault: " + s.fault : "");
     $("rec-state").textContent = s.recording ? "recording " + s.recording : "";
     $("rec-toggle").textContent = s.recording ? "Stop recording" : "Record";
+    editable = s.editable_gains || [];
     const key = JSON.stringify(s.controller);
     if (key !== gainsShown) { showGains(s.controller); gainsShown = key; }
   }
+  let editable = [];
   function gainNames(c) {
-    return ["kp", "ki", "kd", "n", "b", "c"].filter((g) => g in c);
+    return ["kp", "ki", "kd", "n", "b", "c"].filter((g) => g in c && editable.includes(g));
   }
   function showGains(c) {
     const box = $("gains");

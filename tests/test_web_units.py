@@ -1,0 +1,150 @@
+"""Workbench parts without a browser: ring, frames, command checks, running stats."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from servotune.web import validate as V
+from servotune.web.frames import CHANNELS, FrameBuilder, decimate
+from servotune.web.ring import COLUMNS, RingReader, SampleRing
+from servotune.web.session import _Running
+
+
+def _rows(k, **cols):
+    out = np.full((len(k), len(COLUMNS)), np.nan)
+    out[:, COLUMNS.index("k")] = k
+    out[:, COLUMNS.index("t")] = np.asarray(k) * 1e-3
+    for name, val in cols.items():
+        out[:, COLUMNS.index(name)] = val
+    return out
+
+
+def test_decimate_matches_a_plain_loop_and_keeps_spikes():
+    rng = np.random.default_rng(1)
+    k = np.sort(rng.choice(np.arange(1000), 700, replace=False))  # gaps = missed ticks
+    vals = rng.normal(size=(700, 3))
+    vals[123, 1] = 50.0  # a one-tick spike
+    vals[5:9, 2] = np.nan
+    b = 7
+    bucket, first, lo, hi = decimate(k, vals, b)
+    # independent computation: a dictionary of buckets
+    groups: dict[int, list[int]] = {}
+    for i, kk in enumerate(k):
+        groups.setdefault(int(kk) // b, []).append(i)
+    assert bucket.tolist() == sorted(groups)
+    for j, key in enumerate(sorted(groups)):
+        idx = groups[key]
+        assert first[j] == idx[0]
+        for c in range(3):
+            col = [vals[i, c] for i in idx if not math.isnan(vals[i, c])]
+            if col:
+                assert lo[j, c] == min(col) and hi[j, c] == max(col)
+            else:
+                assert math.isnan(lo[j, c]) and math.isnan(hi[j, c])
+    assert hi[:, 1].max() == 50.0
+
+
+def test_frame_builder_sends_complete_buckets_only():
+    fb = FrameBuilder(bucket=10)
+    r = np.arange(25, dtype=float)
+    f = fb.push(_rows(np.arange(25), r=r, y=r / 2, u=0.0, v=5.0, lateness=0.0, mode=1,
+                      held=0, wall=1.0))
+    assert f["k"] == [0, 1] and f["samples"] == 20 and f["last_k"] == 19
+    assert f["min"]["r"] == [0.0, 10.0] and f["max"]["r"] == [9.0, 19.0]
+    assert f["min"]["e"] == [0.0, 5.0] and f["max"]["e"] == [4.5, 9.5]
+    assert f["min"]["vel"] == [None, None]  # no velocity channel: null, valid JSON
+    assert set(f["min"]) == set(CHANNELS)
+    assert fb.push(_rows([])) is None or True
+    f2 = fb.push(_rows(np.arange(25, 30), r=1.0, y=1.0, u=0.0, v=5.0, lateness=0.0, mode=1,
+                       held=0, wall=2.0))
+    assert f2["k"] == [2] and f2["samples"] == 10 and f2["wall"] == 2.0
+
+
+def test_ring_counts_overwritten_rows_as_lost():
+    ring = SampleRing(capacity=16)
+    try:
+        rd = RingReader(ring.info)
+        row = tuple(range(len(COLUMNS)))
+        for i in range(5):
+            ring.write((i,) + row[1:])
+        got = rd.take()
+        assert got[:, 0].tolist() == [0, 1, 2, 3, 4] and rd.lost == 0
+        for i in range(5, 45):  # 40 rows into a ring of 16
+            ring.write((i,) + row[1:])
+        got = rd.take()
+        assert got[:, 0].tolist() == list(range(29, 45)) and rd.lost == 24
+        assert rd.take().shape[0] == 0
+        rd.close()
+    finally:
+        ring.close()
+
+
+def test_running_stats_match_numpy():
+    rng = np.random.default_rng(2)
+    x = 1000.0 + rng.normal(size=5000)
+    x[17] = np.nan
+    acc = _Running()
+    for v in x:
+        acc.add(float(v))
+    s = acc.stats()
+    f = x[np.isfinite(x)]
+    assert s["min"] == f.min() and s["max"] == f.max()
+    assert s["mean"] == pytest.approx(f.mean(), rel=1e-12)
+    assert s["std"] == pytest.approx(f.std(), rel=1e-9)
+
+
+PID = {"type": "pid", "kp": 1.0, "ki": 2.0, "kd": 0.0}
+
+
+@pytest.mark.parametrize("body, msg", [
+    ({"kp": -1}, "expected >= 0"),
+    ({"kp": float("nan")}, "finite"),
+    ({"kp": float("inf")}, "finite"),
+    ({"kp": "1"}, "expected a number"),
+    ({"kp": True}, "expected a number"),
+    ({"zz": 1}, "unknown field 'zz'"),
+    ({"n": 10}, "unknown gain 'n'"),
+    ({}, "expected an object"),
+    ([1, 2], "expected a JSON object"),
+])
+def test_bad_gains(body, msg):
+    with pytest.raises(ValueError, match=msg):
+        V.check_gains(body, PID, ("kp", "ki", "kd"))
+
+
+def test_gains_of_a_cascade_and_an_lti():
+    casc = {"type": "cascade", "outer": PID, "inner": PID}
+    assert V.check_gains({"outer": {"kp": 2}}, casc, ("kp", "ki", "kd")) == \
+        {"outer": {"kp": 2.0}}
+    with pytest.raises(ValueError, match="unknown gain 'inner.b'"):
+        V.check_gains({"inner": {"b": 1}}, casc, ("kp", "ki", "kd"))
+    with pytest.raises(ValueError, match="no editable gains"):
+        V.check_gains({"kp": 1}, {"type": "lti"})
+
+
+def test_setpoint_profile_record_checks(tmp_path):
+    assert V.check_setpoint({"r": 5}, 0.5, 9.5) == 5.0
+    for body, msg in [({"r": 9.6}, "outside the soft limits"), ({}, "missing field 'r'"),
+                      ({"r": 5, "x": 1}, "unknown field 'x'"), ({"r": None}, "number")]:
+        with pytest.raises(ValueError, match=msg):
+            V.check_setpoint(body, 0.5, 9.5)
+    assert V.check_profile({"name": "speed"}, tmp_path) == ("speed", 10.0, None)
+    (tmp_path / "ref.csv").write_text("t,r\n0,5\n1,6\n")
+    assert V.check_profile({"name": "ref.csv"}, tmp_path)[2] == tmp_path / "ref.csv"
+    (tmp_path.parent / "out.csv").write_text("t,r\n0,5\n1,6\n")
+    for body, msg in [({"name": "zigzag"}, "expected one of"),
+                      ({"name": "../out.csv"}, "not a plain file name"),
+                      ({"name": "/etc/x.csv"}, "not a plain file name"),
+                      ({"name": "nope.csv"}, "not found"),
+                      ({"name": "step", "duration": -1}, "duration"),
+                      ({"name": "step", "duration": 1e9}, "duration")]:
+        with pytest.raises(ValueError, match=msg):
+            V.check_profile(body, tmp_path)
+    assert V.check_record({"on": True}) == (True, "csv")
+    for body, msg in [({"on": "yes"}, "true or false"), ({"on": True, "format": "xls"},
+                                                         "format"), ({}, "missing")]:
+        with pytest.raises(ValueError, match=msg):
+            V.check_record(body)

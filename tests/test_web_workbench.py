@@ -1,0 +1,348 @@
+"""The workbench end to end: a real loop (virtual rig, real time, 1 kHz), its web process,
+the JSON API and the page in Debian's chromium (the ``browser`` fixture)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+from servotune.controllers.pid import PID
+from servotune.controllers.base import save_controller
+from servotune.hil.io import open_backend
+from servotune.hil.log import read_log, table57_stats
+
+pytestmark = pytest.mark.timeout(120)
+
+KP, KI = 1.5, 4.7568
+
+
+def _engine_module():
+    try:
+        from servotune.hil import engine
+        return engine
+    except ImportError:  # until the engine lands: the stand-in of the contract
+        import _engine_standin
+        return _engine_standin
+
+
+@pytest.fixture(scope="module")
+def wb(tmp_path_factory):
+    from servotune.web.session import WorkbenchSession
+
+    d = tmp_path_factory.mktemp("session")
+    pid = PID(KP, KI, 0.0, dt=0.001, umin=-5, umax=5)
+    save_controller(PID(3.0, KI, 0.0, dt=0.001, umin=-5, umax=5), d / "pid2.json")
+    save_controller(PID(1.0, 1.0, 0.0, dt=0.002), d / "slow.json")
+    (d / "high.csv").write_text("t,r\n0,5\n1,20\n")
+    (d.parent / "outside.json").write_text((d / "pid2.json").read_text())
+    io = open_backend("virtual", rate_hz=1000, position=0.05, seed=0)
+    s = WorkbenchSession(pid, io, reference=5.0, rate_hz=1000, session_dir=d, port=0,
+                         engine_module=_engine_module(),
+                         engine_kw={"handle_signals": False})
+    s.start_web()
+    th = threading.Thread(target=s.run, daemon=True)
+    th.start()
+    deadline = time.monotonic() + 20
+    while s.ring.written < 200 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert s.ring.written >= 200, "the loop did not start"
+    yield s
+    s.channel.put(s.eng.Stop())
+    th.join(10)
+    s.close()
+    assert not th.is_alive()
+
+
+def _base(s):
+    return s.url.split("/?")[0]
+
+
+def call(s, path, body=None, token="ok", headers=None, raw=None):
+    """(status, JSON) of a request; token "ok" = the session's, None = none."""
+    h = dict(headers or {})
+    if token is not None:
+        h["Authorization"] = "Bearer " + (s.token if token == "ok" else token)
+    data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+    req = urllib.request.Request(_base(s) + path, data=data, headers=h,
+                                 method="POST" if data is not None else "GET")
+    try:
+        with urllib.request.urlopen(req, timeout=10) as f:
+            return f.status, f.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+def jcall(s, path, body=None, **kw):
+    status, raw = call(s, path, body, **kw)
+    return status, json.loads(raw)
+
+
+def state(s):
+    status, st = jcall(s, "/api/state")
+    assert status == 200
+    return st
+
+
+def events(s):
+    return [json.loads(x) for x in (s.session_dir / "events.jsonl").read_text().splitlines()]
+
+
+# ------------------------------------------------------------------------- API, security
+
+@pytest.mark.parametrize("path", ["/", "/static/app.js", "/static/uPlot.iife.js", "/api/state",
+                                  "/api/recordings", "/ws"])
+def test_every_request_needs_the_token(wb, path):
+    assert call(wb, path, token=None)[0] == 401
+    assert call(wb, path, token="wrong")[0] == 401
+    status, _ = call(wb, path.replace("/ws", "/api/state"))
+    assert status == 200
+
+
+def test_commands_without_token_change_nothing(wb):
+    before = state(wb)
+    for path, body in [("/api/gains", {"kp": 9.0}), ("/api/estop", {}),
+                       ("/api/setpoint", {"r": 7.0})]:
+        status, reply = jcall(wb, path, body, token=None)
+        assert status == 401 and not reply["ok"]
+    after = state(wb)
+    assert after["controller"] == before["controller"] and after["mode"] == before["mode"]
+    assert after["r"] == before["r"]
+
+
+def test_websocket_checks_origin(wb):
+    import asyncio
+
+    import aiohttp
+
+    async def attempt(origin):
+        async with aiohttp.ClientSession() as cs:
+            try:
+                async with cs.ws_connect(_base(wb) + "/ws?token=" + wb.token,
+                                         headers={"Origin": origin}) as ws:
+                    msg = await ws.receive(timeout=5)
+                    return json.loads(msg.data)["type"]
+            except aiohttp.WSServerHandshakeError as e:
+                return e.status
+
+    assert asyncio.run(attempt("http://evil.example")) == 403
+    assert asyncio.run(attempt(_base(wb))) == "hello"
+
+
+BAD = [
+    ("/api/gains", {"kp": -1.0}, "expected >= 0"),
+    ("/api/gains", {"kp": 1e400}, "finite"),
+    ("/api/gains", {"kq": 1.0}, "unknown field"),
+    ("/api/gains", [1, 2], "JSON object"),
+    ("/api/setpoint", {"r": 50.0}, "soft limits"),
+    ("/api/setpoint", {"r": 5.0, "speed": 1}, "unknown field 'speed'"),
+    ("/api/setpoint", {}, "missing field 'r'"),
+    ("/api/profile", {"name": "zigzag"}, "expected one of"),
+    ("/api/profile", {"name": "high.csv"}, "leaves the soft limits"),
+    ("/api/profile", {"name": "step", "duration": 0}, "duration"),
+    ("/api/profile", {"name": "../x.csv"}, "plain file name"),
+    ("/api/controller", {"file": "../outside.json"}, "plain file name"),
+    ("/api/controller", {"file": "/etc/passwd.json"}, "plain file name"),
+    ("/api/controller", {"file": "missing.json"}, "not found"),
+    ("/api/controller", {"file": "slow.json"}, "dt = 0.002"),
+    ("/api/record", {"on": "yes"}, "true or false"),
+    ("/api/record", {"on": False}, "not recording"),
+    ("/api/estop", {"now": True}, "unknown field 'now'"),
+    ("/api/stop", {"session": 1}, "true or false"),
+]
+
+
+@pytest.mark.parametrize("path, body, msg", BAD)
+def test_bad_commands_are_400_and_change_nothing(wb, path, body, msg):
+    before = state(wb)
+    status, reply = jcall(wb, path, body)
+    assert status == 400, reply
+    assert msg in reply["error"] and "\n" not in reply["error"]
+    after = state(wb)
+    assert after["controller"] == before["controller"]
+    assert after["mode"] == before["mode"] and after["recording"] == before["recording"]
+    assert after["r"] == before["r"]
+
+
+def test_malformed_and_oversized_bodies(wb):
+    before = state(wb)
+    status, reply = jcall(wb, "/api/gains", raw=b"{kp: 1")
+    assert status == 400 and "not JSON" in reply["error"]
+    status, reply = jcall(wb, "/api/gains", raw=json.dumps({"kp": 1.0, "pad": "x" * 70000})
+                          .encode())
+    assert status == 400 and "64 KB" in reply["error"]
+    assert state(wb)["controller"] == before["controller"]
+
+
+def test_scope_mode_refuses_workbench_commands():
+    from servotune.web.session import LivePage
+
+    page = LivePage(PID(KP, KI, 0.0, dt=0.001), rate_hz=1000, mode="scope",
+                    engine_module=_engine_module())
+    try:
+        status, msg = page.handle("profile", {"name": "step"})
+        assert status == 400 and "hil run --scope" in msg
+        assert page.handle("record", {"on": True})[0] == 400
+        assert page.handle("gains", {"kp": -1})[0] == 400
+    finally:
+        page.close()
+
+
+# ------------------------------------------------------------------------- in the browser
+
+@pytest.fixture(scope="module")
+def page(wb, browser):
+    p = browser.new_page()
+    yield p
+    p.close()
+
+
+def test_page_refuses_without_token(wb, browser):
+    p = browser.new_page()
+    try:
+        resp = p.goto(_base(wb) + "/")
+        assert resp.status == 401
+        assert "token" in p.content()
+    finally:
+        p.close()
+
+
+def test_page_loads_and_frames_redraw_the_plot(wb, page):
+    resp = page.goto(wb.url)
+    assert resp.status == 200
+    page.wait_for_function("window.__wb && window.__wb.frames > 10 && window.__wb.redraws > 3",
+                           timeout=20000)
+    r1 = page.evaluate("window.__wb.redraws")
+    page.wait_for_function(f"window.__wb.redraws > {r1 + 3}", timeout=10000)
+    assert page.locator("canvas").count() >= 3  # uPlot's canvases
+    assert page.evaluate("window.__wb.lastFrame.last_k") > 0
+
+
+def _record_on(page):
+    page.click("#rec-toggle")
+    page.wait_for_function("window.__wb.state && window.__wb.state.recording", timeout=10000)
+
+
+def _record_off(page):
+    page.click("#rec-toggle")
+    page.wait_for_function("window.__wb.state && !window.__wb.state.recording", timeout=10000)
+
+
+def _kp_fit(log, lo, hi, ki=KI, dt=1e-3):
+    """Least-squares kp from du_k = kp de_k + ki dt e_k (kd = 0, no saturation)."""
+    k = np.rint(log["t"] / dt).astype(int)
+    e = log["r"] - log["y"]
+    du, de = np.diff(log["u"]), np.diff(e)
+    kk = k[1:]
+    sel = (kk >= lo) & (kk < hi) & (np.diff(k) == 1) & (np.abs(log["u"][1:]) < 4.9) & \
+        (np.diff(log["r"]) == 0) & (np.abs(de) > 0)
+    assert sel.sum() > 20
+    rhs = du[sel] - ki * dt * e[1:][sel]
+    return float(np.dot(de[sel], rhs) / np.dot(de[sel], de[sel]))
+
+
+def test_gain_typed_in_the_page_reaches_the_controller(wb, page):
+    page.goto(wb.url)
+    page.wait_for_selector("#gain-kp", timeout=10000)
+    _record_on(page)
+    assert jcall(wb, "/api/setpoint", {"r": 6.0})[0] == 200
+    time.sleep(0.4)
+    page.fill("#gain-kp", "2.5")
+    page.click("#apply-gains")
+    page.wait_for_function("window.__wb.state && window.__wb.state.controller.kp === 2.5",
+                           timeout=10000)
+    time.sleep(0.4)
+    _record_off(page)
+    assert state(wb)["controller"]["kp"] == 2.5
+    ev = [e for e in events(wb) if e["command"] == "gains" and e["error"] is None][-1]
+    assert ev["body"] == {"kp": 2.5} and ev["applied_at"] - ev["arrived_tick"] <= 2
+    rec = state(wb)  # the logged response: du = kp de + ki dt e with the new kp from then on
+    name = [e for e in events(wb) if e["command"] == "record"][-1]
+    log = read_log(sorted(wb.session_dir.glob("rec-*.csv"))[-1])
+    k_apply = ev["applied_at"]
+    assert _kp_fit(log, 0, k_apply) == pytest.approx(KP, abs=1e-6)
+    assert _kp_fit(log, k_apply, 10**9) == pytest.approx(2.5, abs=1e-6)
+    assert rec and name
+    assert jcall(wb, "/api/gains", {"kp": KP})[0] == 200
+
+
+def test_recording_is_listed_and_is_a_valid_log(wb, page):
+    page.goto(wb.url)
+    page.wait_for_selector("#rec-toggle", timeout=10000)
+    _record_on(page)
+    time.sleep(0.5)
+    _record_off(page)
+    page.wait_for_function("document.querySelectorAll('#recordings tbody tr').length > 0",
+                           timeout=10000)
+    st, listing = jcall(wb, "/api/recordings")
+    newest = listing["recordings"][0]
+    assert page.locator("#recordings tbody tr").first.locator("a").inner_text() == newest["log"]
+    log = read_log(wb.session_dir / newest["log"])
+    assert log["t"].size == newest["samples"] > 300
+    assert np.all(np.diff(np.rint(log["t"] * 1000)) >= 1)
+    ref = table57_stats(log["y"])  # the listed Table 5.7 figures, recomputed from the file
+    for key in ("min", "max", "mean", "std"):
+        assert newest["tracking"]["y"][key] == pytest.approx(ref[key], rel=1e-9, abs=1e-12)
+    ref_e = table57_stats(np.abs(log["r"] - log["y"]))
+    assert newest["tracking"]["abs_e"]["mean"] == pytest.approx(ref_e["mean"], rel=1e-9)
+    status, body = call(wb, "/recordings/" + newest["log"])
+    assert status == 200 and body == (wb.session_dir / newest["log"]).read_bytes()
+    assert call(wb, "/recordings/" + newest["log"], token=None)[0] == 401
+    assert call(wb, "/recordings/..%2Fevents.jsonl")[0] == 404
+
+
+def test_estop_drives_the_valve_safe_within_one_period(wb, page):
+    page.goto(wb.url)
+    page.wait_for_selector("#estop", timeout=10000)
+    assert jcall(wb, "/api/setpoint", {"r": 5.5})[0] == 200
+    _record_on(page)
+    time.sleep(0.3)
+    page.click("#estop")
+    page.wait_for_function("window.__wb.state && window.__wb.state.mode === 'estop'",
+                           timeout=10000)
+    # latched: a set-point does not release it
+    assert jcall(wb, "/api/setpoint", {"r": 6.0})[0] == 200
+    time.sleep(0.3)
+    assert state(wb)["mode"] == "estop"
+    _record_off(page)
+    ev = [e for e in events(wb) if e["command"] == "estop" and e["error"] is None][-1]
+    assert ev["applied_at"] - ev["arrived_tick"] <= 2
+    log = read_log(sorted(wb.session_dir.glob("rec-*.csv"))[-1])
+    k = np.rint(log["t"] * 1000).astype(int)
+    after = k >= ev["applied_at"]
+    assert after.sum() > 100 and np.all(log["v"][after] == 5.0)
+    assert np.all(log["estop"][after] == 1.0)
+    assert np.any(log["v"][~after] != 5.0)
+    page.click("#reset")
+    page.wait_for_function("window.__wb.state && window.__wb.state.mode === 'hold'",
+                           timeout=10000)
+
+
+def test_controller_swap_is_bumpless(wb, page):
+    page.goto(wb.url)
+    page.wait_for_function("document.querySelectorAll('#ctrl-file option').length >= 2",
+                           timeout=10000)
+    assert jcall(wb, "/api/setpoint", {"r": 6.5})[0] == 200
+    _record_on(page)
+    time.sleep(0.3)  # the piston is moving: u is far from zero
+    page.select_option("#ctrl-file", "pid2.json")
+    page.click("#ctrl-load")
+    page.wait_for_function("window.__wb.state && window.__wb.state.controller.kp === 3.0",
+                           timeout=10000)
+    time.sleep(0.2)
+    _record_off(page)
+    ev = [e for e in events(wb) if e["command"] == "controller" and e["error"] is None][-1]
+    log = read_log(sorted(wb.session_dir.glob("rec-*.csv"))[-1])
+    k = np.rint(log["t"] * 1000).astype(int)
+    i = int(np.flatnonzero(k == ev["applied_at"])[0])
+    e = log["r"] - log["y"]
+    step = abs(log["u"][i] - log["u"][i - 1])
+    # no step beyond the new controller's own action on the change of the error
+    bound = 3.0 * abs(e[i] - e[i - 1]) + KI * 1e-3 * abs(e[i]) + 1e-9
+    assert abs(log["u"][i - 1]) > 0.05
+    assert step <= bound, (step, bound)
