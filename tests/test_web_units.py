@@ -148,3 +148,34 @@ def test_setpoint_profile_record_checks(tmp_path):
                                                          "format"), ({}, "missing")]:
         with pytest.raises(ValueError, match=msg):
             V.check_record(body)
+
+
+def test_cli_names_the_web_extra_when_it_is_missing(monkeypatch, capsys, tmp_path):
+    import importlib.util
+
+    from servotune.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "aiohttp" else real(name, *a))
+    assert main(["workbench", "--controller", str(tmp_path / "pid.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "servotune[web]" in err and "aiohttp" in err
+
+
+def test_cli_bad_arguments_are_one_line_exit_2(capsys, tmp_path):
+    from servotune.cli import main
+
+    for argv, msg in [(["--dir", str(tmp_path / "nope")], "--dir"),
+                      (["--position", "20"], "--position"),
+                      (["--port", "70000"], "--port")]:
+        assert main(["workbench", "--controller", str(tmp_path / "pid.json"), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and msg in err
+    from servotune.web.session import parse_scope
+
+    assert parse_scope("8800") == ("127.0.0.1", 8800)
+    assert parse_scope("0.0.0.0:0") == ("0.0.0.0", 0)
+    assert parse_scope("[::1]:9000") == ("::1", 9000)
+    with pytest.raises(ValueError, match="--scope"):
+        parse_scope("host:port")

@@ -12,8 +12,8 @@ import urllib.request
 import numpy as np
 import pytest
 
-from servotune.controllers.pid import PID
 from servotune.controllers.base import save_controller
+from servotune.controllers.pid import PID
 from servotune.hil.io import open_backend
 from servotune.hil.log import read_log, table57_stats
 

@@ -65,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="after the run, simulate it off-line on PLANT (virtual or a plant "
                    "JSON) and print Table 5.7 side by side")
     r.add_argument("--plot", metavar="PNG", help="write a figure of the run")
+    r.add_argument("--scope", metavar="[HOST:]PORT", default=None,
+                   help="live page of the run (scope, gains, E-stop) at http://HOST:PORT "
+                        "(default host 127.0.0.1; needs servotune[web])")
     st = r.add_mutually_exclusive_group()
     st.add_argument("--status", dest="status", action="store_true", default=None,
                     help="live status line (default: when stderr is a terminal)")
@@ -207,10 +210,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         # "--realtime: SCHED_FIFO not granted ..." as one line, when it happens
         warnings.showwarning = _one_line_warning
-        result = run(controller, io, reference, rate_hz=rate, duration=duration,
-                     safety=safety, log=args.log, online_ident=ident,
-                     disturbance=args.disturbance, realtime_mode=args.realtime,
-                     status=_status_printer(sys.stderr) if show else None, info=info)
+        page = None
+        if args.scope:  # the live page: its observers and command channel join the run
+            from servotune.web.session import open_scope
+
+            page = open_scope(args.scope, controller, rate_hz=rate, backend=io, safety=safety)
+        try:
+            result = run(controller, io, reference, rate_hz=rate, duration=duration,
+                         safety=safety, log=args.log, online_ident=ident,
+                         disturbance=args.disturbance, realtime_mode=args.realtime,
+                         status=_status_printer(sys.stderr) if show else None, info=info,
+                         **({"observers": page.observers, "commands": page.channel}
+                            if page else {}))
+        finally:
+            if page is not None:
+                page.close()
     if show and sys.stderr.isatty():
         sys.stderr.write("\n")
     print(result.summary())

@@ -53,20 +53,12 @@ def cmd_workbench(args: argparse.Namespace) -> int:
     require_web()  # before anything else: the message names the extra
     from servotune._checks import check_finite_float, check_positive_float, check_positive_int
     from servotune.commands.hil import _check_gains, _check_one_output, _parse_calibration
-    from servotune.controllers.base import load_controller
-    from servotune.hil.io import open_backend, parse_spec
-    from servotune.hil.runner import EXIT_CODES
     from servotune.hil.safety import SafetyConfig
-    from servotune.web.session import WorkbenchSession
 
+    # the cheap checks first: loading a controller imports the control libraries
     session_dir = Path(args.dir)
     if not session_dir.is_dir():
         raise ValueError(f"--dir: {session_dir} is not a directory")
-    controller = load_controller(args.controller)
-    _check_gains(controller, args.controller)
-    _check_one_output(controller, args.controller)
-    rate = (check_positive_float("--rate", args.rate) if args.rate is not None
-            else 1.0 / controller.dt)
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: expected 0 to 65535, got {args.port}")
     check_positive_int("--seed", args.seed, minimum=0)
@@ -75,17 +67,27 @@ def cmd_workbench(args: argparse.Namespace) -> int:
         from servotune._checks import read_json_file
 
         safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
+    pos = check_finite_float("--position", args.position)
+    if (safety.y_min is not None and pos < safety.y_min) or \
+            (safety.y_max is not None and pos > safety.y_max):
+        raise ValueError(f"--position: {pos:g} cm is outside the soft limits "
+                         f"[{safety.y_min:g}, {safety.y_max:g}]")
+    from servotune.controllers.base import load_controller
+    from servotune.hil.io import open_backend, parse_spec
+    from servotune.hil.runner import EXIT_CODES
+    from servotune.web.session import WorkbenchSession
+
+    controller = load_controller(args.controller)
+    _check_gains(controller, args.controller)
+    _check_one_output(controller, args.controller)
+    rate = (check_positive_float("--rate", args.rate) if args.rate is not None
+            else 1.0 / controller.dt)
     kind, _ = parse_spec(args.rig)
     kw: dict = {}
     reference = None  # hold the first measured position
     if kind == "virtual":
         if args.calibration:
             raise ValueError("--calibration: the virtual rig has its own (RIG_CALIBRATION)")
-        pos = check_finite_float("--position", args.position)
-        if (safety.y_min is not None and pos < safety.y_min) or \
-                (safety.y_max is not None and pos > safety.y_max):
-            raise ValueError(f"--position: {pos:g} cm is outside the soft limits "
-                             f"[{safety.y_min:g}, {safety.y_max:g}]")
         kw = {"seed": args.seed, "mode": "realtime", "position": pos / 100.0}
         reference = pos
     else:

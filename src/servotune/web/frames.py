@@ -123,6 +123,7 @@ class FrameBuilder:
             "last_k": int(done[-1, _K]),
             "last_t": float(done[-1, _T]),
             "wall": float(done[-1, _WALL]),
+            "wall_first": float(done[0, _WALL]),
             "mode": int(done[-1, _MODE]) if math.isfinite(done[-1, _MODE]) else None,
             "held": int(np.nansum(done[:, _HELD])),
             "lateness_max": float(np.nanmax(late)) if np.isfinite(late).any() else None,

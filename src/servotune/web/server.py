@@ -20,6 +20,7 @@ import hmac
 import importlib.resources
 import itertools
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -92,11 +93,12 @@ class LoopLink:
         fut = asyncio.get_running_loop().create_future()
         self._waiting[rid] = fut
         try:
-            self.writer.write(json.dumps({"id": rid, "kind": kind, "body": body}).encode()
+            self.writer.write(json.dumps({"id": rid, "kind": kind, "body": body,
+                                          "received": time.time()}).encode()
                               + b"\n")
             await self.writer.drain()
             return await asyncio.wait_for(fut, REPLY_TIMEOUT)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return 504, "the loop did not answer in time"
         except (ConnectionError, RuntimeError):
             return 503, "the loop process is gone"

@@ -6,15 +6,15 @@
   ring the web process reads (bounded, drop-oldest, never blocks);
 - a :class:`Recorder` observer that writes a log (CSV or Parquet) while a recording is on,
   with the seed 001 Table 5.7 statistics kept as running sums (no re-reading of the file);
-- a bridge thread that takes the web process's requests from a queue, checks them
+- a bridge thread that takes the web process's requests from its socket, checks them
   (:mod:`servotune.web.validate`), turns valid ones into engine commands
   (``CommandChannel.put``, applied at a tick boundary) and answers. It blocks only on the
-  queue, outside the tick's path.
+  socket, outside the tick's path.
 
 The web process (``python -m servotune.web.server``) is a fresh interpreter with its own
 lock, so the page's traffic costs the loop nothing but the ring stores; it talks to the
-bridge over a socket pair (JSON lines). If it dies, the loop goes on (a warning says so); Ctrl-C stops the loop as in
-``hil run`` (safe state, logs flushed) and then the web process.
+bridge over a socket pair (JSON lines). If it dies, the loop goes on (a warning says so);
+Ctrl-C stops the loop as in ``hil run`` (safe state, logs flushed), then the web process.
 """
 
 from __future__ import annotations
@@ -34,7 +34,19 @@ from typing import Any
 import numpy as np
 
 from servotune.web import validate as V
-from servotune.web.ring import _K, _LATE, _MODE, _R, _T, _U, _Y, MODE_NAMES, Publisher, SampleRing
+from servotune.web.ring import (
+    _K,
+    _LATE,
+    _MODE,
+    _R,
+    _T,
+    _U,
+    _WALL,
+    _Y,
+    MODE_NAMES,
+    Publisher,
+    SampleRing,
+)
 
 __all__ = ["LivePage", "WorkbenchSession", "Recorder", "LOCAL_HOSTS"]
 
@@ -365,7 +377,8 @@ class LivePage:
                 break
             try:
                 req = json.loads(line)
-                status, payload = self.handle(req["kind"], req.get("body"))
+                status, payload = self.handle(req["kind"], req.get("body"),
+                                              received=req.get("received"))
             except Exception as e:  # a bug here must not take the bridge down
                 req = req if isinstance(req, dict) else {}
                 status, payload = 500, f"{type(e).__name__}: {e}"
@@ -421,14 +434,19 @@ class LivePage:
         })
         return _finite(out)
 
-    def handle(self, kind: str, body: Any) -> tuple[int, Any]:
-        """One API request -> ``(HTTP status, payload)``; 400 with the reason when refused."""
+    def handle(self, kind: str, body: Any, received: float | None = None
+               ) -> tuple[int, Any]:
+        """One API request -> ``(HTTP status, payload)``; 400 with the reason when refused.
+
+        ``received`` is the web server's wall-clock time of the request's arrival; the
+        events log records it as the newest tick written before then (``arrived_tick``).
+        """
         if kind == "state":
             return 200, self.state()
         if self.mode == "scope" and kind not in SCOPE_COMMANDS:
             return 400, (f"/api/{kind} is not available in `hil run --scope` (its profile and "
                          f"log are fixed): use `servotune workbench`")
-        arrived = self._tick_now()
+        arrived = self._tick_at(received) if received is not None else self._tick_now()
         try:
             if kind == "record":
                 return 200, self._record(body)
@@ -455,6 +473,17 @@ class LivePage:
         """Index of the newest executed tick (the arrival time of a command)."""
         n = self.ring.written
         return int(self.ring.rows[(n - 1) % self.ring.capacity][_K]) if n else None
+
+    def _tick_at(self, wall: float) -> int | None:
+        """The newest tick written at or before wall-clock time ``wall`` (from the ring)."""
+        ring = self.ring
+        n = ring.written
+        if n == 0:
+            return None
+        m = min(n, ring.capacity, 4 * int(self.rate_hz))
+        rows = ring.rows[np.arange(n - m, n) % ring.capacity]
+        i = int(np.searchsorted(rows[:, _WALL], wall, side="right")) - 1
+        return int(rows[max(i, 0), _K])
 
     def _command(self, kind: str, body: Any) -> Any:
         eng = self.eng
@@ -643,3 +672,41 @@ class WorkbenchSession(LivePage):
     def run(self, duration: float | None = None) -> Any:
         """Run the engine (blocking; open-ended by default); returns its result."""
         return self.engine.run(duration=duration)
+
+
+def parse_scope(spec: str) -> tuple[str, int]:
+    """``--scope [HOST:]PORT`` -> ``(host, port)``; host defaults to 127.0.0.1."""
+    text = str(spec).strip()
+    host, sep, port_s = text.rpartition(":")
+    if not sep:
+        host, port_s = "127.0.0.1", text
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        port = int(port_s)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise ValueError(f"--scope: expected [HOST:]PORT with PORT 0-65535, got {spec!r}")
+    return host, port
+
+
+def open_scope(spec: str, controller: Any, *, rate_hz: float, backend: Any = None,
+               safety: Any = None) -> LivePage:
+    """The live page of a ``hil run`` (gains, E-stop and reset only), started.
+
+    Prints ``scope: http://HOST:PORT/?token=TOKEN`` on stderr; hand ``page.observers`` and
+    ``page.channel`` to the run, and ``page.close()`` afterwards.
+    """
+    from servotune.web import require_web
+
+    require_web()
+    host, port = parse_scope(spec)
+    page = LivePage(controller, rate_hz=rate_hz, backend=backend, safety=safety,
+                    mode="scope", host=host, port=port)
+    try:
+        url = page.start_web()
+    except BaseException:
+        page.close()
+        raise
+    print(f"scope: {url}", file=sys.stderr, flush=True)
+    return page

@@ -5,7 +5,8 @@
   const token = new URLSearchParams(location.search).get("token") || "";
   const $ = (id) => document.getElementById(id);
   const KEEP_S = 130;             // seconds of decimated data kept for the largest window
-  const wb = window.__wb = {frames: 0, redraws: 0, latencies: [], lost: 0, state: null,
+  const wb = window.__wb = {frames: 0, redraws: 0, latencies: [], latOldest: [], lost: 0,
+                            state: null,
                             lastError: ""};
 
   // ---------------------------------------------------------------- API
@@ -61,9 +62,11 @@
     wb.frames++;
     wb.lost += f.lost;
     wb.lastFrame = {last_k: f.last_k, last_t: f.last_t, mode: f.mode};
-    const lat = Date.now() / 1000 - f.wall;
-    wb.latencies.push(lat);
-    if (wb.latencies.length > 5000) wb.latencies.splice(0, 1000);
+    // sample-to-page latency of the newest and of the oldest sample in the frame
+    const now = Date.now() / 1000;
+    wb.latencies.push(now - f.wall);
+    wb.latOldest.push(now - f.wall_first);
+    if (wb.latencies.length > 5000) { wb.latencies.splice(0, 1000); wb.latOldest.splice(0, 1000); }
     dirty = true;
   }
 

@@ -1,0 +1,313 @@
+"""Benchmark of the live workbench (not a test): what the page costs the loop, and how fast
+the page and the commands are.
+
+1. Loop timing, side by side: ``hil run`` on the virtual rig in real time at 1 kHz (speed
+   profile, CSV log), without and with ``--scope`` and one chromium page open on it,
+   alternating the order over ``--pairs`` pairs. Compared: lateness p99 and work per tick
+   p50 (goal: within +10 %), deadline misses (goal: within +0.1 percentage points).
+2. A ``servotune workbench`` session (subprocess) with one page open:
+   - sample-to-frame latency: the page notes ``Date.now()`` at each frame against the wall
+     time the loop wrote the frame's newest (and oldest) sample (goal: p95 <= 100 ms);
+   - command effect: gain changes and E-stops through the API; ``events.jsonl`` has the
+     tick of arrival at the web server and the tick the command was applied at (goal:
+     <= 2 periods);
+   - memory: resident memory of the loop and the web process and the page's JS heap
+     (Chromium DevTools protocol, after a forced GC) every 10 s for ``--minutes``
+     (goal: flat within +-5 %: last minute vs. first minute after a 30 s warm-up), with a
+     speed profile restarted every 12 s so the page has something to draw.
+   The session ends with SIGINT (Ctrl-C) and must exit 130 with its log closed.
+
+    python bench/bench_workbench.py                      # 3 pairs x 20 s, 3 min session
+    python bench/bench_workbench.py --minutes 30         # the 30-minute memory run
+Writes bench/results/bench_workbench.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGE = os.sysconf("SC_PAGE_SIZE")
+PID_JSON = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.001,
+            "umin": -5, "umax": 5}
+# overruns and link losses are counted, not stopping the run: a loaded machine is measured
+SAFETY = {"max_missed": 1000000, "frozen_time": 0}
+
+
+def env() -> dict:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src")] + [p for p in
+                                       e.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return e
+
+
+def servotune(*args: str) -> list[str]:
+    return [sys.executable, "-c", "import sys; from servotune.cli import main; "
+            "sys.exit(main())", *args]
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/statm") as fh:
+        return int(fh.read().split()[1]) * PAGE / 2**20
+
+
+def web_child(pid: int) -> int | None:
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == pid and b"servotune.web.server" in cmd:
+            return int(d)
+    return None
+
+
+def wait_line(proc: subprocess.Popen, pattern: str, timeout: float = 60.0) -> str:
+    """Read the child's stderr until a line matches (the address line)."""
+    deadline = time.monotonic() + timeout
+    rx = re.compile(pattern)
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            raise RuntimeError(f"process exited before printing {pattern!r}")
+        m = rx.search(line)
+        if m:
+            return m.group(1)
+    raise RuntimeError(f"no {pattern!r} within {timeout} s")
+
+
+def pct(a, q) -> float:
+    a = np.asarray(a, dtype=float)
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+# ------------------------------------------------------------------------------- timing
+
+def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser) -> dict:
+    log = tmp / f"{tag}.csv"
+    args = ["hil", "run", "--rig", "virtual", "--controller", str(tmp / "pid.json"),
+            "--profile", "speed", "--duration", str(duration), "--log", str(log),
+            "--safety", str(tmp / "safety.json"), "--no-status"]
+    if scope:
+        args += ["--scope", "0"]
+    proc = subprocess.Popen(servotune(*args), env=env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    page = None
+    frames = 0
+    try:
+        if scope:
+            url = wait_line(proc, r"scope: (\S+)")
+            page = browser.new_page()
+            page.goto(url)
+        proc.wait(duration + 120)
+        if page is not None:
+            frames = page.evaluate("window.__wb.frames")
+    finally:
+        if page is not None:
+            page.close()
+        if proc.poll() is None:
+            proc.kill()
+    if proc.returncode != 0:
+        raise RuntimeError(f"hil run {tag} exited {proc.returncode}: {proc.stderr.read()}")
+    s = json.loads((tmp / f"{tag}.summary.json").read_text())
+    return {"lateness_p99_us": s["lateness_us"]["p99"], "lateness_p50_us":
+            s["lateness_us"]["p50"], "work_p50_us": s["work_us"]["p50"],
+            "work_p99_us": s["work_us"]["p99"], "miss_pct": 100 * s["miss_fraction"],
+            "samples": s["samples"], "frames_seen": frames}
+
+
+def timing(tmp: Path, browser, pairs: int, duration: float) -> dict:
+    rows = {"without": [], "with": []}
+    for i in range(pairs):
+        order = (False, True) if i % 2 == 0 else (True, False)
+        for scope in order:
+            key = "with" if scope else "without"
+            r = one_run(tmp, f"t{i}-{key}", duration, scope, browser)
+            rows[key].append(r)
+            print(f"  pair {i} {key:7s} scope: late p99 {r['lateness_p99_us']:7.1f} us  work "
+                  f"p50 {r['work_p50_us']:6.1f} us  misses {r['miss_pct']:.3f} %"
+                  + (f"  frames {r['frames_seen']}" if scope else ""), flush=True)
+    med = {k: {m: float(np.median([r[m] for r in v])) for m in v[0]} for k, v in rows.items()}
+    a, b = med["without"], med["with"]
+    out = {"runs": rows, "median": med,
+           "lateness_p99_ratio": b["lateness_p99_us"] / a["lateness_p99_us"],
+           "work_p50_ratio": b["work_p50_us"] / a["work_p50_us"],
+           "miss_pp_delta": b["miss_pct"] - a["miss_pct"]}
+    out["pass"] = bool(out["lateness_p99_ratio"] <= 1.10 and out["work_p50_ratio"] <= 1.10
+                       and out["miss_pp_delta"] <= 0.1)
+    return out
+
+
+# ------------------------------------------------------------------------------ session
+
+class Api:
+    def __init__(self, url: str) -> None:
+        self.base, self.token = url.split("/?token=")
+
+    def post(self, path: str, body: dict) -> dict:
+        req = urllib.request.Request(self.base + path, data=json.dumps(body).encode(),
+                                     headers={"Authorization": "Bearer " + self.token})
+        with urllib.request.urlopen(req, timeout=10) as f:
+            return json.loads(f.read())
+
+
+def session(tmp: Path, browser, minutes: float) -> dict:
+    sdir = tmp / "session"
+    sdir.mkdir()
+    (sdir / "pid.json").write_text(json.dumps(PID_JSON))
+    proc = subprocess.Popen(servotune("workbench", "--rig", "virtual", "--controller",
+                                      str(sdir / "pid.json"), "--dir", str(sdir), "--port",
+                                      "0"), env=env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    out: dict = {}
+    page = None
+    try:
+        url = wait_line(proc, r"workbench: (\S+)")
+        api = Api(url)
+        web_pid = web_child(proc.pid)
+        page = browser.new_page()
+        page.goto(url)
+        cdp = page.context.new_cdp_session(page)
+        page.wait_for_function("window.__wb.frames > 20", timeout=30000)
+        api.post("/api/record", {"on": True, "format": "csv"})
+        # commands: gain changes and E-stop / reset pairs, arrival -> applied ticks
+        for i in range(20):
+            api.post("/api/gains", {"kp": 1.5 if i % 2 else 1.6})
+            time.sleep(0.05)
+        for _ in range(5):
+            api.post("/api/estop", {})
+            time.sleep(0.1)
+            api.post("/api/reset", {})
+            time.sleep(0.2)
+        api.post("/api/record", {"on": False})
+        ev = [json.loads(x) for x in (sdir / "events.jsonl").read_text().splitlines()]
+        eff = {k: [e["applied_at"] - e["arrived_tick"] for e in ev
+                   if e["command"] == k and e["error"] is None and e["applied_at"] is not None]
+               for k in ("gains", "estop")}
+        out["command_effect_periods"] = {k: {"n": len(v), "max": int(max(v)),
+                                             "p95": pct(v, 95), "values": v}
+                                         for k, v in eff.items()}
+        # latency and memory while a speed profile plays again and again
+        page.evaluate("window.__wb.latencies = []; window.__wb.latOldest = []")
+        samples = []
+        t0 = time.monotonic()
+        next_profile = 0.0
+        while time.monotonic() - t0 < minutes * 60:
+            el = time.monotonic() - t0
+            if el >= next_profile:
+                api.post("/api/profile", {"name": "speed", "duration": 10})
+                next_profile += 12.0
+            if not samples or el - samples[-1]["t"] >= 10:
+                cdp.send("HeapProfiler.collectGarbage")
+                heap = cdp.send("Runtime.getHeapUsage")["usedSize"] / 2**20
+                samples.append({"t": el, "loop_mb": rss_mb(proc.pid),
+                                "web_mb": rss_mb(web_pid) if web_pid else float("nan"),
+                                "js_heap_mb": heap})
+                print(f"  {el:6.0f} s  loop {samples[-1]['loop_mb']:6.1f} MB  web "
+                      f"{samples[-1]['web_mb']:6.1f} MB  JS heap {heap:6.2f} MB", flush=True)
+            time.sleep(1.0)
+        lat = page.evaluate("window.__wb.latencies")
+        lat_old = page.evaluate("window.__wb.latOldest")
+        out["latency_ms"] = {"newest_sample": {"p50": 1e3 * pct(lat, 50),
+                                               "p95": 1e3 * pct(lat, 95),
+                                               "max": 1e3 * float(np.max(lat))},
+                             "oldest_sample": {"p50": 1e3 * pct(lat_old, 50),
+                                               "p95": 1e3 * pct(lat_old, 95),
+                                               "max": 1e3 * float(np.max(lat_old))},
+                             "frames": len(lat)}
+        warm = [s for s in samples if s["t"] >= 30] or samples
+        n = max(1, min(6, len(warm) // 3))
+
+        def drift(key):
+            a = np.mean([s[key] for s in warm[:n]])
+            b = np.mean([s[key] for s in warm[-n:]])
+            return 100 * (b - a) / a
+
+        out["memory"] = {"minutes": minutes, "samples": samples,
+                         "drift_pct": {k: float(drift(k)) for k in
+                                       ("loop_mb", "web_mb", "js_heap_mb")}}
+        st = json.loads(urllib.request.urlopen(urllib.request.Request(
+            api.base + "/api/state", headers={"Authorization": "Bearer " + api.token}),
+            timeout=10).read())
+        out["loop_state"] = {k: st[k] for k in ("ticks", "missed", "lateness_p99_us")}
+    finally:
+        if page is not None:
+            page.close()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    out["ctrl_c_exit_code"] = proc.returncode
+    out["ctrl_c_output"] = proc.stdout.read().strip()
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--minutes", type=float, default=3.0)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_workbench.json"))
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT / "tests"))
+    from playwright.sync_api import sync_playwright
+
+    from conftest import CHROMIUM_ARGS, chromium_path  # the test suite's chromium setup
+
+    result: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}}
+    with tempfile.TemporaryDirectory(prefix="bench-workbench-") as td, sync_playwright() as pw:
+        tmp = Path(td)
+        (tmp / "pid.json").write_text(json.dumps(PID_JSON))
+        (tmp / "safety.json").write_text(json.dumps(SAFETY))
+        browser = pw.chromium.launch_persistent_context(
+            str(tmp / "profile"), executable_path=chromium_path(), args=CHROMIUM_ARGS,
+            headless=True)
+        try:
+            print(f"loop timing, {args.pairs} pairs x {args.duration:g} s (virtual rig, 1 kHz)")
+            result["timing"] = timing(tmp, browser, args.pairs, args.duration)
+            t = result["timing"]
+            print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
+                  f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp -> "
+                  f"{'PASS' if t['pass'] else 'FAIL'}")
+            print(f"workbench session, {args.minutes:g} min with one page open")
+            result["session"] = session(tmp, browser, args.minutes)
+        finally:
+            browser.close()
+    s = result["session"]
+    lat = s["latency_ms"]
+    print(f"  sample -> page latency p95 {lat['newest_sample']['p95']:.1f} ms (newest sample "
+          f"of a frame), {lat['oldest_sample']['p95']:.1f} ms (oldest); goal <= 100 ms")
+    for k, v in s["command_effect_periods"].items():
+        print(f"  {k}: applied {v['max']} periods after arrival at most (p95 {v['p95']:.1f}, "
+              f"n {v['n']}); goal <= 2")
+    d = s["memory"]["drift_pct"]
+    print(f"  memory drift over {args.minutes:g} min: loop {d['loop_mb']:+.2f} %, web "
+          f"{d['web_mb']:+.2f} %, JS heap {d['js_heap_mb']:+.2f} %; goal +-5 %")
+    print(f"  Ctrl-C: exit {s['ctrl_c_exit_code']} ({s['ctrl_c_output'].splitlines()[-1:]})")
+    result["machine"]["load_avg_end"] = os.getloadavg()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
