@@ -14,6 +14,7 @@ import pytest
 
 from servotune.cli import main
 from servotune.hil.log import read_log
+from servotune.hil.runner import read_log_columns
 
 
 @pytest.fixture
@@ -43,7 +44,10 @@ def test_hil_run_fast_writes_log_summary_and_rls_model(tmp_path, pid_json, capsy
     assert "HIL run: completed" in out and "Table 5.7" in out
     assert "agreement: max |y_run - y_sim| = 0," in out  # lockstep run = simulation
     cols = read_log(log)
-    assert cols["t"].size == 3001 and cols["t"][-1] == pytest.approx(3.0)
+    # 3001 ticks, then the final safe-state write (marked in the "safe" column)
+    assert cols["t"].size == 3002 and cols["t"][-2] == pytest.approx(3.0)
+    assert cols["safe"][-1] == 1 and cols["v"][-1] == 5.0 and not cols["safe"][:-1].any()
+    cols = {k: v[:-1] for k, v in cols.items()}
     assert np.all(cols["d"][cols["t"] >= 2.0] == 0.5)
     s = json.loads((tmp_path / "run.summary.json").read_text())
     assert s["exit_code"] == 0 and s["profile"] == "speed" and s["rig_seed"] == 2
@@ -145,7 +149,7 @@ def test_sigint_to_a_running_process_goes_safe_and_writes_summary(tmp_path, pid_
     assert "interrupt" in err
     s = json.loads((tmp_path / "sig.summary.json").read_text())
     assert s["exit_reason"] == "interrupt" and s["fault"]["name"] == "interrupt"
-    assert read_log(log)["t"].size == s["samples"]
+    assert read_log(log)["t"].size == s["samples"] + 1  # + the safe-state row
 
 
 def test_hil_run_on_an_ni_card_through_a_fake_task(tmp_path, pid_json, capsys, monkeypatch):
@@ -235,7 +239,7 @@ def test_reference_from_a_csv_file(tmp_path, pid_json, capsys):
     rc = main(["hil", "run", "--fast", "--controller", str(pid_json), "--reference", str(ref),
                "--log", str(tmp_path / "ref_run.csv"), "--no-status"])
     assert rc == 0, capsys.readouterr().err
-    cols = read_log(tmp_path / "ref_run.csv")
+    cols = read_log_columns(tmp_path / "ref_run.csv")  # the ticks, not the safe-state row
     assert cols["t"].size == 1001  # interpolated onto the 1 kHz grid, duration from the file
     np.testing.assert_allclose(cols["r"], np.interp(cols["t"], t, r))
     s = json.loads((tmp_path / "ref_run.summary.json").read_text())

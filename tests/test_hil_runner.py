@@ -83,8 +83,11 @@ def test_lockstep_loop_matches_closed_form_with_disturbance_and_clamp(tmp_path):
     assert res.clamped > 0 and res.v.max() == 10.0
     assert np.all(res.d[res.t >= 0.6] == -0.8) and np.all(res.d[res.t < 0.599] == 0.0)
     log = read_log(tmp_path / "p.csv")
-    assert list(log) == ["t", "r", "y", "u", "v", "d", "lateness_us"]
-    np.testing.assert_allclose(log["y"], res.y, rtol=1e-9)
+    assert list(log) == ["t", "r", "y", "u", "v", "d", "lateness_us", "safe"]
+    # one row per tick, then the final safe-state write (marked, valve at its centre)
+    assert log["safe"].size == n + 1 and np.all(log["safe"][:-1] == 0) and log["safe"][-1] == 1
+    assert log["v"][-1] == 5.0 and log["t"][-1] == pytest.approx(n * DT)
+    np.testing.assert_allclose(log["y"][:-1], res.y, rtol=1e-9)
     summary = json.loads((tmp_path / "p.summary.json").read_text())
     assert summary["samples"] == n and summary["exit_reason"] == "completed"
     assert summary["fault"] is None and summary["clamped_ticks"] == res.clamped

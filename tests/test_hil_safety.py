@@ -120,7 +120,10 @@ def _assert_safe_exit(io, res, name, tmp_path=None):
         assert s["fault"]["name"] == name and s["exit_code"] == 3
         assert s["fault"]["time"] == pytest.approx(res.fault.time)
         log = read_log(tmp_path / "run.csv")
-        assert log["t"].size == res.samples  # everything up to the fault was flushed
+        # everything up to the fault was flushed, then the safe-state write (marked)
+        assert log["t"].size == res.samples + 1 and np.all(log["safe"][:-1] == 0)
+        assert log["safe"][-1] == 1 and log["v"][-1] == 5.0
+        assert log["t"][-1] == pytest.approx(res.fault.time)
 
 
 def test_sensor_nan_fires_and_stops_before_any_write(tmp_path):
@@ -255,7 +258,8 @@ def test_signals_go_safe_flush_log_and_write_summary(tmp_path, sig, reason, code
     assert io.calls[-2:] == [("safe",), ("close",)]
     s = json.loads((tmp_path / "run.summary.json").read_text())
     assert s["exit_reason"] == reason and s["exit_code"] == code
-    assert read_log(tmp_path / "run.csv")["t"].size == 251
+    log = read_log(tmp_path / "run.csv")
+    assert log["t"].size == 252 and log["safe"][-1] == 1 and log["v"][-1] == 5.0
 
 
 def test_keyboard_interrupt_without_handlers():
@@ -295,7 +299,8 @@ def test_output_is_clamped_to_valve_range():
 
 def test_every_fault_name_is_exercised_above():
     tested = {"link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
-              "sensor_frozen", "controller", "interrupt", "terminate", "backend"}
+              "sensor_frozen", "controller", "interrupt", "terminate", "backend",
+              "log"}  # "log": tests/test_hil_engine.py (a full disk)
     assert set(FAULT_NAMES) == tested
 
 

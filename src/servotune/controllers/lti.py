@@ -166,6 +166,22 @@ class LTIController:
             u = self.D @ e
         return float(u[0]) if self.n_outputs == 1 else u
 
+    def bumpless_init(self, r: ArrayLike, y: ArrayLike, u: float) -> None:
+        """Take over a running loop: choose the state so that ``C x + D e = u`` now.
+
+        ``x`` is the least-squares (minimum-norm) solution, exact whenever ``u - D e`` is in
+        the range of ``C`` (a PI's integrator state, for example); a controller without
+        states cannot be initialised and only its ``D e`` acts.
+        """
+        if not self.n_states:
+            return
+        e = self._sign * (np.asarray(r, dtype=float).reshape(-1)
+                          - np.asarray(y, dtype=float).reshape(-1))
+        if e.size != self.n_inputs:
+            e = np.full(self.n_inputs, e[0])
+        target = np.full(self.n_outputs, float(u)) - self.D @ e
+        self.x = np.linalg.lstsq(self.C, target, rcond=None)[0]
+
     # -- files -------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """``{"type": "lti", "A", "B", "C", "D", "dt", "feedback", "method"}`` (discrete)."""

@@ -192,6 +192,34 @@ class PID:
         self.kp, self.ki, self.kd = kp, ki, kd
         self._last = (ep, p_new, d_new)
 
+    def bumpless_init(self, r: float, y: float, u: float) -> None:
+        """Take over a running loop: the next ``step`` continues the command ``u``.
+
+        The integrator is set to ``u - P - bias`` at ``(r, y)``, the derivative filter to
+        rest with no kick (its previous input is this one), so a first step at the same
+        ``(r, y)`` returns ``u`` (within the output limits) and a new sample changes it by
+        the proportional, integral and derivative action on the change only.
+
+        Parameters
+        ----------
+        r, y : float
+            Reference and measurement of the tick before the takeover.
+        u : float
+            The command that was applied (volts of deviation).
+        """
+        r, y, u = float(r), float(y), float(u)
+        if self.umax is not None:
+            u = min(u, self.umax)
+        if self.umin is not None:
+            u = max(u, self.umin)
+        ep = self.b * r - y
+        p = self.kp * ep
+        self.d_state = 0.0
+        self._ed_prev = self.c * r - y
+        # the integral of the next step adds ki dt e: take it out so u continues exactly
+        self.i_state = u - p - self.bias - self.ki * self.dt * (r - y)
+        self._last = (ep, p, 0.0)
+
     # -- forms -------------------------------------------------------------------------
     @classmethod
     def from_standard(cls, kc: float, ti: float | None, td: float = 0.0, **kw: Any) -> PID:
@@ -372,6 +400,40 @@ class CascadePID:
             self._y_prev = pos
         vref = self.outer.step(float(r), pos)
         return self.inner.step(vref, vel)
+
+    def bumpless_init(self, r: float, y: Any, u: float) -> None:
+        """Take over a running loop: the next ``step`` continues the command ``u``.
+
+        The derived velocity starts at rest at position ``y`` (or the measured velocity),
+        the outer PID is initialised to ask for that velocity, the inner one to continue
+        ``u`` (:meth:`PID.bumpless_init`).
+        """
+        pos, vel = self._split(y)
+        if vel is None:
+            vel = 0.0
+            self.v_state = 0.0
+            self._y_prev = pos
+        self.outer.bumpless_init(r, pos, vel)
+        self.inner.bumpless_init(vel, vel, u)
+
+    def set_gains(self, **gains: float) -> None:
+        """Change gains without a bump: ``outer_kp=...``, ``inner_ki=...`` and so on.
+
+        Raises
+        ------
+        TypeError
+            A name that is not ``outer_`` or ``inner_`` followed by ``kp``, ``ki``, ``kd``.
+        """
+        parts: dict[str, dict[str, float]] = {"outer": {}, "inner": {}}
+        for key, val in gains.items():
+            loop, _, name = key.partition("_")
+            if loop not in parts or name not in ("kp", "ki", "kd"):
+                raise TypeError(f"set_gains: unknown gain {key!r} (expected outer_kp, "
+                                "outer_ki, outer_kd, inner_kp, inner_ki, inner_kd)")
+            parts[loop][name] = check_finite_float(key, val)
+        for loop, kw in parts.items():
+            if kw:
+                getattr(self, loop).set_gains(**kw)
 
     def velocity_tf(self) -> ct.TransferFunction:
         """Discrete ``Dv(z)`` from position to the derived velocity."""

@@ -34,10 +34,7 @@ written next to it.
 from __future__ import annotations
 
 import math
-import signal
-import threading
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,24 +42,28 @@ from typing import Any
 import numpy as np
 
 from servotune._checks import check_positive_float
-from servotune.hil.clock import (
-    DEFAULT_SPIN,
-    ExternalClock,
-    RealtimeStatus,
-    SimulatedClock,
-    Ticker,
-    realtime,
+from servotune.controllers.base import Controller
+from servotune.hil.clock import DEFAULT_SPIN, RealtimeStatus
+from servotune.hil.engine import (
+    ArrayRecorder,
+    CommandChannel,
+    Engine,
+    IdentObserver,
+    LogObserver,
+    RunEnd,
+    StatusObserver,
+    choose_clock,
 )
-from servotune.hil.io.base import LinkLost
-from servotune.hil.log import LogWriter, summary_path_for, table57_stats, write_summary
-from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
+from servotune.hil.io.base import IOBackend, link_stats
+from servotune.hil.log import summary_path_for, table57_stats, write_summary
+from servotune.hil.safety import Fault, SafetyConfig
 
 __all__ = ["RunResult", "run", "run_profile", "profile_reference", "PROFILE_OPTIONS",
            "Comparison", "compare", "disturbance_signal", "reference_signal",
            "read_log_columns", "EXIT_CODES"]
 
 #: process exit code per exit reason (the CLI returns these)
-EXIT_CODES = {"completed": 0, "fault": 3, "interrupt": 130, "terminate": 143}
+EXIT_CODES = {"completed": 0, "stopped": 0, "fault": 3, "interrupt": 130, "terminate": 143}
 
 
 @dataclass(frozen=True)
@@ -325,58 +326,49 @@ def _parse_disturbance(spec: str, n: int, period: float) -> np.ndarray:
     return np.where(on, amp, 0.0)
 
 
-class _Signals:
-    """SIGINT / SIGTERM -> a flag the loop polls (main thread only; restored afterwards)."""
-
-    def __init__(self, enable: bool) -> None:
-        self.enable = enable and threading.current_thread() is threading.main_thread()
-        self.reason: str | None = None
-        self._old: dict[int, Any] = {}
-
-    def _handler(self, signum, frame) -> None:
-        self.reason = "interrupt" if signum == signal.SIGINT else "terminate"
-
-    def __enter__(self) -> _Signals:
-        if self.enable:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
+#: the clock choice of the engine, under its old name (tests and the bench import it)
+_choose_clock = choose_clock
 
 
-def _choose_clock(clock: Any, io: Any, period: float, spin: float,
-                  spin_max: float | None = None, dodge: bool = False):
-    if clock is None:
-        if getattr(io, "lockstep", False):
-            return SimulatedClock(period)
-        if getattr(io, "paces_loop", False):
-            return ExternalClock(period)
-        return Ticker(period, spin=spin, spin_max=spin_max, dodge=dodge)
-    if isinstance(clock, str):
-        if clock == "simulated":
-            return SimulatedClock(period)
-        if clock == "realtime":
-            return Ticker(period, spin=spin, spin_max=spin_max, dodge=dodge)
-        if clock == "external":
-            return ExternalClock(period)
-        raise ValueError(f"clock: expected 'realtime', 'simulated' or 'external', got {clock!r}")
-    if not (hasattr(clock, "start") and hasattr(clock, "wait")):
-        raise TypeError("clock: expected a clock object with start() and wait()")
-    return clock
+def _ticks_of(reference: Any, duration: float | None, rate_hz: float) -> int:
+    """Ticks of a finite run: from ``duration``, else one per reference sample."""
+    if duration is not None:
+        duration = check_positive_float("duration", duration)
+        n = int(round(duration * rate_hz)) + 1
+    elif isinstance(reference, str) or callable(reference) or np.ndim(reference) == 0:
+        raise ValueError("duration: required with a profile name, callable or constant "
+                         "reference")
+    elif isinstance(reference, tuple) and len(reference) == 2:
+        n = int(round(float(np.asarray(reference[0])[-1]) * rate_hz)) + 1
+    else:
+        n = int(np.asarray(reference).shape[0])
+    if n < 1:
+        raise ValueError("reference: empty")
+    if n > MAX_TICKS:
+        raise ValueError(f"duration: {n} ticks at {rate_hz:g} Hz; at most {MAX_TICKS:.0e} "
+                         "ticks in one run with per-tick arrays")
+    return n
 
 
-def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
-        duration: float | None = None, safety: SafetyConfig | dict | None = None,
-        log: str | Path | None = None, online_ident: Any = None, disturbance: Any = None,
-        clock: Any = None, realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
+#: largest finite run (its nine per-tick arrays take 72 bytes a tick: 7.2 GB here)
+MAX_TICKS = 100_000_000
+
+
+def run(controller: Controller, io: IOBackend | str, reference: Any, *,
+        rate_hz: float = 1000.0, duration: float | None = None,
+        safety: SafetyConfig | dict | None = None, log: str | Path | None = None,
+        online_ident: Any = None, disturbance: Any = None, clock: Any = None,
+        realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
         spin_max: float | None = None, dodge: bool = False,
         status: Callable[[float, float, float, float, float], None] | None = None,
         status_every: float = 0.25, handle_signals: bool = True,
-        info: dict | None = None) -> RunResult:
+        info: dict | None = None, observers: Sequence[Any] = (),
+        commands: CommandChannel | None = None) -> RunResult:
     """Run ``controller`` against the rig behind ``io`` along ``reference`` at ``rate_hz``.
+
+    A finite run of the loop engine (:class:`servotune.hil.engine.Engine`) with the
+    observers that make a :class:`RunResult`: the per-tick arrays, the log, the on-line
+    identification and the status line.
 
     Parameters
     ----------
@@ -398,8 +390,10 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     safety : SafetyConfig or dict, optional
         Limits and fault thresholds (default :class:`SafetyConfig`).
     log : path, optional
-        ``*.csv`` or ``*.parquet`` log; the summary goes to ``<stem>.summary.json`` and the
-        on-line model to ``<stem>.rls.json``.
+        ``*.csv`` or ``*.parquet`` log (columns in :class:`servotune.hil.engine.LogObserver`,
+        the last row the final safe-state write); the summary goes to
+        ``<stem>.summary.json`` and the on-line model to ``<stem>.rls.json``. Neither is
+        written by a run that failed before its first tick.
     online_ident : object, optional
         Updated every tick with ``update(u_k, y_k)``, ``u_k = v_k - safe_volts`` the valve
         deviation actually applied (after limits, with the disturbance) and ``y_k`` the
@@ -426,11 +420,20 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
         Turn SIGINT / SIGTERM into a safe stop (main thread only).
     info : dict, optional
         Extra entries for the summary JSON.
+    observers : sequence, optional
+        More engine observers (e.g. a live publisher), after the runner's own.
+    commands : CommandChannel, optional
+        Commands to the running loop (set point, gains, E-stop, stop).
 
     Returns
     -------
     RunResult
         ``exit_reason`` says why the run ended; the summary JSON holds the same numbers.
+
+    Raises
+    ------
+    servotune.hil.engine.RigUnavailable
+        Nothing answers at a network rig's address (before the first tick).
 
     Notes
     -----
@@ -439,182 +442,45 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
     """
     rate_hz = check_positive_float("rate_hz", rate_hz)
     period = 1.0 / rate_hz
-    cdt = getattr(controller, "dt", None)
-    if cdt is None or not callable(getattr(controller, "step", None)):
-        raise TypeError("controller: expected a Controller (dt, reset(), step(r, y))")
-    if abs(float(cdt) - period) > 1e-9 * period:
-        raise ValueError(f"rate_hz: the controller runs at dt = {cdt:g} s but the loop period "
-                         f"is {period:g} s; retune or pass rate_hz = {1 / float(cdt):g}")
-    if duration is not None:
-        duration = check_positive_float("duration", duration)
-        n = int(round(duration * rate_hz)) + 1
-    elif isinstance(reference, str) or callable(reference) or np.ndim(reference) == 0:
-        raise ValueError("duration: required with a profile name, callable or constant "
-                         "reference")
-    elif isinstance(reference, tuple) and len(reference) == 2:
-        n = int(round(float(np.asarray(reference[0])[-1]) * rate_hz)) + 1
-    else:
-        n = int(np.asarray(reference).shape[0])
-    if n < 1:
-        raise ValueError("reference: empty")
+    n = _ticks_of(reference, duration, rate_hz)
     r_arr = reference_signal(reference, n, period)
     d_arr = disturbance_signal(disturbance, n, period)
-    if isinstance(safety, dict):
-        safety = SafetyConfig.from_dict(safety)
-    cfg = safety or SafetyConfig()
     backend_name = io if isinstance(io, str) else type(io).__name__
     if isinstance(io, str):
         from servotune.hil.io import open_backend
 
         io = open_backend(io, rate_hz=rate_hz)
-    for attr in ("open", "read", "write", "safe_state", "close"):
-        if not callable(getattr(io, attr, None)):
-            raise TypeError(f"io: expected an IOBackend, {type(io).__name__} has no {attr}()")
-    calibration = getattr(io, "calibration", None)
-    if calibration is None:
-        from servotune.hil.io.base import Calibration
-
-        calibration = Calibration()
-    safe = float(io.safe_volts)
-    monitor = SafetyMonitor(cfg, calibration, period, safe)
-    tick_clock = _choose_clock(clock, io, period, spin, spin_max, dodge)
     log_path = Path(log) if log is not None else None
-    n_status = max(1, int(round(status_every * rate_hz)))
+    recorder = ArrayRecorder(n)
+    obs: list[Any] = [recorder]
+    log_obs = LogObserver(log_path) if log_path is not None else None
+    if log_obs is not None:
+        obs.append(log_obs)
+    ident_obs = IdentObserver(online_ident) if online_ident is not None else None
+    if ident_obs is not None:
+        obs.append(ident_obs)
+    if status is not None:
+        obs.append(StatusObserver(status, status_every))
+    obs.extend(observers)
+    engine = Engine(controller, io, r_arr, rate_hz=rate_hz,
+                    disturbance=d_arr if disturbance is not None else None, safety=safety,
+                    clock=clock, observers=obs, commands=commands,
+                    realtime_mode=realtime_mode, spin=spin, spin_max=spin_max, dodge=dodge,
+                    handle_signals=handle_signals, name=backend_name)
+    end = engine.run(ticks=n)
+    return _result(end, engine, recorder, log_obs, ident_obs, io, backend_name, disturbance,
+                   info)
 
-    # filled now, not lazily: every page is touched before the loop, so the loop allocates
-    # nothing and the resident memory stays flat over a long run
-    T, R, Y, U, V, D, L, W, IO = (np.full(n, math.nan) for _ in range(9))
-    i = 0
-    missed_total = 0
-    fault: Fault | None = None
-    exit_reason = "completed"
-    writer: LogWriter | None = None
-    rt_status = RealtimeStatus(requested=realtime_mode)
-    ident_error: str | None = None
-    perf_ns = time.perf_counter_ns
-    # plain floats per tick: numpy scalars make every later operation (the command sum,
-    # the limit, the backend's write, the log row) several times slower
-    # (ndarray.item returns a Python float and keeps no per-sample list in memory)
-    r_at = r_arr.item
-    d_at = d_arr.item
-    controller.reset()
-    t_start = time.perf_counter()
-    with _Signals(handle_signals) as sigs:
-        try:
-            io.open()
-            n_ch = None
-            if log_path is not None:
-                extra = int(getattr(io, "n_channels", 1)) - 1
-                cols = ["t", "r", "y", "u", "v", "d", "lateness_us"] + \
-                    [f"y{j}" for j in range(1, extra + 1)]
-                n_ch = extra + 1
-                writer = LogWriter(log_path, cols, rate_hz=rate_hz)
-            with realtime(realtime_mode) as rt_status:
-                v_prev = safe
-                u_prev = 0.0
-                tick_clock.start()
-                while True:
-                    tick = tick_clock.wait()
-                    wake = perf_ns()
-                    k = tick.index
-                    if k >= n:
-                        missed_total += max(0, n - (k - tick.missed))
-                        break
-                    missed_total += tick.missed
-                    tk = tick.t
-                    if sigs.reason:
-                        exit_reason = sigs.reason
-                        fault = Fault(sigs.reason, tk, "SIGINT (Ctrl-C)" if sigs.reason ==
-                                      "interrupt" else "SIGTERM")
-                        break
-                    fault = monitor.check_timing(tk, tick.missed)
-                    if fault:
-                        break
-                    rk = r_at(k)
-                    dk = d_at(k)
-                    t_io = perf_ns()
-                    try:
-                        meas = io.read()
-                        if type(meas) is not np.ndarray or meas.ndim != 1 or \
-                                meas.dtype != np.float64:
-                            meas = np.asarray(meas, dtype=float).reshape(-1)
-                    except LinkLost as e:
-                        fault = monitor.check_link_lost(tk, e)
-                        if fault:
-                            break
-                        # hold the last command for this period; the controller is not
-                        # stepped on a sample it did not get
-                        io.write(v_prev)
-                        IO[i] = (perf_ns() - t_io) * 1e-9
-                        T[i], R[i], Y[i], U[i], V[i], D[i] = tk, rk, math.nan, u_prev, v_prev, dk
-                        L[i] = tick.lateness
-                        W[i] = (perf_ns() - wake) * 1e-9
-                        if writer is not None:
-                            writer.append((tk, rk, math.nan, u_prev, v_prev, dk,
-                                           tick.lateness * 1e6) + (math.nan,) * (n_ch - 1))
-                        i += 1
-                        continue
-                    io_ns = perf_ns() - t_io
-                    monitor.link_ok()
-                    fault = monitor.check_measurement(tk, meas, v_prev)
-                    if fault:
-                        break
-                    yk = float(meas[0])
-                    try:
-                        uk = controller.step(rk, yk if meas.size == 1 else meas)
-                        if type(uk) is not float:  # numpy scalar or a 1-element array (LTI)
-                            uk = float(np.asarray(uk, dtype=float).reshape(-1)[0])
-                    except Exception as e:  # any failure of the law is a safety stop
-                        fault = Fault("controller", tk, f"controller.step raised "
-                                      f"{type(e).__name__}: {e}")
-                        break
-                    if not math.isfinite(uk):
-                        fault = Fault("controller", tk, f"non-finite command u = {uk}")
-                        break
-                    vk = monitor.limit(safe + (uk + dk))
-                    t_io = perf_ns()
-                    io.write(vk)
-                    IO[i] = (io_ns + perf_ns() - t_io) * 1e-9
-                    T[i], R[i], Y[i], U[i], V[i], D[i] = tk, rk, yk, uk, vk, dk
-                    L[i] = tick.lateness
-                    if writer is not None:
-                        row = (tk, rk, yk, uk, vk, dk, tick.lateness * 1e6)
-                        writer.append(row if meas.size == 1 else row + tuple(meas[1:n_ch]))
-                    if online_ident is not None:
-                        try:
-                            online_ident.update(vk - safe, yk)
-                        except Exception as e:  # identification must not stop the rig
-                            ident_error = f"{type(e).__name__}: {e}"
-                            online_ident = None
-                    if status is not None and i % n_status == 0:
-                        status(tk, rk, yk, uk, tick.lateness)
-                    W[i] = (perf_ns() - wake) * 1e-9
-                    v_prev, u_prev = vk, uk
-                    i += 1
-        except KeyboardInterrupt:
-            exit_reason = "interrupt"
-            fault = Fault("interrupt", T[i - 1] if i else 0.0, "KeyboardInterrupt")
-        except LinkLost as e:  # raised by write() or open(): the rig is gone
-            fault = Fault("link_lost", T[i - 1] if i else 0.0, str(e))
-        except Exception as e:
-            fault = Fault("backend", T[i - 1] if i else 0.0, f"{type(e).__name__}: {e}")
-        finally:
-            try:
-                io.safe_state()
-            finally:
-                try:
-                    io.close()
-                finally:
-                    if writer is not None:
-                        writer.close()
-    elapsed = time.perf_counter() - t_start
-    if fault is not None and exit_reason == "completed":
-        exit_reason = "fault"
 
-    ident_model = None
-    ident_path = None
-    if online_ident is not None:
-        ident_model = getattr(online_ident, "model_", None)
+def _result(end: RunEnd, engine: Engine, recorder: ArrayRecorder, log_obs: Any,
+            ident_obs: Any, io: Any, backend_name: str, disturbance: Any,
+            info: dict | None) -> RunResult:
+    """The RunResult of a finished engine run, its RLS model and summary files written."""
+    log_path = log_obs.path if log_obs is not None and log_obs.opened else None
+    ident_error = end.observer_errors.get("ident")
+    ident_model = ident_path = None
+    if ident_obs is not None and ident_error is None:
+        ident_model = getattr(ident_obs.model, "model_", None)
         if ident_model is not None and log_path is not None:
             from servotune.models.io import save_plant
 
@@ -624,50 +490,41 @@ def run(controller: Any, io: Any, reference: Any, *, rate_hz: float = 1000.0,
             except Exception as e:  # a model that cannot be written must not hide the run
                 ident_error = f"saving {ident_path}: {type(e).__name__}: {e}"
                 ident_path = None
-
-    run_info = {"controller": _controller_dict(controller), "backend": backend_name,
-                "safety": cfg.to_dict(), "safe_volts": safe,
+    run_info = {"controller": _controller_dict(engine.controller), "backend": backend_name,
+                "safety": engine.safety.to_dict(), "safe_volts": engine.safe_volts,
                 "disturbance": disturbance if isinstance(disturbance, str | None) else "array"}
     if ident_error:
-        run_info["ident_error"] = ident_error
-    link = _link_stats(io)
+        run_info["ident_error"] = ident_error.removeprefix("ident: ")
+    others = {k: v for k, v in end.observer_errors.items() if k != "ident"}
+    if others:
+        run_info["observer_errors"] = others
+    link = link_stats(io)
     if link is not None:
         run_info["link"] = link
-    shifts = getattr(tick_clock, "phase_shifts", 0)
-    if shifts:  # the Ticker moved its grid off a periodic disturbance (hil.clock)
-        run_info["phase_shifts"] = int(shifts)
+    if end.phase_shifts:  # the Ticker moved its grid off a periodic disturbance (hil.clock)
+        run_info["phase_shifts"] = end.phase_shifts
     run_info.update(info or {})
-    result = RunResult(t=T[:i].copy(), r=R[:i].copy(), y=Y[:i].copy(), u=U[:i].copy(),
-                       v=V[:i].copy(), d=D[:i].copy(), lateness=L[:i].copy(), work=W[:i].copy(),
-                       io_time=IO[:i].copy(),
-                       samples=i, missed=missed_total, clamped=monitor.clamped, fault=fault,
-                       exit_reason=exit_reason, rate_hz=rate_hz, elapsed=elapsed,
-                       log_path=log_path, ident_path=ident_path, ident_model=ident_model,
-                       realtime=rt_status, info=run_info)
+    a = recorder.arrays()
+    result = RunResult(t=a["t"], r=a["r"], y=a["y"], u=a["u"], v=a["v"], d=a["d"],
+                       lateness=a["lateness"], work=a["work"], io_time=a["io_time"],
+                       samples=end.samples, missed=end.missed, clamped=end.clamped,
+                       fault=end.fault, exit_reason=end.exit_reason, rate_hz=engine.rate_hz,
+                       elapsed=end.elapsed, log_path=log_path, ident_path=ident_path,
+                       ident_model=ident_model, realtime=end.realtime, info=run_info)
     if log_path is not None:
-        sp = write_summary(summary_path_for(log_path), result.stats())
+        try:
+            sp = write_summary(summary_path_for(log_path), result.stats())
+        except OSError:  # a full disk: the run's result stands, without its summary file
+            sp = None
         result = _replace(result, summary_path=sp)
     return result
-
-
-def _link_stats(io: Any) -> dict | None:
-    """A network backend's link figures (``io.stats``, e.g. UDPRigStats) for the summary."""
-    from dataclasses import asdict, is_dataclass
-
-    try:
-        stats = getattr(io, "stats", None)
-        if stats is None or not is_dataclass(stats) or \
-                not callable(getattr(stats, "summary", None)):
-            return None
-        return {**asdict(stats), "text": stats.summary()}
-    except Exception:  # figures of a stand-in backend must not lose the run
-        return None
 
 
 def _replace(result: RunResult, **kw: Any) -> RunResult:
     from dataclasses import replace
 
     return replace(result, **kw)
+
 
 
 def _controller_dict(controller: Any) -> dict | str:
@@ -827,14 +684,19 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
 
 
 def read_log_columns(log: str | Path | dict) -> dict[str, np.ndarray]:
-    """Columns of a run log given as a path or already as a dict (checked for t, r, y, u)."""
+    """Columns of a run log given as a path or already as a dict (checked for t, r, y, u);
+    the controller's ticks only (the rows marked ``safe`` are left out)."""
     from servotune.hil.log import read_log
 
     cols = log if isinstance(log, dict) else read_log(log)
     missing = [c for c in ("t", "r", "y", "u") if c not in cols]
     if missing:
         raise ValueError(f"log: missing columns {missing}")
-    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+    out = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+    if "safe" in out:  # the final safe-state write is no tick of the controller
+        keep = out["safe"] == 0
+        out = {k: v[keep] for k, v in out.items() if k != "safe"}
+    return out
 
 
 #: options of ``signals.reference`` per profile for a rig whose piston rests at mid-stroke:

@@ -22,6 +22,8 @@ name                fires when
 ``interrupt``       SIGINT (Ctrl-C) arrived
 ``terminate``       SIGTERM arrived
 ``backend``         the backend raised anything else (driver error); recorded, not re-raised
+``log``             the run log could not be written (``OSError``, e.g. a full disk): the
+                    record of the run is being lost (:mod:`servotune.hil.engine`)
 ==================  =========================================================================
 
 The command limit is not a fault: every command is clamped to ``[v_min, v_max]`` (0-10 V for
@@ -41,7 +43,7 @@ from servotune.hil.io.base import Calibration
 __all__ = ["Fault", "SafetyConfig", "SafetyMonitor", "FAULT_NAMES"]
 
 FAULT_NAMES = ("link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
-               "sensor_frozen", "controller", "interrupt", "terminate", "backend")
+               "sensor_frozen", "controller", "interrupt", "terminate", "backend", "log")
 
 
 @dataclass(frozen=True)

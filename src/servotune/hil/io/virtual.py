@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float
-from servotune.hil.io.base import Calibration
+from servotune.hil.io.base import Calibration, valve_command
 
 __all__ = ["VirtualRig", "DeviationPlant", "default_rig"]
 
@@ -150,8 +150,10 @@ class DeviationPlant:
     """The loop as the controller sees it, for off-line simulation of a HIL run.
 
     ``step(u, dt)`` applies ``clip(safe_volts + u, v_min, v_max)`` to the rig model and
-    returns the calibrated measurement, i.e. exactly what :func:`servotune.hil.runner.run`
-    does between ``controller.step`` and the next ``read()``. A load disturbance is not
+    returns the calibrated measurement, i.e. exactly what the loop engine
+    (:mod:`servotune.hil.engine`, through the same
+    :func:`~servotune.hil.io.base.valve_command`) does between ``controller.step`` and
+    the next ``read()``. A load disturbance is not
     held here: :func:`servotune.sim.simulate` adds its ``load_disturbance`` to ``u``
     before the call, as the runner adds ``d_k`` to the command.
     """
@@ -168,5 +170,5 @@ class DeviationPlant:
         return float(self.calibration.to_units(_initial_volts(self.plant, self.plant.reset())))
 
     def step(self, u: float, dt: float) -> float:
-        v = min(max(self.safe_volts + float(u), self.v_min), self.v_max)
+        v = valve_command(self.safe_volts, float(u), self.v_min, self.v_max)
         return float(self.calibration.to_units(self.plant.step(v, dt)))
