@@ -455,19 +455,21 @@ class LivePage:
             reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             self._log_event(kind, body, arrived, None, reason)
             return 400, reason
-        if not self._running:
+        if not self.publisher.started or self.publisher.end is not None:
             return 409, "the loop is not running"
+        queued = self._tick_now()
         self.channel.put(cmd)
         if not cmd.wait(APPLY_TIMEOUT):
-            self._log_event(kind, body, arrived, None, "not applied in time")
+            self._log_event(kind, body, arrived, None, "not applied in time", queued)
             return 504, f"the loop did not apply the command within {APPLY_TIMEOUT:g} s"
         if cmd.error:
-            self._log_event(kind, body, arrived, cmd.applied_at, cmd.error)
+            self._log_event(kind, body, arrived, cmd.applied_at, cmd.error, queued)
             return 400, str(cmd.error).splitlines()[0]
         if kind == "controller":
             self.controller = cmd.controller
-        self._log_event(kind, body, arrived, cmd.applied_at, None)
-        return 200, {"arrived_tick": arrived, "applied_at": cmd.applied_at}
+        self._log_event(kind, body, arrived, cmd.applied_at, None, queued)
+        return 200, {"arrived_tick": arrived, "queued_tick": queued,
+                     "applied_at": cmd.applied_at}
 
     def _tick_now(self) -> int | None:
         """Index of the newest executed tick (the arrival time of a command)."""
@@ -484,6 +486,16 @@ class LivePage:
         rows = ring.rows[np.arange(n - m, n) % ring.capacity]
         i = int(np.searchsorted(rows[:, _WALL], wall, side="right")) - 1
         return int(rows[max(i, 0), _K])
+
+    def _executed_between(self, a: int | None, b: int | None) -> int | None:
+        """Ticks executed after tick ``a`` and before tick ``b`` (missed ones do not count)."""
+        if a is None or b is None:
+            return None
+        ring = self.ring
+        n = ring.written
+        m = min(n, ring.capacity, 4 * int(self.rate_hz))
+        k = ring.rows[np.arange(n - m, n) % ring.capacity][:, _K]
+        return int(np.count_nonzero((k > a) & (k < b)))
 
     def _command(self, kind: str, body: Any) -> Any:
         eng = self.eng
@@ -568,11 +580,20 @@ class LivePage:
         return c
 
     def _log_event(self, kind: str, body: Any, arrived: int | None, applied: int | None,
-                   error: str | None) -> None:
+                   error: str | None, queued: int | None = None) -> None:
+        """One line of ``events.jsonl``: the command, when it arrived and was applied.
+
+        ``arrived_tick``: the newest tick at the web server's receipt; ``queued_tick``: at
+        the hand-over to the engine's command channel; ``applied_at``: the tick it took
+        effect; ``*_between``: ticks executed in between (skipped deadlines not counted).
+        """
         if self._events is None:
             return
         rec = {"wall": time.time(), "command": kind, "body": body, "arrived_tick": arrived,
-               "applied_at": applied, "error": error}
+               "queued_tick": queued, "applied_at": applied,
+               "ticks_between": self._executed_between(arrived, applied),
+               "ticks_between_queued": self._executed_between(queued, applied),
+               "error": error}
         try:
             with open(self._events, "a", encoding="utf-8") as fh:
                 fh.write(json.dumps(rec, default=str) + "\n")

@@ -20,6 +20,7 @@ the *absolute* actuator command in volts (default: the servo-pneumatic
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from typing import Any
@@ -95,6 +96,10 @@ class VirtualRig:
         self._open = False
 
     def open(self) -> None:
+        # the model's first step in a process pays a one-off cost (~30 ms: lazy compilation
+        # of its kernels); pay it here on a copy, not in the first real-time tick, where it
+        # trips the overrun fault
+        copy.deepcopy(self.plant).step(self.safe_volts, self.dt)
         self._volts = _initial_volts(self.plant, self.plant.reset())
         self._v = self.safe_volts
         self._steps = 0
