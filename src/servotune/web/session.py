@@ -5,7 +5,7 @@
 - a :class:`~servotune.web.ring.Publisher` observer writing every tick into the shared-memory
   ring the web process reads (bounded, drop-oldest, never blocks);
 - a :class:`Recorder` observer that writes a log (CSV or Parquet) while a recording is on,
-  with the seed 001 Table 5.7 statistics kept as running sums (no re-reading of the file);
+  with the pneumatic thesis' Table 5.7 statistics as running sums (no re-reading of a file);
 - a bridge thread that takes the web process's requests from its socket, checks them
   (:mod:`servotune.web.validate`), turns valid ones into engine commands
   (``CommandChannel.put``, applied at a tick boundary) and answers. It blocks only on the

@@ -78,8 +78,9 @@
       title: title, width: plotWidth(), height: 170,
       scales: {x: {time: false}},
       series: [{label: "t (s)", value: (u, v) => v == null ? "-" : v.toFixed(3)}].concat(
-        series.map(([label, stroke]) => ({label: label, stroke: stroke, width: 1,
-                                          value: (u, v) => v == null ? "-" : v.toFixed(4)}))),
+        series.map(([label, stroke, dash]) => ({label: label, stroke: stroke, width: dash ? 1.5 : 1,
+                                                dash: dash, value: (u, v) => v == null ? "-" :
+                                                  v.toFixed(4)}))),
       axes: [{}, {label: unit, size: 60}],
       cursor: {sync: {key: sync.key}, drag: {x: true, y: false}},
       hooks: {setSelect: [(u) => { if (u.select.width > 0) setPaused(true); }],
@@ -88,7 +89,7 @@
   }
   function plotWidth() { return Math.max(400, $("plot-pos").parentElement.clientWidth - 10); }
   const plots = [
-    [new uPlot(plotOpts("position", [["r", "#888"], ["y", "#1565c0"]], "cm"), [[], [], []],
+    [new uPlot(plotOpts("position", [["r", "#e65100", [6, 4]], ["y", "#1565c0"]], "cm"), [[], [], []],
                $("plot-pos")), ["r", "y"]],
     [new uPlot(plotOpts("error e = r - y", [["e", "#c62828"]], "cm"), [[], []], $("plot-err")),
      ["e"]],
@@ -281,7 +282,7 @@
       const a = "<a href='recordings/" + encodeURIComponent(rec.log) + "?token=" +
         encodeURIComponent(token) + "' download>" + rec.log + "</a>";
       tr.innerHTML = "<td>" + a + "</td>" + [rec.duration_s, y.min, y.max, y.mean, y.std, e.mean,
-        e.max].map((v) => "<td>" + (v == null ? "-" : Number(v).toPrecision(4)) + "</td>").join("");
+        e.std].map((v) => "<td>" + (v == null ? "-" : Number(v).toPrecision(4)) + "</td>").join("");
       tb.appendChild(tr);
     }
   }
