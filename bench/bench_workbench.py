@@ -173,7 +173,8 @@ def session(tmp: Path, browser, minutes: float) -> dict:
     (sdir / "pid.json").write_text(json.dumps(PID_JSON))
     proc = subprocess.Popen(servotune("workbench", "--rig", "virtual", "--controller",
                                       str(sdir / "pid.json"), "--dir", str(sdir), "--port",
-                                      "0"), env=env(), stdout=subprocess.PIPE,
+                                      "0", "--safety", str(tmp / "safety.json")),
+                            env=env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     out: dict = {}
     page = None
@@ -265,6 +266,8 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--minutes", type=float, default=3.0)
+    ap.add_argument("--skip-timing", action="store_true",
+                    help="only the workbench session (latency, commands, memory)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_workbench.json"))
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT / "tests"))
@@ -281,12 +284,14 @@ def main() -> int:
             str(tmp / "profile"), executable_path=chromium_path(), args=CHROMIUM_ARGS,
             headless=True)
         try:
-            print(f"loop timing, {args.pairs} pairs x {args.duration:g} s (virtual rig, 1 kHz)")
-            result["timing"] = timing(tmp, browser, args.pairs, args.duration)
-            t = result["timing"]
-            print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
-                  f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp -> "
-                  f"{'PASS' if t['pass'] else 'FAIL'}")
+            if not args.skip_timing:
+                print(f"loop timing, {args.pairs} pairs x {args.duration:g} s (virtual rig, "
+                      f"1 kHz)")
+                result["timing"] = timing(tmp, browser, args.pairs, args.duration)
+                t = result["timing"]
+                print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
+                      f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp -> "
+                      f"{'PASS' if t['pass'] else 'FAIL'}")
             print(f"workbench session, {args.minutes:g} min with one page open")
             result["session"] = session(tmp, browser, args.minutes)
         finally:

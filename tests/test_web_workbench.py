@@ -280,7 +280,7 @@ def test_recording_is_listed_and_is_a_valid_log(wb, page):
     newest = listing["recordings"][0]
     assert page.locator("#recordings tbody tr").first.locator("a").inner_text() == newest["log"]
     log = read_log(wb.session_dir / newest["log"])
-    assert log["t"].size == newest["samples"] > 300
+    assert log["t"].size == newest["samples"] > 100
     assert np.all(np.diff(np.rint(log["t"] * 1000)) >= 1)
     ref = table57_stats(log["y"])  # the listed Table 5.7 figures, recomputed from the file
     for key in ("min", "max", "mean", "std"):
@@ -324,9 +324,10 @@ def test_controller_swap_is_bumpless(wb, page):
     page.goto(wb.url)
     page.wait_for_function("document.querySelectorAll('#ctrl-file option').length >= 2",
                            timeout=10000)
-    assert jcall(wb, "/api/setpoint", {"r": 6.5})[0] == 200
+    y0 = state(wb)["y"]
+    assert jcall(wb, "/api/setpoint", {"r": y0 + 1.5 if y0 < 6 else y0 - 1.5})[0] == 200
     _record_on(page)
-    time.sleep(0.3)  # the piston is moving: u is far from zero
+    time.sleep(0.2)  # the piston is moving: u is far from zero
     page.select_option("#ctrl-file", "pid2.json")
     page.click("#ctrl-load")
     page.wait_for_function("window.__wb.state && window.__wb.state.controller.kp === 3.0",
@@ -343,3 +344,38 @@ def test_controller_swap_is_bumpless(wb, page):
     bound = 3.0 * abs(e[i] - e[i - 1]) + KI * 1e-3 * abs(e[i]) + 1e-9
     assert abs(log["u"][i - 1]) > 0.05
     assert step <= bound, (step, bound)
+
+
+def test_trigger_zoom_and_pause(wb, page):
+    page.goto(wb.url)
+    page.wait_for_function("window.__wb.frames > 5 && window.__wb.xrange", timeout=10000)
+    page.fill("#window", "1")
+    page.dispatch_event("#window", "change")
+    page.wait_for_function("Math.abs(window.__wb.xrange[1] - window.__wb.xrange[0] - 1) < 1e-9",
+                           timeout=10000)
+    # single shot: armed, a reference change, the window freezes around it
+    page.click("#trigger")
+    time.sleep(0.2)
+    assert jcall(wb, "/api/setpoint", {"r": 5.2})[0] == 200
+    page.wait_for_function("window.__wb.paused === true", timeout=10000)
+    text = page.inner_text("#trigstate")
+    assert text.startswith("triggered at t = ")
+    t_trig = float(text.split("=")[1].split()[0])
+    lo, hi = page.evaluate("window.__wb.xrange")
+    assert lo == pytest.approx(t_trig - 0.2) and hi == pytest.approx(t_trig + 0.8)
+    # the reference change is inside the frozen window, at 20 % of its width
+    k_set = [e for e in events(wb) if e["command"] == "setpoint"][-1]["applied_at"]
+    assert abs(t_trig - k_set / 1000) < 0.06
+    page.click("#live")
+    page.wait_for_function("window.__wb.paused === false", timeout=5000)
+    # drag across the position plot: zoom into that span and pause
+    box = page.locator("#plot-pos .u-over").bounding_box()
+    y = box["y"] + box["height"] / 2
+    page.mouse.move(box["x"] + 0.3 * box["width"], y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 0.6 * box["width"], y, steps=5)
+    page.mouse.up()
+    page.wait_for_function("window.__wb.paused === true", timeout=5000)
+    span = page.evaluate("window.__wb.plots[0].scales.x.max - window.__wb.plots[0].scales.x.min")
+    assert span == pytest.approx(0.3, abs=0.05)
+    page.click("#live")

@@ -98,8 +98,9 @@ class Recorder:
     """Engine observer: while a recording is on, one log row per tick, plus running stats.
 
     The log file is opened and closed outside the tick (by :meth:`start` / :meth:`stop`,
-    called from the bridge thread); the tick only appends. Columns: ``t, r, y, u, v, d,
-    lateness_us, estop`` and ``vel`` for a second measured channel.
+    called from the bridge thread); the tick only appends. Columns as ``hil run``'s log
+    (``t, r, y, u, v, d, lateness_us``, the extra channels ``y1, ...``, ``safe``: 1 on the
+    final safe-state row), then ``estop`` (1 while the E-stop is latched).
 
     Parameters
     ----------
@@ -123,8 +124,7 @@ class Recorder:
         return w.path.name if w is not None else None
 
     def on_start(self, info: Any) -> None:
-        names = getattr(info, "channels", None) or ()
-        self.extra = 1 if len(names) > 1 else 0
+        self.extra = max(0, len(getattr(info, "channels", None) or ("y",)) - 1)
 
     def on_tick(self, s: Any) -> None:
         w = self._w
@@ -134,21 +134,24 @@ class Recorder:
             self._w = None
             self._handed.set()
             return
-        row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6,
-               1.0 if s.mode == "estop" else 0.0)
+        row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6)
         if self.extra:
-            row += (s.extra[0] if s.extra else math.nan,)
-        w.append(row)
+            ex = tuple(s.extra[:self.extra])
+            row += ex + (math.nan,) * (self.extra - len(ex))
+        w.append(row + (1.0 if s.safe else 0.0, 1.0 if s.mode == "estop" else 0.0))
         m = self._meta
-        if m["n"] == 0:
-            m["t0"] = s.t
         m["n"] += 1
+        if s.safe:  # the final safe-state write: a row of the log, not of the statistics
+            return
+        if m["n"] == 1:
+            m["t0"] = s.t
         m["t1"] = s.t
         m["y"].add(s.y)
-        m["e"].add(abs(s.r - s.y))
         e = s.r - s.y
+        m["e"].add(abs(e))
         if e == e:
             m["se2"] += e * e
+            m["ne"] += 1
 
     def on_stop(self, end: Any) -> None:
         with self._lock:
@@ -169,12 +172,13 @@ class Recorder:
             while (self.dir / name).exists():
                 n += 1
                 name = f"rec-{stamp}-{n}.{fmt}"
-            cols = ["t", "r", "y", "u", "v", "d", "lateness_us", "estop"]
-            if self.extra:
-                cols.append("vel")
+            # hil run's log columns, plus the E-stop latch
+            cols = ["t", "r", "y", "u", "v", "d", "lateness_us",
+                    *(f"y{j}" for j in range(1, self.extra + 1)), "safe", "estop"]
             w = LogWriter(self.dir / name, cols, rate_hz=self.rate_hz, fmt=fmt)
             self._meta = {"n": 0, "t0": math.nan, "t1": math.nan, "y": _Running(),
-                          "e": _Running(), "se2": 0.0, "fmt": fmt, "controller": controller,
+                          "e": _Running(), "se2": 0.0, "ne": 0, "fmt": fmt,
+                          "controller": controller,
                           "started": _dt.datetime.now().isoformat(timespec="seconds")}
             self._closing = False
             self._handed.clear()
@@ -205,7 +209,7 @@ class Recorder:
             "duration_s": (m["t1"] - m["t0"]) if n else 0.0, "started": m.get("started"),
             "controller": m.get("controller"),
             "tracking": {"y": m["y"].stats(), "abs_e": m["e"].stats(),
-                         "rms_e": math.sqrt(m["se2"] / n) if n else math.nan},
+                         "rms_e": math.sqrt(m["se2"] / m["ne"]) if m.get("ne") else math.nan},
         })
 
 

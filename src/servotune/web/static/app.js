@@ -118,16 +118,20 @@
       p.setData([X].concat(chans.map((c) => CH[c])), false);
       p.setScale("x", {min: lo, max: lo + W});
     }
+    wb.xrange = [lo, lo + W];
     wb.redraws++;
   }
   requestAnimationFrame(redraw);
+  wb.plots = plots.map((p) => p[0]);
+  wb.paused = false;
   function setPaused(on) {
-    paused = on;
+    paused = wb.paused = on;
     $("pause").textContent = on ? "Resume" : "Pause";
     if (!on) dirty = true;
   }
   function checkTrigger(t, rmin, rmax) {
-    if (trigger && trigger.t === null && lastR !== null && rmin !== null &&
+    if (trigger && trigger.t === null && trigger.armedAt !== undefined && lastR !== null &&
+        rmin !== null &&
         (Math.abs(rmax - rmin) > 1e-9 || Math.abs(rmin - lastR) > 1e-9)) {
       trigger.t = t;
       $("trigstate").textContent = "trigger: reference changed at " + t.toFixed(3) + " s";
@@ -156,7 +160,7 @@
   $("pause").onclick = () => setPaused(!paused);
   $("live").onclick = () => { trigger = null; $("trigstate").textContent = ""; setPaused(false); };
   $("trigger").onclick = () => {
-    trigger = {t: null}; setPaused(false);
+    trigger = {t: null, armedAt: X.length ? X[X.length - 1] : 0}; setPaused(false);
     $("trigstate").textContent = "armed: waiting for a reference change";
   };
   $("window").onchange = () => { dirty = true; sendBucket(); };

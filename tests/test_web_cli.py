@@ -1,0 +1,79 @@
+"""``servotune workbench`` as a process: Ctrl-C stops it safely with the recording closed,
+and the loop outlives its web process."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from servotune.hil.log import read_log, read_summary
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # a process start and a minute of CPU under load
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d))
+    return out
+
+
+def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_path):
+    (tmp_path / "pid.json").write_text(json.dumps(
+        {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.0, "dt": 0.001, "umin": -5,
+         "umax": 5}))
+    (tmp_path / "safety.json").write_text(json.dumps({"max_missed": 1000000}))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(SRC), os.environ.get(
+        "PYTHONPATH", "")]))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from servotune.cli import main; sys.exit(main())",
+         "workbench", "--rig", "virtual", "--controller", str(tmp_path / "pid.json"),
+         "--dir", str(tmp_path), "--port", "0", "--safety", str(tmp_path / "safety.json")],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        m = re.match(r"workbench: (http://127\.0\.0\.1:\d+)/\?token=(\S+)$", line.strip())
+        assert m, line
+        base, token = m.groups()
+        req = urllib.request.Request(base + "/api/record", data=b'{"on": true}',
+                                     headers={"Authorization": "Bearer " + token})
+        name = json.loads(urllib.request.urlopen(req, timeout=10).read())["recording"]
+        web = [p for p in _children(proc.pid)
+               if b"servotune.web.server" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(web) == 1
+        os.kill(web[0], signal.SIGKILL)  # the web process dies: the loop goes on
+        warning = proc.stderr.readline()
+        assert "web process exited" in warning and "loop goes on" in warning
+        time.sleep(1.0)
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, (out, err)
+    assert "interrupt" in out
+    log = read_log(tmp_path / name)
+    summary = read_summary(tmp_path / name.replace(".csv", ".summary.json"))
+    assert summary["samples"] == log["t"].size > 500  # ticks recorded after the web died
+    assert log["v"][-1] == 5.0 and log["u"][-1] == 0.0  # the final safe-state write
+    assert log["safe"][-1] == 1.0 and not log["safe"][:-1].any()
+    assert np.all(np.diff(log["t"][:-1]) > 0)
