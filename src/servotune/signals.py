@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 __all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "random_steps", "trapezoid",
            "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
-           "STROKE_CM"]
+           "STROKE_CM", "excitation", "EXCITATIONS"]
 
 #: stroke of the seed 001 rig's cylinder (section 5.2), cm
 STROKE_CM = 10.0
@@ -256,3 +256,51 @@ def reference(name: str, duration: float, dt: float,
     except TypeError as e:
         raise ValueError(f"reference {name!r}: {e}") from None
     return t, np.asarray(r, dtype=float)
+
+
+#: excitation signals by name (:func:`excitation`; ``servotune rig record --signal``)
+EXCITATIONS = ("prbs", "multisine", "steps")
+
+
+def excitation(name: str, n: int, dt: float, *, amplitude: float = 0.5,
+               hold: float | None = None, seed: int | None = 0) -> np.ndarray:
+    """A named identification excitation: ``n`` samples at ``dt`` (volts of valve deviation).
+
+    Parameters
+    ----------
+    name : {"prbs", "multisine", "steps"}
+        ``"prbs"``: :func:`prbs` of order 10 with bits of ``hold`` s; ``"multisine"``: 24
+        tones from 0.1 Hz to ``min(20 Hz, 0.2 / dt)`` (:func:`multisine`); ``"steps"``:
+        :func:`random_steps` held ``hold`` to ``5 hold`` s.
+    n : int
+        Samples.
+    dt : float
+        Sampling period (s).
+    amplitude : float
+        Peak amplitude.
+    hold : float, optional
+        PRBS bit length / shortest step (s): default 20 ms for PRBS, 200 ms for steps.
+    seed : int, optional
+
+    Returns
+    -------
+    ndarray (n,)
+    """
+    if name not in EXCITATIONS:
+        raise ValueError(f"signal: expected one of {', '.join(EXCITATIONS)}, got {name!r}")
+    dt = check_positive_float("dt", dt)
+    if hold is None:
+        hold = 0.2 if name == "steps" else 0.02
+    hold = check_positive_float("hold", hold)
+    if name == "prbs":
+        return prbs(n, amplitude=amplitude, hold=max(1, round(hold / dt)), order=10,
+                    seed=seed)
+    if name == "multisine":
+        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a tenth of the sampling rate
+            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
+                             f"to 0.2/dt), got {dt:g}")
+        t = np.arange(n) * dt
+        return multisine(t, amplitude=amplitude, f_min=0.1, f_max=min(20.0, 0.2 / dt),
+                         n_tones=24, seed=seed)
+    h = max(1, round(hold / dt))
+    return random_steps(n, amplitude=amplitude, min_hold=h, max_hold=5 * h, seed=seed)

@@ -40,6 +40,7 @@ CONTROLLER_TYPES: dict[str, str] = {
     "pid": "servotune.controllers.pid:PID",
     "cascade": "servotune.controllers.pid:CascadePID",
     "lti": "servotune.controllers.lti:LTIController",
+    "excitation": "servotune.controllers.excitation:ProportionalExcitation",
 }
 
 
