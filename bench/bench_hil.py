@@ -41,7 +41,7 @@ import numpy as np
 from servotune.controllers.pid import PID
 from servotune.hil.io import open_backend
 from servotune.hil.io.base import LinkLost
-from servotune.hil.rig_server import RigClient
+from servotune.hil.rig.client import RigClient
 from servotune.hil.runner import run
 from servotune.hil.safety import SafetyConfig
 
@@ -80,7 +80,7 @@ def free_port() -> int:
 
 
 def start_server(port: int, realtime: bool) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "servotune.hil.rig_server", "--port", str(port), "--seed", "0"]
+    cmd = [sys.executable, "-m", "servotune.hil.rig.server", "--port", str(port), "--seed", "0"]
     if realtime:
         cmd.append("--realtime")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -161,13 +161,13 @@ def main() -> int:
     try:
         for name in loops:
             print(f"-- {name}: {args.duration:g} s at {RATE:g} Hz ...", flush=True)
-            others = [p for p in other_realtime_processes() if "rig_server" not in p]
+            others = [p for p in other_realtime_processes() if "servotune.hil.rig.server" not in p]
             rows.append(one_loop(name, port, args.duration, args.log_dir, args.mode,
                                  1e-6 * args.spin,
                                  None if args.spin_max is None else 1e-6 * args.spin_max,
                                  args.dodge))
             others += [p for p in other_realtime_processes()
-                       if "rig_server" not in p and p not in others]
+                       if "servotune.hil.rig.server" not in p and p not in others]
             rows[-1]["other_rt"] = others
             for p in others:
                 print(f"   note: another real-time process was running: {p}")

@@ -261,12 +261,12 @@ def _free_port():
 @pytest.fixture
 def rig_server():
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "servotune.hil.rig_server", "--port",
+    proc = subprocess.Popen([sys.executable, "-m", "servotune.hil.rig.server", "--port",
                              str(port), "--seed", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 30
     from servotune.hil.io.base import LinkLost
-    from servotune.hil.rig_server import RigClient
+    from servotune.hil.rig.client import RigClient
 
     with RigClient("127.0.0.1", port, timeout=0.2) as c:
         while True:

@@ -17,23 +17,16 @@ import pytest
 
 from servotune.hil.io.base import IOBackend, LinkLost
 from servotune.hil.io.udp import UDPRig, parse_udp_url
-from servotune.hil.rig_server import (
-    CMD,
-    CMD_FMT,
-    HEADER,
-    MAGIC,
-    READ,
-    VERSION,
-    RigClient,
-    RigServer,
-)
-from servotune.hil.rig_server import main as server_main
+from servotune.hil.rig.client import RigClient
+from servotune.hil.rig.protocol import CMD, CMD_FMT, HEADER, MAGIC, READ, VERSION
+from servotune.hil.rig.server import RigServer
+from servotune.hil.rig.server import main as server_main
 from servotune.models.pneumatic import RIG_CALIBRATION
 
 STARTUP = 30.0  # s: first start may compile/load the numba cache on a busy machine
 
 
-def start_server(*args: str, module: str = "servotune.hil.rig_server"):
+def start_server(*args: str, module: str = "servotune.hil.rig.server"):
     """Start a server on a free loopback port (``--port 0``); return (process, port)."""
     cmd = [sys.executable, "-m", module, *args]
     if module == "servotune.cli":
@@ -292,7 +285,7 @@ def test_cli_serve_bad_numbers_one_line_exit_2(capsys, argv, needle):
 
 def _recv_all(sock: socket.socket, wait: float) -> list[tuple]:
     """Every STATE/SAMPLE datagram arriving within ``wait`` s, unpacked."""
-    from servotune.hil.rig_server import STATE_FMT
+    from servotune.hil.rig.protocol import STATE_FMT
 
     out, t_end = [], time.perf_counter() + wait
     while (left := t_end - time.perf_counter()) > 0:
@@ -304,7 +297,7 @@ def _recv_all(sock: socket.socket, wait: float) -> list[tuple]:
 
 def _raw_subscriber(port: int, seq: int) -> socket.socket:
     """A bare UDP socket that has sent SUBSCRIBE (sequence ``seq``) to the server."""
-    from servotune.hil.rig_server import SUBSCRIBE
+    from servotune.hil.rig.protocol import SUBSCRIBE
 
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     raw.connect(("127.0.0.1", port))
@@ -313,7 +306,7 @@ def _raw_subscriber(port: int, seq: int) -> socket.socket:
 
 
 def test_push_stream_quiet_commands_and_unsubscribe(server):
-    from servotune.hil.rig_server import SAMPLE, STATE, UNSUBSCRIBE
+    from servotune.hil.rig.protocol import SAMPLE, STATE, UNSUBSCRIBE
 
     _, port = server
     raw = _raw_subscriber(port, 7)
@@ -339,7 +332,7 @@ def test_push_stream_quiet_commands_and_unsubscribe(server):
 
 
 def test_silent_subscriber_lapses_and_server_limits_subscribers(server):
-    from servotune.hil.rig_server import (
+    from servotune.hil.rig.protocol import (
         FLAG_REFUSED,
         MAX_SUBSCRIBERS,
         SUBSCRIPTION_TIMEOUT,
@@ -376,7 +369,7 @@ class _FakeServer:
     """A bare UDP socket standing in for the rig server: the test writes its datagrams."""
 
     def __init__(self):
-        from servotune.hil.rig_server import STATE_FMT
+        from servotune.hil.rig.protocol import STATE_FMT
 
         self.fmt = STATE_FMT
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -394,7 +387,8 @@ class _FakeServer:
 
 
 def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
-    from servotune.hil.rig_server import RENEW_AFTER, SAMPLE, STATE, SUBSCRIBE
+    from servotune.hil.rig.client import RENEW_AFTER
+    from servotune.hil.rig.protocol import SAMPLE, STATE, SUBSCRIBE
 
     fake = _FakeServer()
     c = RigClient("127.0.0.1", fake.port, timeout=1.0)
@@ -440,7 +434,7 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
 
 
 def test_push_backend_holds_then_raises_when_samples_stop():
-    from servotune.hil.rig_server import SAMPLE, STATE
+    from servotune.hil.rig.protocol import SAMPLE, STATE
 
     fake = _FakeServer()
     io = UDPRig("127.0.0.1", fake.port, link_timeout=0.02)
@@ -494,7 +488,7 @@ def test_reset_while_subscribed_never_returns_the_pre_reset_sample(server):
 
 
 def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(server):
-    from servotune.hil.rig_server import FLAG_WATCHDOG
+    from servotune.hil.rig.protocol import FLAG_WATCHDOG
 
     _, port = server
     raw = _raw_subscriber(port, 1)
@@ -518,7 +512,7 @@ def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(serv
 
 
 def test_samples_left_behind_by_a_long_pause_are_not_taken_as_current(server):
-    from servotune.hil.rig_server import MAX_SAMPLE_AGE
+    from servotune.hil.rig.client import MAX_SAMPLE_AGE
 
     _, port = server
     with RigClient("127.0.0.1", port, timeout=0.5) as c, \
@@ -559,7 +553,7 @@ def _answering(fake, handler, n):
 
 
 def test_client_resubscribes_when_its_commands_get_answered_and_reports_refusal():
-    from servotune.hil.rig_server import (
+    from servotune.hil.rig.protocol import (
         FLAG_REFUSED,
         STATE,
         STATE_FMT,
@@ -592,7 +586,7 @@ def test_client_resubscribes_when_its_commands_get_answered_and_reports_refusal(
 
 
 def test_push_mode_falls_back_to_requests_on_a_server_without_push():
-    from servotune.hil.rig_server import STATE, SUBSCRIBE
+    from servotune.hil.rig.protocol import STATE, SUBSCRIBE
 
     fake = _FakeServer()
 

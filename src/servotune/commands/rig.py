@@ -1,6 +1,6 @@
 """``servotune rig``: the virtual servo-pneumatic rig (serve, record, info).
 
-- ``rig serve``: the rig model as a real-time UDP server (:mod:`servotune.hil.rig_server`).
+- ``rig serve``: the rig model as a real-time UDP server (:mod:`servotune.hil.rig.server`).
 - ``rig record``: identification data from the virtual rig (in-process, as fast as the
   CPU allows) or from a rig server (``udp://host:port``, in real time), written as CSV
   with columns ``t, u, u_volts, y, y_volts, e`` for ``servotune identify --u u --y y
@@ -276,7 +276,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rig", help="virtual servo-pneumatic rig: serve, record, info")
     rs = p.add_subparsers(dest="rig_command", metavar="ACTION", parser_class=type(p))
 
-    from servotune.hil.rig_server import add_arguments
+    from servotune.hil.rig.server import add_arguments
 
     ps = rs.add_parser("serve", help="run the rig model as a real-time UDP server")
     add_arguments(ps)
@@ -313,7 +313,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from servotune.hil.rig_server import serve
+    from servotune.hil.rig.server import serve
 
     serve(host=args.host, port=args.port, params=args.params, seed=args.seed, rate=args.rate,
           watchdog=args.watchdog, duration=args.duration, quiet=args.quiet,

@@ -1,4 +1,4 @@
-"""IOBackend on top of the UDP rig server (:mod:`servotune.hil.rig_server`).
+"""IOBackend on top of the UDP rig server (:mod:`servotune.hil.rig.server`).
 
 ``read()`` returns the server's latest sample as the position in cm through the
 potentiometer calibration; ``write(u)`` sends the valve volts (5 V = closed centre).
@@ -29,7 +29,7 @@ import numpy as np
 
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import Calibration, LinkLost
-from servotune.hil.rig_server import ServerNotRunning, SubscriptionRefused
+from servotune.hil.rig.protocol import ServerNotRunning, SubscriptionRefused
 
 __all__ = ["UDPRig", "UDPRigStats", "parse_udp_url", "udp_url_mode", "MODES"]
 
@@ -167,7 +167,7 @@ class UDPRig:
 
     def open(self) -> None:
         """Connect and check that the server answers (within ``max(link_timeout, 0.5 s)``)."""
-        from servotune.hil.rig_server import RigClient
+        from servotune.hil.rig.client import RigClient
 
         if self._client is not None:
             return
@@ -200,7 +200,7 @@ class UDPRig:
 
         Raises LinkLost (from the READ) when the server does not answer at all.
         """
-        from servotune.hil.rig_server import UNSUBSCRIBE
+        from servotune.hil.rig.protocol import UNSUBSCRIBE
 
         # if only the answer was lost, the server does push: stop it before going on
         self._client._send_unanswered(UNSUBSCRIBE)
