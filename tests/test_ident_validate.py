@@ -17,7 +17,8 @@ from servotune.ident import (
     residual_test,
     validate,
 )
-from servotune.ident.validate import parse_orders, simulate_ic
+from servotune.ident.selection import parse_orders
+from servotune.ident.validate import simulate_ic
 from servotune.models.catalog import seed001_rls_model
 from servotune.signals import prbs
 
@@ -125,22 +126,26 @@ def test_oe_model_validates_with_equal_sim_and_prediction():
     assert rep.fit_sim == pytest.approx(rep.fit_pred) and rep.fit_sim > 99.9
 
 
-def test_compare_seed_models_on_a_step():
-    # seed 001 Fig. 5.12: step responses of the RLS and PSO models against a measured one
-    from servotune.ident import compare
+def test_model_fits_of_seed_models_on_a_step():
+    # the pneumatic thesis Fig. 5.12: step responses of the RLS and PSO models against a
+    # measured one
+    from servotune.ident import model_fits, plot_model_fits
     from servotune.models.catalog import seed001_pso_model
 
     g1, g2 = seed001_rls_model(), seed001_pso_model()
     u = np.r_[np.zeros(50), np.ones(950)]
     y = simulate_ic(g1, u)
-    fig, fits = compare({"RLS": g1, "PSO": g2}, u, y, initial="zero")
+    fits = model_fits({"RLS": g1, "PSO": g2}, u, y, initial="zero")
     assert fits["RLS"] == pytest.approx(100)
     # independent: the PSO model's step response by python-control
     y2 = ct.forced_response(g2, U=u).outputs
     assert fits["PSO"] == pytest.approx(fit_percent(y, y2), abs=1e-9)
+    fig = plot_model_fits({"RLS": g1, "PSO": g2}, u, y, initial="zero")
     assert len(fig.axes[0].lines) == 3
-    with pytest.raises(ValueError, match="models"):
-        compare({}, u, y)
+    assert fig.axes[0].lines[2].get_label() == f"PSO ({fits['PSO']:.1f} %)"
+    for f in (model_fits, plot_model_fits):
+        with pytest.raises(ValueError, match="models"):
+            f({}, u, y)
 
 
 def test_order_scan_refuses_an_order_the_record_cannot_determine_up_front():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from servotune.cli import main
-from servotune.commands.rig import record
+from servotune.hil.record import record
 from servotune.models.pneumatic import RIG_CALIBRATION
 
 

@@ -70,7 +70,7 @@ def test_rule_formulas():
 
 
 def test_comparison_table_keeps_unstable_seed_zn_row():
-    table = rules.compare(G, extra=rules.SEED001_GAINS)
+    table = rules.compare_rules(G, extra=rules.SEED001_GAINS)
     names = [r.method for r in table.rows]
     for m in ("ZN closed loop (Ku, Pu)", "ZN closed loop (relay)", "ZN open loop",
               "Cohen-Coon", "AMIGO", "SIMC (PI)", "seed PSO (Table 5.4)", "seed ZN (Table 5.8)"):
@@ -94,7 +94,7 @@ def test_comparison_plot():
     import matplotlib
 
     matplotlib.use("Agg")
-    table = rules.compare(G)
+    table = rules.compare_rules(G)
     fig = table.plot()
     # one curve per stable row (its simulated step response), then the reference
     stable = [r.method for r in table.rows if r.stable and r.method in table.simulations]
@@ -107,7 +107,7 @@ def test_comparison_plot():
 
 def test_rules_that_do_not_apply_are_marked_not_applicable():
     integrating = ct.tf([20.0], [0.05, 1.0, 0.0])
-    table = rules.compare(integrating, dt=DT)
+    table = rules.compare_rules(integrating, dt=DT)
     for m in ("ZN open loop", "Cohen-Coon", "AMIGO", "SIMC (PI)"):
         row = table.row(m)
         assert not row.applicable and "FOPDT" in row.note

@@ -24,252 +24,22 @@ excitation, so the ARX bias is negligible).
 from __future__ import annotations
 
 import argparse
-import csv
-import time
-from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
-
-import numpy as np
 
 from servotune._checks import (
     check_finite_float,
-    check_nonneg_float,
     check_output_path,
-    check_positive_float,
-    check_positive_int,
 )
 
 if TYPE_CHECKING:
-    from matplotlib.figure import Figure
 
-    from servotune.models.pneumatic import RigParams
+    pass
 
-__all__ = ["register", "record", "RecordResult", "SIGNALS"]
+__all__ = ["register"]
 
+#: the excitation signals of ``rig record`` (servotune.hil.record.SIGNALS, kept here so the
+#: parser does not import the recorder and its plant at start-up)
 SIGNALS = ("prbs", "multisine", "steps")
-_CENTRE = 5.0
-
-
-@dataclass(frozen=True)
-class RecordResult:
-    """One excitation run: samples at ``t`` and the settings that produced them."""
-
-    t: np.ndarray
-    u: np.ndarray
-    u_volts: np.ndarray
-    y: np.ndarray
-    y_volts: np.ndarray
-    e: np.ndarray
-    rig: str
-    signal: str
-    dt: float
-    kp: float
-    amplitude: float
-    reference: float
-    seed: int | None
-    elapsed: float
-    settle: float = 0.0
-    link: str = ""
-
-    def summary(self) -> str:
-        s = (f"rig record: {self.rig}, {self.signal} +/-{self.amplitude:g} V, kp {self.kp:g} "
-             f"V/cm around {self.reference:g} cm, {self.t.size} samples at "
-             f"{1e3 * self.dt:g} ms in {self.elapsed:.2f} s (incl. {self.settle:g} s settling); "
-             f"y in [{self.y.min():.3f}, "
-             f"{self.y.max():.3f}] cm, u rms {np.sqrt(np.mean(self.u**2)):.3f} V")
-        return s + (f"\n{self.link}" if self.link else "")
-
-    def to_csv(self, path: str | Path) -> None:
-        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample)."""
-        with open(path, "w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh)
-            w.writerow(["t", "u", "u_volts", "y", "y_volts", "e"])
-            for row in zip(self.t, self.u, self.u_volts, self.y, self.y_volts, self.e,
-                           strict=True):
-                w.writerow([f"{row[0]:.6f}", f"{row[1]:.6f}", f"{row[2]:.6f}",
-                            f"{row[3]:.6f}", f"{row[4]:.6f}", f"{row[5]:.6f}"])
-
-    def plot(self) -> Figure:
-        """Valve deviation and position versus time."""
-        import matplotlib.pyplot as plt
-
-        fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
-        a1.plot(self.t, self.u, lw=0.7)
-        a1.set_ylabel("u: valve deviation (V)")
-        a2.plot(self.t, self.y, lw=0.7)
-        a2.axhline(self.reference, color="k", lw=0.5, ls="--")
-        a2.set_ylabel("y: position (cm)")
-        a2.set_xlabel("t (s)")
-        a1.set_title(f"{self.rig}: {self.signal} excitation")
-        fig.tight_layout()
-        return fig
-
-
-def _excitation(signal: str, n: int, dt: float, amplitude: float, hold: float,
-                seed: int | None) -> np.ndarray:
-    from servotune import signals
-
-    if signal == "prbs":
-        return signals.prbs(n, amplitude=amplitude, hold=max(1, round(hold / dt)), order=10,
-                            seed=seed)
-    if signal == "multisine":
-        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a tenth of the sampling rate
-            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
-                             f"to 0.2/dt), got {dt:g}")
-        t = np.arange(n) * dt
-        return signals.multisine(t, amplitude=amplitude, f_min=0.1, f_max=min(20.0, 0.2 / dt),
-                                 n_tones=24, seed=seed)
-    if signal == "steps":
-        h = max(1, round(hold / dt))
-        return signals.random_steps(n, amplitude=amplitude, min_hold=h, max_hold=5 * h,
-                                    seed=seed)
-    raise ValueError(f"signal: expected one of {', '.join(SIGNALS)}, got {signal!r}")
-
-
-def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *,
-           dt: float = 0.001, amplitude: float = 0.5, kp: float = 0.5,
-           reference: float = 5.0, hold: float | None = None, settle: float = 1.0,
-           guard: float = 4.0, seed: int | None = 0,
-           params: RigParams | str | Path | None = None,
-           reset: bool = True) -> RecordResult:
-    """Excite the rig around ``reference`` and record valve deviation and position.
-
-    Parameters
-    ----------
-    rig : str
-        ``"virtual"`` (in-process :class:`~servotune.models.pneumatic.PneumaticRig`) or
-        ``"udp://host:port"`` (a running ``servotune rig serve``, paced in real time).
-    signal : {"prbs", "multisine", "steps"}
-        Excitation added to the valve command (:mod:`servotune.signals`).
-    duration, dt : float
-        Record length and sampling period (s).
-    amplitude : float
-        Excitation amplitude (V of valve deviation).
-    kp : float
-        Gain of the stabilizing proportional loop (V per cm), see the module doc.
-    reference : float
-        Position held by the loop (cm), mid-stroke by default.
-    hold : float, optional
-        PRBS bit length / shortest step (s): 20 ms for PRBS, 200 ms for steps.
-    settle : float
-        Seconds of loop-only running before the record starts (pull-in to the reference).
-    guard : float
-        The run is aborted (valve to centre) when the position leaves
-        ``reference +/- guard`` cm: the excitation is too strong for the loop.
-    seed : int, optional
-        Seed of the excitation and of the virtual rig's sensor noise.
-    params : RigParams or path, optional
-        Virtual rig parameters (ignored for a UDP rig).
-    reset : bool
-        Put the (virtual or remote) rig back to rest first.
-    """
-    from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig, RigParams
-
-    duration = check_positive_float("duration", duration)
-    dt = check_positive_float("dt", dt)
-    amplitude = check_finite_float("amplitude", amplitude)
-    kp = check_finite_float("kp", kp)
-    if kp < 0:
-        raise ValueError(f"kp: expected >= 0 (negative feedback), got {kp}")
-    reference = check_finite_float("reference", reference)
-    settle = check_nonneg_float("settle", settle)
-    if seed is not None:
-        seed = check_positive_int("seed", seed, minimum=0)
-    guard = check_positive_float("guard", guard)
-    if signal not in SIGNALS:
-        raise ValueError(f"signal: expected one of {', '.join(SIGNALS)}, got {signal!r}")
-    if hold is None:
-        hold = 0.2 if signal == "steps" else 0.02
-    hold = check_positive_float("hold", hold)
-    n = int(round(duration / dt))
-    if n < 2:
-        raise ValueError(f"duration: {duration:g} s at dt = {dt:g} s gives {n} samples; "
-                         "need at least 2")
-    n_settle = max(0, int(round(settle / dt)))
-    e = np.concatenate([np.zeros(n_settle), _excitation(signal, n, dt, amplitude, hold, seed)])
-    cal = RIG_CALIBRATION
-    u_log = np.empty(n)
-    yv_log = np.empty(n)
-
-    if rig == "virtual":
-        if params is not None and not isinstance(params, RigParams):
-            params = RigParams.load(params)
-        plant = PneumaticRig(params, seed=seed)
-        stroke_cm = 100.0 * plant.params.cylinder.stroke
-        if not 0.0 < reference < stroke_cm:
-            raise ValueError(f"reference: expected a position inside the stroke (0, "
-                             f"{stroke_cm:g}) cm, got {reference:g}")
-        cal = _calibration_for(params)
-        y = plant.reset() if reset else plant.y
-        t0 = time.perf_counter()
-        for k in range(n_settle + n):
-            yc = cal.gain * y + cal.offset
-            if abs(yc - reference) > guard:
-                raise ValueError(_guard_msg(yc, reference, guard, k - n_settle, dt))
-            u = min(max(_CENTRE + kp * (reference - yc) + e[k], 0.0), 10.0)
-            if k >= n_settle:
-                u_log[k - n_settle] = u
-                yv_log[k - n_settle] = y
-            y = plant.step(u, dt)
-        link = ""
-        name = "virtual rig"
-    elif isinstance(rig, str) and rig.startswith("udp://"):
-        from servotune.hil.io.udp import UDPRig
-
-        with UDPRig(rig) as io:
-            if reset:
-                io.reset_rig()
-            t0 = time.perf_counter()
-            deadline = t0
-            try:
-                for k in range(n_settle + n):
-                    deadline += dt
-                    y = io.read_volts()
-                    yc = cal.gain * y + cal.offset
-                    if abs(yc - reference) > guard:
-                        raise ValueError(_guard_msg(yc, reference, guard, k - n_settle, dt))
-                    u = min(max(_CENTRE + kp * (reference - yc) + e[k], 0.0), 10.0)
-                    io.write(u)
-                    if k >= n_settle:
-                        u_log[k - n_settle] = u
-                        yv_log[k - n_settle] = y
-                    _pace(deadline)
-            finally:
-                io.safe_state()
-            link = io.stats.summary()
-        name = rig
-    else:
-        raise ValueError(f"rig: expected 'virtual' or udp://HOST:PORT, got {rig!r}")
-    elapsed = time.perf_counter() - t0
-    t = np.arange(n) * dt
-    return RecordResult(t=t, u=u_log - _CENTRE, u_volts=u_log,
-                        y=cal.gain * yv_log + cal.offset, y_volts=yv_log,
-                        e=e[n_settle:], rig=name, signal=signal, dt=dt, kp=kp,
-                        amplitude=amplitude, reference=reference, seed=seed,
-                        elapsed=elapsed, settle=n_settle * dt, link=link)
-
-
-def _calibration_for(params):
-    from servotune.models.pneumatic import RIG_CALIBRATION, sensor_calibration
-
-    return RIG_CALIBRATION if params is None else sensor_calibration(params)
-
-
-def _guard_msg(yc: float, ref: float, guard: float, k: int, dt: float) -> str:
-    return (f"amplitude: the excitation drove the piston to {yc:.2f} cm at t = "
-            f"{max(k, 0) * dt:.3f} s (guard {ref:g} +/- {guard:g} cm); lower --amplitude "
-            "or raise --kp")
-
-
-def _pace(deadline: float) -> None:
-    """Sleep until ``deadline`` (perf_counter), spinning the last 0.3 ms for precision."""
-    while True:
-        rem = deadline - time.perf_counter()
-        if rem <= 0:
-            return
-        if rem > 3e-4:
-            time.sleep(rem - 2e-4)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -322,6 +92,8 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
+    from servotune.hil.record import record  # the recorder and its plant load on use only
+
     out = check_output_path("--out", args.out, mkdir=False)
     if args.plot:
         check_output_path("--plot", args.plot, figure=True)

@@ -193,7 +193,7 @@ def run_cascade(args: argparse.Namespace) -> int:
 
 def run_rules(args: argparse.Namespace) -> int:
     from servotune.tune.pid import tune_pid
-    from servotune.tune.rules import SEED001_GAINS, compare
+    from servotune.tune.rules import SEED001_GAINS, compare_rules
 
     plant = _load(args)
     dl = _load_disturbance(args, _period(plant, args))
@@ -202,7 +202,7 @@ def run_rules(args: argparse.Namespace) -> int:
         tuned = tune_pid(plant, args.reference, criterion=args.criterion, t_end=args.t_end,
                          dt=args.dt, umin=args.umin, umax=args.umax, ms_max=args.ms_max,
                          seed=args.seed, load_disturbance=dl)
-    table = compare(plant, reference=args.reference, t_end=args.t_end,
+    table = compare_rules(plant, reference=args.reference, t_end=args.t_end,
                     criterion=args.criterion, umin=args.umin, umax=args.umax, dt=args.dt,
                     extra=SEED001_GAINS if args.seed_gains else None, tuned=tuned,
                     load_disturbance=dl)

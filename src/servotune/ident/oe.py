@@ -54,6 +54,7 @@ from scipy.optimize import least_squares
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
 from servotune.ident.arx import ARX, arx_tf, n_start, regressors
+from servotune.ident.metrics import fit_percent
 from servotune.optim.pso import SwarmResult, as_bounds, minimize
 
 if TYPE_CHECKING:
@@ -547,8 +548,6 @@ class OutputErrorPSO:
 
     # -- helpers
     def _fit_pct(self, f, b, u, y) -> float:
-        from servotune.ident.validate import fit_percent
-
         with np.errstate(over="ignore", invalid="ignore"):
             yhat = _simulate(f, b, self.nk, u)
         # an unstable start (ARX can be) diverges: report it, do not fail on it

@@ -1,17 +1,18 @@
-"""Model validation and order selection (seed 001 sections 5.3-5.5, Figs. 5.4-5.12).
+"""Model validation (the pneumatic thesis sections 5.3-5.5, Figs. 5.4-5.12).
 
-- :func:`fit_percent`: normalized RMSE fit, as MATLAB's ``compare``.
+- :func:`~servotune.ident.metrics.fit_percent`, :func:`~servotune.ident.metrics.mse`
+  (in :mod:`servotune.ident.metrics`, re-exported here).
 - :func:`residual_test`: residual whiteness and input cross-correlation with confidence
   bounds, as MATLAB's ``resid``.
 - :func:`validate`: simulation and one-step fits on held-out data, MSE, poles/zeros,
   margins, residual tests, in one :class:`ValidationReport` (``summary()``, ``plot()``).
-- :func:`order_scan`: na = nb = 1..8 ranked by validation fit, AIC and FPE (the seed's
-  future-work item "detecting the system's order", section 6).
+- :func:`model_fits` / :func:`plot_model_fits`: several models' fits on one record.
+
+Order selection is in :mod:`servotune.ident.selection`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -20,6 +21,9 @@ from numpy.typing import ArrayLike
 from scipy import stats
 
 from servotune._checks import check_1d_finite, check_positive_int
+from servotune.ident.arx import n_start
+from servotune.ident.metrics import fit_percent, mse
+from servotune.lti import margins
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -29,30 +33,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = ["fit_percent", "mse", "residual_test", "ResidualTest", "validate",
-           "ValidationReport", "simulate_ic", "order_scan", "OrderScan", "margins",
-           "pole_zero_table", "parse_orders", "compare"]
-
-
-def fit_percent(y: ArrayLike, yhat: ArrayLike) -> float:
-    r"""Normalized RMSE fit in percent, MATLAB ``compare``:
-    :math:`100\,(1 - \|y - \hat y\| / \|y - \bar y\|)`.
-
-    100 is a perfect fit, 0 is no better than the mean, negative is worse.
-    """
-    y = check_1d_finite("y", y)
-    yhat = check_1d_finite("yhat", yhat)
-    if y.size != yhat.size:
-        raise ValueError(f"yhat: expected {y.size} samples like y, got {yhat.size}")
-    den = np.linalg.norm(y - y.mean())
-    if den == 0:
-        raise ValueError("y: constant output, fit percent is undefined")
-    return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den))
-
-
-def mse(y: ArrayLike, yhat: ArrayLike) -> float:
-    """Mean squared error."""
-    e = check_1d_finite("y", y) - check_1d_finite("yhat", yhat)
-    return float(e @ e / e.size)
+           "ValidationReport", "simulate_ic", "margins", "pole_zero_table", "model_fits",
+           "plot_model_fits"]
 
 
 def _xcorr(a: np.ndarray, b: np.ndarray, max_lag: int) -> np.ndarray:
@@ -138,24 +120,6 @@ def residual_test(e: ArrayLike, u: ArrayLike, *, max_lag: int = 25,
     return ResidualTest(np.arange(max_lag + 1), acf, ccf, bound, confidence,
                         bool(np.all(np.abs(acf[1:]) <= bound)),
                         bool(np.all(np.abs(ccf) <= bound)))
-
-
-def margins(sys: ct.LTI) -> tuple[float, float, float, float]:
-    """Gain margin (dB), phase margin (deg) and their crossover frequencies (rad/s).
-
-    Of the loop gain ``sys`` itself under unity negative feedback (python-control
-    ``margin``); ``inf`` when there is no crossover.
-    """
-    import warnings
-
-    import control as ct
-
-    with warnings.catch_warnings():
-        # python-control falls back to a frequency grid near z = 1 and says so
-        warnings.simplefilter("ignore", UserWarning)
-        gm, pm, wg, wp = ct.margin(sys)
-    gm_db = float(20 * np.log10(gm)) if np.isfinite(gm) and gm > 0 else float("inf")
-    return gm_db, float(pm), float(wg), float(wp)
 
 
 def pole_zero_table(sys: ct.LTI, decimals: int = 4) -> str:
@@ -306,8 +270,6 @@ def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = No
     is_arx = hasattr(model, "predict") and hasattr(model, "na")
     if is_arx:
         # the first samples have no complete regressor: taken as measured, not scored
-        from servotune.ident.arx import n_start
-
         s = n_start(model.na, model.nb, model.nk)
         y_pred = model.predict(u, y)
         y_pred[:s] = y[:s]
@@ -323,179 +285,69 @@ def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = No
                             gm, pm, wg, wp, res, tt, u, y, y_sim, y_pred, sys)
 
 
-def compare(models: dict, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = None,
-            initial: str = "estimate",
-            ax: Axes | None = None) -> tuple[Figure, dict[str, float]]:
-    """Measured output and each model's simulated output with its fit %, MATLAB ``compare``.
+def _systems(models: dict) -> dict:
+    if not models:
+        raise ValueError("models: expected at least one model")
+    return {k: (m.model_ if hasattr(m, "model_") else m) for k, m in models.items()}
 
-    ``models`` maps a label to an ident estimator or a discrete python-control system, e.g.
-    ``{"RLS": g1, "PSO": g2}`` for seed 001 Fig. 5.12. Returns ``(figure, {label: fit %})``.
-    """
-    import matplotlib.pyplot as plt
 
+def _check_uy(u: ArrayLike, y: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     u = check_1d_finite("u", u)
     y = check_1d_finite("y", y)
     if u.size != y.size:
         raise ValueError(f"y: expected {u.size} samples like u, got {y.size}")
-    if not models:
-        raise ValueError("models: expected at least one model")
+    return u, y
+
+
+def model_fits(models: dict, u: ArrayLike, y: ArrayLike, *,
+               initial: str = "estimate") -> dict[str, float]:
+    """Each model's simulated-output fit % on ``u, y`` (MATLAB ``compare``'s numbers).
+
+    Parameters
+    ----------
+    models : dict
+        Label -> ident estimator or discrete python-control system, e.g.
+        ``{"RLS": g1, "PSO": g2}`` for the pneumatic thesis Fig. 5.12.
+    u, y : array_like
+        Input and measured output.
+    initial : {"estimate", "zero"}
+        Initial state of each simulation (:func:`simulate_ic`).
+
+    Returns
+    -------
+    dict
+        Label -> fit % (:func:`~servotune.ident.metrics.fit_percent`).
+    """
+    u, y = _check_uy(u, y)
+    return {label: fit_percent(y, simulate_ic(sys, u, y if initial == "estimate" else None))
+            for label, sys in _systems(models).items()}
+
+
+def plot_model_fits(models: dict, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = None,
+                    initial: str = "estimate", ax: Axes | None = None) -> Figure:
+    """Measured output and each model's simulated output with its fit % (MATLAB ``compare``).
+
+    Parameters are those of :func:`model_fits`, plus the time axis ``t`` (default
+    ``k dt`` of the first model) and the axes ``ax`` to draw on.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
+
+    u, y = _check_uy(u, y)
+    systems = _systems(models)
     if ax is None:
-        fig, ax = plt.subplots(figsize=(7, 4))
-    fig = ax.figure
-    systems = {k: (m.model_ if hasattr(m, "model_") else m) for k, m in models.items()}
+        _, ax = plt.subplots(figsize=(7, 4))
     first = next(iter(systems.values()))
     dt = float(first.dt) if first.dt not in (None, True) else 1.0
     tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)
     ax.plot(tt, y, "k", lw=1.2, label="measured", zorder=0)
-    fits = {}
     for label, sys in systems.items():
         ys = simulate_ic(sys, u, y if initial == "estimate" else None)
-        fits[label] = fit_percent(y, ys)
-        ax.plot(tt, ys, lw=1, label=f"{label} ({fits[label]:.1f} %)")
+        ax.plot(tt, ys, lw=1, label=f"{label} ({fit_percent(y, ys):.1f} %)")
     ax.set_xlabel("t (s)")
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    return fig, fits
-
-
-def parse_orders(spec: Iterable[int] | str | int) -> list[int]:
-    """``"1..8"``, ``"2,4,6"``, an int or an iterable of ints -> sorted unique orders >= 1."""
-    if isinstance(spec, str):
-        s = spec.strip()
-        try:
-            if ".." in s:
-                lo, hi = (int(v) for v in s.split(".."))
-                orders = list(range(lo, hi + 1))
-            else:
-                orders = [int(v) for v in s.split(",") if v.strip()]
-        except ValueError:
-            raise ValueError(f"orders: expected 'LO..HI' or a comma list, got {spec!r}") from None
-    elif isinstance(spec, int | np.integer):
-        orders = [int(spec)]
-    else:
-        orders = [int(v) for v in spec]
-    if not orders or min(orders) < 1:
-        raise ValueError(f"orders: expected orders >= 1, got {spec!r}")
-    return sorted(set(orders))
-
-
-@dataclass(frozen=True)
-class OrderScan:
-    """Candidate orders ranked by validation fit (simulation), with AIC and FPE.
-
-    ``rows``: one dict per order, keys ``n`` (na = nb), ``n_params``, ``fit_val``,
-    ``fit_est``, ``loss`` (estimation MSE of the fitted criterion), ``aic``, ``fpe``.
-    ``best``: the order with the highest validation fit; ``best_aic``: lowest AIC.
-    """
-
-    rows: tuple[dict, ...]
-    method: str
-    nk: int
-    best: int
-    best_aic: int
-    best_fpe: int
-
-    def summary(self) -> str:
-        lines = [f"order scan ({self.method}, na = nb = n, nk = {self.nk}); ranked by "
-                 f"validation fit (simulation)",
-                 "   n  params   fit_val %   fit_est %        loss         AIC         FPE"]
-        for r in sorted(self.rows, key=lambda r: -r["fit_val"]):
-            lines.append(f"  {r['n']:2d}  {r['n_params']:6d}  {r['fit_val']:10.3f}  "
-                         f"{r['fit_est']:10.3f}  {r['loss']:10.4g}  {r['aic']:10.4f}  "
-                         f"{r['fpe']:10.4g}")
-        lines.append(f"best by validation fit: n = {self.best}; by AIC: n = {self.best_aic}; "
-                     f"by FPE: n = {self.best_fpe}")
-        return "\n".join(lines)
-
-    def plot(self) -> Figure:
-        import matplotlib.pyplot as plt
-
-        n = [r["n"] for r in self.rows]
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot(n, [r["fit_val"] for r in self.rows], "o-", label="validation fit %")
-        ax.set_xlabel("order n (na = nb)")
-        ax.set_ylabel("fit %")
-        ax2 = ax.twinx()
-        ax2.plot(n, [r["aic"] for r in self.rows], "s--C1", label="AIC")
-        ax2.set_ylabel("AIC")
-        ax.grid(True, alpha=0.3)
-        fig.legend(loc="lower right", fontsize=8)
-        return fig
-
-
-def order_scan(u: ArrayLike, y: ArrayLike, orders: Iterable[int] | str = "1..8", *,
-               nk: int = 1, dt: float = 1.0, method: str = "arx",
-               validate_fraction: float = 0.3, u_val: ArrayLike | None = None,
-               y_val: ArrayLike | None = None, oe_options: dict | None = None) -> OrderScan:
-    r"""Fit na = nb = n for each order and rank them.
-
-    Parameters
-    ----------
-    u, y : array_like
-        Estimation data (or the whole record when ``u_val``/``y_val`` are not given; the
-        last ``validate_fraction`` is then held out).
-    orders : iterable of int or str, default "1..8"
-    nk : int
-        Input delay.
-    method : {"arx", "rls", "oe"}
-        Estimator for every candidate; ``"oe"`` runs :class:`OutputErrorPSO`
-        (``oe_options`` passed through, e.g. a smaller swarm).
-
-    Returns
-    -------
-    OrderScan
-
-    Notes
-    -----
-    With ``d`` parameters, ``N`` estimation equations and loss ``V`` (mean squared error of
-    the fitted criterion): :math:`AIC = \log V + 2d/N` (MATLAB ``aic(..., 'nAIC')``) and
-    :math:`FPE = V (1 + d/N)/(1 - d/N)` (Akaike's final prediction error).
-    """
-    from servotune.ident.arx import ARX, RLS, n_start
-    from servotune.ident.oe import OutputErrorPSO
-
-    u = check_1d_finite("u", u)
-    y = check_1d_finite("y", y)
-    if method not in ("arx", "rls", "oe"):
-        raise ValueError(f"method: expected 'arx', 'rls' or 'oe', got {method!r}")
-    if (u_val is None) != (y_val is None):
-        raise ValueError("y_val: give both u_val and y_val, or neither")
-    if u_val is None:
-        f = float(validate_fraction)
-        if not 0 < f < 1:
-            raise ValueError(f"validate_fraction: expected a number in (0, 1), got {f!r}")
-        n_est = u.size - int(round(f * u.size))
-        u, u_val, y, y_val = u[:n_est], u[n_est:], y[:n_est], y[n_est:]
-    u_val = check_1d_finite("u_val", u_val)
-    y_val = check_1d_finite("y_val", y_val)
-    rows = []
-    candidates = list(parse_orders(orders))
-    # refuse up front an order the record cannot determine (instead of fitting every
-    # order below it first, which for a typo like 1..3000 takes minutes)
-    hi = max(candidates)
-    need = n_start(hi, hi, nk) + 2 * hi
-    if u.size < need:
-        fit_ok = [k for k in candidates if u.size >= n_start(k, k, nk) + 2 * k]
-        top = f"; orders up to {max(fit_ok)} fit" if fit_ok else ""
-        raise ValueError(f"orders: order {hi} needs at least {need} estimation samples, got "
-                         f"{u.size}{top}")
-    for n in candidates:
-        if method == "oe":
-            m = OutputErrorPSO(n, n, nk, dt=dt, **(oe_options or {})).fit(u, y)
-            e = y - m.simulate(u)
-            loss, n_eq = float(e @ e / e.size), e.size
-        else:
-            m = (ARX(n, n, nk, dt=dt) if method == "arx" else RLS(n, n, nk, dt=dt)).fit(u, y)
-            loss, n_eq = m.loss_, u.size - n_start(n, n, nk)
-        d = 2 * n
-        rows.append({
-            "n": n, "n_params": d, "loss": loss,
-            "fit_val": fit_percent(y_val, simulate_ic(m.model_, u_val, y_val)),
-            "fit_est": fit_percent(y, m.simulate(u)),
-            "aic": float(np.log(loss) + 2 * d / n_eq) if loss > 0 else -np.inf,
-            "fpe": float(loss * (1 + d / n_eq) / (1 - d / n_eq)),
-        })
-    best = max(rows, key=lambda r: r["fit_val"])["n"]
-    best_aic = min(rows, key=lambda r: r["aic"])["n"]
-    best_fpe = min(rows, key=lambda r: r["fpe"])["n"]
-    return OrderScan(tuple(rows), method, nk, best, best_aic, best_fpe)
+    return ax.figure

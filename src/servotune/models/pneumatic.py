@@ -46,7 +46,7 @@ from servotune._checks import (
     check_positive_int,
     read_json_file,
 )
-from servotune.hil.io.base import Calibration
+from servotune.models.interface import SAFE_VOLTS, Calibration
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -56,10 +56,6 @@ __all__ = [
     "SimParams", "RigParams", "RigState", "RigLinearization", "PneumaticRig",
     "sensor_calibration", "RIG_CALIBRATION", "SAFE_VOLTS", "sensor_volts_to_cm",
 ]
-
-#: valve command of the closed centre (V): the rig's safe state (seed 001 sec. 5.2)
-SAFE_VOLTS = 5.0
-
 
 def _p(default, unit: str, source: str):
     """Dataclass field carrying its unit and where the value comes from."""

@@ -11,7 +11,7 @@ numba's threads cost more than they save once the machine is shared (measured on
 build machine under load: 1000 iterations of 200 particles in 3.6 s serial, 12.7 s with
 OpenMP threads). Run independent tunings in separate processes to use more cores.
 
-Only SISO-input LTI plants (discretized with :func:`servotune.sim.loop.discrete_ss`) go
+Only SISO-input LTI plants (discretized with :func:`servotune.lti.discrete_ss`) go
 through the kernels; nonlinear plants use the object path.
 """
 
@@ -24,7 +24,7 @@ import numba as nb
 import numpy as np
 
 from servotune.controllers.pid import PID, CascadePID
-from servotune.sim.loop import discrete_ss
+from servotune.lti import discrete_ss, polys_from_ss
 
 if TYPE_CHECKING:
     import control as ct
@@ -475,8 +475,6 @@ def simulate_batch(template: PID | CascadePID, params: ArrayLike, plant: ct.LTI,
     n = r.size
     dt = template.dt
     A, B, C, D = discrete_ss(plant, dt) if realization is None else realization
-    from servotune.tune.criteria import polys_from_ss
-
     nums, den = polys_from_ss(A, B, C, D)
     if B.shape[1] != 1:
         raise ValueError(f"plant: the batched kernels need one input, got {B.shape[1]}")

@@ -11,10 +11,11 @@ import copy
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import control as ct
 import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_float
+from servotune.lti import discrete_ss, is_lti
+from servotune.metrics import performance
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -65,8 +66,6 @@ class SimResult:
         return iter((self.t, self.y, self.u))
 
     def summary(self) -> str:
-        from servotune.tune.criteria import performance
-
         perf = performance(self)
         head = f"closed loop {self.label}".rstrip() + f": {len(self.t)} samples, dt {self.dt:g} s"
         if self.diverged:
@@ -98,30 +97,6 @@ class SimResult:
             axes[0].set_title(title or self.label)
         fig.tight_layout()
         return fig
-
-
-def is_lti(plant: Any) -> bool:
-    return isinstance(plant, ct.LTI)
-
-
-def discrete_ss(plant: ct.LTI, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                    np.ndarray]:
-    """``(A, B, C, D)`` of ``plant`` at period ``dt``; continuous plants are ZOH-discretized.
-
-    One realization shared by :func:`simulate` and the batched kernels, so both run the same
-    arithmetic.
-    """
-    if plant.isctime(strict=True) or plant.dt == 0:
-        sys = ct.c2d(ct.ss(plant), dt, method="zoh")
-    else:
-        pdt = True if plant.dt is True else float(plant.dt)
-        if pdt is not True and abs(pdt - dt) > 1e-12 * max(dt, pdt):
-            raise ValueError(
-                f"dt: the controller period {dt:g} s differs from the discrete plant's {pdt:g} s"
-            )
-        sys = ct.ss(plant)
-    # C-contiguous copies: the numba kernels are compiled for that layout only
-    return tuple(np.ascontiguousarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
 
 
 def _signal(name: str, value: Any, n: int, width: int | None) -> np.ndarray | None:

@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from servotune.models.interface import SAFE_VOLTS, clip_valve
+
 __all__ = ["run", "PUBLISHED"]
 
 #: sampling period of the rig and of every model (seed 001 sec. 5.3: 1 ms)
@@ -158,7 +160,7 @@ class _Study:
     def table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = ""):
         self.tables.append({"title": title, "columns": columns, "rows": rows, "note": note})
 
-    def compare(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
+    def published_vs_run(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
         self.pvr.append({"quantity": quantity, "published": published, "this_run": this_run,
                          "note": note})
 
@@ -267,7 +269,7 @@ def _root_locus(sys_, gains: np.ndarray) -> np.ndarray:
 
 
 def _stage_record(s: _Study) -> None:
-    from servotune.commands.rig import record
+    from servotune.hil.record import record
     from servotune.models.pneumatic import PneumaticRig
 
     rec = record("virtual", "prbs", s.budget["record_s"], dt=DT, seed=s.seed)
@@ -309,15 +311,15 @@ def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) 
     cal = RIG_CALIBRATION
     y = rig.reset()
     for _ in range(1000):  # 1 s of loop-only running: pull-in to the reference
-        y = rig.step(min(max(5.0 + kp * (reference - (cal.gain * y + cal.offset)), 0), 10), DT)
+        y = rig.step(clip_valve(SAFE_VOLTS + kp * (reference - (cal.gain * y + cal.offset))), DT)
     u = np.empty(n)
     yy = np.empty(n)
     for k in range(n):
         yc = cal.gain * y + cal.offset
-        u[k] = min(max(5.0 + kp * (reference - yc) + e[k], 0.0), 10.0)
+        u[k] = clip_valve(SAFE_VOLTS + kp * (reference - yc) + e[k])
         yy[k] = yc
         y = rig.step(u[k], DT)
-    return {"t": t, "u": u - 5.0, "y": yy, "e": e}
+    return {"t": t, "u": u - SAFE_VOLTS, "y": yy, "e": e}
 
 
 def _split(s: _Study):
@@ -459,13 +461,13 @@ def _stage_models(s: _Study) -> None:
         rows.append([f"seed 001 {label} (published)", _cstr(pub2[key]["poles"]),
                      _cstr(pub2[key]["zeros"]), pubm[key]["gm_db"], pubm[key]["pm_deg"]])
         rows.append([f"seed 001 {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
-        s.compare(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
+        s.published_vs_run(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
                   _cstr(p), "recomputed from the coefficients printed in sec. 5.5")
-        s.compare(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
+        s.published_vs_run(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
                   _cstr(z), "recomputed from the coefficients printed in sec. 5.5")
-        s.compare(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
+        s.published_vs_run(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
                   "printed model, recomputed (sec. 5.5 prints 23.9 and 20.2 without unit)")
-        s.compare(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
+        s.published_vs_run(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
                   "printed model, recomputed")
     s.numbers["printed_models"] = recomputed
     ours = {k: s.data[k] for k in ("rls", "oe") if k in s.data}
@@ -476,16 +478,16 @@ def _stage_models(s: _Study) -> None:
         rows.append([f"this run {label} (virtual rig)", _cstr(n["poles"]), _cstr(n["zeros"]),
                      n["gm_db"], n["pm_deg"]])
         pk = "rls" if key == "rls" else "pso"
-        s.compare(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
+        s.published_vs_run(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
                   f"identified on the {_VIRTUAL}: a different plant (an integrating cylinder "
                   "with a 2 ms delay), so the poles differ")
-        s.compare(f"GM (dB) / PM (deg), {label} identified",
+        s.published_vs_run(f"GM (dB) / PM (deg), {label} identified",
                   [pubm[pk]["gm_db"], pubm[pk]["pm_deg"]], [n["gm_db"], n["pm_deg"]],
                   _VIRTUAL)
-        s.compare(f"validation fit (%), {label}", None, n["fit_percent_sim"],
+        s.published_vs_run(f"validation fit (%), {label}", None, n["fit_percent_sim"],
                   "simulation fit on held-out data; the seed prints no fit")
     if "oe" in s.numbers:
-        s.compare("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
+        s.published_vs_run("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
                   s.numbers["oe"]["swarm"]["nit"], "swarm started from the SRIV estimate; "
                   "early stop when the best cost stalls")
     s.table("Table 5.2: poles and zeros, gain and phase margins",
@@ -612,15 +614,15 @@ def _stage_tune_pid(s: _Study) -> None:
                         "swarm": {"n_particles": npart, "max_iter": nit, "nit": res.swarm.nit,
                                   "nfev": res.swarm.nfev, "elapsed_s": res.swarm.elapsed},
                         "evaluation": evals}
-    s.compare("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+    s.published_vs_run("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
-    s.compare("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
+    s.published_vs_run("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
               [evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
               "both evaluated on this run's identified model (the seed prints no ITAE)")
-    s.compare("PID Ms / GM (dB) / PM (deg)", None,
+    s.published_vs_run("PID Ms / GM (dB) / PM (deg)", None,
               [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
               + (_GM_NOTE if res.gm_db < 0 else ""))
-    s.compare("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
+    s.published_vs_run("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
               int(res.swarm.nit), "early stop when the best cost stalls")
     _sim_figures(s, "pid", res.controller, G, "single PID", ("5.14", "5.15"))
 
@@ -726,12 +728,12 @@ def _stage_tune_cascade(s: _Study) -> None:
         "seed_gains_on_model": {"stable": rb_seed.stable, "ms": rb_seed.ms}}
     for loop in ("inner", "outer"):
         g, p = best.gains[loop], pub[loop]
-        s.compare(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
+        s.published_vs_run(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
                   [g["kp"], g["ki"], g["kd"]], f"{best_mode} mode; {_VIRTUAL}")
-    s.compare("cascade ITAE, sequential vs simultaneous", None,
+    s.published_vs_run("cascade ITAE, sequential vs simultaneous", None,
               [results["sequential"].value, results["simultaneous"].value],
               f"the seed tunes sequentially only; {best_mode} wins here")
-    s.compare("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
+    s.published_vs_run("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
               PUBLISHED["table_5_5"]["iterations"],
               [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
                results["simultaneous"].swarm.nit], "early stop when the best cost stalls")
@@ -768,7 +770,7 @@ def _stage_zn(s: _Study) -> None:
     t_end = s.budget["t_end"]
     pub = PUBLISHED["table_5_8"]
     tuned = s.data.get("pid_result")
-    cmp = rules.compare(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
+    cmp = rules.compare_rules(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
                         extra={"seed 001 Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
                                "seed 001 Table 5.4 (PSO)": tuple(
                                    PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
@@ -804,14 +806,14 @@ def _stage_zn(s: _Study) -> None:
     seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
     s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
                        "seed_gains_stable_on_model": seed_zn.stable}
-    s.compare("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+    s.published_vs_run("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [zn.kp, zn.ki, zn.kd], "ZN closed-loop rule (ultimate gain and period) on this "
               "run's identified model of the " + _VIRTUAL)
-    s.compare("seed's ZN gains stable on this run's model", None, seed_zn.stable,
+    s.published_vs_run("seed's ZN gains stable on this run's model", None, seed_zn.stable,
               "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
     if tuned is not None:
         pso = cmp.row(f"servotune PSO ({tuned.criterion})")
-        s.compare("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
+        s.published_vs_run("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
                   [zn.value if zn.stable else None, pso.value],
                   "same model, reference, limits and criterion")
 
@@ -994,7 +996,7 @@ def _stage_table57(s: _Study) -> None:
             sst = [sim[c] for c in ("min", "max", "mean", "std")]
             out.setdefault(case, {})[ckey] = {"loop": lst, "sim": sst, "published": pub[case][pk]}
             row += [*sst, *lst]
-            s.compare(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
+            s.published_vs_run(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
                       "(min, max, mean, std of position, cm)", pub[case][pk], lst,
                       f"real-time loop on the {_VIRTUAL}; the seed's rig and profile differ")
         rows.append(row)

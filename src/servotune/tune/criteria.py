@@ -1,32 +1,19 @@
-"""Performance criteria of a closed-loop response and robustness of a linear loop.
+"""Robustness of a linear loop, and the batched stability and Ms screens of the tuners.
 
-Time-domain criteria (seed 001 section 4.3.5 uses an error criterion; ISE/IAE/ITAE/ITSE are
-the classic family) are rectangle-rule sums over the samples ``t_k = k dt``::
-
-    ISE = sum e_k^2 dt      IAE = sum |e_k| dt      ITAE = sum t_k |e_k| dt
-    ITSE = sum t_k e_k^2 dt     effort = sum u_k^2 dt
-
-exactly what the batched kernels of :mod:`servotune.sim.batch` accumulate, so a criterion
-computed from a :class:`~servotune.sim.loop.SimResult` equals the swarm's to 1e-9.
-
-Step-response figures are measured against the final reference ``r_f = r[-1]`` and the level
-the run starts from, ``initial`` (0: plants start at rest): overshoot in percent of the step
-``r_f - initial``, 2 % settling time (first time after which the output stays within
-``band |r_f - initial|`` of ``r_f``; inf if it is outside at the last sample), 10-90 % rise
-time.
+The time-domain figures (ISE, IAE, ITAE, ITSE, overshoot, settling, rise) live in
+:mod:`servotune.metrics` and are re-exported here for the tuners' callers.
 
 Robustness of the loop broken at the plant input, ``L = C(z) G(z)``: maximum sensitivity
 ``Ms = max |1/(1 + L)|`` (inf for an unstable closed loop), gain margin in dB and phase
-margin in degrees (python-control ``stability_margins``).
+margin in degrees (python-control ``margin`` through :func:`servotune.lti.loop_margins`).
 """
 
 from __future__ import annotations
 
 import math
-import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import control as ct
 import numba as nb
@@ -34,183 +21,30 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
 
-if TYPE_CHECKING:
-    from servotune.sim.loop import SimResult
+from servotune.controllers.pid import PID, CascadePID
+from servotune.lti import discrete_ss, loop_margins, polys_from_ss, to_discrete
+from servotune.metrics import (
+    CRITERIA,
+    MONOTONE,
+    Performance,
+    effort,
+    iae,
+    is_monotone,
+    ise,
+    itae,
+    itse,
+    overshoot,
+    parse_criterion,
+    performance,
+    rise_time,
+    settling_time,
+)
 
 __all__ = ["ise", "iae", "itae", "itse", "effort", "overshoot", "settling_time", "rise_time",
            "Performance", "performance", "Robustness", "robustness", "loop_tf",
-           "parse_criterion", "CRITERIA", "plant_polys", "pid_polys", "cascade_char_polys",
-           "schur_stable", "ms_batch", "pid_basis", "pid_ms_batch", "polys_from_ss"]
-
-#: criteria that can be weighted in a cost; the first five are monotone sums
-CRITERIA = ("ise", "iae", "itae", "itse", "effort", "overshoot", "settling", "rise")
-_MONOTONE = ("ise", "iae", "itae", "itse", "effort")
-
-
-def _dt(t: np.ndarray) -> float:
-    t = np.asarray(t, dtype=float)
-    if t.size < 2:
-        raise ValueError("t: expected at least 2 samples")
-    return float(t[1] - t[0])
-
-
-def ise(t: ArrayLike, e: ArrayLike) -> float:
-    """Integral of squared error (rectangle rule)."""
-    e = np.asarray(e, dtype=float)
-    return float(np.sum(e * e) * _dt(t))
-
-
-def iae(t: ArrayLike, e: ArrayLike) -> float:
-    """Integral of absolute error."""
-    return float(np.sum(np.abs(np.asarray(e, dtype=float))) * _dt(t))
-
-
-def itae(t: ArrayLike, e: ArrayLike) -> float:
-    """Integral of time-weighted absolute error."""
-    t = np.asarray(t, dtype=float)
-    return float(np.sum(t * np.abs(np.asarray(e, dtype=float))) * _dt(t))
-
-
-def itse(t: ArrayLike, e: ArrayLike) -> float:
-    """Integral of time-weighted squared error."""
-    t = np.asarray(t, dtype=float)
-    e = np.asarray(e, dtype=float)
-    return float(np.sum(t * e * e) * _dt(t))
-
-
-def effort(t: ArrayLike, u: ArrayLike) -> float:
-    """Control effort ``sum u^2 dt`` (V^2 s)."""
-    u = np.asarray(u, dtype=float)
-    return float(np.sum(u * u) * _dt(t))
-
-
-def overshoot(y: ArrayLike, r_final: float, initial: float = 0.0) -> float:
-    """Peak beyond ``r_final`` in percent of the step ``r_final - initial`` (>= 0)."""
-    y = np.asarray(y, dtype=float)
-    amp = float(r_final) - float(initial)
-    if amp == 0:
-        return 0.0
-    peak = np.max((y - r_final) * np.sign(amp))
-    return float(max(0.0, peak / abs(amp) * 100.0))
-
-
-def settling_time(t: ArrayLike, y: ArrayLike, r_final: float, band: float = 0.02,
-                  initial: float = 0.0) -> float:
-    """First time after which ``|y - r_final| <= band |r_final - initial|`` for good."""
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    out = np.flatnonzero(~(np.abs(y - r_final) <= band * abs(r_final - initial)))
-    if out.size == 0:
-        return 0.0
-    k = out[-1]
-    return math.inf if k + 1 >= t.size else float(t[k + 1])
-
-
-def rise_time(t: ArrayLike, y: ArrayLike, r_final: float, initial: float = 0.0, lo: float = 0.1,
-              hi: float = 0.9) -> float:
-    """Time from ``lo`` to ``hi`` of the step (first crossings); inf if never reached."""
-    t = np.asarray(t, dtype=float)
-    amp = float(r_final) - float(initial)
-    if amp == 0:
-        return 0.0
-    frac = (np.asarray(y, dtype=float) - initial) / amp
-    a = np.flatnonzero(frac >= lo)
-    b = np.flatnonzero(frac >= hi)
-    if a.size == 0 or b.size == 0:
-        return math.inf
-    return float(t[b[0]] - t[a[0]])
-
-
-@dataclass(frozen=True)
-class Performance:
-    """Time-domain figures of one response (module doc for the definitions)."""
-
-    ise: float
-    iae: float
-    itae: float
-    itse: float
-    effort: float
-    overshoot: float
-    settling_time: float
-    rise_time: float
-    steady_state_error: float
-
-    def value(self, criterion: Any) -> float:
-        """Weighted criterion (see :func:`parse_criterion`) from these figures."""
-        weights = parse_criterion(criterion)
-        named = {"ise": self.ise, "iae": self.iae, "itae": self.itae, "itse": self.itse,
-                 "effort": self.effort, "overshoot": self.overshoot,
-                 "settling": self.settling_time, "rise": self.rise_time}
-        return float(sum(w * named[k] for k, w in weights.items()))
-
-    def summary(self) -> str:
-        return (f"  ISE {self.ise:.4g}  IAE {self.iae:.4g}  ITAE {self.itae:.4g}  "
-                f"ITSE {self.itse:.4g}  effort {self.effort:.4g} V^2 s\n"
-                f"  overshoot {self.overshoot:.3g} %  settling (2 %) {self.settling_time:.4g} s"
-                f"  rise {self.rise_time:.4g} s  final error {self.steady_state_error:.3g}")
-
-
-def performance(result: SimResult | None = None, *, t: ArrayLike | None = None,
-                r: ArrayLike | None = None, y: ArrayLike | None = None,
-                u: ArrayLike | None = None, band: float = 0.02,
-                initial: float = 0.0) -> Performance:
-    """Figures of a :class:`~servotune.sim.loop.SimResult` (or of explicit arrays)."""
-    if result is not None:
-        t, r, y, u = result.t, result.r, result.y, result.u
-        if np.ndim(y) == 2:
-            y = y[:, 0]
-        if np.ndim(r) == 2:
-            r = r[:, 0]
-        if np.ndim(u) == 2:
-            u = np.linalg.norm(u, axis=1)
-    if t is None or r is None or y is None:
-        raise ValueError("performance: expected a SimResult or t, r and y")
-    t, r, y = (np.asarray(a, dtype=float) for a in (t, r, y))
-    u = np.zeros_like(t) if u is None else np.asarray(u, dtype=float)
-    if not np.all(np.isfinite(y)):
-        inf = math.inf
-        return Performance(inf, inf, inf, inf, inf, inf, inf, inf, inf)
-    e = r - y
-    rf = float(r[-1])
-    return Performance(ise(t, e), iae(t, e), itae(t, e), itse(t, e), effort(t, u),
-                       overshoot(y, rf, initial), settling_time(t, y, rf, band, initial),
-                       rise_time(t, y, rf, initial), float(e[-1]))
-
-
-def parse_criterion(criterion: Any) -> dict[str, float]:
-    """``"itae"``, ``"itae+0.01*effort"`` or ``{"itae": 1, "effort": 0.01}`` -> weights."""
-    if isinstance(criterion, str):
-        weights: dict[str, float] = {}
-        for term in criterion.replace(" ", "").lower().split("+"):
-            if not term:
-                raise ValueError(f"criterion: empty term in {criterion!r}")
-            if "*" in term:
-                w, name = term.split("*", 1)
-                try:
-                    wv = float(w)
-                except ValueError:
-                    raise ValueError(f"criterion: bad weight {w!r} in {criterion!r}") from None
-            else:
-                wv, name = 1.0, term
-            weights[name] = weights.get(name, 0.0) + wv
-    elif isinstance(criterion, Mapping):
-        weights = {str(k).lower(): float(v) for k, v in criterion.items()}
-    else:
-        raise ValueError(f"criterion: expected a name, 'a*x+b*y' or a dict, got {criterion!r}")
-    for k, w in weights.items():
-        if k not in CRITERIA:
-            raise ValueError(f"criterion: unknown term {k!r}; expected any of {CRITERIA}")
-        if not math.isfinite(w) or w < 0:
-            raise ValueError(f"criterion: weight of {k!r} must be finite and >= 0, got {w}")
-    if not weights:
-        raise ValueError("criterion: no terms")
-    return weights
-
-
-def is_monotone(weights: Mapping[str, float]) -> bool:
-    """True when the criterion only sums non-negative per-sample terms (pruning allowed)."""
-    return all(k in _MONOTONE for k in weights)
-
+           "parse_criterion", "is_monotone", "CRITERIA", "MONOTONE", "plant_polys", "pid_polys",
+           "cascade_char_polys", "schur_stable", "ms_batch", "pid_basis", "pid_ms_batch",
+           "polys_from_ss"]
 
 # -- robustness of a linear loop ----------------------------------------------------------
 
@@ -233,21 +67,13 @@ class Robustness:
                 f"PM {self.pm_deg:.4g} deg")
 
 
-def _discrete(plant: ct.LTI, dt: float) -> ct.LTI:
-    if plant.isctime(strict=True) or plant.dt == 0:
-        return ct.c2d(ct.ss(plant), dt, method="zoh")
-    return plant
-
-
 def loop_tf(controller: Any, plant: ct.LTI) -> ct.TransferFunction:
     """Loop gain at the plant input ``L(z) = C_fb(z) G(z)`` of a PID or cascade.
 
     A cascade with a derived velocity has ``C_fb = Ci (Co + Dv)``; with a measured velocity
     (plant outputs [position, velocity]) ``L = Ci (Co Gp + Gv)``.
     """
-    from servotune.controllers.pid import PID, CascadePID
-
-    G = ct.tf(_discrete(plant, controller.dt))
+    G = ct.tf(to_discrete(plant, controller.dt))
     if isinstance(controller, PID):
         if G.noutputs != 1 or G.ninputs != 1:
             raise ValueError("plant: a PID loop needs a SISO plant")
@@ -278,10 +104,7 @@ def robustness(controller: Any, plant: ct.LTI, *, n_grid: int = 4000) -> Robustn
     poles = S.poles()
     rho = float(np.max(np.abs(poles))) if poles.size else 0.0
     stable = rho < 1.0
-    with warnings.catch_warnings():
-        # python-control notes it switched to its frequency-response method: expected
-        warnings.simplefilter("ignore", UserWarning)
-        gm, pm, _, _ = ct.margin(L)
+    gm, pm, _, _ = loop_margins(L)
     gm_db = math.inf if gm is None or not np.isfinite(gm) else 20 * math.log10(gm)
     pm = math.inf if pm is None or not np.isfinite(pm) else float(pm)
     if not stable:
@@ -310,23 +133,10 @@ def robustness(controller: Any, plant: ct.LTI, *, n_grid: int = 4000) -> Robustn
 def plant_polys(plant: ct.LTI, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Common-denominator polynomials of a one-input plant: ``(nums (ny, n+1), den (n+1,))``.
 
-    From the realization of :func:`servotune.sim.loop.discrete_ss` (see :func:`polys_from_ss`).
+    From the realization of :func:`servotune.lti.discrete_ss` (see
+    :func:`servotune.lti.polys_from_ss`).
     """
-    from servotune.sim.loop import discrete_ss
-
     return polys_from_ss(*discrete_ss(plant, dt))
-
-
-def polys_from_ss(A: ArrayLike, B: np.ndarray, C: np.ndarray,
-                  D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``G_i(z) = [det(zI - A + B C_i) - det(zI - A)] / det(zI - A) + D_i`` (one input)."""
-    A = np.atleast_2d(np.asarray(A, dtype=float)) if np.size(A) else np.zeros((0, 0))
-    den = np.real(np.poly(A)) if A.size else np.array([1.0])
-    nums = []
-    for i in range(C.shape[0]):
-        pi = np.real(np.poly(A - B @ C[i:i + 1])) if A.size else np.array([1.0])
-        nums.append(pi - den + D[i, 0] * den)
-    return np.ascontiguousarray(nums, dtype=float), np.ascontiguousarray(den, dtype=float)
 
 
 def pid_polys(gains: np.ndarray, dt: float, n: float | None) -> tuple[np.ndarray, np.ndarray]:

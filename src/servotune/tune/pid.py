@@ -267,8 +267,8 @@ class _Cost:
         self.gz = np.polyval(nums[0], self.z) / np.polyval(den, self.z)
         self.basis = cr.pid_basis(self.gz, self.z, dt, template.n if stage != "cascade"
                                   else None)
-        mono = {k: v for k, v in weights.items() if k in cr._MONOTONE}
-        self.wvec = np.array([mono.get(k, 0.0) for k in cr._MONOTONE])
+        mono = {k: v for k, v in weights.items() if k in cr.MONOTONE}
+        self.wvec = np.array([mono.get(k, 0.0) for k in cr.MONOTONE])
         self.prune = prune and cr.is_monotone(weights)
         self.best = np.full(nparticles, np.inf)
         if stage == "cascade" and template.velocity != "measured":
@@ -326,7 +326,7 @@ class _Cost:
         n = self.r.size
         out = np.zeros(feats.shape[0])
         for k, w in self.weights.items():
-            if k in cr._MONOTONE:
+            if k in cr.MONOTONE:
                 out += w * col[k]
             elif k == "overshoot":
                 amp = float(self.r[-1])   # runs start at rest at 0 (criteria module doc)

@@ -10,7 +10,7 @@
 * AMIGO (Astrom and Hagglund 2006, PID for FOPDT) and SIMC (Skogestad 2003, PI for FOPDT
   with ``tau_c = L``).
 
-:func:`compare` puts every rule, any extra gains (the seed's Table 5.4 PSO and Table 5.8 ZN
+:func:`compare_rules` puts every rule, any extra gains (the seed's Table 5.4 PSO and Table 5.8 ZN
 values) and optionally a PSO tuning on the same plant, reference, saturation and criterion,
 with Ms, GM, PM, overshoot and settling time. Unstable rows stay in the table, marked.
 """
@@ -18,7 +18,6 @@ with Ms, GM, PM, overshoot and settling time. Unstable rows stay in the table, m
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +27,7 @@ from scipy.optimize import least_squares
 
 from servotune._checks import check_nonneg_float, check_positive_float
 from servotune.controllers.pid import PID
+from servotune.lti import loop_margins, to_discrete
 from servotune.sim.loop import simulate
 from servotune.tune import criteria as cr
 
@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ultimate_gain", "RelayResult", "relay_experiment", "FOPDT", "fit_fopdt",
            "zn_closed_loop", "zn_open_loop", "cohen_coon", "amigo", "simc", "Comparison",
-           "ComparisonRow", "compare", "SEED001_GAINS"]
+           "ComparisonRow", "compare_rules", "SEED001_GAINS"]
 
 #: gains printed in seed 001: Table 5.4 (PSO, single PID) and Table 5.8 (ZN, Saleem 2009)
 SEED001_GAINS = {"seed PSO (Table 5.4)": (1.5, 4.7568, 0.00062219),
@@ -50,7 +50,7 @@ def _discrete(plant: ct.LTI, dt: float | None) -> ct.LTI:
         return plant
     if dt is None:
         raise ValueError("dt: a continuous plant needs the controller period dt")
-    return ct.c2d(ct.ss(plant), check_positive_float("dt", dt), method="zoh")
+    return to_discrete(plant, check_positive_float("dt", dt))
 
 
 def ultimate_gain(plant: ct.LTI, dt: float | None = None) -> tuple[float, float]:
@@ -58,10 +58,7 @@ def ultimate_gain(plant: ct.LTI, dt: float | None = None) -> tuple[float, float]
     the period of the resulting oscillation (gain margin and phase crossover of ``plant``).
     """
     G = _discrete(plant, dt)
-    with warnings.catch_warnings():
-        # python-control notes it switched to its frequency-response method: expected
-        warnings.simplefilter("ignore", UserWarning)
-        gm, _, _, wpc, _, _ = ct.stability_margins(G)
+    gm, _, wpc, _ = loop_margins(G)
     if not np.isfinite(gm) or not np.isfinite(wpc) or wpc <= 0:
         raise ValueError("plant: no phase crossover, the ultimate gain is not defined")
     return float(gm), float(2 * math.pi / wpc)
@@ -345,12 +342,12 @@ class Comparison:
         return fig
 
 
-def compare(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
-            criterion: Any = "itae", umin: float | None = -5.0, umax: float | None = 5.0,
-            n: float | None = None, extra: dict[str, tuple[float, float, float]] | None = None,
-            tuned: TuningResult | None = None, relay: dict | None = None,
-            dt: float | None = None,
-            load_disturbance: Any = None) -> Comparison:
+def compare_rules(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
+                  criterion: Any = "itae", umin: float | None = -5.0, umax: float | None = 5.0,
+                  n: float | None = None,
+                  extra: dict[str, tuple[float, float, float]] | None = None,
+                  tuned: TuningResult | None = None, relay: dict | None = None,
+                  dt: float | None = None, load_disturbance: Any = None) -> Comparison:
     """Tune ``plant`` by every rule and evaluate all of them, plus ``extra`` gains and a
     ``tuned`` :class:`~servotune.tune.pid.TuningResult`, in one table.
 

@@ -1,4 +1,5 @@
-"""The I/O backend protocol of the HIL runner, and linear sensor/actuator calibration.
+"""The I/O backend protocol of the HIL runner, and (re-exported from
+:mod:`servotune.models.interface`) the linear sensor calibration.
 
 Every backend (virtual rig in-process, UDP rig server, NI-DAQmx card) provides
 ``open()``, ``read()``, ``write(u)``, ``safe_state()``, ``close()`` and works as a
@@ -8,38 +9,18 @@ context manager. ``read()`` returns measurements in engineering units through a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import ArrayLike
+
+# re-exported: the calibration is the rig interface's, shared with the plant models
+from servotune.models.interface import Calibration
 
 __all__ = ["IOBackend", "Calibration", "LinkLost"]
 
 
 class LinkLost(RuntimeError):
     """The rig did not answer in time (raised by network backends' ``read``)."""
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """``units = gain * volts + offset``; volts outside ``[v_min, v_max]`` are a sensor fault."""
-
-    gain: float = 1.0
-    offset: float = 0.0
-    v_min: float = -10.0
-    v_max: float = 10.0
-    unit: str = "V"
-
-    def to_units(self, volts: ArrayLike) -> np.ndarray | float:
-        return self.gain * np.asarray(volts, dtype=float) + self.offset
-
-    def to_volts(self, units: ArrayLike) -> np.ndarray | float:
-        return (np.asarray(units, dtype=float) - self.offset) / self.gain
-
-    def in_range(self, volts: ArrayLike) -> bool:
-        v = np.asarray(volts, dtype=float)
-        return bool(np.all(np.isfinite(v)) and np.all(v >= self.v_min) and np.all(v <= self.v_max))
 
 
 @runtime_checkable
