@@ -160,7 +160,8 @@ class _Study:
     def table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = ""):
         self.tables.append({"title": title, "columns": columns, "rows": rows, "note": note})
 
-    def published_vs_run(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
+    def versus(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
+        """One row of the published-versus-this-run table."""
         self.pvr.append({"quantity": quantity, "published": published, "this_run": this_run,
                          "note": note})
 
@@ -461,13 +462,13 @@ def _stage_models(s: _Study) -> None:
         rows.append([f"seed 001 {label} (published)", _cstr(pub2[key]["poles"]),
                      _cstr(pub2[key]["zeros"]), pubm[key]["gm_db"], pubm[key]["pm_deg"]])
         rows.append([f"seed 001 {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
-        s.published_vs_run(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
+        s.versus(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
                   _cstr(p), "recomputed from the coefficients printed in sec. 5.5")
-        s.published_vs_run(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
+        s.versus(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
                   _cstr(z), "recomputed from the coefficients printed in sec. 5.5")
-        s.published_vs_run(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
+        s.versus(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
                   "printed model, recomputed (sec. 5.5 prints 23.9 and 20.2 without unit)")
-        s.published_vs_run(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
+        s.versus(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
                   "printed model, recomputed")
     s.numbers["printed_models"] = recomputed
     ours = {k: s.data[k] for k in ("rls", "oe") if k in s.data}
@@ -478,16 +479,16 @@ def _stage_models(s: _Study) -> None:
         rows.append([f"this run {label} (virtual rig)", _cstr(n["poles"]), _cstr(n["zeros"]),
                      n["gm_db"], n["pm_deg"]])
         pk = "rls" if key == "rls" else "pso"
-        s.published_vs_run(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
+        s.versus(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
                   f"identified on the {_VIRTUAL}: a different plant (an integrating cylinder "
                   "with a 2 ms delay), so the poles differ")
-        s.published_vs_run(f"GM (dB) / PM (deg), {label} identified",
+        s.versus(f"GM (dB) / PM (deg), {label} identified",
                   [pubm[pk]["gm_db"], pubm[pk]["pm_deg"]], [n["gm_db"], n["pm_deg"]],
                   _VIRTUAL)
-        s.published_vs_run(f"validation fit (%), {label}", None, n["fit_percent_sim"],
+        s.versus(f"validation fit (%), {label}", None, n["fit_percent_sim"],
                   "simulation fit on held-out data; the seed prints no fit")
     if "oe" in s.numbers:
-        s.published_vs_run("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
+        s.versus("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
                   s.numbers["oe"]["swarm"]["nit"], "swarm started from the SRIV estimate; "
                   "early stop when the best cost stalls")
     s.table("Table 5.2: poles and zeros, gain and phase margins",
@@ -614,15 +615,15 @@ def _stage_tune_pid(s: _Study) -> None:
                         "swarm": {"n_particles": npart, "max_iter": nit, "nit": res.swarm.nit,
                                   "nfev": res.swarm.nfev, "elapsed_s": res.swarm.elapsed},
                         "evaluation": evals}
-    s.published_vs_run("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+    s.versus("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
-    s.published_vs_run("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
+    s.versus("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
               [evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
               "both evaluated on this run's identified model (the seed prints no ITAE)")
-    s.published_vs_run("PID Ms / GM (dB) / PM (deg)", None,
+    s.versus("PID Ms / GM (dB) / PM (deg)", None,
               [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
               + (_GM_NOTE if res.gm_db < 0 else ""))
-    s.published_vs_run("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
+    s.versus("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
               int(res.swarm.nit), "early stop when the best cost stalls")
     _sim_figures(s, "pid", res.controller, G, "single PID", ("5.14", "5.15"))
 
@@ -728,12 +729,12 @@ def _stage_tune_cascade(s: _Study) -> None:
         "seed_gains_on_model": {"stable": rb_seed.stable, "ms": rb_seed.ms}}
     for loop in ("inner", "outer"):
         g, p = best.gains[loop], pub[loop]
-        s.published_vs_run(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
+        s.versus(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
                   [g["kp"], g["ki"], g["kd"]], f"{best_mode} mode; {_VIRTUAL}")
-    s.published_vs_run("cascade ITAE, sequential vs simultaneous", None,
+    s.versus("cascade ITAE, sequential vs simultaneous", None,
               [results["sequential"].value, results["simultaneous"].value],
               f"the seed tunes sequentially only; {best_mode} wins here")
-    s.published_vs_run("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
+    s.versus("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
               PUBLISHED["table_5_5"]["iterations"],
               [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
                results["simultaneous"].swarm.nit], "early stop when the best cost stalls")
@@ -806,14 +807,14 @@ def _stage_zn(s: _Study) -> None:
     seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
     s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
                        "seed_gains_stable_on_model": seed_zn.stable}
-    s.published_vs_run("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+    s.versus("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [zn.kp, zn.ki, zn.kd], "ZN closed-loop rule (ultimate gain and period) on this "
               "run's identified model of the " + _VIRTUAL)
-    s.published_vs_run("seed's ZN gains stable on this run's model", None, seed_zn.stable,
+    s.versus("seed's ZN gains stable on this run's model", None, seed_zn.stable,
               "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
     if tuned is not None:
         pso = cmp.row(f"servotune PSO ({tuned.criterion})")
-        s.published_vs_run("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
+        s.versus("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
                   [zn.value if zn.stable else None, pso.value],
                   "same model, reference, limits and criterion")
 
@@ -996,7 +997,7 @@ def _stage_table57(s: _Study) -> None:
             sst = [sim[c] for c in ("min", "max", "mean", "std")]
             out.setdefault(case, {})[ckey] = {"loop": lst, "sim": sst, "published": pub[case][pk]}
             row += [*sst, *lst]
-            s.published_vs_run(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
+            s.versus(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
                       "(min, max, mean, std of position, cm)", pub[case][pk], lst,
                       f"real-time loop on the {_VIRTUAL}; the seed's rig and profile differ")
         rows.append(row)
