@@ -16,7 +16,7 @@ import warnings
 from servotune import __version__
 
 #: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("identify", "tune", "robust", "rig", "hil", "reproduce")
+COMMANDS = ("identify", "tune", "robust", "rig", "hil", "reproduce", "docs")
 
 #: exceptions that mean "the user asked for something wrong", not a bug
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, PermissionError,
@@ -32,10 +32,42 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+def _option_help_with_default(action: argparse.Action) -> str | None:
+    """The option's help text, ending with its default when the text does not name one."""
+    text = action.help or ""
+    if (not action.option_strings or action.required or action.nargs == 0
+            or text == argparse.SUPPRESS or "default" in text.lower()):
+        return action.help
+    value = "none" if action.default is None else str(action.default).replace("%", "%%")
+    return f"{text} (default: {value})".lstrip()
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    # every option's help says its default, also for options whose author forgot to
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                _show_defaults(child)
+        else:
+            action.help = _option_help_with_default(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The ``servotune`` argument parser with every installed sub-command.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The parser :func:`main` uses; the CLI reference of the manual is generated from it.
+    """
     parser = _Parser(
         prog="servotune",
-        description="Identify, tune, verify and run servo controllers (see README.md).",
+        description="Identify, tune, verify and run servo controllers: from recorded rig "
+                    "data to a model, a tuned and verified controller and a hardware-in-the-"
+                    "loop run.",
+        epilog="Documentation: 'servotune docs' prints the path of the HTML manual "
+               "('servotune docs --open' opens it); 'servotune COMMAND --help' describes "
+               "one command.",
     )
     parser.add_argument("--version", action="version", version=f"servotune {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -47,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.register(sub)
+    _show_defaults(parser)
     return parser
 
 
@@ -56,6 +89,19 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``servotune`` command.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after the program name; default ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        The exit code: 0 success, 2 a user error (one line on stderr), 130 interrupted,
+        otherwise the sub-command's own code.
+    """
     with warnings.catch_warnings():
         warnings.showwarning = _one_line_warning
         return _main(argv)

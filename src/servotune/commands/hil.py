@@ -3,7 +3,7 @@
 ``hil run`` writes the log (CSV or Parquet), ``<log stem>.summary.json`` and, with
 ``--ident``, ``<log stem>.rls.json``, prints the summary and exits with the run's exit code
 (0 completed, 3 safety fault, 130 Ctrl-C, 143 SIGTERM). ``hil compare`` simulates a logged
-run off-line and prints seed 001 Table 5.7 for both.
+run off-line and prints Table 5.7 of the pneumatic thesis for both.
 """
 
 from __future__ import annotations
@@ -37,14 +37,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--profile", choices=PROFILES, default="step",
                    help="reference profile (default step)")
     g.add_argument("--reference", metavar="CSV",
-                   help="reference from a log/CSV with columns t and r instead of a profile")
+                   help="reference from a log/CSV with columns t (s) and r (cm) instead of a "
+                        "profile (default: use --profile)")
     r.add_argument("--duration", type=float, default=None,
                    help="seconds (default 10, or the length of --reference)")
     r.add_argument("--rate", type=float, default=None,
                    help="loop rate in Hz (default 1/controller dt)")
     r.add_argument("--disturbance", default=None, metavar="SPEC",
                    help="load disturbance at the valve: step:AMP@T or pulse:AMP@T:WIDTH "
-                   "(volts, seconds)")
+                   "(volts, seconds) (default: none)")
     r.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, pinned CPU, GC off (warns where not permitted)")
     r.add_argument("--fast", action="store_true",
@@ -57,14 +58,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="virtual rig sensor-noise seed (default 0)")
     r.add_argument("--log", default="run.csv", help="log file, .csv or .parquet (default "
                    "run.csv)")
-    r.add_argument("--safety", metavar="JSON", help="safety limits (SafetyConfig keys)")
+    r.add_argument("--safety", metavar="JSON", help="safety limits (SafetyConfig keys) "
+                   "(default: the built-in limits)")
     r.add_argument("--ident", metavar="NA,NB[,NK]", default=None,
-                   help="on-line RLS identification of ARX(na, nb, nk) from (u, y)")
-    r.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor")
+                   help="on-line RLS identification of ARX(na, nb, nk) from (u, y) (default: "
+                        "off)")
+    r.add_argument("--forgetting", type=float, default=1.0,
+                   help="RLS forgetting factor (default: 1.0, no forgetting)")
     r.add_argument("--compare-plant", metavar="PLANT", default=None,
                    help="after the run, simulate it off-line on PLANT (virtual or a plant "
-                   "JSON) and print Table 5.7 side by side")
-    r.add_argument("--plot", metavar="PNG", help="write a figure of the run")
+                   "JSON) and print Table 5.7 side by side (default: no comparison)")
+    r.add_argument("--plot", metavar="PNG",
+                   help="write a figure of the run (default: no figure)")
     st = r.add_mutually_exclusive_group()
     st.add_argument("--status", dest="status", action="store_true", default=None,
                     help="live status line (default: when stderr is a terminal)")
@@ -78,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="virtual (the rig model) or a plant JSON (default virtual)")
     c.add_argument("--seed", type=int, default=None,
                    help="virtual rig noise seed (default: the run's, from its summary)")
-    c.add_argument("--plot", metavar="PNG", help="write the comparison figure")
+    c.add_argument("--plot", metavar="PNG", help="write the comparison figure (default: no figure)")
     c.set_defaults(func=cmd_compare)
     p.set_defaults(func=lambda args: _no_sub(p))
 

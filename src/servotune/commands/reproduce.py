@@ -34,10 +34,11 @@ _FAILED_STAGE = {"failed", "error"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reproduce", help="run the seeds' case studies and write a report")
+    p = sub.add_parser("reproduce", help="run the case studies of the EHS paper and the pneumatic "
+                        "thesis and write a report")
     p.add_argument("study", nargs="?", default="all", choices=[*STUDIES, "all"],
                    help="which study (default: all)")
-    p.add_argument("--out", default="reproduce-out", help="output directory")
+    p.add_argument("--out", default="reproduce-out", help="output directory (default: reproduce-out)")
     p.add_argument("--quick", action="store_true", help="reduced budgets, shorter runs")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

@@ -284,30 +284,33 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pr = rs.add_parser("record", help="record identification data (CSV)")
     pr.add_argument("--rig", default="virtual",
-                    help="virtual or udp://HOST:PORT[?mode=request]")
-    pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation")
-    pr.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
-    pr.add_argument("--dt", type=float, default=0.001, help="sampling period s (0.001)")
+                    help="virtual or udp://HOST:PORT[?mode=request] (default: virtual)")
+    pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation (default: prbs)")
+    pr.add_argument("--duration", type=float, default=20.0, help="record length in s (default: 20)")
+    pr.add_argument("--dt", type=float, default=0.001, help="sampling period in s (default: 0.001)")
     pr.add_argument("--amplitude", type=float, default=0.5,
-                    help="excitation amplitude, V of valve deviation (0.5)")
+                    help="excitation amplitude in V of valve deviation (default: 0.5)")
     pr.add_argument("--kp", type=float, default=0.5,
-                    help="stabilizing P gain, V/cm (0.5)")
-    pr.add_argument("--reference", type=float, default=5.0, help="held position cm (5)")
+                    help="stabilizing P gain in V/cm (default: 0.5)")
+    pr.add_argument("--reference", type=float, default=5.0, help="held position in cm (default: 5)")
     pr.add_argument("--hold", type=float, default=None,
-                    help="PRBS bit / shortest step length s (0.02 / 0.2)")
-    pr.add_argument("--settle", type=float, default=1.0, help="loop-only lead-in s (1)")
-    pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (0)")
-    pr.add_argument("--params", default=None, help="virtual rig parameter JSON")
+                    help="PRBS bit / shortest step length in s (default: 0.02 for prbs, 0.2 "
+                         "otherwise)")
+    pr.add_argument("--settle", type=float, default=1.0, help="loop-only lead-in in s (default: 1)")
+    pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (default: 0)")
+    pr.add_argument("--params", default=None,
+                    help="virtual rig parameter JSON (default: the built-in rig)")
     pr.add_argument("--no-reset", action="store_true", help="do not reset the rig first")
-    pr.add_argument("--plot", default=None, help="also save a figure (PNG/PDF)")
+    pr.add_argument("--plot", default=None, help="also save a figure, PNG/PDF (default: no figure)")
     pr.add_argument("--out", required=True, help="CSV file to write")
     pr.set_defaults(func=_record)
 
     pi = rs.add_parser("info", help="parameters and linearization of the virtual rig")
-    pi.add_argument("--params", default=None, help="rig parameter JSON")
-    pi.add_argument("--position", type=float, default=5.0, help="rest position cm (5)")
-    pi.add_argument("--write-params", default=None, help="write the parameters as JSON")
-    pi.add_argument("--plot", default=None, help="save the Bode comparison figure")
+    pi.add_argument("--params", default=None,
+                    help="rig parameter JSON (default: the built-in rig)")
+    pi.add_argument("--position", type=float, default=5.0, help="rest position in cm (default: 5)")
+    pi.add_argument("--write-params", default=None, help="write the parameters as JSON (default: not written)")
+    pi.add_argument("--plot", default=None, help="save the Bode comparison figure (default: no figure)")
     pi.set_defaults(func=_info)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 

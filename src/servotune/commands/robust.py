@@ -1,7 +1,7 @@
 """``servotune robust eps-max | ncfsyn | structured | margin | nugap``: H-infinity loop shaping.
 
 Plants and weights are plant JSON files (``{"type": "ss" | "tf", ...}``, continuous);
-``--plant ehs`` is the EHS stand-in of seed 000 and ``--w1 ehs`` its weight, eq. (13).
+``--plant ehs`` is the EHS stand-in of the EHS paper and ``--w1 ehs`` its weight, eq. (13).
 Controllers are written as ``{"type": "lti", "domain": "continuous", ...}`` files, which the
 HIL runner discretizes (Tustin) at ``dt``; all negative feedback, ``u = K (r - y)``.
 """
@@ -77,14 +77,15 @@ def _load_continuous_controller(path: str):
 
 def _common(p, *, plant=True):
     if plant:
-        p.add_argument("--plant", required=True, help="plant JSON file, or 'ehs'")
-    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (eq. (13))")
-    p.add_argument("--w2", default=None, help="post-compensator JSON (default identity)")
+        p.add_argument("--plant", required=True, help="continuous plant JSON file, or 'ehs' (the EHS paper's plant)")
+    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (the EHS paper's eq. (13)) (default: "
+                        "identity)")
+    p.add_argument("--w2", default=None, help="post-compensator JSON (default: identity)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("robust", help="H-infinity loop shaping: eps_max, ncfsyn, PSO PI, "
-                                      "margins (seed 000)")
+                                      "margins (the EHS paper)")
     rs = p.add_subparsers(dest="robust_command", metavar="{eps-max,ncfsyn,structured,"
                           "margin,nugap}", parser_class=type(p))
     pe = rs.add_parser("eps-max", help="optimal stability margin of W2 G W1")
@@ -93,22 +94,26 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pn = rs.add_parser("ncfsyn", help="full-order McFarlane-Glover controller")
     _common(pn)
-    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min (> 1)")
-    pn.add_argument("--dt", type=float, default=0.001, help="controller period in the file")
+    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min, > 1 (default: 1.1)")
+    pn.add_argument("--dt", type=float, default=0.001,
+                    help="controller period in s written to the file (default: 0.001)")
     pn.add_argument("--out", required=True, help="controller JSON to write")
     pn.set_defaults(func=run_ncfsyn)
 
     ps = rs.add_parser("structured", help="fixed-structure controller by PSO (eq. (14))")
     _common(ps)
     ps.add_argument("--structure", default="mimo-pi",
-                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure")
-    ps.add_argument("--pole", type=float, default=0.001, help="PI pole (eq. (14): 0.001)")
-    ps.add_argument("--bound", type=float, default=60.0, help="|p_i| <= bound (default 60)")
-    ps.add_argument("--particles", type=int, default=500)
-    ps.add_argument("--iterations", type=int, default=100)
-    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget")
-    ps.add_argument("--seed", type=int, default=None)
-    ps.add_argument("--dt", type=float, default=0.001, help="controller period in the file")
+                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure (default: mimo-pi)")
+    ps.add_argument("--pole", type=float, default=0.001, help="PI pole in rad/s, eq. (14) of the EHS paper (default: 0.001)")
+    ps.add_argument("--bound", type=float, default=60.0, help="search box |p_i| <= bound for every parameter (default: 60)")
+    ps.add_argument("--particles", type=int, default=500, help="swarm size (default: 500)")
+    ps.add_argument("--iterations", type=int, default=100,
+                    help="maximum swarm iterations (default: 100)")
+    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget of cost evaluations (default: 50000)")
+    ps.add_argument("--seed", type=int, default=None,
+                    help="random seed (default: none, fresh entropy)")
+    ps.add_argument("--dt", type=float, default=0.001,
+                    help="controller period in s written to the file (default: 0.001)")
     ps.add_argument("--out", required=True, help="controller JSON to write")
     ps.set_defaults(func=run_structured)
 
@@ -118,8 +123,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pm.set_defaults(func=run_margin)
 
     pg = rs.add_parser("nugap", help="Vinnicombe nu-gap between two plants")
-    pg.add_argument("--plant", required=True)
-    pg.add_argument("--plant2", required=True)
+    pg.add_argument("--plant", required=True, help="first continuous plant JSON, or 'ehs'")
+    pg.add_argument("--plant2", required=True, help="second continuous plant JSON, or 'ehs'")
     pg.set_defaults(func=run_nugap)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 

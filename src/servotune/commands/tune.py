@@ -21,15 +21,18 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant", required=True, help="plant JSON file (servotune identify output)")
     p.add_argument("--reference", default="step",
                    choices=["step", "ramp", "speed", "multi-speed"],
-                   help="reference profile (default: unit step)")
+                   help="reference profile, unit amplitude in cm (default: step)")
     p.add_argument("--criterion", default="itae",
-                   help="itae | ise | iae | itse, or a weighted sum like 'itae+1e-4*effort'")
-    p.add_argument("--t-end", type=float, default=2.0, help="horizon in seconds (default 2)")
-    p.add_argument("--umin", type=float, default=-5.0, help="valve limit, V (default -5)")
-    p.add_argument("--umax", type=float, default=5.0, help="valve limit, V (default 5)")
-    p.add_argument("--dt", type=float, default=None, help="period for a continuous plant (s)")
+                   help="itae | ise | iae | itse, or a weighted sum like 'itae+1e-4*effort' "
+                        "(default: itae)")
+    p.add_argument("--t-end", type=float, default=2.0, help="horizon in s (default: 2)")
+    p.add_argument("--umin", type=float, default=-5.0, help="lower valve limit in V (default: -5)")
+    p.add_argument("--umax", type=float, default=5.0, help="upper valve limit in V (default: 5)")
+    p.add_argument("--dt", type=float, default=None, help="controller period in s, needed for a continuous plant (default: the "
+                        "plant's dt)")
     p.add_argument("--load", default=None, metavar="VOLTS[@T0]",
-                   help="load disturbance step at the plant input during tuning, e.g. 0.5@1.0")
+                   help="load disturbance step at the plant input during tuning, in V at s, e.g. "
+                        "0.5@1.0; T0 defaults to half the horizon (default: none)")
 
 
 def _load_disturbance(args, dt: float):
@@ -52,16 +55,17 @@ def _load_disturbance(args, dt: float):
 
 def _swarm_opts(p: argparse.ArgumentParser, particles: int, iterations: int) -> None:
     p.add_argument("--ms-max", type=_ms, default=1.6,
-                   help="robustness constraint Ms <= value (default 1.6; 'off' disables)")
+                   help="robustness constraint Ms <= value, 'off' disables (default: 1.6)")
     p.add_argument("--particles", type=int, default=particles,
-                   help=f"swarm size (default {particles}, the seed's)")
+                   help=f"swarm size (default: {particles}, as in the pneumatic thesis)")
     p.add_argument("--iterations", type=int, default=iterations,
-                   help=f"maximum iterations (default {iterations}, the seed's)")
+                   help=f"maximum iterations (default: {iterations})")
     p.add_argument("--patience", type=int, default=200,
-                   help="early stop after this many stalled iterations (0: off; default 200)")
-    p.add_argument("--seed", type=int, default=None, help="random seed")
+                   help="early stop after this many stalled iterations, 0 for off (default: 200)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="random seed (default: none, fresh entropy)")
     p.add_argument("--out", required=True, help="controller JSON file to write")
-    p.add_argument("--plot", default=None, help="write a response figure (PNG)")
+    p.add_argument("--plot", default=None, help="write a response figure, PNG (default: no figure)")
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
 
 
@@ -69,40 +73,46 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("tune", help="tune PID / cascade controllers (PSO, classic rules)")
     tsub = p.add_subparsers(dest="tune_command", metavar="{pid,cascade,rules}",
                             parser_class=type(p))
-    pp = tsub.add_parser("pid", help="PSO tuning of a single PID (seed 001 5.6.1)")
+    pp = tsub.add_parser("pid", help="PSO tuning of a single PID (the pneumatic thesis, 5.6.1)")
     _common(pp)
     pp.add_argument("--bounds", default=None,
-                    help="search box, e.g. kp=0:50,ki=0:200,kd=0:0.05 (the default)")
+                    help="search box: Kp in V/cm, Ki in V/(cm s), Kd in V s/cm "
+                         "(default: kp=0:50,ki=0:200,kd=0:0.05)")
     pp.add_argument("--n", type=float, default=None,
-                    help="derivative filter coefficient, rad/s (default: none)")
+                    help="derivative filter coefficient in rad/s (default: none, pure difference)")
     _swarm_opts(pp, 200, 5000)
     pp.set_defaults(func=run_pid)
 
-    pc = tsub.add_parser("cascade", help="PSO tuning of a cascaded PID (seed 001 5.6.2)")
+    pc = tsub.add_parser("cascade", help="PSO tuning of a cascaded PID (the pneumatic thesis, 5.6.2)")
     _common(pc)
     pc.add_argument("--mode", default="sequential", choices=["sequential", "simultaneous", "both"],
-                    help="sequential (inner loop first, seed 5.6.2), simultaneous (all six "
-                         "gains), or both: run both, report which wins, write the winner")
-    pc.add_argument("--bounds-outer", default=None, help="e.g. kp=0:200,ki=0:200,kd=0:1")
-    pc.add_argument("--bounds-inner", default=None, help="e.g. kp=0:2,ki=0:50,kd=0:0.01")
+                    help="sequential (inner loop first, as in the pneumatic thesis 5.6.2), "
+                         "simultaneous (all six gains), or both: run both, report which wins, "
+                         "write the winner (default: sequential)")
+    pc.add_argument("--bounds-outer", default=None,
+                    help="outer (position -> velocity reference) search box: Kp in 1/s, Ki in "
+                         "1/s^2, Kd dimensionless (default: kp=0:100,ki=0:100,kd=0:0.5)")
+    pc.add_argument("--bounds-inner", default=None,
+                    help="inner (velocity -> valve) search box: Kp in V s/cm, Ki in V/cm, Kd in "
+                         "V s^2/cm (default: kp=0:0.5,ki=0:20,kd=0:0.001)")
     pc.add_argument("--velocity", default="derivative", choices=["derivative", "measured"],
                     help="inner measurement: filtered derivative of position, or the "
-                         "plant's second output")
+                         "plant's second output (default: derivative)")
     pc.add_argument("--nv", type=float, default=None,
-                    help="velocity filter coefficient, rad/s (default: pure difference)")
-    pc.add_argument("--vmax", type=float, default=None, help="velocity reference limit")
+                    help="velocity filter coefficient in rad/s (default: none, pure difference)")
+    pc.add_argument("--vmax", type=float, default=None, help="velocity reference limit in cm/s (default: none, unlimited)")
     _swarm_opts(pc, 500, 6000)
     pc.set_defaults(func=run_cascade)
 
     pr = tsub.add_parser("rules", help="classic rules vs PSO: comparison table")
     _common(pr)
     pr.add_argument("--seed-gains", action="store_true",
-                    help="add the seed 001 Table 5.4 (PSO) and Table 5.8 (ZN) gains as rows")
+                    help="add the pneumatic thesis' Table 5.4 (PSO) and Table 5.8 (ZN) gains as rows")
     pr.add_argument("--no-pso", action="store_true", help="leave out the servotune PSO row")
-    pr.add_argument("--ms-max", type=_ms, default=1.6, help="constraint of the PSO row")
-    pr.add_argument("--seed", type=int, default=0, help="random seed of the PSO row")
-    pr.add_argument("--json", default=None, help="write the table as JSON")
-    pr.add_argument("--plot", default=None, help="write the step responses (PNG)")
+    pr.add_argument("--ms-max", type=_ms, default=1.6, help="Ms constraint of the PSO row, 'off' disables (default: 1.6)")
+    pr.add_argument("--seed", type=int, default=0, help="random seed of the PSO row (default: 0)")
+    pr.add_argument("--json", default=None, help="write the table as JSON (default: not written)")
+    pr.add_argument("--plot", default=None, help="write the step responses, PNG (default: no figure)")
     pr.set_defaults(func=run_rules)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 

@@ -155,9 +155,9 @@ class SensorParams:
     r_end: float = _p(12e3, "Ohm", "seed 001 sec. 5.2 (12 kOhm at full stroke)")
     r_track: float = _p(12e3, "Ohm", "assumed: track = largest wiper resistance")
     noise_volts: float = _p(1e-3, "V rms", "assumed: wiper + cable noise, ~3 LSB")
-    adc_bits: int = _p(16, "bit", "issue #6; NI E-series card (seed 001 5.2: '1036E')")
+    adc_bits: int = _p(16, "bit", "assumed: NI E-series card (the pneumatic thesis 5.2: '1036E')")
     adc_range: float = _p(10.0, "V", "seed 001 sec. 5.2 (+/-10 V)")
-    dac_bits: int = _p(16, "bit", "issue #6; NI E-series analog output")
+    dac_bits: int = _p(16, "bit", "assumed: NI E-series analog output")
     dac_range: float = _p(10.0, "V", "NI E-series analog output (+/-10 V)")
 
     def volts(self, x: ArrayLike, stroke: float) -> np.ndarray | float:

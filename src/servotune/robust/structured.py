@@ -9,7 +9,7 @@ user callable) to maximize the stability margin of the shaped loop,
 (seed 000 eqs. (7), (8), (12), written here for negative feedback, see
 :mod:`servotune.robust.ncf`).
 
-How the swarm's cost is made fast without being fooled (issue #5):
+How the swarm's cost is made fast without being fooled:
 
 1. closed-loop stability of the loop (G, K(p)) by the eigenvalues of one batched
    ``(n_particles, n, n)`` array; unstable particles get a graded penalty, the spectral

@@ -190,11 +190,11 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
 
     h = design.history
     last_gain = int(np.flatnonzero(h >= h[-1] - 1e-12)[0]) if h.size else 0
-    stand_in = ("this run uses the documented stand-in plant (seed 000 omits the EHS "
-                "numbers; models/hydraulic.py), so values differ from the paper's")
+    stand_in = ("this run uses the documented stand-in plant (the EHS paper omits the "
+                "plant's numbers; see the modelling page of the manual), so values differ from the paper's")
     pvr = [
         {"quantity": "eps_max of the shaped plant", "published": PUBLISHED["eps_max"],
-         "this_run": round(e_max, 4), "note": stand_in + "; issue reference ~0.484"},
+         "this_run": round(e_max, 4), "note": stand_in + "; the stand-in's expected value is ~0.484"},
         {"quantity": "full-order design margin", "published": PUBLISHED["eps_full"],
          "this_run": round(full.eps, 4),
          "note": f"designed at gamma = {factor:.4f} gamma_min as in the paper "
@@ -207,7 +207,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
          "note": f"exact (AB13DD), seed {seed}; best of {len(runs)} seeds "
                  f"{eps_runs.max():.4f} (median {np.median(eps_runs):.4f}); stand-in "
                  "plant; a 480,000-evaluation differential evolution reaches 0.3155 on "
-                 "it (issue #5)"},
+                 "it"},
         {"quantity": "PSO iterations to the best", "published": PUBLISHED["iterations"],
          "this_run": last_gain,
          "note": f"of {design.iterations} swarm iterations, then local refinement; "
