@@ -105,7 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps.add_argument("--structure", default="mimo-pi",
                     choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure (default: mimo-pi)")
     ps.add_argument("--pole", type=float, default=0.001, help="PI pole in rad/s, eq. (14) of the EHS paper (default: 0.001)")
-    ps.add_argument("--bound", type=float, default=60.0, help="search box |p_i| <= bound for every parameter (default: 60)")
+    ps.add_argument("--bound", type=float, default=60.0, help="search box: every parameter within +/- bound (default: 60)")
     ps.add_argument("--particles", type=int, default=500, help="swarm size (default: 500)")
     ps.add_argument("--iterations", type=int, default=100,
                     help="maximum swarm iterations (default: 100)")

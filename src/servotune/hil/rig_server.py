@@ -559,7 +559,7 @@ class RigClient:
         Drains the socket: older samples found with it count as ``superseded``, samples
         older than :data:`MAX_SAMPLE_AGE` on arrival (left behind by a pause that filled
         the socket buffer) as ``stale``. Renews the subscription when nothing was sent for
-        :data:`RENEW_AFTER` s, and at once when the server shows it no longer pushes to
+        ``RENEW_AFTER`` s, and at once when the server shows it no longer pushes to
         this client (it answered a CMD). Raises :class:`LinkLost` when the server's port is
         closed (ICMP port unreachable), :class:`SubscriptionRefused` when a renewal was
         refused.

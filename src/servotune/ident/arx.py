@@ -40,7 +40,7 @@ def n_start(na: int, nb: int, nk: int) -> int:
 
 def regressors(u: np.ndarray, y: np.ndarray, na: int, nb: int, nk: int,
                start: int | None = None) -> np.ndarray:
-    """Regressor matrix, one row :math:`\\varphi(t)^T` per ``t = start .. N-1``.
+    """Regressor matrix, one row :math:`\\varphi(t)^T` per ``t`` from ``start`` to ``N - 1``.
 
     With ``start=0`` samples before the record are taken as zero (zero initial
     conditions, as one-step prediction from rest).
@@ -176,7 +176,7 @@ class ARX:
     The normal equations square the condition number, which at 1 ms sampling (poles near
     z = 1, nearly collinear output lags) loses most digits; the regression is solved with
     ``numpy.linalg.lstsq`` (SVD) on the regressor matrix instead. Before solving, a rank
-    test refuses data that do not determine the model (:func:`check_excitation`).
+    test refuses data that do not determine the model (``check_excitation``).
 
     Examples
     --------

@@ -11,7 +11,7 @@ and the swarm minimizes seed 001 eq. (3.1), :math:`f = \sqrt{\sum (Y_m - Y_a)^2}
 :math:`Y_m` is the *simulated* model output (free run from rest), not a one-step
 prediction.
 
-Stages (each reported in :attr:`OutputErrorPSO.stages_`):
+Stages (each reported in ``OutputErrorPSO.stages_``):
 
 1. ``init``: an ARX estimate refined by simplified refined instrumental variables
    (SRIV, Young 1976; Steiglitz-McBride iterations with instruments from the simulated
@@ -28,7 +28,7 @@ Stages (each reported in :attr:`OutputErrorPSO.stages_`):
      (variable projection, Golub-Pereyra 1973) in the difference basis
      :math:`(1 - q^{-1})^j`, which stays well conditioned at fast sampling.
    - ``"sos"``: the denominator as stable second-order sections in the stability
-     triangle (:func:`_sos_to_den`), numerator by variable projection as for ``"ct"``;
+     triangle (``_sos_to_den``), numerator by variable projection as for ``"ct"``;
      stable by construction and able to hold negative real poles, which ``"ct"`` cannot
      (the seed's PSO model has one at -0.6041).
 3. ``polish``: ``scipy.optimize.least_squares`` on the same criterion from the best point.
