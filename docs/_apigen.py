@@ -138,15 +138,14 @@ def pages() -> dict[str, str]:
             lines += [f"   {e.name}" for e in own] + [""]
             for e in own:
                 if e.kind == "class":
-                    lines += [f".. autoclass:: {e.name}", "   :members:", "   :show-inheritance:", ""]
+                    lines += [f".. autoclass:: {e.name}", "   :members:", "   "
+                              f":show-inheritance:", ""]
                 elif e.kind == "function":
                     lines += [f".. autofunction:: {e.name}", ""]
                 else:
                     lines += [f".. autodata:: {e.name}", "   :no-value:", ""]
-        if page == PACKAGE:
-            # objects of the package's own __init__ (none but __version__ today)
-            pass
-        out[page.replace(".", "_") + ".rst" if page != PACKAGE else "toplevel.rst"] = "\n".join(lines)
+        filename = "toplevel.rst" if page == PACKAGE else page.replace(".", "_") + ".rst"
+        out[filename] = "\n".join(lines)
     names = sorted(out)
     index = ["API reference", "=============", "",
              "Generated from the docstrings of every public module (its ``__all__``). "

@@ -1,4 +1,5 @@
-"""``servotune identify``: a plant model from a CSV record (the pneumatic thesis, sections 5.3-5.5)."""
+"""``servotune identify``: a plant model from a CSV record (the pneumatic thesis, sections "
+"5.3-5.5)."""
 
 from __future__ import annotations
 
@@ -16,14 +17,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--u", default="u", help="input column, valve deviation in V (default: u)")
     p.add_argument("--y", default="y", help="output column, position in cm (default: y)")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--t", dest="tcol", help="time column in s, uniform within 1 %% (one of --t or --ts is required)")
+    g.add_argument("--t", dest="tcol", help="time column in s, uniform within 1 %% (one of --t "
+                   "or --ts is required)")
     g.add_argument("--ts", type=float, help="sampling period in s when there is no time column")
     p.add_argument("--method", choices=["arx", "rls", "oe"], default="arx",
-                   help="least-squares ARX, recursive least squares, or output error by particle swarm (default: arx)")
+                   help="least-squares ARX, recursive least squares, or output error by "
+                        "particle swarm (default: arx)")
     p.add_argument("--na", type=int, default=4, help="denominator order (nf for oe) (default: 4)")
-    p.add_argument("--nb", type=int, default=4, help="number of numerator coefficients (default: 4)")
-    p.add_argument("--nk", type=int, default=1, help="input delay in samples, 0 for a direct term (default: 1)")
-    p.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor, 0 < lambda <= 1 (default: 1.0, no forgetting)")
+    p.add_argument("--nb", type=int, default=4, help="number of numerator coefficients "
+                   "(default: 4)")
+    p.add_argument("--nk", type=int, default=1, help="input delay in samples, 0 for a direct "
+                   "term (default: 1)")
+    p.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor, 0 < "
+                   "lambda <= 1 (default: 1.0, no forgetting)")
     p.add_argument("--detrend", choices=["none", "mean", "linear"], default="none",
                    help="remove mean or a line from u and y first (default: none)")
     p.add_argument("--validate-fraction", type=float, default=0.3,
@@ -31,19 +37,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "0 validates on the estimation data)")
     p.add_argument("--validate-data", metavar="VAL.csv",
                    help="validate on this separate record instead (same columns; e.g. a step "
-                        "or ramp test, as in the pneumatic thesis Figs. 5.4-5.7); the whole DATA is "
+                        "or ramp test, as in the pneumatic thesis Figs. 5.4-5.7); the whole "
+                        "DATA is "
                         "then used for estimation (default: hold out --validate-fraction)")
-    p.add_argument("--seed", type=int, default=None, help="random seed of the swarm, oe only (default: none, fresh entropy)")
-    p.add_argument("--particles", type=int, default=500, help="swarm size, oe only (default: 500, as in the pneumatic thesis)")
+    p.add_argument("--seed", type=int, default=None, help="random seed of the swarm, oe only "
+                   "(default: none, fresh entropy)")
+    p.add_argument("--particles", type=int, default=500, help="swarm size, oe only (default: "
+                   "500, as in the pneumatic thesis)")
     p.add_argument("--iterations", type=int, default=100,
                    help="swarm iterations, oe only (default: 100, as in the pneumatic thesis)")
     p.add_argument("--parametrization", choices=["auto", "ct", "sos", "poly"], default="auto",
                    help="oe swarm coordinates (default: auto)")
     p.add_argument("--order-scan", metavar="LO..HI",
-                   help="scan na = nb over orders (e.g. 1..8), rank, and use the best (default: no scan, "
+                   help="scan na = nb over orders (e.g. 1..8), rank, and use the best (default: "
+                        "no scan, "
                         "use --na/--nb)")
     p.add_argument("--out", help="write the model JSON here (default: not written)")
-    p.add_argument("--plot", metavar="FILE.png", help="write the validation figure (default: no figure)")
+    p.add_argument("--plot", metavar="FILE.png", help="write the validation figure (default: no "
+                   "figure)")
     p.set_defaults(func=run)
 
 

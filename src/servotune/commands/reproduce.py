@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "thesis and write a report")
     p.add_argument("study", nargs="?", default="all", choices=[*STUDIES, "all"],
                    help="which study (default: all)")
-    p.add_argument("--out", default="reproduce-out", help="output directory (default: reproduce-out)")
+    p.add_argument("--out", default="reproduce-out", help="output directory (default: "
+                   "reproduce-out)")
     p.add_argument("--quick", action="store_true", help="reduced budgets, shorter runs")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

@@ -309,8 +309,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     pi.add_argument("--params", default=None,
                     help="rig parameter JSON (default: the built-in rig)")
     pi.add_argument("--position", type=float, default=5.0, help="rest position in cm (default: 5)")
-    pi.add_argument("--write-params", default=None, help="write the parameters as JSON (default: not written)")
-    pi.add_argument("--plot", default=None, help="save the Bode comparison figure (default: no figure)")
+    pi.add_argument("--write-params", default=None, help="write the parameters as JSON "
+                    "(default: not written)")
+    pi.add_argument("--plot", default=None, help="save the Bode comparison figure (default: no "
+                    "figure)")
     pi.set_defaults(func=_info)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 

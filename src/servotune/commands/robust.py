@@ -77,8 +77,10 @@ def _load_continuous_controller(path: str):
 
 def _common(p, *, plant=True):
     if plant:
-        p.add_argument("--plant", required=True, help="continuous plant JSON file, or 'ehs' (the EHS paper's plant)")
-    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (the EHS paper's eq. (13)) (default: "
+        p.add_argument("--plant", required=True, help="continuous plant JSON file, or 'ehs' "
+                       "(the EHS paper's plant)")
+    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (the EHS paper's "
+                   "eq. (13)) (default: "
                         "identity)")
     p.add_argument("--w2", default=None, help="post-compensator JSON (default: identity)")
 
@@ -94,7 +96,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pn = rs.add_parser("ncfsyn", help="full-order McFarlane-Glover controller")
     _common(pn)
-    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min, > 1 (default: 1.1)")
+    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min, > 1 (default: "
+                    "1.1)")
     pn.add_argument("--dt", type=float, default=0.001,
                     help="controller period in s written to the file (default: 0.001)")
     pn.add_argument("--out", required=True, help="controller JSON to write")
@@ -103,13 +106,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     ps = rs.add_parser("structured", help="fixed-structure controller by PSO (eq. (14))")
     _common(ps)
     ps.add_argument("--structure", default="mimo-pi",
-                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure (default: mimo-pi)")
-    ps.add_argument("--pole", type=float, default=0.001, help="PI pole in rad/s, eq. (14) of the EHS paper (default: 0.001)")
-    ps.add_argument("--bound", type=float, default=60.0, help="search box: every parameter within +/- bound (default: 60)")
+                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure "
+                             "(default: mimo-pi)")
+    ps.add_argument("--pole", type=float, default=0.001, help="PI pole in rad/s, eq. (14) of "
+                    "the EHS paper (default: 0.001)")
+    ps.add_argument("--bound", type=float, default=60.0, help="search box: every parameter "
+                    "within +/- bound (default: 60)")
     ps.add_argument("--particles", type=int, default=500, help="swarm size (default: 500)")
     ps.add_argument("--iterations", type=int, default=100,
                     help="maximum swarm iterations (default: 100)")
-    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget of cost evaluations (default: 50000)")
+    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget of cost "
+                    "evaluations (default: 50000)")
     ps.add_argument("--seed", type=int, default=None,
                     help="random seed (default: none, fresh entropy)")
     ps.add_argument("--dt", type=float, default=0.001,

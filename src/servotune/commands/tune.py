@@ -28,7 +28,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--t-end", type=float, default=2.0, help="horizon in s (default: 2)")
     p.add_argument("--umin", type=float, default=-5.0, help="lower valve limit in V (default: -5)")
     p.add_argument("--umax", type=float, default=5.0, help="upper valve limit in V (default: 5)")
-    p.add_argument("--dt", type=float, default=None, help="controller period in s, needed for a continuous plant (default: the "
+    p.add_argument("--dt", type=float, default=None, help="controller period in s, needed for a "
+                   "continuous plant (default: the "
                         "plant's dt)")
     p.add_argument("--load", default=None, metavar="VOLTS[@T0]",
                    help="load disturbance step at the plant input during tuning, in V at s, e.g. "
@@ -83,7 +84,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _swarm_opts(pp, 200, 5000)
     pp.set_defaults(func=run_pid)
 
-    pc = tsub.add_parser("cascade", help="PSO tuning of a cascaded PID (the pneumatic thesis, 5.6.2)")
+    pc = tsub.add_parser("cascade", help="PSO tuning of a cascaded PID (the pneumatic thesis, "
+                         "5.6.2)")
     _common(pc)
     pc.add_argument("--mode", default="sequential", choices=["sequential", "simultaneous", "both"],
                     help="sequential (inner loop first, as in the pneumatic thesis 5.6.2), "
@@ -100,19 +102,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "plant's second output (default: derivative)")
     pc.add_argument("--nv", type=float, default=None,
                     help="velocity filter coefficient in rad/s (default: none, pure difference)")
-    pc.add_argument("--vmax", type=float, default=None, help="velocity reference limit in cm/s (default: none, unlimited)")
+    pc.add_argument("--vmax", type=float, default=None, help="velocity reference limit in cm/s "
+                    "(default: none, unlimited)")
     _swarm_opts(pc, 500, 6000)
     pc.set_defaults(func=run_cascade)
 
     pr = tsub.add_parser("rules", help="classic rules vs PSO: comparison table")
     _common(pr)
     pr.add_argument("--seed-gains", action="store_true",
-                    help="add the pneumatic thesis' Table 5.4 (PSO) and Table 5.8 (ZN) gains as rows")
+                    help="add the pneumatic thesis' Table 5.4 (PSO) and Table 5.8 (ZN) gains as "
+                         "rows")
     pr.add_argument("--no-pso", action="store_true", help="leave out the servotune PSO row")
-    pr.add_argument("--ms-max", type=_ms, default=1.6, help="Ms constraint of the PSO row, 'off' disables (default: 1.6)")
+    pr.add_argument("--ms-max", type=_ms, default=1.6, help="Ms constraint of the PSO row, "
+                    "'off' disables (default: 1.6)")
     pr.add_argument("--seed", type=int, default=0, help="random seed of the PSO row (default: 0)")
     pr.add_argument("--json", default=None, help="write the table as JSON (default: not written)")
-    pr.add_argument("--plot", default=None, help="write the step responses, PNG (default: no figure)")
+    pr.add_argument("--plot", default=None, help="write the step responses, PNG (default: no "
+                    "figure)")
     pr.set_defaults(func=run_rules)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 

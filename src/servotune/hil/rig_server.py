@@ -784,13 +784,17 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``python -m servotune.hil.rig_server`` and ``servotune rig serve``."""
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
-    p.add_argument("--port", type=int, default=5555, help="UDP port, 0 for any free port (default: 5555)")
-    p.add_argument("--params", default=None, help="rig parameter JSON, RigParams.to_dict (default: the built-in rig)")
-    p.add_argument("--seed", type=int, default=None, help="sensor noise seed (default: none, fresh entropy)")
+    p.add_argument("--port", type=int, default=5555, help="UDP port, 0 for any free port "
+                   "(default: 5555)")
+    p.add_argument("--params", default=None, help="rig parameter JSON, RigParams.to_dict "
+                   "(default: the built-in rig)")
+    p.add_argument("--seed", type=int, default=None, help="sensor noise seed (default: none, "
+                   "fresh entropy)")
     p.add_argument("--rate", type=float, default=1000.0, help="clock rate, Hz (default 1000)")
     p.add_argument("--watchdog", type=float, default=0.05,
                    help="seconds without a command before the valve goes safe (default: 0.05)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many s (default: run until stopped)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many s "
+                   "(default: run until stopped)")
     p.add_argument("--quiet", action="store_true", help="no log on stderr")
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, pinned CPU, GC off (needs CAP_SYS_NICE)")

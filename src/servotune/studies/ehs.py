@@ -191,10 +191,12 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     h = design.history
     last_gain = int(np.flatnonzero(h >= h[-1] - 1e-12)[0]) if h.size else 0
     stand_in = ("this run uses the documented stand-in plant (the EHS paper omits the "
-                "plant's numbers; see the modelling page of the manual), so values differ from the paper's")
+                "plant's numbers; see the modelling page of the manual), so values differ from "
+                "the paper's")
     pvr = [
         {"quantity": "eps_max of the shaped plant", "published": PUBLISHED["eps_max"],
-         "this_run": round(e_max, 4), "note": stand_in + "; the stand-in's expected value is ~0.484"},
+         "this_run": round(e_max, 4), "note": stand_in + "; the stand-in's expected value is "
+         "~0.484"},
         {"quantity": "full-order design margin", "published": PUBLISHED["eps_full"],
          "this_run": round(full.eps, 4),
          "note": f"designed at gamma = {factor:.4f} gamma_min as in the paper "
