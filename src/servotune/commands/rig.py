@@ -1,30 +1,53 @@
 """``servotune rig``: the virtual servo-pneumatic rig (serve, record, info).
 
-- ``rig serve``: the rig model as a real-time UDP server (:mod:`servotune.hil.rig_server`).
+- ``rig serve``: the rig model as a real-time UDP server (:mod:`servotune.hil.rig.server`).
 - ``rig record``: identification data from the virtual rig (in-process, as fast as the
   CPU allows) or from a rig server (``udp://host:port``, in real time), written as CSV
   with columns ``t, u, u_volts, y, y_volts, e`` for ``servotune identify --u u --y y
-  --t t``. The record loop (a stabilizing P loop plus the excitation, run by the loop
-  engine) is :func:`servotune.hil.record.record`.
+  --t t``.
 - ``rig info``: every parameter with unit and source, and the linearization at
   mid-stroke next to seed 001's identified model (sec. 5.5).
+
+The excitation of ``rig record`` (seed 001 sec. 5.3 ran the rig "open loop"; an open-loop
+cylinder is an integrator and drifts into a stop within a second): a low-gain
+proportional loop holds the piston around the reference (mid-stroke), and the excitation
+signal ``e`` is added to the valve command::
+
+    u_volts[k] = 5 V + kp (r - y[k]) + e[k],   u[k] = u_volts[k] - 5 V
+
+The recorded ``u`` is the valve deviation actually applied, so ``u -> y`` is the plant's
+input-output pair (closed-loop data: the sensor noise also reaches ``u`` through ``kp``;
+with the default ``kp`` = 0.5 V/cm the noise part of ``u`` is 0.6 mV rms against a 0.5 V
+excitation, so the ARX bias is negligible).
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
 
-from servotune._checks import check_finite_float, check_output_path
-from servotune.signals import EXCITATIONS
+from servotune._checks import (
+    check_finite_float,
+    check_output_path,
+)
+
+if TYPE_CHECKING:
+
+    pass
 
 __all__ = ["register"]
+
+#: the excitation signals of ``rig record`` (servotune.hil.record.SIGNALS, kept here so the
+#: parser does not import the recorder and its plant at start-up)
+SIGNALS = ("prbs", "multisine", "steps")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rig", help="virtual servo-pneumatic rig: serve, record, info")
     rs = p.add_subparsers(dest="rig_command", metavar="ACTION", parser_class=type(p))
 
-    from servotune.hil.rig_server import add_arguments
+    from servotune.hil.rig.server import add_arguments
 
     ps = rs.add_parser("serve", help="run the rig model as a real-time UDP server")
     add_arguments(ps)
@@ -32,40 +55,46 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pr = rs.add_parser("record", help="record identification data (CSV)")
     pr.add_argument("--rig", default="virtual",
-                    help="virtual or udp://HOST:PORT[?mode=request]")
-    pr.add_argument("--signal", default="prbs", choices=EXCITATIONS, help="excitation")
-    pr.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
-    pr.add_argument("--dt", type=float, default=0.001, help="sampling period s (0.001)")
+                    help="virtual or udp://HOST:PORT[?mode=request] (default: virtual)")
+    pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation (default: prbs)")
+    pr.add_argument("--duration", type=float, default=20.0, help="record length in s (default: 20)")
+    pr.add_argument("--dt", type=float, default=0.001, help="sampling period in s (default: 0.001)")
     pr.add_argument("--amplitude", type=float, default=0.5,
-                    help="excitation amplitude, V of valve deviation (0.5)")
+                    help="excitation amplitude in V of valve deviation (default: 0.5)")
     pr.add_argument("--kp", type=float, default=0.5,
-                    help="stabilizing P gain, V/cm (0.5)")
-    pr.add_argument("--reference", type=float, default=5.0, help="held position cm (5)")
+                    help="stabilizing P gain in V/cm (default: 0.5)")
+    pr.add_argument("--reference", type=float, default=5.0, help="held position in cm (default: 5)")
     pr.add_argument("--hold", type=float, default=None,
-                    help="PRBS bit / shortest step length s (0.02 / 0.2)")
-    pr.add_argument("--settle", type=float, default=1.0, help="loop-only lead-in s (1)")
-    pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (0)")
-    pr.add_argument("--params", default=None, help="virtual rig parameter JSON")
+                    help="PRBS bit / shortest step length in s (default: 0.02 for prbs, 0.2 "
+                         "otherwise)")
+    pr.add_argument("--settle", type=float, default=1.0, help="loop-only lead-in in s (default: 1)")
+    pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (default: 0)")
+    pr.add_argument("--params", default=None,
+                    help="virtual rig parameter JSON (default: the built-in rig)")
     pr.add_argument("--no-reset", action="store_true", help="do not reset the rig first")
-    pr.add_argument("--plot", default=None, help="also save a figure (PNG/PDF)")
+    pr.add_argument("--plot", default=None, help="also save a figure, PNG/PDF (default: no figure)")
     pr.add_argument("--log", default=None,
-                    help="also write the loop's run log (.csv/.parquet, as hil run)")
+                    help="also write the loop's run log, .csv or .parquet, with the columns of "
+                         "hil run (default: none)")
     pr.add_argument("--overwrite", action="store_true",
-                    help="replace an existing --log file")
+                    help="replace an existing --log file (default: refuse)")
     pr.add_argument("--out", required=True, help="CSV file to write")
     pr.set_defaults(func=_record)
 
     pi = rs.add_parser("info", help="parameters and linearization of the virtual rig")
-    pi.add_argument("--params", default=None, help="rig parameter JSON")
-    pi.add_argument("--position", type=float, default=5.0, help="rest position cm (5)")
-    pi.add_argument("--write-params", default=None, help="write the parameters as JSON")
-    pi.add_argument("--plot", default=None, help="save the Bode comparison figure")
+    pi.add_argument("--params", default=None,
+                    help="rig parameter JSON (default: the built-in rig)")
+    pi.add_argument("--position", type=float, default=5.0, help="rest position in cm (default: 5)")
+    pi.add_argument("--write-params", default=None, help="write the parameters as JSON "
+                    "(default: not written)")
+    pi.add_argument("--plot", default=None, help="save the Bode comparison figure (default: no "
+                    "figure)")
     pi.set_defaults(func=_info)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from servotune.hil.rig_server import serve
+    from servotune.hil.rig.server import serve
 
     serve(host=args.host, port=args.port, params=args.params, seed=args.seed, rate=args.rate,
           watchdog=args.watchdog, duration=args.duration, quiet=args.quiet,
@@ -77,11 +106,13 @@ def _record(args: argparse.Namespace) -> int:
     out = check_output_path("--out", args.out, mkdir=False)
     if args.plot:
         check_output_path("--plot", args.plot, figure=True)
-    _refuse_existing({"--log": args.log}, args.overwrite)
     if args.log:
         check_output_path("--log", args.log)
-    from servotune.hil.record import record
+        if not args.overwrite and Path(args.log).exists():
+            raise ValueError(f"--log: {args.log} exists; pass --overwrite to replace it")
+    from servotune.hil.record import record  # the recorder and its plant load on use only
 
+    # no rig server, a guard trip or a link lost mid-record: ValueError, one line, exit 2
     res = record(args.rig, args.signal, args.duration, dt=args.dt,
                  amplitude=args.amplitude, kp=args.kp, reference=args.reference,
                  hold=args.hold, settle=args.settle, seed=args.seed,
@@ -93,28 +124,11 @@ def _record(args: argparse.Namespace) -> int:
     if res.log_path:
         print(f"run log {res.log_path}")
     if args.plot:
-        _save(res.plot(), args.plot)
+        import matplotlib
+
+        matplotlib.use("Agg")
+        res.plot().savefig(args.plot, dpi=120)
     return 0
-
-
-def _refuse_existing(paths: dict, overwrite: bool) -> None:
-    """Existing output files are replaced only with ``--overwrite`` (checked before running)."""
-    from pathlib import Path
-
-    if overwrite:
-        return
-    for opt, p in paths.items():
-        if p is not None and Path(p).exists():
-            raise ValueError(f"{opt}: {p} exists; pass --overwrite to replace it")
-
-
-def _save(fig, path: str) -> None:
-    import matplotlib  # optional dependency, only for figures
-    import matplotlib.pyplot as plt
-
-    matplotlib.use("Agg")  # the CLI writes files, never opens a window
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -140,5 +154,8 @@ def _info(args: argparse.Namespace) -> int:
     if args.write_params:
         params.save(args.write_params)
     if args.plot:
-        _save(lin.plot(), args.plot)
+        import matplotlib
+
+        matplotlib.use("Agg")
+        lin.plot().savefig(args.plot, dpi=120)
     return 0

@@ -46,7 +46,7 @@ from servotune._checks import (
     check_positive_int,
     read_json_file,
 )
-from servotune.hil.io.base import Calibration
+from servotune.models.interface import SAFE_VOLTS, Calibration
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -56,10 +56,6 @@ __all__ = [
     "SimParams", "RigParams", "RigState", "RigLinearization", "PneumaticRig",
     "sensor_calibration", "RIG_CALIBRATION", "SAFE_VOLTS", "sensor_volts_to_cm",
 ]
-
-#: valve command of the closed centre (V): the rig's safe state (seed 001 sec. 5.2)
-SAFE_VOLTS = 5.0
-
 
 def _p(default, unit: str, source: str):
     """Dataclass field carrying its unit and where the value comes from."""
@@ -155,9 +151,9 @@ class SensorParams:
     r_end: float = _p(12e3, "Ohm", "seed 001 sec. 5.2 (12 kOhm at full stroke)")
     r_track: float = _p(12e3, "Ohm", "assumed: track = largest wiper resistance")
     noise_volts: float = _p(1e-3, "V rms", "assumed: wiper + cable noise, ~3 LSB")
-    adc_bits: int = _p(16, "bit", "issue #6; NI E-series card (seed 001 5.2: '1036E')")
+    adc_bits: int = _p(16, "bit", "assumed: NI E-series card (the pneumatic thesis 5.2: '1036E')")
     adc_range: float = _p(10.0, "V", "seed 001 sec. 5.2 (+/-10 V)")
-    dac_bits: int = _p(16, "bit", "issue #6; NI E-series analog output")
+    dac_bits: int = _p(16, "bit", "assumed: NI E-series analog output")
     dac_range: float = _p(10.0, "V", "NI E-series analog output (+/-10 V)")
 
     def volts(self, x: ArrayLike, stroke: float) -> np.ndarray | float:
