@@ -146,7 +146,7 @@ def test_cli_serve_user_errors(tmp_path, capsys):
     (["--seed", "-1"], "seed: expected an integer >= 0"),
     (["--dt", "10"], "duration: 2 s at dt = 10 s gives 0 samples"),
     (["--reference", "50"], "reference: expected a position inside the stroke (0, 10) cm"),
-    (["--rig", "udp://127.0.0.1:1"], "--rig: rig server 127.0.0.1:1: connection refused"),
+    (["--rig", "udp://127.0.0.1:1"], "no rig server at udp://127.0.0.1:1"),
     (["--plot", "fig.txt"], "--plot: expected a figure file"),
 ])
 def test_cli_record_more_user_errors(tmp_path, capsys, argv, needle):

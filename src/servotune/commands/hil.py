@@ -68,6 +68,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--compare-plant", metavar="PLANT", default=None,
                    help="after the run, simulate it off-line on PLANT (virtual or a plant "
                    "JSON) and print Table 5.7 side by side (default: no comparison)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace an existing log, summary or RLS model of an earlier run "
+                        "(default: refuse)")
     r.add_argument("--plot", metavar="PNG",
                    help="write a figure of the run (default: no figure)")
     st = r.add_mutually_exclusive_group()
@@ -148,22 +151,22 @@ def _load_plant_arg(spec: str):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-
     from servotune._checks import check_output_path, check_positive_float, check_positive_int
     from servotune.controllers.base import load_controller
-    from servotune.hil.io import open_backend, parse_spec
-    from servotune.hil.runner import compare, read_log_columns, run
+    from servotune.hil.io import parse_spec
+    from servotune.hil.runner import compare, read_log_columns, run_profile
     from servotune.hil.safety import SafetyConfig
 
+    # every input is checked here, before the first tick: nothing fails after the run
     controller = load_controller(args.controller)
     _check_gains(controller, args.controller)
     _check_one_output(controller, args.controller)
     rate = (check_positive_float("--rate", args.rate) if args.rate is not None
             else 1.0 / controller.dt)
-    # output paths first: a bad --log or --plot must not surface after the run
     check_output_path("--log", args.log)
     if args.plot:
         check_output_path("--plot", args.plot, figure=True)
+    _refuse_existing(args.log, args.ident is not None, args.overwrite)
     kind, _ = parse_spec(args.rig)
     if args.fast and kind != "virtual":
         raise ValueError("--fast: only with --rig virtual (a real rig runs in real time)")
@@ -172,66 +175,70 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_positive_int("--seed", args.seed, minimum=0)
     if args.reference:
         cols = read_log_columns_tr(args.reference)
-        reference = (cols["t"], cols["r"])
+        profile = (cols["t"], cols["r"])
         duration = args.duration if args.duration is not None else float(cols["t"][-1])
     else:
-        from servotune.hil.runner import profile_reference
-
+        profile = args.profile
         duration = args.duration if args.duration is not None else 10.0
-        if duration <= 0:
-            raise ValueError(f"--duration: expected a positive number, got {duration}")
-        reference = profile_reference(args.profile, duration, 1.0 / rate)
     safety = None
     if args.safety:
         from servotune._checks import read_json_file
 
         safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
-    kw = {}
     if args.calibration and kind == "virtual":
         raise ValueError("--calibration: the virtual rig has its own (RIG_CALIBRATION)")
+    calibration = None
     if kind != "virtual":
         from servotune.models.pneumatic import RIG_CALIBRATION
 
-        kw["calibration"] = (_parse_calibration(args.calibration) if args.calibration
-                             else RIG_CALIBRATION)
-    if kind == "virtual":
-        # the virtual piston starts where the profile starts (a real rig is positioned by
-        # hand or by its own homing before a run)
-        import numpy as np
-
-        r0 = float(np.interp(0.0, reference[0], reference[1]))
-        kw = {"seed": args.seed, "mode": "lockstep" if args.fast else "realtime",
-              "position": min(max(r0, 0.0), 10.0) / 100.0}
-    io = open_backend(args.rig, rate_hz=rate, **kw)
+        calibration = (_parse_calibration(args.calibration) if args.calibration
+                       else RIG_CALIBRATION)
+    plant = _load_plant_arg(args.compare_plant) if args.compare_plant else None
     ident = _parse_ident(args.ident, 1.0 / rate, args.forgetting) if args.ident else None
     show = args.status if args.status is not None else sys.stderr.isatty()
     info = {"rig": args.rig, "profile": None if args.reference else args.profile,
             "reference_file": args.reference, "controller_file": str(args.controller)}
-    if kind == "virtual":
-        info.update(rig_seed=args.seed, rig_mode=kw["mode"], rig_position_m=kw["position"])
     with warnings.catch_warnings():
         # "--realtime: SCHED_FIFO not granted ..." as one line, when it happens
         warnings.showwarning = _one_line_warning
-        result = run(controller, io, reference, rate_hz=rate, duration=duration,
-                     safety=safety, log=args.log, online_ident=ident,
-                     disturbance=args.disturbance, realtime_mode=args.realtime,
-                     status=_status_printer(sys.stderr) if show else None, info=info)
+        result = run_profile(controller, profile, duration=duration, rig=args.rig,
+                             fast=args.fast, seed=args.seed, rate_hz=rate,
+                             calibration=calibration, safety=safety, log=args.log,
+                             online_ident=ident, disturbance=args.disturbance,
+                             realtime_mode=args.realtime,
+                             status=_status_printer(sys.stderr) if show else None, info=info)
     if show and sys.stderr.isatty():
         sys.stderr.write("\n")
     print(result.summary())
     if args.plot:
         _save(result.plot(), args.plot)
-    if args.compare_plant:
-        cmp = compare(read_log_columns(result.log_path), controller,
-                      _load_plant_arg(args.compare_plant),
+    if plant is not None and result.log_path is not None:
+        position = result.info.get("rig_position_m")
+        cmp = compare(read_log_columns(result.log_path), controller, plant,
                       seed=args.seed if kind == "virtual" else None,
-                      rig_kw={"position": kw["position"]} if kind == "virtual" else None,
-                      safe_volts=io.safe_volts,
+                      rig_kw={"position": position} if kind == "virtual" else None,
+                      safe_volts=result.info["safe_volts"],
                       v_min=result.info["safety"]["v_min"], v_max=result.info["safety"]["v_max"])
         print(cmp.summary())
     if result.fault is not None:
         print(f"servotune: hil run stopped: {result.fault}", file=sys.stderr)
     return result.exit_code
+
+
+def _refuse_existing(log: str, ident: bool, overwrite: bool) -> None:
+    """An earlier run's log, summary or RLS model is replaced only with ``--overwrite``."""
+    from servotune.hil.log import summary_path_for
+
+    if overwrite:
+        return
+    p = Path(log)
+    paths = [("--log", p), ("--log", summary_path_for(p))]
+    if ident:
+        paths.append(("--ident", p.with_name(p.stem + ".rls.json")))
+    for opt, q in paths:
+        if q.exists():
+            raise ValueError(f"{opt}: {q} exists (an earlier run); pass --overwrite to "
+                             "replace it")
 
 
 def _check_one_output(controller, path) -> None:

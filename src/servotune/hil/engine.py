@@ -74,7 +74,14 @@ EXIT_REASONS = ("completed", "fault", "interrupt", "terminate", "stopped")
 
 
 class RigUnavailable(ValueError):
-    """The backend could not be opened because nothing answers at its address."""
+    """The backend could not be opened because nothing answers at its address.
+
+    ``detail`` is the backend's own reason (e.g. "connection refused").
+    """
+
+    def __init__(self, message: str, detail: str = "") -> None:
+        super().__init__(message)
+        self.detail = detail
 
 
 # --------------------------------------------------------------------------------------
@@ -530,7 +537,8 @@ class Engine:
         try:
             self.backend.open()
         except LinkLost as e:
-            raise RigUnavailable(f"rig: no rig server at {self.name} ({e})") from None
+            raise RigUnavailable(f"rig: no rig server at {self.name} ({e})", str(e)) \
+                from None
         self._configured = True
 
     def state(self) -> dict[str, Any]:

@@ -34,7 +34,7 @@ from servotune._checks import (
     check_positive_int,
 )
 from servotune.controllers.excitation import ProportionalExcitation
-from servotune.hil.engine import ArrayRecorder, Engine, LogObserver
+from servotune.hil.engine import ArrayRecorder, CommandChannel, Engine, LogObserver, Stop
 from servotune.hil.io.base import IOBackend, link_stats
 from servotune.hil.safety import SafetyConfig
 from servotune.signals import EXCITATIONS
@@ -73,6 +73,7 @@ class RecordResult:
     settle: float = 0.0
     link: str = ""
     log_path: Path | None = None
+    missed: int = 0
 
     def summary(self) -> str:
         s = (f"rig record: {self.rig}, {self.signal} +/-{self.amplitude:g} V, kp {self.kp:g} "
@@ -80,6 +81,9 @@ class RecordResult:
              f"{1e3 * self.dt:g} ms in {self.elapsed:.2f} s (incl. {self.settle:g} s settling); "
              f"y in [{self.y.min():.3f}, "
              f"{self.y.max():.3f}] cm, u rms {np.sqrt(np.mean(self.u**2)):.3f} V")
+        if self.missed:
+            s += (f"\n{self.missed} deadlines missed (the record keeps every sample; the "
+                  "excitation went on sample by sample)")
         return s + (f"\n{self.link}" if self.link else "")
 
     def to_csv(self, path: str | Path) -> None:
@@ -112,6 +116,24 @@ class RecordResult:
         return fig
 
 
+class _StopAfter:
+    """Ends the run once ``n`` ticks were executed (the Stop applies before the next read)."""
+
+    name = "record-length"
+
+    def __init__(self, n: int, channel: CommandChannel) -> None:
+        self.n = n
+        self.channel = channel
+        self.i = 0
+
+    def on_tick(self, s: Any) -> None:
+        if s.safe:
+            return
+        self.i += 1
+        if self.i == self.n:
+            self.channel.put(Stop("record complete"))
+
+
 def _calibration_for(params: Any):
     from servotune.models.pneumatic import RIG_CALIBRATION, sensor_calibration
 
@@ -139,11 +161,11 @@ def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
         cal = _calibration_for(params)
         return VirtualRig(plant, cal, dt=dt, mode="lockstep"), cal, "virtual rig"
     if rig.startswith("udp://"):
-        from servotune.hil.io import open_backend
+        from servotune.hil.io.udp import UDPRig  # the network backend loads only for a UDP rig
 
         # the UDP client's own timeouts, not the loop period's: a record tolerates a late
         # sample (the P loop holds), as it always has
-        return open_backend(rig, calibration=RIG_CALIBRATION), RIG_CALIBRATION, rig
+        return UDPRig(rig, calibration=RIG_CALIBRATION), RIG_CALIBRATION, rig
     raise ValueError(f"rig: expected 'virtual' or udp://HOST:PORT, got {rig!r}")
 
 
@@ -271,17 +293,22 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
     if log_obs is not None:
         obs.append(log_obs)
     obs.extend(observers)
-    # the guard is the record's position limit; the other safety checks stay on
-    engine = Engine(ctl, io, np.full(total, reference), rate_hz=1.0 / dt,
-                    safety=SafetyConfig(y_min=None, y_max=None), observers=obs,
+    channel = CommandChannel()
+    obs.append(_StopAfter(total, channel))
+    # the guard is the record's position limit; the other safety checks stay on, except
+    # that late ticks do not stop a record: every sample is kept, the excitation goes on
+    # sample by sample, and the skipped deadlines are counted (RecordResult.missed)
+    engine = Engine(ctl, io, reference, rate_hz=1.0 / dt,
+                    safety=SafetyConfig(y_min=None, y_max=None, max_missed=2**62),
+                    observers=obs, commands=channel,
                     name=rig_name if isinstance(rig, str) else None)
     engine.configure()  # opens the backend: no rig server -> a user error, nothing run
     if reset and isinstance(rig, str) and rig.startswith("udp://"):
         _reset_remote(io)
-    end = engine.run(ticks=total)
+    end = engine.run(duration=None)  # ends by _StopAfter once every sample is in
     if end.exit_reason == "interrupt":
         raise KeyboardInterrupt
-    if end.fault is not None or end.samples < total:
+    if end.fault is not None or end.samples < total or end.exit_reason != "stopped":
         detail = end.fault.detail if end.fault else end.exit_reason
         if end.fault is not None and end.fault.name == "controller" and "GuardExceeded" in detail:
             raise ValueError(detail.split("GuardExceeded: ", 1)[1])
@@ -298,6 +325,6 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
                         e=ctl.excitation[n_settle:].copy(), rig=rig_name, signal=name, dt=dt,
                         kp=kp, amplitude=amplitude, reference=reference, seed=seed,
                         elapsed=end.elapsed, settle=n_settle * dt,
-                        link=link["text"] if link else "",
+                        link=link["text"] if link else "", missed=end.missed,
                         log_path=log_obs.path if log_obs is not None and log_obs.opened
                         else None)

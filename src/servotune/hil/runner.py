@@ -50,6 +50,7 @@ from servotune.hil.engine import (
     Engine,
     IdentObserver,
     LogObserver,
+    RigUnavailable,
     RunEnd,
     StatusObserver,
     choose_clock,
@@ -720,15 +721,44 @@ def profile_reference(name: str, duration: float, dt: float,
     return reference(name, duration, dt, **{**PROFILE_OPTIONS[name], **options})
 
 
-def run_profile(controller: Any, profile: str = "step", *, duration: float = 10.0,
-                disturbance: Any = None, rig: str = "virtual", fast: bool = True,
-                seed: int | None = 0, log: str | Path | None = None, **kw: Any) -> RunResult:
+def run_profile(controller: Controller, profile: str | tuple = "step", *,
+                duration: float = 10.0, disturbance: Any = None, rig: str = "virtual",
+                fast: bool = True, seed: int | None = 0, log: str | Path | None = None,
+                rate_hz: float | None = None, calibration: Any = None,
+                **kw: Any) -> RunResult:
     """One seed 001 experiment (section 5.7): a profile, with or without load disturbance.
 
-    The entry point of the reproduce study: builds the profile (:func:`profile_reference`),
-    on the virtual rig starts the piston where the profile starts (``fast`` = lockstep, as
-    fast as the CPU allows, else real time) and calls :func:`run` (``kw`` passed on, e.g.
-    ``safety=``, ``online_ident=``, ``realtime_mode=``).
+    The entry point of the reproduce study and of ``servotune hil run``: builds the profile
+    (:func:`profile_reference`), on the virtual rig starts the piston where the profile
+    starts (``fast`` = lockstep, as fast as the CPU allows, else real time) and calls
+    :func:`run` (``kw`` passed on, e.g. ``safety=``, ``online_ident=``,
+    ``realtime_mode=``).
+
+    Parameters
+    ----------
+    controller : Controller
+    profile : str or (t, r) pair
+        A profile name (``"step"``, ``"ramp"``, ``"speed"``, ``"multi-speed"``) or a
+        reference as sample times and values (interpolated onto the tick grid).
+    duration : float
+        Seconds of profile.
+    disturbance : str, array, callable or number, optional
+        Load disturbance (:func:`disturbance_signal`).
+    rig : str
+        Rig spec (:func:`servotune.hil.io.open_backend`).
+    fast : bool
+        Virtual rig only: lockstep with the simulated clock.
+    seed : int, optional
+        The virtual rig's sensor-noise seed.
+    log : path, optional
+    rate_hz : float, optional
+        Loop rate; default ``1 / controller.dt`` (another rate is refused by :func:`run`).
+    calibration : Calibration, optional
+        Sensor calibration of a UDP / NI rig (default: the backend's).
+
+    Returns
+    -------
+    RunResult
 
     Examples
     --------
@@ -740,20 +770,34 @@ def run_profile(controller: Any, profile: str = "step", *, duration: float = 10.
     """
     from servotune.hil.io import open_backend, parse_spec
 
-    dt = float(controller.dt)
-    t, r = profile_reference(profile, duration, dt)
+    rate = 1.0 / float(controller.dt) if rate_hz is None else \
+        check_positive_float("rate_hz", rate_hz)
+    if isinstance(profile, str):
+        t, r = profile_reference(profile, duration, 1.0 / rate)
+        name: str | None = profile
+    else:
+        t, r = (np.asarray(a, dtype=float) for a in profile)
+        name = None
     kind, _ = parse_spec(rig)
-    info = {"profile": profile, "rig": rig}
+    info = {"profile": name, "rig": rig}
     if kind == "virtual":
-        position = min(max(float(r[0]), 0.0), 10.0) / 100.0
-        io = open_backend(rig, rate_hz=1.0 / dt, seed=seed, position=position,
+        if calibration is not None:
+            raise ValueError("calibration: the virtual rig has its own (RIG_CALIBRATION)")
+        # the virtual piston starts where the profile starts (a real rig is positioned by
+        # hand or by its own homing before a run)
+        position = min(max(float(np.interp(0.0, t, r)), 0.0), 10.0) / 100.0
+        io = open_backend(rig, rate_hz=rate, seed=seed, position=position,
                           mode="lockstep" if fast else "realtime")
         info.update(rig_seed=seed, rig_position_m=position,
                     rig_mode="lockstep" if fast else "realtime")
     else:
         if fast:
             raise ValueError("fast: only with the virtual rig (a real rig runs in real time)")
-        io = open_backend(rig, rate_hz=1.0 / dt)
+        io = open_backend(rig, rate_hz=rate,
+                          **({"calibration": calibration} if calibration is not None else {}))
     info.update(kw.pop("info", None) or {})
-    return run(controller, io, (t, r), rate_hz=1.0 / dt, duration=duration,
-               disturbance=disturbance, log=log, info=info, **kw)
+    try:
+        return run(controller, io, (t, r), rate_hz=rate, duration=duration,
+                   disturbance=disturbance, log=log, info=info, **kw)
+    except RigUnavailable as e:  # name the rig as the user wrote it
+        raise RigUnavailable(f"rig: no rig server at {rig} ({e.detail})", e.detail) from None

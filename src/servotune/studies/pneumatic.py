@@ -43,8 +43,6 @@ from typing import Any
 
 import numpy as np
 
-from servotune.models.interface import SAFE_VOLTS, clip_valve
-
 __all__ = ["run", "PUBLISHED"]
 
 #: sampling period of the rig and of every model (seed 001 sec. 5.3: 1 ms)
@@ -300,7 +298,10 @@ def _stage_record(s: _Study) -> None:
 
 
 def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> dict:
-    """Step or ramp valve excitation added to the stabilizing loop of ``rig record``."""
+    """Step or ramp valve excitation added to the stabilizing loop of ``rig record``
+    (the same loop, :func:`servotune.hil.record.record`, with the excitation as an array)."""
+    from servotune.hil.io.virtual import VirtualRig
+    from servotune.hil.record import record
     from servotune.models.pneumatic import RIG_CALIBRATION
 
     n = int(round(duration / DT))
@@ -309,18 +310,10 @@ def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) 
         e = np.where(t >= 0.5, 0.3, 0.0)
     else:
         e = np.clip((t - 0.5) / 2.0, 0.0, 1.0) * 0.4
-    cal = RIG_CALIBRATION
-    y = rig.reset()
-    for _ in range(1000):  # 1 s of loop-only running: pull-in to the reference
-        y = rig.step(clip_valve(SAFE_VOLTS + kp * (reference - (cal.gain * y + cal.offset))), DT)
-    u = np.empty(n)
-    yy = np.empty(n)
-    for k in range(n):
-        yc = cal.gain * y + cal.offset
-        u[k] = clip_valve(SAFE_VOLTS + kp * (reference - yc) + e[k])
-        yy[k] = yc
-        y = rig.step(u[k], DT)
-    return {"t": t, "u": u - SAFE_VOLTS, "y": yy, "e": e}
+    # 1 s of loop-only running first: pull-in to the reference
+    rec = record(VirtualRig(rig, RIG_CALIBRATION, dt=DT, mode="lockstep"), e, None, dt=DT,
+                 kp=kp, reference=reference, settle=1.0)
+    return {"t": t, "u": rec.u, "y": rec.y, "e": e}
 
 
 def _split(s: _Study):
