@@ -295,7 +295,8 @@ def test_output_is_clamped_to_valve_range():
 
 def test_every_fault_name_is_exercised_above():
     tested = {"link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
-              "sensor_frozen", "controller", "interrupt", "terminate", "backend"}
+              "sensor_frozen", "controller", "interrupt", "terminate", "backend",
+              "saturation", "chatter"}  # the last two: tests/test_hil_saturation.py
     assert set(FAULT_NAMES) == tested
 
 

@@ -1,9 +1,9 @@
 """Safety layer of the HIL loop: output limits and the faults that put the rig in its safe state.
 
-Seed 001 (section 6.1) names safety as a reason for HIL: an aggressive gain set by mistake
+The pneumatic thesis (section 6.1) names safety as a reason for HIL: an aggressive gain set by mistake
 "may harm anyone in the scene or cause a potential damage to the components". The runner
 checks every tick, in this order, and on the first fault drives the backend to its safe
-state (valve centre, 5 V on the seed's 5/3 valve), stops, flushes the log and records the
+state (valve centre, 5 V on the thesis' 5/3 valve), stops, flushes the log and records the
 :class:`Fault`:
 
 ==================  =========================================================================
@@ -19,18 +19,27 @@ name                fires when
 ``sensor_frozen``   the measurement has not changed by more than ``frozen_tol`` for
                     ``frozen_time`` s while the valve was open (``|v - safe| > open_band``)
 ``controller``      the controller raised or returned a non-finite command
+``saturation``      the (limited) command stayed on one rail (``v_min`` or ``v_max``, within
+                    ``rail_band``) for more than ``rail_time`` s; a rail equal to the safe
+                    value does not count
+``chatter``         the command went from one rail to the other more than
+                    ``max_reversals`` times within one second (a bang-bang limit cycle,
+                    e.g. an absurd gain)
 ``interrupt``       SIGINT (Ctrl-C) arrived
 ``terminate``       SIGTERM arrived
 ``backend``         the backend raised anything else (driver error); recorded, not re-raised
 ==================  =========================================================================
 
 The command limit is not a fault: every command is clamped to ``[v_min, v_max]`` (0-10 V for
-the seed's valve) before it is written, and the number of clamped ticks is reported.
+the thesis' valve) before it is written, and the number of clamped ticks is reported. A
+command that *stays* clamped, or bangs between the two clamps, is one: ``saturation`` and
+``chatter`` (:meth:`SafetyMonitor.check_command`, called after the limit).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +50,8 @@ from servotune.hil.io.base import Calibration
 __all__ = ["Fault", "SafetyConfig", "SafetyMonitor", "FAULT_NAMES"]
 
 FAULT_NAMES = ("link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
-               "sensor_frozen", "controller", "interrupt", "terminate", "backend")
+               "sensor_frozen", "controller", "saturation", "chatter", "interrupt",
+               "terminate", "backend")
 
 
 @dataclass(frozen=True)
@@ -61,12 +71,12 @@ class Fault:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Limits of the safety layer (defaults for the seed 001 rig, 100 mm stroke in cm).
+    """Limits of the safety layer (defaults for the pneumatic thesis' rig, 100 mm stroke in cm).
 
     Parameters
     ----------
     v_min, v_max : float
-        Absolute actuator command limits (V); the seed's valve takes 0-10 V.
+        Absolute actuator command limits (V); the thesis' valve takes 0-10 V.
     y_min, y_max : float or None
         Position soft limits in engineering units; None disables that side. Defaults keep
         the piston 5 mm away from both end stops of the 0-10 cm stroke.
@@ -82,6 +92,18 @@ class SafetyConfig:
         Consecutive missed deadlines that trip ``overrun`` (10 = 10 ms blind at 1 kHz).
     link_lost_periods : int
         A link silent for more than this many periods trips ``link_lost``.
+    rail_band : float
+        A command within ``rail_band`` V of ``v_min`` or ``v_max`` counts as on that rail
+        (for ``saturation`` and ``chatter``); below half the command range.
+    rail_time : float
+        Seconds the command may stay on one rail before ``saturation`` trips; 0 disables.
+        2 s: a step of the whole stroke saturates the valve for a few hundred ms; a valve
+        held open for seconds means the loop lost control (piston on an end stop, sign error,
+        broken actuator).
+    max_reversals : int
+        Rail-to-rail reversals allowed within any one second before ``chatter`` trips; 0
+        disables. 10: tuned loops reverse a few times while braking a large step; an
+        absurd gain (kp = 1e6 on the virtual rig) reverses about 33 times a second.
     """
 
     v_min: float = 0.0
@@ -93,6 +115,9 @@ class SafetyConfig:
     open_band: float = 1.0
     max_missed: int = 10
     link_lost_periods: int = 3
+    rail_band: float = 0.01
+    rail_time: float = 2.0
+    max_reversals: int = 10
 
     def __post_init__(self) -> None:
         v_min = check_finite_float("v_min", self.v_min)
@@ -110,6 +135,12 @@ class SafetyConfig:
         check_nonneg_float("open_band", self.open_band)
         check_positive_int("max_missed", self.max_missed)
         check_positive_int("link_lost_periods", self.link_lost_periods)
+        band = check_nonneg_float("rail_band", self.rail_band)
+        if band >= 0.5 * (v_max - v_min):
+            raise ValueError(f"rail_band: expected < half the command range "
+                             f"({0.5 * (v_max - v_min):g} V), got {band:g}")
+        check_nonneg_float("rail_time", self.rail_time)
+        check_positive_int("max_reversals", self.max_reversals, minimum=0)
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -142,6 +173,13 @@ class SafetyMonitor:
                              f"[{config.v_min}, {config.v_max}] V")
         self._frozen_ticks = (int(math.ceil(config.frozen_time / self.period))
                               if config.frozen_time > 0 else 0)
+        # the rails as plain-float thresholds; a rail that is the safe value (a one-sided
+        # actuator resting at v_min) is where the loop is meant to sit, not saturation
+        band = config.rail_band
+        self._rail_hi = config.v_max - band
+        self._rail_lo = config.v_min + band
+        self._hi_counts = not self.safe_volts >= self._rail_hi
+        self._lo_counts = not self.safe_volts <= self._rail_lo
         self.reset()
 
     def reset(self) -> None:
@@ -150,6 +188,12 @@ class SafetyMonitor:
         self._last_y = math.nan
         self._same = 0
         self.clamped = 0
+        self._rail = 0            # the rail the command is on now: -1, 0 (neither), +1
+        self._rail_t0 = 0.0       # when it arrived there
+        self._last_rail = 0       # the last rail it touched (for reversals)
+        # times of the latest max_reversals + 1 reversals: a full ring spanning <= 1 s is
+        # "more than max_reversals per second"
+        self._reversals: deque[float] = deque(maxlen=self.config.max_reversals + 1)
 
     def limit(self, v: float) -> float:
         """Clamp an absolute command to ``[v_min, v_max]`` (counts the clamped ticks)."""
@@ -161,6 +205,46 @@ class SafetyMonitor:
             self.clamped += 1
             return c.v_max
         return v
+
+    def check_command(self, t: float, v: float) -> Fault | None:
+        """Saturation and chatter of the limited command ``v`` (V) written at time ``t`` (s).
+
+        Call once per executed tick, after :meth:`limit`. Returns a ``saturation`` Fault when
+        ``v`` has been on one rail (within ``rail_band`` of ``v_min`` / ``v_max``, and that
+        rail is not the safe value) for more than ``rail_time`` s, a ``chatter`` Fault when
+        it reached the opposite rail more than ``max_reversals`` times within one second,
+        otherwise None. Plain float comparisons: a fraction of a microsecond per tick.
+        """
+        if v >= self._rail_hi:
+            rail = 1 if self._hi_counts else 0
+        elif v <= self._rail_lo:
+            rail = -1 if self._lo_counts else 0
+        else:
+            self._rail = 0
+            return None
+        if rail == 0:
+            self._rail = 0
+            return None
+        c = self.config
+        if rail != self._rail:
+            self._rail = rail
+            self._rail_t0 = t
+            if rail == -self._last_rail and c.max_reversals:
+                self._last_rail = rail
+                ring = self._reversals
+                ring.append(t)
+                if len(ring) == ring.maxlen and t - ring[0] <= 1.0:
+                    return Fault("chatter", t, f"{len(ring)} rail-to-rail reversals of the "
+                                 f"command in {t - ring[0]:.3g} s (limit "
+                                 f"{c.max_reversals} per second): the loop is banging "
+                                 f"between {c.v_min:g} and {c.v_max:g} V")
+            self._last_rail = rail
+            return None
+        if c.rail_time and t - self._rail_t0 > c.rail_time:
+            where = c.v_max if rail > 0 else c.v_min
+            return Fault("saturation", t, f"command on the {where:g} V rail for "
+                         f"{t - self._rail_t0:.3g} s (limit {c.rail_time:g} s)")
+        return None
 
     def check_timing(self, t: float, missed: int) -> Fault | None:
         """Overrun: consecutive missed deadlines (a tick on time resets the count)."""
