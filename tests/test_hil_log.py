@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import subprocess
 import sys
 import textwrap
+import threading
+import time
+import warnings
 
 import numpy as np
 import pytest
 
 from servotune.hil.log import (
+    LogWriteError,
     LogWriter,
     read_log,
     read_summary,
@@ -50,11 +55,13 @@ def test_round_trip_is_exact(tmp_path, suffix):
 
 
 _CRASH = textwrap.dedent("""
-    import os, sys
+    import os, sys, time
     from servotune.hil.log import LogWriter
     w = LogWriter(sys.argv[1], ["t", "y"], rate_hz=1000)
     for k in range(int(sys.argv[2])):
         w.append((k * 1e-3, float(k)))
+        if k % 100 == 99:  # a chunk handed over: the loop goes on (a real one for 0.1 s)
+            time.sleep(0.05)
     os._exit(9)  # the process dies: no close, no atexit, no buffer flush
 """)
 
@@ -77,6 +84,7 @@ def test_truncated_spool_reads_up_to_last_complete_chunk(tmp_path):
     w = LogWriter(path, ["t", "y"], rate_hz=1000)
     for k in range(300):
         w.append((k * 1e-3, float(k)))
+    w.flush()  # all three chunks in the spool (append hands them to the writer thread)
     spool = w.spool_path
     size = os.path.getsize(spool)
     with open(spool, "r+b") as fh:  # cut the last chunk in half, as a crash mid-write would
@@ -131,3 +139,221 @@ def test_summary_json_is_strict_and_sits_next_to_the_log(tmp_path):
     assert read_summary(sp) == d
     with pytest.raises(FileNotFoundError, match="summary file not found: .*nope.json"):
         read_summary(tmp_path / "nope.json")
+
+
+# -- full disk, write errors, partial rows -------------------------------------------------
+
+class _DiskFillsUp:
+    """Stands in for ``os.write`` in servotune.hil.log: the disk takes ``room`` more bytes
+    (the write that crosses the limit is a short write, as the kernel does), then every
+    write fails with ENOSPC."""
+
+    def __init__(self, room):
+        self.room = room
+        self.real = os.write
+
+    def __call__(self, fd, data):
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = self.real(fd, bytes(data[:self.room]))
+        self.room -= n
+        return n
+
+
+@pytest.mark.parametrize("room", [7, 4000, 4001, 12345])
+def test_full_disk_csv_keeps_whole_rows_and_raises_log_write_error(tmp_path, monkeypatch,
+                                                                   room):
+    import servotune.hil.log as log_mod
+
+    path = tmp_path / "run.csv"
+    monkeypatch.setattr(log_mod.os, "write", _DiskFillsUp(room))
+    data = _rows(2000)
+    if room < 10:  # not even the header fits: nothing is left behind
+        with pytest.raises(LogWriteError) as ei:
+            LogWriter(path, COLS, rate_hz=1000)
+        assert ei.value.errno == errno.ENOSPC and not path.exists()
+        return
+    w = LogWriter(path, COLS, rate_hz=1000)
+    with pytest.raises(LogWriteError) as ei:
+        for row in data:
+            w.append(tuple(float(x) for x in row))
+    err = ei.value
+    assert isinstance(err, OSError) and err.errno == errno.ENOSPC and err.path == path
+    assert str(err).startswith(f"log {path}: write failed (No space left on device); ")
+    assert f"{w.rows_written} complete rows kept" in str(err)
+    w.append((1.0, 2.0, 3.0, 4.0))  # after the fault (the safe-state row): no second error
+    w.close()
+    text = path.read_bytes()
+    assert text.endswith(b"\n") and len(text) <= room  # cut back to a row boundary
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no partial row to drop
+        back = read_log(path)
+    assert back["t"].size == w.rows_written > 0 and back.notes == []
+    np.testing.assert_array_equal(back["y"], data[:w.rows_written, 2])
+
+
+_FSIZE = textwrap.dedent("""
+    import json, resource, signal, sys, time
+    from servotune.hil.log import LogWriter, LogWriteError
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG from write(), not a kill
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), int(sys.argv[1])))
+    outs = []
+    for path in sys.argv[2:]:
+        w = LogWriter(path, ["t", "y", "u"], rate_hz=1000)
+        out = {"error": None}
+        try:
+            for k in range(20000):
+                w.append((k * 1e-3, k * 0.001 + 1 / 3, -k / 7))
+                if k % 100 == 99:  # paced per chunk like a loop, not 200 chunks in 20 ms
+                    time.sleep(0.005)
+            w.close()
+        except LogWriteError as e:
+            out = {"error": str(e), "errno": e.errno, "rows_written": w.rows_written,
+                   "rows": w.rows}
+            w.close()  # quiet after the reported failure
+        outs.append(out)
+    print(json.dumps(outs))
+""")
+
+
+def test_file_size_limit_in_a_real_process(tmp_path):
+    # the kernel refuses the writes (RLIMIT_FSIZE -> EFBIG, short write at the limit)
+    names = ["run.csv", "run.parquet"]
+    limit = 30000
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    proc = subprocess.run([sys.executable, "-c", _FSIZE, str(limit)] +
+                          [str(tmp_path / n) for n in names],
+                          capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 0, proc.stderr
+    for name, out in zip(names, json.loads(proc.stdout)):
+        path = tmp_path / name
+        assert out["errno"] == errno.EFBIG and "File too large" in out["error"]
+        assert 0 < out["rows_written"] < out["rows"]
+        if name.endswith(".csv"):
+            assert str(path) in out["error"]
+            assert path.stat().st_size <= limit and path.read_bytes().endswith(b"\n")
+            back = read_log(path)
+            assert back["t"].size == out["rows_written"] and back.notes == []
+        else:  # the spool keeps the complete chunks and the error names it
+            spool = tmp_path / (name + ".arrows")
+            assert str(spool) in out["error"] and spool.is_file() and not path.exists()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # the chunk cut at the limit
+                back = read_log(spool)
+            assert back["t"].size == out["rows_written"]
+        np.testing.assert_array_equal(back["t"], np.arange(back["t"].size) * 1e-3)
+
+
+class _SlowIPC:
+    """The spool's IPC writer behind a gate: a disk that stalls until ``gate`` is set."""
+
+    def __init__(self, real, gate, fail=None):
+        self.real, self.gate, self.fail = real, gate, fail
+
+    def write_batch(self, b):
+        self.gate.wait(10)
+        if self.fail:
+            raise self.fail
+        self.real.write_batch(b)
+
+    def close(self):
+        self.real.close()
+
+
+def test_parquet_append_never_waits_for_the_disk(tmp_path):
+    pytest.importorskip("pyarrow")
+    w = LogWriter(tmp_path / "p.parquet", ["t", "y"], rate_hz=1000, queue_chunks=8)
+    gate = threading.Event()
+    w._ipc = _SlowIPC(w._ipc, gate)
+    t0 = time.perf_counter()
+    for k in range(700):  # 7 chunks handed over while the disk is stalled
+        w.append((k * 1e-3, float(k)))
+    took = time.perf_counter() - t0
+    assert took < 1.0  # (~1 ms; the stalled disk would be 10 s)
+    assert w.rows_written == 0
+    gate.set()
+    w.close()
+    back = read_log(tmp_path / "p.parquet")
+    np.testing.assert_array_equal(back["y"], np.arange(700.0))
+
+
+def test_parquet_writer_too_far_behind_is_a_log_write_error(tmp_path):
+    pytest.importorskip("pyarrow")
+    w = LogWriter(tmp_path / "p.parquet", ["t", "y"], rate_hz=1000, queue_chunks=2)
+    gate = threading.Event()
+    w._ipc = _SlowIPC(w._ipc, gate)
+    with pytest.raises(LogWriteError, match="2 chunks behind"):
+        for k in range(1000):
+            w.append((k * 1e-3, float(k)))
+    assert k == 299  # the third chunk found no free buffer
+    gate.set()
+    w.close()  # quiet: the error was raised once
+
+
+def test_parquet_write_error_in_the_thread_reaches_the_loop(tmp_path):
+    pytest.importorskip("pyarrow")
+    path = tmp_path / "p.parquet"
+    w = LogWriter(path, ["t", "y"], rate_hz=1000)
+    for k in range(250):
+        w.append((k * 1e-3, float(k)))
+    w.flush()  # 250 rows in the spool
+    gate = threading.Event()
+    gate.set()
+    w._ipc = _SlowIPC(w._ipc, gate, fail=OSError(errno.ENOSPC, "No space left on device"))
+    with pytest.raises(LogWriteError) as ei:
+        for k in range(250, 2000):
+            w.append((k * 1e-3, float(k)))
+            time.sleep(0) if k % 100 else time.sleep(0.02)
+    assert ei.value.errno == errno.ENOSPC and str(w.spool_path) in str(ei.value)
+    w.close()
+    assert not path.exists()  # no Parquet file claims rows it has not got
+    back = read_log(w.spool_path)
+    np.testing.assert_array_equal(back["y"], np.arange(250.0))
+
+
+def test_parquet_conversion_failure_keeps_the_spool(tmp_path, monkeypatch):
+    pq = pytest.importorskip("pyarrow.parquet")
+    path = tmp_path / "p.parquet"
+    w = LogWriter(path, ["t", "y"], rate_hz=1000)
+    for k in range(150):
+        w.append((k * 1e-3, float(k)))
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pq, "write_table", full)
+    with pytest.raises(LogWriteError, match=r"cannot write the Parquet file \(No space left "
+                                            r"on device\); the 150 rows are kept in .*"
+                                            r"p\.parquet\.arrows"):
+        w.close()
+    assert not path.exists() and not (tmp_path / "p.parquet.tmp").exists()
+    assert read_log(w.spool_path)["t"].size == 150
+
+
+def test_read_log_drops_a_cut_last_row_with_a_note(tmp_path):
+    p = tmp_path / "cut.csv"
+    p.write_text("t,y\n0.0,1.0\n0.001,2.0\n0.002,3.")
+    with pytest.warns(UserWarning, match="dropped an incomplete last row"):
+        back = read_log(p)
+    np.testing.assert_array_equal(back["y"], [1.0, 2.0])
+    assert len(back.notes) == 1 and "cut.csv" in back.notes[0]
+    p.write_bytes(b"\xef\xbb\xbft,y\n0.0,1.0\n")  # a BOM, as spreadsheets write
+    assert read_log(p)["y"].tolist() == [1.0]
+
+
+def test_garbage_spool_and_parquet_are_named(tmp_path):
+    pytest.importorskip("pyarrow")
+    for name in ("junk.parquet.arrows", "junk.parquet"):
+        p = tmp_path / name
+        p.write_bytes(b"this is not arrow data at all" * 10)
+        with pytest.raises(ValueError, match=f"{p}: not a"):
+            read_log(p)
+
+
+def test_summary_write_failure_is_a_log_write_error_and_keeps_the_old(tmp_path):
+    sp = tmp_path / "run.summary.json"
+    write_summary(sp, {"a": 1})
+    (tmp_path / "run.summary.json.tmp").mkdir()  # the temporary file cannot be created
+    with pytest.raises(LogWriteError, match="summary .*run.summary.json: write failed"):
+        write_summary(sp, {"a": 2})
+    assert read_summary(sp) == {"a": 1}

@@ -1,26 +1,42 @@
 """Streaming run logs (CSV, or Parquet with the ``parquet`` extra) and the run summary JSON.
 
 The loop hands one row per tick to :class:`LogWriter`; rows are formatted as they arrive
-and written out in chunks of ``flush_every`` seconds of samples (default 0.1 s), each chunk
-followed by a flush to the operating system, so a crash of the process loses at most the
-last 100 ms. Formatting a row costs about a microsecond, the chunk write a single
-``write`` call, both after the actuator has been written, in the slack of the period.
+and written out in chunks of ``flush_every`` seconds of samples (default 0.1 s), so a crash
+of the process loses at most the last 100 ms.
 
-Parquet files only become readable once their footer is written, which a crash prevents.
-The Parquet writer therefore streams the chunks as Arrow IPC record batches to a spool file
-``<log>.arrows`` (self-delimiting, readable up to the last complete chunk) and converts the
-spool to ``<log>`` (Parquet) on close. :func:`read_log` reads all three.
+Guarantees (docs/reference/safety.md, "Logs"):
 
-Tracking statistics follow seed 001 Table 5.7, which lists min, max, mean and std of the
-simulated and experimental *responses* for each profile; the summary gives them for the
-response ``y`` and for the absolute tracking error ``|e| = |r - y|``.
+- **Whole rows only.** A CSV chunk goes to the operating system with unbuffered ``write``
+  calls; when one fails (a full disk, ``ENOSPC``; a file-size limit) the file is cut back
+  to the end of the last complete row, so no log ever ends in half a row, and the writer
+  raises :class:`LogWriteError` (an ``OSError``) naming the file and the rows kept. The
+  loop turns that into the ``log`` safety fault.
+- **Off the loop's path (Parquet).** Converting a chunk to Arrow and writing it costs about
+  0.1 ms (several ms the first time), so a background thread does it: ``append`` only
+  copies the row into a preallocated chunk buffer and, once per chunk, hands the buffer to
+  the thread through a bounded pool (``queue_chunks`` buffers). It never waits for I/O: a
+  writer that falls that far behind, or fails, is reported by the next ``append`` as a
+  :class:`LogWriteError`.
+- **Readable after a crash.** Parquet files only become readable once their footer is
+  written, which a crash prevents; the chunks are therefore streamed as Arrow IPC record
+  batches to a spool file ``<log>.arrows`` (self-delimiting, readable up to its last
+  complete chunk) and converted to ``<log>`` on close. :func:`read_log` reads all three,
+  and drops an incomplete last row or chunk with a warning instead of refusing the log.
+
+Tracking statistics follow the pneumatic thesis' Table 5.7, which lists min, max, mean and std
+of the simulated and experimental *responses* for each profile; the summary gives them for
+the response ``y`` and for the absolute tracking error ``|e| = |r - y|``.
 """
 
 from __future__ import annotations
 
+import errno as _errno
+import io
 import json
 import math
 import os
+import queue
+import threading
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,10 +44,45 @@ from typing import Any
 
 import numpy as np
 
-from servotune._checks import check_positive_float
+from servotune._checks import check_positive_float, check_positive_int
 
-__all__ = ["LogWriter", "read_log", "table57_stats", "write_summary", "read_summary",
-           "summary_path_for"]
+__all__ = ["LogWriter", "LogWriteError", "LogColumns", "read_log", "table57_stats",
+           "write_summary", "read_summary", "summary_path_for"]
+
+
+class LogWriteError(OSError):
+    """A log or summary could not be written (full disk, file-size limit, I/O error).
+
+    ``str(err)`` is one line naming the file, the reason and what was kept; ``errno`` is the
+    operating system's error number when there was one (``errno.ENOSPC`` for a full disk).
+    """
+
+    def __init__(self, message: str, *, errno: int | None = None,
+                 path: str | Path | None = None) -> None:
+        super().__init__(errno, message)
+        self.message = message
+        self.path = None if path is None else Path(path)
+
+    def __str__(self) -> str:
+        return self.message
+
+    def __reduce__(self):  # picklable across processes, with the keyword arguments
+        return (_rebuild_log_error, (self.message, self.errno, self.path))
+
+
+def _rebuild_log_error(message, errno, path):
+    return LogWriteError(message, errno=errno, path=path)
+
+
+def _reason(e: BaseException) -> str:
+    """"No space left on device" from an OSError, else the exception's own text."""
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    return f"{type(e).__name__}: {e}"
+
+
+#: seconds flush() and close() wait for the Parquet writer thread (a hung disk)
+_FLUSH_TIMEOUT = 30.0
 
 
 def summary_path_for(log_path: str | Path) -> Path:
@@ -41,7 +92,7 @@ def summary_path_for(log_path: str | Path) -> Path:
 
 
 class LogWriter:
-    """Append rows of floats to a CSV or Parquet log in crash-safe chunks.
+    """Append rows of floats to a CSV or Parquet log in crash-safe chunks of whole rows.
 
     Parameters
     ----------
@@ -54,98 +105,307 @@ class LogWriter:
     flush_every : float
         Seconds of rows per chunk (the most a crash can lose).
     fmt : {"csv", "parquet"}, optional
+    queue_chunks : int
+        Parquet: chunks that may wait for the background writer (the bound of its queue,
+        64 = 6.4 s of rows at the defaults) before ``append`` reports it as behind.
+
+    Raises
+    ------
+    LogWriteError
+        From the constructor, :meth:`append`, :meth:`flush` or :meth:`close` when the file
+        cannot be written; the rows on disk up to then stay readable. Each failure is raised
+        once; after it the writer is closed and further calls do nothing.
+
+    Attributes
+    ----------
+    rows : int
+        Rows appended.
+    rows_written : int
+        Complete rows handed to the operating system (CSV) or the spool (Parquet).
     """
 
     def __init__(self, path: str | Path, columns: Sequence[str], *, rate_hz: float,
-                 flush_every: float = 0.1, fmt: str | None = None) -> None:
+                 flush_every: float = 0.1, fmt: str | None = None,
+                 queue_chunks: int = 64) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
         if not self.columns or len(set(self.columns)) != len(self.columns):
             raise ValueError(f"columns: expected distinct names, got {self.columns}")
         rate_hz = check_positive_float("rate_hz", rate_hz)
         flush_every = check_positive_float("flush_every", flush_every)
+        queue_chunks = check_positive_int("queue_chunks", queue_chunks)
         fmt = fmt or ("parquet" if self.path.suffix.lower() in (".parquet", ".pq") else "csv")
         if fmt not in ("csv", "parquet"):
             raise ValueError(f"fmt: expected 'csv' or 'parquet', got {fmt!r}")
         self.fmt = fmt
         self.chunk_rows = max(1, int(math.floor(rate_hz * flush_every)))
         self.rows = 0
+        self.rows_written = 0
         self._closed = False
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        ncol = len(self.columns)
         if fmt == "csv":
-            self._line = ",".join(["%s"] * ncol) + "\n"  # str(float): shortest exact repr
-            self._pending: list[str] = []
-            self._fh = open(self.path, "w", encoding="ascii", newline="")
-            self._fh.write(",".join(self.columns) + "\n")
-            self._fh.flush()
+            self._open_csv()
         else:
+            self._open_parquet(queue_chunks)
+
+    # -- CSV: unbuffered writes of whole rows, cut back to a row boundary on failure ------
+
+    def _open_csv(self) -> None:
+        self._line = ",".join(["%s"] * len(self.columns)) + "\n"  # str(float): exact repr
+        self._pending: list[str] = []
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._size = 0  # bytes of whole rows in the file
+        try:
+            self._write_csv((",".join(self.columns) + "\n").encode("ascii"), 0)
+        except LogWriteError:
+            # not even the header fits: leave nothing behind
             try:
-                import pyarrow as pa
-                import pyarrow.ipc  # noqa: F401
-            except ImportError:
-                raise ValueError("Parquet logs need pyarrow: pip install 'servotune[parquet]'"
-                                 ) from None
-            self._pa = pa
-            self._schema = pa.schema([(c, pa.float64()) for c in self.columns])
-            self._buf = np.empty((self.chunk_rows, ncol))
-            self._n = 0
-            self.spool_path = self.path.with_name(self.path.name + ".arrows")
+                os.remove(self.path)
+            except OSError:
+                pass
+            raise
+
+    def _write_csv(self, data: bytes, nrows: int) -> None:
+        """Write ``data`` (whole rows); on failure cut the file back to its last row end."""
+        view = memoryview(data)
+        done = 0
+        try:
+            while done < len(data):
+                n = os.write(self._fd, view[done:])
+                if n <= 0:  # a device that accepts nothing: as good as full
+                    raise OSError(_errno.ENOSPC, os.strerror(_errno.ENOSPC))
+                done += n
+        except OSError as e:
+            keep = data.rfind(b"\n", 0, done) + 1  # the rows that landed whole
+            kept_rows = data.count(b"\n", 0, keep)
+            try:
+                os.ftruncate(self._fd, self._size + keep)
+            except OSError:  # the cut row stays; read_log drops it with a warning
+                pass
+            self._size += keep
+            if nrows:  # not the header
+                self.rows_written += kept_rows
+            self._fail()
+            raise LogWriteError(f"log {self.path}: write failed ({_reason(e)}); "
+                                f"{self.rows_written} complete rows kept",
+                                errno=e.errno, path=self.path) from e
+        self._size += done
+        self.rows_written += nrows
+
+    # -- Parquet: a background thread streams Arrow IPC batches to the spool ------------
+
+    def _open_parquet(self, queue_chunks: int) -> None:
+        try:
+            import pyarrow as pa
+            import pyarrow.ipc  # noqa: F401
+        except ImportError:
+            raise ValueError("Parquet logs need pyarrow: pip install 'servotune[parquet]'"
+                             ) from None
+        self._pa = pa
+        ncol = len(self.columns)
+        self._schema = pa.schema([(c, pa.float64()) for c in self.columns])
+        self.spool_path = self.path.with_name(self.path.name + ".arrows")
+        # the first conversion and the first IPC write initialise pyarrow lazily (several
+        # ms each, holding the interpreter): do both now, into memory, not in the loop
+        warm = pa.BufferOutputStream()
+        with pa.ipc.new_stream(warm, self._schema) as w:
+            w.write_batch(self._batch(np.zeros((2, ncol)), 2))
+        try:
             self._sink = pa.OSFile(str(self.spool_path), "wb")
             self._ipc = pa.ipc.new_stream(self._sink, self._schema)
-            # the first batch conversion imports and initialises lazily (~1 ms): do it now,
-            # not inside the loop
-            pa.RecordBatch.from_arrays([pa.array(self._buf[:0, j]) for j in range(ncol)],
-                                       schema=self._schema)
+            self._sink.flush()
+        except OSError as e:
+            raise LogWriteError(f"log {self.spool_path}: cannot create the spool file "
+                                f"({_reason(e)})", errno=e.errno, path=self.spool_path) from e
+        # the pool bounds the queue: only queue_chunks + 1 buffers exist, allocated now
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        for _ in range(queue_chunks):
+            self._free.put(np.empty((self.chunk_rows, ncol)))
+        self._queue_chunks = queue_chunks
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._buf = np.empty((self.chunk_rows, ncol))
+        self._n = 0
+        self._thread_error: BaseException | None = None
+        self._idle = threading.Event()
+        self._idle.set()
+        self._pending_chunks = 0
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._spool_loop, name="servotune-log",
+                                        daemon=True)
+        self._thread.start()
+
+    def _batch(self, buf: np.ndarray, n: int):
+        pa = self._pa
+        return pa.RecordBatch.from_arrays([pa.array(buf[:n, j]) for j in
+                                           range(buf.shape[1])], schema=self._schema)
+
+    def _spool_loop(self) -> None:
+        """Background thread: write each handed-over chunk, return its buffer to the pool.
+
+        The thread owns the spool file: it closes it on the stop sentinel, so the loop
+        never waits for a stalled disk, not even when it gives up on the log.
+        """
+        while True:
+            item = self._todo.get()
+            if item is None:
+                break
+            buf, n, pooled = item
+            try:
+                if self._thread_error is None:
+                    self._ipc.write_batch(self._batch(buf, n))
+                    self._sink.flush()
+                    self.rows_written += n
+            except BaseException as e:  # reported to the loop by its next append
+                self._thread_error = e
+            finally:
+                if pooled:
+                    self._free.put(buf)
+                with self._lock:
+                    self._pending_chunks -= 1
+                    if not self._pending_chunks:
+                        self._idle.set()
+        for f in (self._ipc.close, self._sink.close):
+            try:
+                f()
+            except BaseException as e:  # the spool keeps its complete chunks regardless
+                if self._thread_error is None:
+                    self._thread_error = e
+
+    def _hand_over(self, buf: np.ndarray, n: int, pooled: bool) -> None:
+        with self._lock:
+            self._pending_chunks += 1
+            self._idle.clear()
+        self._todo.put((buf, n, pooled))
+
+    def _spool_error(self) -> LogWriteError:
+        e = self._thread_error
+        return LogWriteError(f"log {self.spool_path}: write failed ({_reason(e)}); the rows "
+                             f"up to the last complete chunk ({self.rows_written}) stay "
+                             f"readable there", errno=getattr(e, "errno", None),
+                             path=self.spool_path)
+
+    # -- the public API --------------------------------------------------------------
 
     def append(self, row: Sequence[float]) -> None:
-        """One tick's values, in ``columns`` order."""
+        """One tick's values, in ``columns`` order. Never waits for the disk.
+
+        Raises :class:`LogWriteError` when the log can no longer be written.
+        """
+        if self._closed:
+            return
         if self.fmt == "csv":
             self._pending.append(self._line % tuple(row))
+            self.rows += 1
             if len(self._pending) >= self.chunk_rows:
                 self.flush()
-        else:
-            self._buf[self._n] = row
-            self._n += 1
-            if self._n >= self.chunk_rows:
-                self.flush()
+            return
+        self._buf[self._n] = row
+        self._n += 1
         self.rows += 1
+        if self._n >= self.chunk_rows:
+            if self._thread_error is not None:
+                self._fail(wait=False)
+                raise self._spool_error()
+            try:
+                fresh = self._free.get_nowait()
+            except queue.Empty:
+                self._fail(wait=False)
+                raise LogWriteError(f"log {self.spool_path}: the writer is "
+                                    f"{self._queue_chunks} chunks behind (the disk is too "
+                                    f"slow for {self.chunk_rows} rows per chunk); "
+                                    f"{self.rows_written} rows written",
+                                    path=self.spool_path) from None
+            self._hand_over(self._buf, self._n, True)
+            self._buf, self._n = fresh, 0
 
     def flush(self) -> None:
-        """Write the pending rows and hand them to the operating system."""
+        """Write the pending rows and hand them to the operating system.
+
+        CSV: one unbuffered write. Parquet: hands the partial chunk to the background
+        writer and waits until it is written (call it from outside the loop; ``append``
+        does not wait).
+        """
         if self._closed:
             return
         if self.fmt == "csv":
             if self._pending:
-                self._fh.write("".join(self._pending))
+                n = len(self._pending)
+                data = "".join(self._pending).encode("ascii")
                 self._pending.clear()
-            self._fh.flush()
-        else:
-            if self._n:
-                pa = self._pa
-                arrays = [pa.array(self._buf[:self._n, j]) for j in range(len(self.columns))]
-                self._ipc.write_batch(pa.RecordBatch.from_arrays(arrays, schema=self._schema))
-                self._n = 0
-            self._sink.flush()
+                self._write_csv(data, n)
+            return
+        if self._n:
+            self._hand_over(self._buf[:self._n].copy(), self._n, False)
+            self._n = 0
+        if not self._idle.wait(timeout=_FLUSH_TIMEOUT):
+            self._thread_error = TimeoutError(f"the disk took more than {_FLUSH_TIMEOUT:g} "
+                                              f"s to take {self._pending_chunks} chunks")
+        if self._thread_error is not None:
+            self._fail(wait=False)
+            raise self._spool_error()
 
     def close(self) -> Path:
-        """Flush, close, and for Parquet convert the spool into the final file."""
+        """Flush, close, and for Parquet convert the spool into the final file.
+
+        Raises :class:`LogWriteError` when the last rows or the Parquet file cannot be
+        written (the spool is then kept: :func:`read_log` reads it); a writer that has
+        already raised closes quietly.
+        """
         if self._closed:
             return self.path
-        self.flush()
+        try:
+            self.flush()
+        finally:
+            self._fail(wait=True)  # release the file and the thread whatever happened
+        if self.fmt == "parquet":
+            if self._thread.is_alive():
+                raise LogWriteError(f"log {self.spool_path}: the disk did not take the last "
+                                    f"chunks within {_FLUSH_TIMEOUT:g} s",
+                                    path=self.spool_path)
+            if self._thread_error is not None:  # closing the spool failed; it stays
+                raise self._spool_error()
+            self._convert_spool()
+        return self.path
+
+    def _fail(self, *, wait: bool = False) -> None:
+        """Close the file (CSV) or stop the writer thread (idempotent; after an error too).
+
+        ``wait``: join the thread (close(), off the loop's path); the loop's own error
+        paths do not wait for a stalled disk.
+        """
+        if self._closed:
+            return
         self._closed = True
         if self.fmt == "csv":
-            self._fh.close()
-        else:
-            import pyarrow.parquet as pq
+            try:
+                os.close(self._fd)
+            except OSError:
+                pass
+            return
+        self._todo.put(None)
+        if wait:
+            self._thread.join(timeout=_FLUSH_TIMEOUT)
 
-            self._ipc.close()
-            self._sink.close()
-            with self._pa.OSFile(str(self.spool_path), "rb") as src:
-                table = self._pa.ipc.open_stream(src).read_all()
-            pq.write_table(table, str(self.path))
-            os.remove(self.spool_path)
-        return self.path
+    def _convert_spool(self) -> None:
+        import pyarrow.parquet as pq
+
+        pa = self._pa
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        try:
+            with pa.OSFile(str(self.spool_path), "rb") as src:
+                table = pa.ipc.open_stream(src).read_all()
+            pq.write_table(table, str(tmp))
+            os.replace(tmp, self.path)
+        except Exception as e:
+            try:
+                os.remove(tmp)
+            except OSError:
+                pass
+            raise LogWriteError(f"log {self.path}: cannot write the Parquet file "
+                                f"({_reason(e)}); the {self.rows_written} rows are kept in "
+                                f"{self.spool_path}", errno=getattr(e, "errno", None),
+                                path=self.path) from e
+        os.remove(self.spool_path)
 
     def __enter__(self) -> LogWriter:
         return self
@@ -154,50 +414,113 @@ class LogWriter:
         self.close()
 
 
-def read_log(path: str | Path) -> dict[str, np.ndarray]:
+class LogColumns(dict):
+    """What :func:`read_log` returns: column name -> float array, plus ``notes``.
+
+    ``notes`` lists what was dropped on reading (an incomplete last row or chunk), each
+    also issued as a warning.
+    """
+
+    notes: list[str]
+
+
+def _note(cols: LogColumns, message: str) -> None:
+    cols.notes.append(message)
+    warnings.warn(message, UserWarning, stacklevel=3)
+
+
+def read_log(path: str | Path) -> LogColumns:
     """Read a run log (``.csv``, ``.parquet`` or a crash-left ``.parquet.arrows`` spool).
 
-    Returns a dict column name -> float array. A spool is read up to its last complete chunk.
+    Returns a dict column name -> float array (:class:`LogColumns`). An incomplete last
+    row (CSV) or chunk (spool), as a crash or a full disk leaves, is dropped with a warning
+    and a note in ``.notes``; anything else malformed is refused with a ValueError naming
+    the file.
     """
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"log file: {p} is a directory, expected a .csv or .parquet log")
     if not p.is_file():
         raise FileNotFoundError(f"log file not found: {p}")
+    out = LogColumns()
+    out.notes = []
     name = p.name.lower()
     if name.endswith(".arrows"):
-        import pyarrow as pa
+        cols = _read_spool(p, out)
+    elif p.suffix.lower() in (".parquet", ".pq"):
+        cols = _read_parquet(p)
+    else:
+        cols = _read_csv(p, out)
+    out.update(cols)
+    return out
 
-        batches = []
-        with pa.OSFile(str(p), "rb") as src:
-            reader = pa.ipc.open_stream(src)
-            try:
-                for batch in reader:
-                    batches.append(batch)
-            except (pa.ArrowInvalid, OSError):  # a chunk cut short by the crash
-                pass
-            table = pa.Table.from_batches(batches, schema=reader.schema)
-        return {c: table.column(c).to_numpy() for c in table.column_names}
-    if p.suffix.lower() in (".parquet", ".pq"):
-        try:
-            import pyarrow.parquet as pq
-        except ImportError:
-            raise ValueError("reading Parquet logs needs pyarrow: "
-                             "pip install 'servotune[parquet]'") from None
-        table = pq.read_table(str(p))
-        return {c: table.column(c).to_numpy() for c in table.column_names}
+
+def _read_spool(p: Path, out: LogColumns) -> dict[str, np.ndarray]:
     try:
-        with open(p, encoding="ascii") as fh:
-            header = fh.readline().strip()
+        import pyarrow as pa
+        import pyarrow.ipc  # noqa: F401
+    except ImportError:
+        raise ValueError("reading Parquet spool files needs pyarrow: "
+                         "pip install 'servotune[parquet]'") from None
+    batches = []
+    with pa.OSFile(str(p), "rb") as src:
+        try:
+            reader = pa.ipc.open_stream(src)
+        except (pa.ArrowInvalid, OSError) as e:
+            raise ValueError(f"{p}: not an Arrow IPC spool file of a servotune log "
+                             f"({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+                             ) from None
+        try:
+            for batch in reader:
+                batches.append(batch)
+        except (pa.ArrowInvalid, OSError):  # a chunk cut short by the crash
+            _note(out, f"{p}: dropped an incomplete last chunk (cut by a crash or a full "
+                       f"disk); {sum(b.num_rows for b in batches)} complete rows read")
+        table = pa.Table.from_batches(batches, schema=reader.schema)
+    return {c: table.column(c).to_numpy() for c in table.column_names}
+
+
+def _read_parquet(p: Path) -> dict[str, np.ndarray]:
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise ValueError("reading Parquet logs needs pyarrow: "
+                         "pip install 'servotune[parquet]'") from None
+    try:
+        table = pq.read_table(str(p))
+    except (pa.ArrowInvalid, OSError) as e:
+        spool = p.with_name(p.name + ".arrows")
+        hint = f"; the rows of the run may be in {spool}" if spool.is_file() else ""
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{p}: not a readable Parquet log ({first}){hint}") from None
+    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+
+
+def _read_csv(p: Path, out: LogColumns) -> dict[str, np.ndarray]:
+    raw = p.read_bytes()
+    if raw.startswith(b"\xef\xbb\xbf"):  # a UTF-8 BOM from a spreadsheet export
+        raw = raw[3:]
+    try:
+        text = raw.decode("ascii")
     except UnicodeDecodeError:
         raise ValueError(f"{p}: not a text (CSV) log file") from None
+    header, nl, body = text.partition("\n")
+    header = header.strip()
     if not header:
         raise ValueError(f"{p}: empty log file")
     cols = [c.strip() for c in header.split(",")]
+    if body and not body.endswith("\n"):
+        cut = body.rfind("\n") + 1
+        _note(out, f"{p}: dropped an incomplete last row ({len(body) - cut} bytes without "
+                   f"an end of line, cut by a crash or a full disk)")
+        body = body[:cut]
+    if not nl or not body.strip():
+        return {c: np.empty(0) for c in cols}
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # header-only log: no rows yet
-            data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+            warnings.simplefilter("ignore", UserWarning)  # blank lines only
+            data = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2)
     except ValueError as e:
         raise ValueError(f"{p}: malformed log ({e})") from None
     if data.size == 0:
@@ -232,12 +555,27 @@ def _jsonable(obj: Any) -> Any:
 
 
 def write_summary(path: str | Path, summary: dict[str, Any]) -> Path:
-    """Write the run summary as JSON (non-finite numbers become ``null``)."""
+    """Write the run summary as JSON (non-finite numbers become ``null``).
+
+    Atomic: the file is written next to ``path`` and renamed over it, so a reader sees the
+    old summary or the new one, never half of one. Raises :class:`LogWriteError` when it
+    cannot be written (nothing is left behind then).
+    """
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(_jsonable(summary), indent=2) + "\n"
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
-    os.replace(tmp, p)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, p)
+    except OSError as e:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise LogWriteError(f"summary {p}: write failed ({_reason(e)})", errno=e.errno,
+                            path=p) from e
     return p
 
 
