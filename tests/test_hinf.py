@@ -110,3 +110,26 @@ def test_errors():
         hinf_norm(ct.tf([1], [1, 1]), tol=2.0)
     with pytest.raises(ValueError, match="continuous"):
         hinf_norm_bisection(ct.tf([1], [1, 0.5], 0.1))
+
+
+@pytest.mark.parametrize("zeta", [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7])
+def test_bisection_is_right_near_lightly_damped_modes(zeta):
+    # 1/(s^2 + 2 zeta s + 1): the mirrored poles of the Hamiltonian (Re = +/- zeta) come
+    # within any fixed "on the axis" tolerance; each candidate is confirmed by G(jw) now
+    # (the old test was off by 5e-5 at 1e-5, 0.5 % at 1e-6 and +795 % at 1e-7)
+    G = ct.tf([1.0], [1.0, 2 * zeta, 1.0])
+    exact = 1 / (2 * zeta * np.sqrt(1 - zeta**2))
+    g = hinf_norm(G)
+    assert g == pytest.approx(exact, rel=1e-8)
+    assert hinf_norm_bisection(G) == pytest.approx(g, rel=1e-8)
+
+
+def test_bisection_lightly_damped_mode_inside_a_mimo_system():
+    # a resonance at 10 rad/s, zeta 1e-6, added to a random MIMO system
+    rng = np.random.default_rng(7)
+    base = _random_stable(rng, 4, 2, 2)
+    res = ct.ss(ct.tf([100.0], [1.0, 2e-6 * 10.0, 100.0]))
+    sys = ct.append(res, ct.ss([[-1.0]], [[1.0]], [[1.0]], [[0.0]])) + base
+    g = hinf_norm(sys)
+    assert g > 1e5
+    assert hinf_norm_bisection(sys) == pytest.approx(g, rel=1e-7)

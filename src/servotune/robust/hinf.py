@@ -9,7 +9,7 @@ Three independent ways to the same number, so each checks the others (tests):
 - :func:`hinf_norm_grid` — the largest singular value on a dense frequency grid (a lower
   bound; exploitable by an optimizer, never reported as a margin).
 
-Why balance: realizations in SI units (the EHS plant of seed 000 eq. (1) spans 1e-2 .. 1e10)
+Why balance: realizations in SI units (the EHS plant of the EHS paper, eq. (1), spans 1e-2 .. 1e10)
 make ``AB13DD`` and the Riccati solvers return silently wrong answers. A diagonal state
 similarity does not change the transfer function, so every routine here and in
 :mod:`servotune.robust.ncf` balances first.
@@ -198,17 +198,72 @@ def _hamiltonian(A, B, C, D, gamma):
                      [-C.T @ (np.eye(C.shape[0]) + D @ Ri @ D.T) @ C, -Ah.T]])
 
 
-def _imag_axis_frequencies(H, tol=1e-7) -> np.ndarray:
+#: eigenvalues of the Hamiltonian with ``|Re| < CANDIDATE_TOL * max|lambda|`` are candidate
+#: imaginary-axis crossings; loose on purpose, each one is confirmed by evaluating G(jw)
+CANDIDATE_TOL = 1e-5
+
+
+def _candidate_frequencies(H: np.ndarray, tol: float = CANDIDATE_TOL) -> np.ndarray:
+    """Frequencies of the eigenvalues of ``H`` that may lie on the imaginary axis (sorted).
+
+    Rounding moves eigenvalues on the axis off it, and near a lightly damped mode the
+    eigenvalues off the axis (the mirrored poles, ``Re = +/- zeta w``) come within any
+    fixed tolerance of it: the tolerance cannot tell them apart, so it only nominates and
+    :func:`_crossing_above` decides.
+    """
     ev = np.linalg.eigvals(H)
+    if not np.all(np.isfinite(ev)):
+        return np.zeros(0)
     scale = max(1.0, float(np.max(np.abs(ev))))
     on = np.abs(ev.real) < tol * scale
-    return np.sort(np.abs(ev[on].imag))
+    return np.unique(np.abs(ev[on].imag))
+
+
+def _sigma_max(A, B, C, D, w: np.ndarray) -> np.ndarray:
+    """Largest singular value of ``G(jw)`` at each frequency in ``w``."""
+    if w.size == 0:
+        return np.zeros(0)
+    G = _freqresp_data(A, B, C, D, 0.0, w)
+    return np.linalg.svd(G, compute_uv=False)[:, 0]
+
+
+def _crossing_above(A, B, C, D, gamma: float) -> float:
+    """A certified value of ``sigma_max(G(jw)) >= gamma`` if one is found, else 0.
+
+    The candidate crossings of the level ``gamma`` (imaginary-axis eigenvalues of the
+    Hamiltonian) are checked as Bruinsma and Steinbuch do: between two consecutive
+    crossings ``sigma_max`` lies above ``gamma`` or below it, so it is evaluated at the
+    midpoints (and at the candidates themselves). A spurious candidate only adds a point
+    to evaluate; a true crossing pair always has a midpoint where ``sigma_max > gamma``.
+    """
+    w = _candidate_frequencies(_hamiltonian(A, B, C, D, gamma))
+    if w.size == 0:
+        return 0.0
+    pts = np.r_[w, 0.5 * (w[1:] + w[:-1]), 0.0]
+    s = _sigma_max(A, B, C, D, pts)
+    best = float(np.max(s))
+    return best if best >= gamma else 0.0
+
+
+def _pole_frequencies(A: np.ndarray) -> np.ndarray:
+    """|Im p| and |p| of the poles: where a lightly damped resonance peaks."""
+    if A.shape[0] == 0:
+        return np.zeros(0)
+    p = np.linalg.eigvals(A)
+    return np.unique(np.r_[np.abs(p.imag), np.abs(p)])
 
 
 def hinf_norm_bisection(sys: ct.LTI, *, rtol: float = 1e-9, max_iter: int = 200) -> float:
     """H-infinity norm of a stable continuous system by Hamiltonian bisection.
 
     An implementation independent of SLICOT, used to cross-check :func:`hinf_norm`.
+    ``gamma`` is below the norm iff the Hamiltonian ``H(gamma)`` has an eigenvalue on the
+    imaginary axis (Boyd, Balakrishnan, Kabamba 1989); numerically "on the axis" cannot be
+    decided near a lightly damped mode (a pole at ``-1e-7 + 1j`` is as close to the axis as
+    rounding), so every candidate is confirmed by evaluating ``sigma_max(G(jw))`` at it and
+    between candidates (Bruinsma and Steinbuch 1990): the lower end of the bracket is
+    always a value of ``sigma_max`` actually attained, and the start includes the pole
+    frequencies, so a sharp resonance is found at once.
 
     Parameters
     ----------
@@ -230,21 +285,24 @@ def hinf_norm_bisection(sys: ct.LTI, *, rtol: float = 1e-9, max_iter: int = 200)
     if A.shape[0] and not is_stable(A):
         return np.inf
     lo = float(np.linalg.norm(D, 2)) if D.size else 0.0
-    g0 = _freqresp_data(A, B, C, D, 0.0, np.array([0.0]))[0]
-    lo = max(lo, float(np.linalg.norm(g0, 2)))
+    if B.shape[1] == 0 or C.shape[0] == 0:
+        return 0.0
+    lo = max(lo, float(np.max(_sigma_max(A, B, C, D, np.r_[0.0, _pole_frequencies(A)]))))
     if A.shape[0] == 0:
         return lo
     hi = max(2.0 * lo, 1e-12)
     for _ in range(200):
-        if _imag_axis_frequencies(_hamiltonian(A, B, C, D, hi)).size == 0:
+        found = _crossing_above(A, B, C, D, hi)
+        if not found:
             break
-        lo, hi = hi, 2 * hi
+        lo, hi = max(hi, found), 2.0 * max(hi, found)
     for _ in range(max_iter):
         if hi - lo <= rtol * hi:
             break
         mid = 0.5 * (lo + hi)
-        if _imag_axis_frequencies(_hamiltonian(A, B, C, D, mid)).size:
-            lo = mid
+        found = _crossing_above(A, B, C, D, mid)
+        if found:
+            lo = min(max(mid, found), hi)
         else:
             hi = mid
     return 0.5 * (lo + hi)
