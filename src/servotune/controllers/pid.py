@@ -5,7 +5,7 @@ period ``dt``; ``u`` is the valve command as a deviation from the valve's closed
 volts, ``y`` the measured position (cm on the rig; the seed's identified models map volts to
 sensor units directly).
 
-Discretization (one rule everywhere, also in the batched kernels of ``sim.batch``)
+Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)
 --------------------------------------------------------------------------------
 Parallel form, seed 001 eq. (2.6), with set-point weights ``b`` (proportional) and ``c``
 (derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
@@ -40,6 +40,13 @@ import control as ct
 import numpy as np
 
 from servotune._checks import check_finite_float, check_nonneg_float, check_positive_float
+from servotune.controllers.discretization import (
+    derivative_coeffs,
+    derived_velocity,
+    filter_code,
+    integral_coeff,
+    velocity_coeffs,
+)
 
 __all__ = ["PID", "CascadePID"]
 
@@ -124,9 +131,7 @@ class PID:
 
     def _coeffs(self) -> tuple[float, float]:
         """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``."""
-        if self.n is None:
-            return 0.0, self.kd / self.dt
-        return 1.0 / (1.0 + self.n * self.dt), self.kd * self.n / (1.0 + self.n * self.dt)
+        return derivative_coeffs(self.kd, filter_code(self.n), self.dt)
 
     def _compute(self, r: float, y: float) -> tuple[float, float, float, float, float, float]:
         """(u, v, I_new, D_new, ep, P) for measurement ``y``, without touching the state."""
@@ -137,7 +142,7 @@ class PID:
         alpha, beta = self._coeffs()
         d = alpha * self.d_state + beta * (ed - ed_prev)
         p = self.kp * ep
-        inc = self.ki * self.dt * e
+        inc = integral_coeff(self.ki, self.dt) * e
         rest = p + d + self.bias
         i_new = self.i_state + inc
         if self.antiwindup == "clamping":
@@ -247,7 +252,10 @@ class PID:
         dt = self.dt
         z = ct.tf([1.0, 0.0], [1.0], dt)
         alpha, beta = self._coeffs()
-        c = self.kp + self.ki * dt * z / (z - 1) if self.ki != 0 else ct.tf([self.kp], [1], dt)
+        if self.ki != 0:
+            c = self.kp + integral_coeff(self.ki, dt) * z / (z - 1)
+        else:
+            c = ct.tf([self.kp], [1], dt)
         if self.kd != 0:
             c = c + beta * (z - 1) / (z - alpha)
         return ct.minreal(c, verbose=False) if self.ki != 0 and self.kd != 0 else c
@@ -351,9 +359,7 @@ class CascadePID:
 
     def _velocity(self, pos: float) -> float:
         prev = pos if self._y_prev is None else self._y_prev
-        if self.nv is None:
-            return (pos - prev) / self.dt
-        return (self.v_state + self.nv * (pos - prev)) / (1.0 + self.nv * self.dt)
+        return derived_velocity(self.v_state, pos, prev, filter_code(self.nv), self.dt)
 
     def peek(self, r: float, y: Any) -> float:
         """The command ``step(r, y)`` would return, state untouched."""
@@ -376,10 +382,8 @@ class CascadePID:
     def velocity_tf(self) -> ct.TransferFunction:
         """Discrete ``Dv(z)`` from position to the derived velocity."""
         z = ct.tf([1.0, 0.0], [1.0], self.dt)
-        if self.nv is None:
-            return (z - 1) / (self.dt * z)
-        a = 1.0 / (1.0 + self.nv * self.dt)
-        return self.nv * a * (z - 1) / (z - a)
+        a, g = velocity_coeffs(filter_code(self.nv), self.dt)
+        return g * (z - 1) / (z - a)
 
     def to_dict(self) -> dict[str, Any]:
         """``{"type": "cascade", "outer": {...}, "inner": {...}, "velocity", "nv", "dt"}``."""

@@ -23,6 +23,13 @@ from typing import TYPE_CHECKING
 import numba as nb
 import numpy as np
 
+from servotune.controllers.discretization import (
+    derivative_coeffs,
+    derived_velocity,
+    filter_code,
+    integral_coeff,
+    velocity_coeffs,
+)
 from servotune.controllers.pid import PID, CascadePID
 from servotune.lti import discrete_ss, polys_from_ss
 
@@ -47,17 +54,22 @@ def _loop_cfg(pid: PID) -> np.ndarray:
         -np.inf if pid.umin is None else pid.umin,
         np.inf if pid.umax is None else pid.umax,
         float(_AW[pid.antiwindup]), pid.kt,
-        -1.0 if pid.n is None else pid.n,
+        filter_code(pid.n),
     ])
+
+
+# the coefficients of servotune.controllers.discretization, compiled into the kernels: the
+# object path and the kernels run one rule
+_derivative_coeffs = nb.njit(cache=True, inline="always")(derivative_coeffs)
+_integral_coeff = nb.njit(cache=True, inline="always")(integral_coeff)
+_velocity_coeffs = nb.njit(cache=True, inline="always")(velocity_coeffs)
+_derived_velocity = nb.njit(cache=True, inline="always")(derived_velocity)
 
 
 @nb.njit(cache=True, inline="always")
 def _dcoef(kd, cfg, dt):
     """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``, once per particle."""
-    nf = cfg[7]
-    if nf < 0.0:
-        return 0.0, kd / dt
-    return 1.0 / (1.0 + nf * dt), kd * nf / (1.0 + nf * dt)
+    return _derivative_coeffs(kd, cfg[7], dt)
 
 
 @nb.njit(cache=True, inline="always")
@@ -246,7 +258,7 @@ def _pid_kernel(num, den, r, dl, gains, cfg, dt, r_f, r_i, band, skip, w, limit,
         lim = limit[p] / dt * (1.0 + 1e-12)
         diverged = False
         pruned = False
-        kp, kit = gains[p, 0], gains[p, 1] * dt
+        kp, kit = gains[p, 0], _integral_coeff(gains[p, 1], dt)
         al, be = _dcoef(gains[p, 2], cfg, dt)
         x = np.zeros(max(nx, 1))
         i_state = 0.0
@@ -312,7 +324,7 @@ def _cascade_kernel(num, den, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i
     d1 = num[1, 0] if measured else 0.0
     feed = d0 != 0.0 or d1 != 0.0
     # d vel / d pos of the velocity filter, for the Newton slope
-    gv = 1.0 / dt if nv < 0.0 else nv / (1.0 + nv * dt)
+    gv = _velocity_coeffs(nv, dt)[1]
     amp = r_f - r_i
     band_abs = band * abs(amp)
     for p in range(npart):
@@ -325,8 +337,8 @@ def _cascade_kernel(num, den, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i
         lim = limit[p] / dt * (1.0 + 1e-12)
         diverged = False
         pruned = False
-        kpo, kito = gains[p, 0], gains[p, 1] * dt
-        kpi, kiti = gains[p, 3], gains[p, 4] * dt
+        kpo, kito = gains[p, 0], _integral_coeff(gains[p, 1], dt)
+        kpi, kiti = gains[p, 3], _integral_coeff(gains[p, 4], dt)
         alo, beo = _dcoef(gains[p, 2], cfo, dt)
         ali, bei = _dcoef(gains[p, 5], cfi, dt)
         rs_in = _ref_slope(kpi, kiti, bei, cfi)
@@ -356,8 +368,7 @@ def _cascade_kernel(num, den, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i
                     dvel = d1
                 else:
                     yp = pos if first else y_prev
-                    vel = (v_state + nv * (pos - yp)) / (1.0 + nv * dt) if nv >= 0.0 \
-                        else (pos - yp) / dt
+                    vel = _derived_velocity(v_state, pos, yp, nv, dt)
                     dvel = gv * d0
                 vref, vo, io_n, do_n, so = _pid_eval(kpo, kito, alo, beo, cfo, io, do, edo,
                                                      first, rk, pos)
@@ -381,8 +392,7 @@ def _cascade_kernel(num, den, r, dl, gains, cfo, cfi, nv, measured, dt, r_f, r_i
                 vel = cx1 + d1 * (u + dk)
             else:
                 yp = pos if first else y_prev
-                vel = (v_state + nv * (pos - yp)) / (1.0 + nv * dt) if nv >= 0.0 \
-                    else (pos - yp) / dt
+                vel = _derived_velocity(v_state, pos, yp, nv, dt)
             vref, vo, io_n, do_n, so = _pid_eval(kpo, kito, alo, beo, cfo, io, do, edo, first,
                                                  rk, pos)
             uu, vi, ii_n, di_n, si = _pid_eval(kpi, kiti, ali, bei, cfi, ii, di, edi, first,
@@ -503,7 +513,7 @@ def simulate_batch(template: PID | CascadePID, params: ArrayLike, plant: ct.LTI,
         measured = template.velocity == "measured"
         if measured and C.shape[0] < 2:
             raise ValueError("plant: velocity='measured' needs outputs [position, velocity]")
-        nv = -1.0 if template.nv is None else float(template.nv)
+        nv = filter_code(template.nv)
         _cascade_kernel(nums, den, r, dl, P, _loop_cfg(template.outer),
                         _loop_cfg(template.inner), nv, measured, dt, r_f, float(initial),
                         float(band), skip, w, lim, record, Y, U, F)

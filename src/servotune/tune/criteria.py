@@ -21,6 +21,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import minimize_scalar
 
+from servotune.controllers.discretization import (
+    derivative_coeffs,
+    filter_code,
+    integral_coeff,
+    velocity_coeffs,
+)
 from servotune.controllers.pid import PID, CascadePID
 from servotune.lti import discrete_ss, loop_margins, polys_from_ss, to_discrete
 from servotune.metrics import (
@@ -147,9 +153,8 @@ def pid_polys(gains: np.ndarray, dt: float, n: float | None) -> tuple[np.ndarray
     """
     g = np.atleast_2d(np.asarray(gains, dtype=float))
     kp, ki, kd = g[:, 0], g[:, 1], g[:, 2]
-    alpha = 0.0 if n is None else 1.0 / (1.0 + n * dt)
-    beta = kd / dt if n is None else kd * n / (1.0 + n * dt)
-    kit = ki * dt
+    alpha, beta = derivative_coeffs(kd, filter_code(n), dt)
+    kit = integral_coeff(ki, dt)
     num = np.stack([kp + kit + beta, -kp * (1 + alpha) - kit * alpha - 2 * beta,
                     kp * alpha + beta], axis=1)
     den = np.tile([1.0, -(1.0 + alpha), alpha], (g.shape[0], 1))
@@ -200,11 +205,8 @@ def cascade_char_polys(gains: ArrayLike, dt: float, n_outer: float | None,
         gv = plant_nums[1]
         inner_sum = _add(_mul(on, gp), _mul(od, gv))           # No Gp + Do Gv (over den)
         return _add(_mul(_mul(ind, od), plant_den), _mul(inn, inner_sum))
-    if nv is None:
-        vn, vd = np.array([1.0, -1.0]) / dt, np.array([1.0, 0.0])
-    else:
-        a = 1.0 / (1.0 + nv * dt)
-        vn, vd = nv * a * np.array([1.0, -1.0]), np.array([1.0, -a])
+    a, g = velocity_coeffs(filter_code(nv), dt)
+    vn, vd = g * np.array([1.0, -1.0]), np.array([1.0, -a])
     cfb_num = _mul(inn, _add(_mul(on, vd), _mul(od, vn)))
     cfb_den = _mul(_mul(ind, od), vd)
     return _add(_mul(cfb_den, plant_den), _mul(cfb_num, gp))
@@ -276,8 +278,8 @@ def pid_basis(g_resp: np.ndarray, z: np.ndarray, dt: float, n: float | None) -> 
 
     ``1 + C G`` is then linear in the gains, so Ms of a whole swarm is two matrix products.
     """
-    alpha = 0.0 if n is None else 1.0 / (1.0 + n * dt)
-    nfac = 1.0 / dt if n is None else n / (1.0 + n * dt)
+    # the derivative coefficients per unit kd, so that kd scales the third row
+    alpha, nfac = derivative_coeffs(1.0, filter_code(n), dt)
     b1 = dt * z / (z - 1.0)
     b2 = nfac * (z - 1.0) / (z - alpha)
     return np.vstack([g_resp, b1 * g_resp, b2 * g_resp])
