@@ -14,9 +14,9 @@ from servotune.robust.structured import (
     DecentralizedPI,
     LeadLag,
     ShapedLoopCost,
-    _auto_init,
     loopsyn_structured,
 )
+from servotune.robust.structured.design import _auto_init
 
 G = ehs_plant()
 W1, W2 = ehs_weights()

@@ -177,8 +177,8 @@ def run_structured(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(_controller_file(
-        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.params],
-        structure=args.structure, evaluations=r.evaluations), indent=2) + "\n")
+        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.x],
+        structure=args.structure, evaluations=r.nfev), indent=2) + "\n")
     print(r.summary())
     print(f"wrote {out}")
     return 0

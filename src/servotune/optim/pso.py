@@ -22,8 +22,9 @@ if TYPE_CHECKING:
 
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from numpy.typing import ArrayLike
 
-__all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds"]
+__all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds", "params_at_bounds"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,40 @@ def as_bounds(bounds: Any, names: Sequence[str] | None = None) -> np.ndarray:
         if lo >= hi:
             raise ValueError(f"bounds: lower >= upper for {label} ({lo:g} >= {hi:g})")
     return b
+
+
+def params_at_bounds(x: ArrayLike, bounds: ArrayLike, names: Sequence[str] | None = None, *,
+                     rel: float = 1e-2) -> tuple[str, ...]:
+    """Names of the parameters of ``x`` that lie on a bound of the box (within ``rel`` of
+    its span): a sign that the optimum may lie outside the search box.
+
+    Parameters
+    ----------
+    x : array_like (n_dims,)
+        A solution.
+    bounds : array_like (n_dims, 2)
+        The search box.
+    names : sequence of str, optional
+        Parameter names (default ``x0, x1, ...``).
+    rel : float
+        Tolerance as a fraction of each parameter's span.
+
+    Returns
+    -------
+    tuple of str
+        ``"name = value (lower|upper bound b)"`` for each parameter on a bound.
+    """
+    x = np.asarray(x, dtype=float).ravel()
+    b = np.asarray(bounds, dtype=float)
+    names = list(names) if names else [f"x{i}" for i in range(x.size)]
+    out = []
+    for i, (v, (lo, hi)) in enumerate(zip(x, b, strict=True)):
+        tol = rel * (hi - lo)
+        if v <= lo + tol:
+            out.append(f"{names[i]} = {v:.4g} (lower bound {lo:g})")
+        elif v >= hi - tol:
+            out.append(f"{names[i]} = {v:.4g} (upper bound {hi:g})")
+    return tuple(out)
 
 
 def _inertia_schedule(inertia: Any, max_iter: int) -> np.ndarray:

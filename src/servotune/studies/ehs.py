@@ -137,8 +137,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     log(f"    full order: eps {full.eps:.4f}, order {full.order}")
     design = st.run("structured", lambda: loopsyn_structured(G, W1, W2, structure, seed=seed,
                                                              **swarm))
-    log(f"    structured PI: eps {design.eps:.4f} ({design.evaluations} evaluations, "
-        f"{design.seconds:.1f} s)")
+    log(f"    structured PI: eps {design.eps:.4f} ({design.nfev} evaluations, "
+        f"{design.elapsed:.1f} s)")
 
     def seeds():
         rows = []
@@ -146,7 +146,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
             r = design if s == seed else loopsyn_structured(G, W1, W2, structure, seed=s,
                                                             **swarm)
             rows.append(r)
-            log(f"    seed {s}: eps {r.eps:.4f} ({r.seconds:.1f} s)")
+            log(f"    seed {s}: eps {r.eps:.4f} ({r.elapsed:.1f} s)")
         return rows
 
     runs = st.run("seeds", seeds, optional=True) or [design]
@@ -180,10 +180,10 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "eps_max": float(e_max),
         "full_order": {"K": _ssdict(full.K), "Kinf": _ssdict(full.Kinf),
                        "eps": float(full.eps), "order": int(full.order)},
-        "structured": {"params": [float(v) for v in design.params], "eps": float(design.eps),
-                       "iterations": int(design.iterations),
-                       "evaluations": int(design.evaluations),
-                       "seconds": float(design.seconds)},
+        "structured": {"params": [float(v) for v in design.x], "eps": float(design.eps),
+                       "iterations": int(design.nit),
+                       "evaluations": int(design.nfev),
+                       "seconds": float(design.elapsed)},
         "feedback": "negative",
     }
     write_json(results, root / "results.json")
@@ -210,8 +210,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                  "it (issue #5)"},
         {"quantity": "PSO iterations to the best", "published": PUBLISHED["iterations"],
          "this_run": last_gain,
-         "note": f"of {design.iterations} swarm iterations, then local refinement; "
-                 f"{design.evaluations} evaluations in all"},
+         "note": f"of {design.nit} swarm iterations, then local refinement; "
+                 f"{design.nfev} evaluations in all"},
         {"quantity": "seed's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
          "this_run": round(max(seed_pi.values()), 4),
          "note": "exact margin on the stand-in, read with either feedback sign "
@@ -258,12 +258,12 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
 
 def _table1(swarm, design) -> dict[str, Any]:
     rows = [["population size", 500, swarm["n_particles"]],
-            ["maximum iteration", 100, design.iterations],
+            ["maximum iteration", 100, design.nit],
             ["acceleration coefficients", 2.1, 2.1],
             ["inertia weight", "0.9 -> 0.6", "0.9 -> 0.6"],
             ["velocity (fraction of range)", "0 .. 0.2", "0 .. 0.2"],
             ["p1..p8 range", "[-60, 60]", "[-60, 60]"],
-            ["evaluations", "50,000", f"{design.evaluations:,} (swarm + local search "
+            ["evaluations", "50,000", f"{design.nfev:,} (swarm + local search "
                                        f"+ {design.exact_checks} exact checks)"]]
     return {"title": "Table 1: PSO parameters and controller parameter ranges",
             "columns": ["parameter", "seed 000", "this run"], "rows": rows,
@@ -272,8 +272,8 @@ def _table1(swarm, design) -> dict[str, Any]:
 
 
 def _seed_table(runs, eps_runs) -> dict[str, Any]:
-    rows = [[r.seed, round(r.stages.get("swarm", 0.0), 4), round(r.eps, 4), r.evaluations,
-             round(r.seconds, 2)] for r in runs]
+    rows = [[r.seed, round(r.stages.get("swarm", 0.0), 4), round(r.eps, 4), r.nfev,
+             round(r.elapsed, 2)] for r in runs]
     return {"title": f"eps of the eq. (14) PI over {len(runs)} seeds: best "
                      f"{eps_runs.max():.4f}, median {np.median(eps_runs):.4f}, worst "
                      f"{eps_runs.min():.4f}",
@@ -284,7 +284,7 @@ def _seed_table(runs, eps_runs) -> dict[str, Any]:
 
 def _params_table(design) -> dict[str, Any]:
     rows = [[f"p{i + 1}", float(SEED_PI[i]), round(float(v), 5)]
-            for i, v in enumerate(design.params)]
+            for i, v in enumerate(design.x)]
     return {"title": "PI parameters of eq. (14)", "columns": ["parameter",
                                                               "seed eq. (15) (its plant)",
                                                               "this run (negative feedback)"],
