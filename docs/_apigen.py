@@ -139,7 +139,7 @@ def pages() -> dict[str, str]:
             for e in own:
                 if e.kind == "class":
                     lines += [f".. autoclass:: {e.name}", "   :members:", "   "
-                              f":show-inheritance:", ""]
+                              ":show-inheritance:", ""]
                 elif e.kind == "function":
                     lines += [f".. autofunction:: {e.name}", ""]
                 else:

@@ -287,7 +287,7 @@ def test_linearization_matches_nonlinear_velocity_and_is_documented():
     # discrete model: ZOH at 1 ms plus two samples of transport delay
     assert lin.discrete.nstates == 6 + 2 and lin.discrete.dt == DT
     text = lin.summary()
-    assert "seed 001 G1 pole z = 0.9682" in text
+    assert "the pneumatic thesis G1 pole z = 0.9682" in text
 
 
 def test_linearization_plot():
@@ -305,7 +305,7 @@ def test_params_json_roundtrip_and_describe(tmp_path):
     assert RigParams.load(f) == p
     assert RigParams.from_dict({"friction": {"static": 25.0}}).friction.static == 25.0
     text = P0.describe()
-    assert "cylinder.bore" in text and "seed 001 sec. 5.2" in text and "m^3" in text
+    assert "cylinder.bore" in text and "the pneumatic thesis sec. 5.2" in text and "m^3" in text
 
 
 @pytest.mark.parametrize("d, match", [

@@ -117,7 +117,7 @@ def test_cli_info_prints_parameters_and_linearization(tmp_path, capsys):
     rc = main(["rig", "info", "--write-params", str(pj)])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "cylinder.bore" in out and "seed 001 G1 pole" in out and "mode" in out
+    assert "cylinder.bore" in out and "the pneumatic thesis G1 pole" in out and "mode" in out
     assert json.loads(pj.read_text())["cylinder"]["bore"] == 0.027
     rc = main(["rig", "info", "--params", str(pj), "--position", "3"])
     assert rc == 0 and "x = 3.00 cm" in capsys.readouterr().out

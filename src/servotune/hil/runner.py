@@ -710,7 +710,8 @@ class Comparison:
     plant: str
 
     def summary(self) -> str:
-        lines = [f"HIL run vs off-line simulation ({self.plant}), seed 001 Table 5.7 layout",
+        lines = [f"HIL run vs off-line simulation ({self.plant}), in the layout of Table 5.7 "
+                 "of the pneumatic thesis",
                  f"{'':8s}{'run':>44s}{'simulation':>44s}",
                  f"{'':8s}" + "".join(f"{c:>11s}" for c in ("min", "max", "mean", "std") * 2)]
         for key, label in (("y", "y"), ("abs_e", "|e|")):

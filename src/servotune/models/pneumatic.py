@@ -70,9 +70,9 @@ def _p(default, unit: str, source: str):
 class CylinderParams:
     """Double-acting cylinder and load. Chamber A is the cap side (x = 0: fully retracted)."""
 
-    bore: float = _p(0.027, "m", "seed 001 sec. 5.2")
-    rod: float = _p(0.008, "m", "seed 001 sec. 5.2")
-    stroke: float = _p(0.100, "m", "seed 001 sec. 5.2")
+    bore: float = _p(0.027, "m", "the pneumatic thesis sec. 5.2")
+    rod: float = _p(0.008, "m", "the pneumatic thesis sec. 5.2")
+    stroke: float = _p(0.100, "m", "the pneumatic thesis sec. 5.2")
     dead_volume_a: float = _p(7e-6, "m^3", "assumed: port + 0.5 m of 4 mm ID tube (6.3e-6)")
     dead_volume_b: float = _p(7e-6, "m^3", "assumed: port + 0.5 m of 4 mm ID tube (6.3e-6)")
     piston_mass: float = _p(0.15, "kg", "assumed: piston and rod of a 25-32 mm ISO 6432 "
@@ -107,7 +107,7 @@ class GasParams:
                                        "Richer & Hurmuzlu 2000 sec. 2")
     p_atm: float = _p(101325.0, "Pa", "standard atmosphere")
     p_supply_gauge: float = _p(6e5, "Pa", "assumed 6 bar gauge: the usual shop-air regulator "
-                                          "setting (seed 001 gives none)")
+                                          "setting (the pneumatic thesis gives none)")
     rho0: float = _p(1.185, "kg/m^3", "ISO 8778 reference density (ANR)")
 
     @property
@@ -131,8 +131,8 @@ class ValveParams:
     bandwidth_hz: float = _p(90.0, "Hz", "MPYE-class datasheet -3 dB frequency, order of")
     damping: float = _p(0.7, "-", "assumed spool damping ratio")
     transport_delay: float = _p(0.002, "s", "assumed: valve electronics + tube propagation")
-    v_centre: float = _p(SAFE_VOLTS, "V", "seed 001 sec. 5.2 (5 V = closed centre)")
-    v_span: float = _p(5.0, "V", "seed 001 sec. 5.2 (0-10 V input)")
+    v_centre: float = _p(SAFE_VOLTS, "V", "the pneumatic thesis sec. 5.2 (5 V = closed centre)")
+    v_span: float = _p(5.0, "V", "the pneumatic thesis sec. 5.2 (0-10 V input)")
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,8 @@ class FrictionParams:
     """Seal friction: Stribeck curve with stiction (Armstrong-Helouvry 1994)."""
 
     static: float = _p(30.0, "N", "assumed: ~9 % of the 344 N full-pressure force; order "
-                                  "of magnitude of friction studies cited in seed 001 ch. 2")
+                                  "of magnitude of friction studies cited in the pneumatic "
+                                  "thesis ch. 2")
     coulomb: float = _p(20.0, "N", "assumed, same source class")
     viscous: float = _p(40.0, "N s/m", "assumed, same source class")
     stribeck_velocity: float = _p(0.02, "m/s", "assumed")
@@ -150,13 +151,13 @@ class FrictionParams:
 class SensorParams:
     """Rotary potentiometer on a 10 V supply, read by a 16-bit +/-10 V DAQ (seed 001 5.2)."""
 
-    supply_volts: float = _p(10.0, "V", "seed 001 sec. 5.2")
-    r_start: float = _p(2e3, "Ohm", "seed 001 sec. 5.2 (2 kOhm at x = 0)")
-    r_end: float = _p(12e3, "Ohm", "seed 001 sec. 5.2 (12 kOhm at full stroke)")
+    supply_volts: float = _p(10.0, "V", "the pneumatic thesis sec. 5.2")
+    r_start: float = _p(2e3, "Ohm", "the pneumatic thesis sec. 5.2 (2 kOhm at x = 0)")
+    r_end: float = _p(12e3, "Ohm", "the pneumatic thesis sec. 5.2 (12 kOhm at full stroke)")
     r_track: float = _p(12e3, "Ohm", "assumed: track = largest wiper resistance")
     noise_volts: float = _p(1e-3, "V rms", "assumed: wiper + cable noise, ~3 LSB")
     adc_bits: int = _p(16, "bit", "assumed: NI E-series card (the pneumatic thesis 5.2: '1036E')")
-    adc_range: float = _p(10.0, "V", "seed 001 sec. 5.2 (+/-10 V)")
+    adc_range: float = _p(10.0, "V", "the pneumatic thesis sec. 5.2 (+/-10 V)")
     dac_bits: int = _p(16, "bit", "assumed: NI E-series analog output")
     dac_range: float = _p(10.0, "V", "NI E-series analog output (+/-10 V)")
 
@@ -581,7 +582,7 @@ class RigLinearization:
             if z.imag < -1e-12:
                 continue
             s = np.log(complex(z)) / TS_RIG
-            lines.append(f"  seed 001 G1 pole z = {z.real:.4f} {z.imag:+.4f}j -> s = "
+            lines.append(f"  the pneumatic thesis G1 pole z = {z.real:.4f} {z.imag:+.4f}j -> s = "
                          f"{s.real:.1f} {s.imag:+.1f}j 1/s")
         return "\n".join(lines)
 
@@ -596,8 +597,8 @@ class RigLinearization:
         w = np.logspace(-1, math.log10(math.pi / dt), 400)
         disc = self.discrete if self.discrete is not None else _discretize(self, dt)
         for sys, label in ((disc, "virtual rig (linearized)"),
-                           (seed001_rls_model(), "seed 001 G1 (RLS)"),
-                           (seed001_pso_model(), "seed 001 G2 (PSO)")):
+                           (seed001_rls_model(), "the pneumatic thesis G1 (RLS)"),
+                           (seed001_pso_model(), "the pneumatic thesis G2 (PSO)")):
             resp = ct.frequency_response(sys, w)
             mag = np.abs(np.squeeze(resp.complex))
             ph = np.unwrap(np.angle(np.squeeze(resp.complex)))

@@ -214,7 +214,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
          "this_run": last_gain,
          "note": f"of {design.iterations} swarm iterations, then local refinement; "
                  f"{design.evaluations} evaluations in all"},
-        {"quantity": "seed's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
+        {"quantity": "the paper's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
          "this_run": round(max(seed_pi.values()), 4),
          "note": "exact margin on the stand-in, read with either feedback sign "
                  "(0 = unstable loop): the paper's gains belong to its own plant"},
@@ -234,7 +234,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                f"{eps_runs.min():.4f}).")
     out = dict(results)
     out.update({
-        "title": "Seed 000: robust PI for the MIMO electro-hydraulic servo",
+        "title": "The EHS paper: robust PI for the MIMO electro-hydraulic servo",
         "summary": summary,
         "notes": [stand_in, "all controllers and PI parameters are for negative feedback "
                   "u = K (r - y); the paper writes positive feedback",
@@ -268,7 +268,7 @@ def _table1(swarm, design) -> dict[str, Any]:
             ["evaluations", "50,000", f"{design.evaluations:,} (swarm + local search "
                                        f"+ {design.exact_checks} exact checks)"]]
     return {"title": "Table 1: PSO parameters and controller parameter ranges",
-            "columns": ["parameter", "seed 000", "this run"], "rows": rows,
+            "columns": ["parameter", "the EHS paper", "this run"], "rows": rows,
             "note": "iterations are cut so that swarm + local refinement stay within the "
                     "evaluation budget"}
 

@@ -90,7 +90,7 @@ PUBLISHED: dict[str, Any] = {
     "table_5_8": {"kp": 14.0, "ki": 6.0, "kd": 0.2},
 }
 
-_VIRTUAL = "virtual rig (servotune's nonlinear model), not the seed's hardware"
+_VIRTUAL = "virtual rig (servotune's nonlinear model), not the thesis' hardware"
 _GM_NOTE = ("; GM < 0 dB: the loop is conditionally stable (integrating plant with PI "
             "action, phase -180 deg at low frequency) and would go unstable if its gain "
             "dropped by that factor")
@@ -292,8 +292,8 @@ def _stage_record(s: _Study) -> None:
                            lower={"valve deviation u (V)": rec.u}, lower_ylabel="u (V)",
                            title="Identification record (PRBS around mid-stroke)")
     s.fig(fig, "ident_record", "Identification data recorded from the virtual rig: PRBS "
-          "valve excitation under a low-gain stabilizing P loop (seed 001 sec. 5.3 ran the rig "
-          "open loop; an open-loop cylinder drifts into its stops).")
+          "valve excitation under a low-gain stabilizing P loop (the pneumatic thesis, sec. "
+          "5.3, ran the rig open loop; an open-loop cylinder drifts into its stops).")
 
 
 def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> dict:
@@ -415,7 +415,7 @@ def _stage_ident_oe(s: _Study) -> None:
           f"{num['fit_percent_step']:.1f} %, ramp {num['fit_percent_ramp']:.1f} %")
     pub = PUBLISHED["table_5_1"]
     s.table("Table 5.1: PSO selection parameters (identification)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", pub["population"], npart],
              ["number of iterations", pub["iterations"], nit],
              ["c1, c2", "2, 2", "2, 2"],
@@ -425,7 +425,7 @@ def _stage_ident_oe(s: _Study) -> None:
              ["eq. (3.1) cost on the estimation data", None, float(est.cost_)]],
             note="The swarm starts from a simplified refined instrumental-variable (SRIV) "
                  "estimate and searches continuous-time pole coordinates where they exist; "
-                 "the raw-coefficient swarm of the seed lands in wrong minima at 1 kHz "
+                 "the raw-coefficient swarm of the thesis lands in wrong minima at 1 kHz "
                  "(servotune.ident.oe).")
     for kind, fig_no, err_no in (("step", "5.4", "5.5"), ("ramp", "5.6", "5.7")):
         v = s.data[f"val_{kind}"]
@@ -456,9 +456,9 @@ def _stage_models(s: _Study) -> None:
         p, z = _pz(G)
         gm, pm = _margins(G)
         recomputed[key] = {"poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm}
-        rows.append([f"seed 001 {label} (published)", _cstr(pub2[key]["poles"]),
+        rows.append([f"the pneumatic thesis {label} (published)", _cstr(pub2[key]["poles"]),
                      _cstr(pub2[key]["zeros"]), pubm[key]["gm_db"], pubm[key]["pm_deg"]])
-        rows.append([f"seed 001 {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
+        rows.append([f"the pneumatic thesis {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
         s.compare(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
                   _cstr(p), "recomputed from the coefficients printed in sec. 5.5")
         s.compare(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
@@ -483,7 +483,7 @@ def _stage_models(s: _Study) -> None:
                   [pubm[pk]["gm_db"], pubm[pk]["pm_deg"]], [n["gm_db"], n["pm_deg"]],
                   _VIRTUAL)
         s.compare(f"validation fit (%), {label}", None, n["fit_percent_sim"],
-                  "simulation fit on held-out data; the seed prints no fit")
+                  "simulation fit on held-out data; the thesis prints no fit")
     if "oe" in s.numbers:
         s.compare("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
                   s.numbers["oe"]["swarm"]["nit"], "swarm started from the SRIV estimate; "
@@ -517,11 +517,11 @@ def _stage_models(s: _Study) -> None:
             mags.append(np.abs(c))
             phs.append(np.degrees(np.unwrap(np.angle(c))))
         fig = plot_bode(w, np.vstack(mags), np.vstack(phs), gm_db=gm, pm_deg=pm,
-                        labels=[f"{label}, this run", f"{label}, seed 001 (printed)"],
+                        labels=[f"{label}, this run", f"{label}, the pneumatic thesis (printed)"],
                         title=f"Bode, {label} model")
         s.fig(fig, f"fig_{fno[1].replace('.', '_')}_bode_{key}",
               f"Fig. {fno[1]}: Bode plot of the 4th-order {label} model (this run, margins in "
-              "the title) next to the seed's printed model.")
+              "the title) next to the thesis' printed model.")
     v = s.data.get("val_step")
     if v is not None and ours:
         series = {"actual (rig)": v["y"]}
@@ -581,7 +581,7 @@ def _stage_tune_pid(s: _Study) -> None:
     _, r_step = reference("step", t_end, DT)
     rows = []
     evals = {}
-    for label, ctrl in (("seed 001 Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
+    for label, ctrl in (("thesis Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
         rb = robustness(ctrl, G)
         sim = simulate(ctrl, G, r_step, umin=-5, umax=5)
         pf = performance(sim)
@@ -596,10 +596,10 @@ def _stage_tune_pid(s: _Study) -> None:
     s.table(f"Table 5.4: single PID gains, evaluated on this run's {key.upper()} model "
             f"(unit step, {t_end:g} s, |u| <= 5 V)", cols, rows,
             note="Gains in V per cm of position (this run's model maps valve volts to cm); the "
-                 "seed's gains were tuned for its own rig and model and are shown on ours for "
+                 "the thesis' gains were tuned for its own rig and model and are shown on ours for "
                  "comparison only.")
     s.table("Table 5.3: PSO selection parameters (single PID)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_3"]["population"], npart],
              ["number of iterations", PUBLISHED["table_5_3"]["iterations"],
               f"{nit} (ran {res.swarm.nit}, early stop: {res.swarm.message})"],
@@ -614,11 +614,11 @@ def _stage_tune_pid(s: _Study) -> None:
                         "evaluation": evals}
     s.compare("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
-    s.compare("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
-              [evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
-              "both evaluated on this run's identified model (the seed prints no ITAE)")
+    s.compare("PID ITAE on this run's model: the thesis' Table 5.4 gains, servotune's", None,
+              [evals["thesis Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
+              "both evaluated on this run's identified model (the thesis prints no ITAE)")
     s.compare("PID Ms / GM (dB) / PM (deg)", None,
-              [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
+              [res.ms, res.gm_db, res.pm_deg], "the thesis prints no robustness figures"
               + (_GM_NOTE if res.gm_db < 0 else ""))
     s.compare("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
               int(res.swarm.nit), "early stop when the best cost stalls")
@@ -703,16 +703,16 @@ def _stage_tune_cascade(s: _Study) -> None:
                          r.value, r.ms, "yes" if r.stable else "NO"])
     for loop in ("inner", "outer"):
         g = pub[loop]
-        rows.append([f"seed 001 Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
+        rows.append([f"thesis Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
                      rb_seed.ms, "yes" if rb_seed.stable else "NO"])
     s.table(f"Table 5.6: cascaded PID gains (inner: velocity loop, outer: position loop), "
             f"on this run's {key.upper()} model",
             ["controller", "Kp", "Ki", "Kd", "ITAE", "Ms", "stable"], rows,
-            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). The seed's "
+            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). The the thesis' "
                  "gains were tuned on its own rig; on this model they are shown for "
                  "comparison only.")
     s.table("Table 5.5: PSO selection parameters (cascaded PID)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_5"]["population"], npart],
              ["number of iterations", PUBLISHED["table_5_5"]["iterations"],
               ", ".join(f"{m}: {r.swarm.nit}" + (f" (+ inner {r.inner_swarm.nit})"
@@ -730,7 +730,7 @@ def _stage_tune_cascade(s: _Study) -> None:
                   [g["kp"], g["ki"], g["kd"]], f"{best_mode} mode; {_VIRTUAL}")
     s.compare("cascade ITAE, sequential vs simultaneous", None,
               [results["sequential"].value, results["simultaneous"].value],
-              f"the seed tunes sequentially only; {best_mode} wins here")
+              f"the thesis tunes sequentially only; {best_mode} wins here")
     s.compare("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
               PUBLISHED["table_5_5"]["iterations"],
               [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
@@ -747,7 +747,7 @@ def _stage_tune_cascade(s: _Study) -> None:
     if hist:
         s.fig(plot_convergence(hist, title="PSO tuning: best ITAE (penalized) per iteration",
                                ylabel="best cost"), "pso_convergence_tuning",
-              "Convergence of the tuning swarms (best penalized ITAE per iteration); the seed "
+              "Convergence of the tuning swarms (best penalized ITAE per iteration); the thesis "
               "prints its budgets (Tables 5.3, 5.5), not the convergence.")
     _sim_figures(s, "cascade", best.controller, G, f"cascaded PID ({best_mode})",
                  ("5.17", "5.18"))
@@ -769,8 +769,8 @@ def _stage_zn(s: _Study) -> None:
     pub = PUBLISHED["table_5_8"]
     tuned = s.data.get("pid_result")
     cmp = rules.compare(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
-                        extra={"seed 001 Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
-                               "seed 001 Table 5.4 (PSO)": tuple(
+                        extra={"thesis Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
+                               "thesis Table 5.4 (PSO)": tuple(
                                    PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
                         tuned=tuned)
     for line in cmp.summary().splitlines():
@@ -797,17 +797,17 @@ def _stage_zn(s: _Study) -> None:
                                ylabel="position (cm)",
                                title="Step responses on the identified model: rules vs PSO")
         s.fig(fig, "rules_step", "Classic rules (Ziegler-Nichols closed and open loop, "
-              "Cohen-Coon, AMIGO, SIMC), the seed's gains and servotune's PSO PID: step "
-              "responses of the stable rows on this run's model (the seed's Figs. 5.35-5.36 "
+              "Cohen-Coon, AMIGO, SIMC), the thesis' gains and servotune's PSO PID: step "
+              "responses of the stable rows on this run's model (the thesis' Figs. 5.35-5.36 "
               "show ZN on its real rig).")
     zn = cmp.row("ZN closed loop (Ku, Pu)")
-    seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
+    seed_zn = cmp.row("thesis Table 5.8 (ZN)")
     s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
                        "seed_gains_stable_on_model": seed_zn.stable}
     s.compare("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [zn.kp, zn.ki, zn.kd], "ZN closed-loop rule (ultimate gain and period) on this "
               "run's identified model of the " + _VIRTUAL)
-    s.compare("seed's ZN gains stable on this run's model", None, seed_zn.stable,
+    s.compare("the thesis' ZN gains stable on this run's model", None, seed_zn.stable,
               "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
     if tuned is not None:
         pso = cmp.row(f"servotune PSO ({tuned.criterion})")
@@ -972,7 +972,7 @@ def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
         cap = f"Figs. {fnos[0]}-{fnos[1]}: " + cap
         name = f"fig_{fnos[0].replace('.', '_')}_{name}"
     else:
-        cap += " (no seed figure; run for Table 5.7)"
+        cap += " (no figure in the thesis; run for Table 5.7)"
     s.fig(fig, name, cap)
 
 
@@ -996,16 +996,16 @@ def _stage_table57(s: _Study) -> None:
             row += [*sst, *lst]
             s.compare(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
                       "(min, max, mean, std of position, cm)", pub[case][pk], lst,
-                      f"real-time loop on the {_VIRTUAL}; the seed's rig and profile differ")
+                      f"real-time loop on the {_VIRTUAL}; the thesis' rig and profile differ")
         rows.append(row)
     cols = ["profile"] + [f"{c} {w} {q}" for c in ("single", "cascade")
                           for w in ("sim", "loop") for q in ("min", "max", "mean", "std")]
     s.table("Table 5.7: position statistics (cm), simulation on the identified model vs "
             "real-time loop", cols, rows,
-            note="Statistics of the position response over each run, as the seed's Table 5.7 "
+            note="Statistics of the position response over each run, as the thesis' Table 5.7 "
                  "(its sim column is MATLAB's simulation, its loop column the real rig).")
     pub_rows = [[case, *pub[case]["single"], *pub[case]["cascade"]] for case in pub]
-    s.table("Table 5.7 as published (seed 001; position in cm, real rig)",
+    s.table("Table 5.7 as published (the pneumatic thesis; position in cm, real rig)",
             ["profile", "single min", "single max", "single mean", "single std",
              "cascade min", "cascade max", "cascade mean", "cascade std"], pub_rows)
     s.numbers["table_5_7"] = out
@@ -1056,7 +1056,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     failed = [st["name"] for st in s.stages if st["status"] != "ok"]
     design = s.numbers.get("design_model", {}).get("model")
     summary = (
-        "Seed 001 (servo-pneumatic rig thesis, chapter 5) repeated end to end on servotune's "
+        "The pneumatic thesis (chapter 5) repeated end to end on servotune's "
         "virtual rig: identification data recorded from the rig, 4th-order models identified "
         "by RLS and by PSO output-error, single and cascaded PID tuned by PSO on the "
         f"identified model{f' ({design.upper()}, the better validation fit)' if design else ''}"
@@ -1064,7 +1064,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "1 kHz loop against the rig. The rig is a simulation, not the thesis' hardware: "
         "numbers identified or measured here describe that virtual plant.")
     return to_jsonable({
-        "title": "Seed 001: servo-pneumatic rig, identification, PID tuning, real-time loop",
+        "title": "The pneumatic thesis: servo-pneumatic rig, identification, PID tuning, "
+                 "real-time loop",
         "summary": summary,
         "notes": [
             "Plant: " + _VIRTUAL + " (27 mm bore, 100 mm stroke, 5/3 valve 0-10 V, 2 ms "
