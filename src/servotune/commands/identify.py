@@ -53,8 +53,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "no scan, "
                         "use --na/--nb)")
     p.add_argument("--out", help="write the model JSON here (default: not written)")
-    p.add_argument("--plot", metavar="FILE.png", help="write the validation figure (default: no "
-                   "figure)")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="write the validation figure (default: no figure)")
+    p.add_argument("--y-unit", default="cm",
+                   help="unit of the output column on the --plot axes (default: cm, the rig's "
+                        "position)")
     p.set_defaults(func=run)
 
 
@@ -129,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         import matplotlib
 
         matplotlib.use("Agg")
-        fig = report.plot()
+        fig = report.plot(y_unit=args.y_unit)
         fig.savefig(args.plot, dpi=110)
         print(f"wrote {args.plot}")
     return 0

@@ -219,7 +219,7 @@ class RunResult:
         ax.plot(self.t, self.y, label="y (measured)")
         if self.fault:
             ax.axvline(self.fault.time, color="red", ls="--", label=f"fault: {self.fault.name}")
-        ax.set_ylabel("position")
+        ax.set_ylabel("position (cm)")
         ax.legend(loc="best")
         axes[1].plot(self.t, self.v, label="v (valve, absolute)")
         if np.any(self.d):
@@ -734,7 +734,7 @@ class Comparison:
         axes[0].plot(self.t, self.r, label="r")
         axes[0].plot(self.t, self.y_run, label="y (HIL run)")
         axes[0].plot(self.t, self.y_sim, "--", label=f"y (simulation, {self.plant})")
-        axes[0].set_ylabel("position")
+        axes[0].set_ylabel("position (cm)")
         axes[0].legend(loc="best")
         axes[1].plot(self.t, self.u_run, label="u (HIL run)")
         axes[1].plot(self.t, self.u_sim, "--", label="u (simulation)")

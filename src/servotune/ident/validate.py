@@ -238,8 +238,20 @@ class ValidationReport:
             self.residuals.summary(),
         ])
 
-    def plot(self) -> Figure:
-        """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map."""
+    def plot(self, y_unit: str = "") -> Figure:
+        """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map.
+
+        Parameters
+        ----------
+        y_unit : str, optional
+            Unit of the output ``y`` for the axis labels (e.g. ``"cm"``); none by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            Six panels: validation data, simulation error, Bode with margins, pole-zero
+            map, residual autocorrelation and input cross-correlation.
+        """
         import control as ct
         import matplotlib.pyplot as plt
 
@@ -248,10 +260,13 @@ class ValidationReport:
         ax[0, 0].plot(self.t, self.y_sim, "C0", lw=1, label=f"simulated ({self.fit_sim:.1f} %)")
         ax[0, 0].plot(self.t, self.y_pred, "C1--", lw=0.8,
                       label=f"1-step ({self.fit_pred:.1f} %)")
+        unit = f" ({y_unit})" if y_unit else ""
         ax[0, 0].set_title("validation data")
+        ax[0, 0].set_ylabel(f"output y{unit}")
         ax[0, 0].legend(fontsize=8)
         ax[1, 0].plot(self.t, self.y - self.y_sim, "C3", lw=0.8)
         ax[1, 0].set_title("simulation error")
+        ax[1, 0].set_ylabel(f"y - simulated{unit}")
         ax[1, 0].set_xlabel("t (s)")
         self.residuals.plot(axes=[ax[2, 0], ax[2, 1]])
         dt = self.model.dt
@@ -277,7 +292,11 @@ class ValidationReport:
         ax[1, 1].plot(self.zeros.real, self.zeros.imag, "o", mfc="none", label="zeros")
         ax[1, 1].set_aspect("equal")
         ax[1, 1].set_title("pole-zero map")
-        ax[1, 1].legend(fontsize=8)
+        ax[1, 1].set_xlabel("Re z")
+        ax[1, 1].set_ylabel("Im z")
+        # outside the axes: inside, the legend box hides zeros near the unit circle
+        ax[1, 1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                        borderaxespad=0.0)
         for a in ax.flat:
             a.grid(True, alpha=0.3)
         fig.tight_layout()

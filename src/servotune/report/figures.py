@@ -18,8 +18,8 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["new_figure", "save_figure", "plot_time_series", "plot_pzmap", "plot_bode",
-           "plot_convergence"]
+__all__ = ["new_figure", "save_figure", "plot_time_series", "mark_event", "plot_pzmap",
+           "plot_bode", "plot_convergence"]
 
 #: default figure size (inches) and resolution of the report's PNGs
 FIGSIZE = (7.0, 3.6)
@@ -100,6 +100,26 @@ def plot_time_series(t: np.ndarray, series: Mapping[str, np.ndarray], *, title: 
     return fig
 
 
+def mark_event(fig: Figure, t: float, label: str) -> None:
+    """Mark an event (a disturbance starting) with a dotted vertical line on every panel.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        A figure of signals against time, e.g. from :func:`plot_time_series`.
+    t : float
+        Time of the event in the axes' time unit (s).
+    label : str
+        Text written next to the line on the top panel.
+    """
+    for i, ax in enumerate(fig.axes):
+        ax.axvline(t, color="tab:red", ls=":", lw=1.2)
+        if i == 0:
+            ax.annotate(label, xy=(t, 1.0), xycoords=("data", "axes fraction"),
+                        xytext=(3, -12), textcoords="offset points", color="tab:red",
+                        fontsize="small")
+
+
 def plot_pzmap(poles: Sequence[complex], zeros: Sequence[complex], *, title: str = "",
                locus: np.ndarray | None = None, view: float | None = 1.6) -> Figure:
     """Pole-zero map in the z-plane with the unit circle (seed 001 Figs. 5.8-5.9).
@@ -122,11 +142,15 @@ def plot_pzmap(poles: Sequence[complex], zeros: Sequence[complex], *, title: str
     ax.plot(p.real, p.imag, "x", color="tab:red", ms=9, mew=2, label="poles")
     ax.plot(z.real, z.imag, "o", mfc="none", color="tab:blue", ms=8, mew=1.5, label="zeros")
     if view is not None:
-        lim = max(float(view), 1.1 * float(np.max(np.abs(p), initial=0.0)))
+        # square view around the origin: the unit circle, every pole and the zeros within
+        # 3x the view, with room for the marker (a zero on the edge would be cut in half)
+        box = np.concatenate([p, z[np.maximum(abs(z.real), abs(z.imag)) <= 3 * view]])
+        reach = float(np.max(np.maximum(abs(box.real), abs(box.imag)), initial=0.0))
+        lim = max(float(view), 1.15 * reach)
         ax.set_xlim(-lim, lim)
         ax.set_ylim(-lim, lim)
         ax.set_aspect("equal")
-        far = z[np.abs(z) > lim]
+        far = z[np.maximum(abs(z.real), abs(z.imag)) > lim]
         if far.size:
             title = (title + "\n" if title else "") + "zeros outside the view: " + ", ".join(
                 f"{c.real:.3g}" + (f"{c.imag:+.3g}j" if abs(c.imag) > 1e-9 else "")

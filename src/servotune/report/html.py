@@ -1,7 +1,7 @@
 """The self-contained HTML report of ``servotune reproduce``.
 
 :func:`build_report` turns the studies' result dicts into ``DIR/index.html``: one section
-per study with its stage log, the "published vs this run" table, the seed's tables and
+per study with its stage log, the "published vs this run" table, the studies' tables and
 every figure embedded as a base64 PNG, so the page opens from disk or as an e-mail
 attachment without a server or the PNG files next to it.
 
@@ -24,6 +24,7 @@ import base64
 import datetime as _dt
 import html
 import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,8 @@ figcaption{font-size:.9em;color:#444}
 .ok{color:#1a7f37;font-weight:600}.warn{color:#9a6700;font-weight:600}
 .bad{color:#cf222e;font-weight:600}.note{font-size:.88em;color:#555}
 nav ul{columns:2}code{background:#f4f4f4;padding:0 .2em}
+.table-wrap{max-width:100%;overflow-x:auto;margin:.6em 0 1.4em}.table-wrap table{margin:0}
+table.run th{text-align:left;font-weight:600}
 """
 
 
@@ -106,7 +109,8 @@ def _td(v: Any) -> str:
 
 def _table(columns: Sequence[Any], rows: Sequence[Sequence[Any]], title: str = "",
            note: str = "") -> str:
-    out = ["<table>"]
+    # a wide table scrolls inside its own box instead of widening the page
+    out = ['<div class="table-wrap"><table>']
     if title:
         out.append(f"<caption>{html.escape(str(title))}</caption>")
     out.append("<tr>" + "".join(f"<th>{html.escape(str(c))}</th>" for c in columns) + "</tr>")
@@ -114,10 +118,71 @@ def _table(columns: Sequence[Any], rows: Sequence[Sequence[Any]], title: str = "
         cells = list(row) if isinstance(row, Sequence) and not isinstance(row, str) else [row]
         cells += [None] * (len(columns) - len(cells))
         out.append("<tr>" + "".join(_td(c) for c in cells) + "</tr>")
-    out.append("</table>")
+    out.append("</table></div>")
     if note:
         out.append(f'<p class="note">{html.escape(str(note))}</p>')
     return "\n".join(out)
+
+
+#: labels of the run facts at the top of the report (other keys print as they are)
+_META_LABELS = {"command": "command", "servotune": "servotune version", "quick": "quick budgets",
+                "seed": "seed", "python": "Python", "platform": "platform",
+                "started": "started", "finished": "finished", "elapsed_s": "elapsed (s)",
+                "generated": "generated"}
+
+
+def _run_table(meta: Mapping[str, Any]) -> str:
+    """The run facts as label / value rows (no empty header row)."""
+    rows = []
+    for key, value in meta.items():
+        label = _META_LABELS.get(key, key.replace("_s", " (s)") if key.endswith("_s")
+                                 else key.replace("_", " "))
+        rows.append(f'<tr><th scope="row">{html.escape(label)}</th>{_td(value)}</tr>')
+    return ('<div class="table-wrap"><table class="run"><caption>Run</caption>'
+            + "".join(rows) + "</table></div>")
+
+
+def _seconds(v: Any) -> Any:
+    """A stage duration as a fixed-point string: 0.003, 12.417, < 0.001."""
+    if not _is_num(v) or not math.isfinite(v):
+        return v
+    return "< 0.001" if 0 < v < 5e-4 else f"{v:.3f}"
+
+
+_NUMBER = re.compile(r"\b(?:Table|Tables|Fig\.|Figs\.)\s*(\d+)\.(\d+)")
+
+
+def _number_key(text: str) -> tuple[int, int] | None:
+    m = _NUMBER.search(text)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def _in_document_order(items: Sequence[Mapping[str, Any]], key: str) -> list[Mapping[str, Any]]:
+    """Tables or figures in the order of their numbers ("Table 5.3" before "Table 5.4").
+
+    An item without a number keeps its place after the numbered item before it.
+
+    Parameters
+    ----------
+    items : sequence of mapping
+        Table or figure entries of a study dict.
+    key : str
+        The entry's text holding the number: ``"title"`` for tables, ``"caption"`` for
+        figures.
+
+    Returns
+    -------
+    list of mapping
+        The same entries, reordered.
+    """
+    keyed = []
+    last = (0, 0)
+    for i, item in enumerate(items):
+        number = _number_key(str(item.get(key, "")))
+        if number is not None:
+            last = number
+        keyed.append(((number or last), number is None, i, item))
+    return [k[-1] for k in sorted(keyed, key=lambda k: k[:3])]
 
 
 def _status(s: str) -> str:
@@ -155,7 +220,7 @@ def _section(name: str, study: Mapping[str, Any], out_dir: Path) -> str:
     if stages:
         out.append(_table(
             ["stage", "status", "time (s)", "message"],
-            [[s.get("name"), s.get("status"), s.get("seconds"), s.get("message", "")]
+            [[s.get("name"), s.get("status"), _seconds(s.get("seconds")), s.get("message", "")]
              for s in stages], title="Stages"))
         # colour the status cells: cheap post-pass instead of a special cell type
         for s in ("ok", "failed", "skipped"):
@@ -166,10 +231,10 @@ def _section(name: str, study: Mapping[str, Any], out_dir: Path) -> str:
             ["quantity", "published", "this run", "note"],
             [[r.get("quantity"), r.get("published"), r.get("this_run"), r.get("note", "")]
              for r in pvr], title="Published vs this run"))
-    for t in study.get("tables") or []:
+    for t in _in_document_order(study.get("tables") or [], "title"):
         out.append(_table(t.get("columns", []), t.get("rows", []), t.get("title", ""),
                           t.get("note", "")))
-    for f in study.get("figures") or []:
+    for f in _in_document_order(study.get("figures") or [], "caption"):
         out.append(_figure(out_dir, f))
     return "\n".join(out)
 
@@ -184,7 +249,7 @@ def render_report(studies: Mapping[str, Mapping[str, Any]], out_dir: str | Path,
     head = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
             f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>")
     parts = [head, f"<h1>{html.escape(title)}</h1>"]
-    parts.append(_table(["", ""], [[k, v] for k, v in meta.items()], title="Run"))
+    parts.append(_run_table(meta))
     if studies:
         parts.append("<nav><ul>" + "".join(
             f'<li><a href="#{html.escape(n)}">{html.escape(str(s.get("title") or n))}</a> '

@@ -337,7 +337,8 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     specs = [("fig7_step_position", G, 1, None, 0.4,
               "Fig. 7: unit step on the position command, nominal plant"),
              ("fig8_step_force", G, 0, None, 0.4,
-              "Fig. 8: unit step on the force command, nominal plant"),
+              "Fig. 8: unit step on the force command, nominal plant (time on a log axis "
+              "from 0.1 ms: the force transient is over within about 10 ms)"),
              ("fig9_perturbed_position", Gp, 1, dist, 0.8,
               f"Fig. 9: perturbed plant ({FIG9_CASE}), unit step on the position command "
               f"and input disturbance {dist} u(t)"),
@@ -345,7 +346,11 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
               f"Fig. 10: perturbed plant ({FIG9_CASE}), unit step on the force command "
               f"and input disturbance {dist} u(t)")]
     for fname, plant, ch, d, tend, cap in specs:
-        t = np.linspace(0, tend, 1601)
+        # the force loop is about 40x faster than the position loop: its step on a linear
+        # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
+        log_time = fname == "fig8_step_force"
+        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
+             else np.linspace(0, tend, 1601))
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
@@ -356,6 +361,9 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
                 axes[i].plot(t, s.y[k], sty, lw=1.2, label=lab)
                 axes[i].set_ylabel(names[k])
         for a in axes:
+            if log_time:
+                a.set_xscale("log")
+                a.set_xlim(1e-4, tend)
             a.set_xlabel("time (s)")
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)

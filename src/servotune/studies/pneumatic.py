@@ -91,6 +91,12 @@ PUBLISHED: dict[str, Any] = {
 }
 
 _VIRTUAL = "virtual rig (servotune's nonlinear model), not the thesis' hardware"
+#: PID gain columns with their units: the error is in cm, the command in valve volts
+_PID_GAIN_COLUMNS = ("Kp (V/cm)", "Ki (V/(cm s))", "Kd (V s/cm)")
+#: what a negative gain margin of a stable loop means, for the tables that print one
+_NEGATIVE_GM = ("A negative GM (dB) of a stable loop is a gain-reduction margin: the phase "
+                "crosses -180 deg where the loop gain is above 1, so lowering the gain by that "
+                "many dB would make the loop unstable (raising it is what the PM and Ms cover).")
 _GM_NOTE = ("; GM < 0 dB: the loop is conditionally stable (integrating plant with PI "
             "action, phase -180 deg at low frequency) and would go unstable if its gain "
             "dropped by that factor")
@@ -377,12 +383,20 @@ def _stage_ident_rls(s: _Study) -> None:
     s.log(f"    RLS ARX({NA},{NB},{NK}): validation fit {num['fit_percent_sim']:.1f} % "
           f"(simulation), {num['fit_percent_pred']:.2f} % (one-step); max |pole| "
           f"{num['spectral_radius']:.5f}")
-    fig = plot_time_series(tv, {"actual (rig)": yv, "one-step prediction (RLS)": vrep.y_pred},
+    fit_p, fit_s = num["fit_percent_pred"], num["fit_percent_sim"]
+    fig = plot_time_series(tv, {f"simulation ({fit_s:.1f} % fit)": vrep.y_sim,
+                                "actual (rig)": yv,
+                                f"--one-step prediction ({fit_p:.1f} % fit)": vrep.y_pred},
                            ylabel="position deviation (cm)",
-                           lower={"error": yv - vrep.y_pred}, lower_ylabel="error (cm)",
-                           title="RLS ARX(4,4): one-step prediction on validation data")
-    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: on-line actual output, 4th-order RLS "
-          "model with one-step prediction, and the error (held-out 30 % of the record).")
+                           lower={"one-step error": yv - vrep.y_pred,
+                                  "simulation error": yv - vrep.y_sim},
+                           lower_ylabel="error (cm)",
+                           title="RLS ARX(4,4) on validation data")
+    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: actual output of the rig, the 4th-order "
+          f"RLS model's one-step prediction (dashed, {fit_p:.1f} % fit) and its free-run "
+          f"simulation ({fit_s:.1f} % fit), and both errors (held-out 30 % of the record). "
+          "At 1 ms sampling the one-step prediction follows the measurement closely whatever "
+          "the model; the simulation fit is the one a controller design relies on.")
 
 
 def _stage_ident_oe(s: _Study) -> None:
@@ -591,13 +605,13 @@ def _stage_tune_pid(s: _Study) -> None:
         g = ctrl.gains
         rows.append([label, g[0], g[1], g[2], "yes" if rb.stable else "NO", rb.ms, rb.gm_db,
                      rb.pm_deg, pf.itae, pf.overshoot, pf.settling_time])
-    cols = ["controller", "Kp", "Ki", "Kd", "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
+    cols = ["controller", *_PID_GAIN_COLUMNS, "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
             "overshoot (%)", "settling 2 % (s)"]
     s.table(f"Table 5.4: single PID gains, evaluated on this run's {key.upper()} model "
             f"(unit step, {t_end:g} s, |u| <= 5 V)", cols, rows,
-            note="Gains in V per cm of position (this run's model maps valve volts to cm); the "
-                 "the thesis' gains were tuned for its own rig and model and are shown on ours for "
-                 "comparison only.")
+            note="Gains act on the position error in cm and give valve volts (this run's model "
+                 "maps valve volts to cm); the thesis' gains were tuned for its own rig and "
+                 "model and are shown on ours for comparison only. " + _NEGATIVE_GM)
     s.table("Table 5.3: PSO selection parameters (single PID)",
             ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_3"]["population"], npart],
@@ -708,9 +722,11 @@ def _stage_tune_cascade(s: _Study) -> None:
     s.table(f"Table 5.6: cascaded PID gains (inner: velocity loop, outer: position loop), "
             f"on this run's {key.upper()} model",
             ["controller", "Kp", "Ki", "Kd", "ITAE", "Ms", "stable"], rows,
-            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). The the thesis' "
-                 "gains were tuned on its own rig; on this model they are shown for "
-                 "comparison only.")
+            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). Units: outer "
+                 "loop (position error in cm -> velocity reference in cm/s) Kp 1/s, Ki 1/s^2, "
+                 "Kd dimensionless; inner loop (velocity error in cm/s -> valve V) Kp V s/cm, "
+                 "Ki V/cm, Kd V s^2/cm. The thesis' gains were tuned on its own rig; on this "
+                 "model they are shown for comparison only.")
     s.table("Table 5.5: PSO selection parameters (cascaded PID)",
             ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_5"]["population"], npart],
@@ -745,10 +761,24 @@ def _stage_tune_cascade(s: _Study) -> None:
     hist = {k: np.asarray(v, float) for k, v in hist.items()
             if np.any(np.isfinite(np.asarray(v, float)))}
     if hist:
-        s.fig(plot_convergence(hist, title="PSO tuning: best ITAE (penalized) per iteration",
-                               ylabel="best cost"), "pso_convergence_tuning",
-              "Convergence of the tuning swarms (best penalized ITAE per iteration); the thesis "
-              "prints its budgets (Tables 5.3, 5.5), not the convergence.")
+        finals = []
+        if "pid_result" in s.data:
+            finals.append(("single PID", s.data["pid_result"]))
+        finals += [("sequential cascade", results["sequential"]),
+                   ("simultaneous cascade", results["simultaneous"])]
+        explain = "; ".join(
+            f"{lab}: final cost {np.asarray(r.swarm.history, float)[-1]:.3g}, ITAE "
+            f"{r.value:.3g}, Ms {r.ms:.3g}" + ("" if r.feasible else " (Ms above 1.6, so "
+                                                "the cost carries the penalty)")
+            for lab, r in finals if np.size(r.swarm.history))
+        s.fig(plot_convergence(hist, title="PSO tuning: best penalized ITAE per iteration",
+                               ylabel="best cost = ITAE x Ms penalty factor"),
+              "pso_convergence_tuning",
+              "Convergence of the tuning swarms. The swarm minimizes ITAE x (1 + 100 max(0, "
+              "Ms/1.6 - 1)): a curve that stays above the ITAE of the tables means the best "
+              f"gains found still violate Ms <= 1.6 ({explain}). The sequential curve is the "
+              "outer stage only (the inner loop is tuned first). The thesis prints its "
+              "budgets (Tables 5.3, 5.5), not the convergence.")
     _sim_figures(s, "cascade", best.controller, G, f"cascaded PID ({best_mode})",
                  ("5.17", "5.18"))
 
@@ -781,10 +811,10 @@ def _stage_zn(s: _Study) -> None:
             for r in cmp.rows]
     s.table(f"Table 5.8 and the classic rules on this run's {key.upper()} model (unit step, "
             f"{t_end:g} s, |u| <= 5 V, ITAE)",
-            ["tuning", "Kp", "Ki", "Kd", "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
+            ["tuning", *_PID_GAIN_COLUMNS, "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
              "overshoot (%)", "settling 2 % (s)", "note"], rows,
             note="Unstable rows are reported, not hidden: their saturated response is a limit "
-                 "cycle, not a controller.")
+                 "cycle, not a controller. " + _NEGATIVE_GM)
     s.numbers["rules"] = cmp.to_dict()
     from servotune.report.figures import plot_time_series
 
@@ -953,7 +983,7 @@ def _stage_loop(s: _Study) -> None:
 
 
 def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
-    from servotune.report.figures import plot_time_series
+    from servotune.report.figures import mark_event, plot_time_series
 
     fnos = _LOOP_FIGS.get((ckey, case))
     label = "single PID" if ckey == "pid" else "cascaded PID"
@@ -964,9 +994,16 @@ def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
                                   "real speed": _speed(res.y, DT)},
                            lower_ylabel="speed (cm/s)",
                            title=f"{label}, {case}: real-time loop on the virtual rig")
-    cap = (f"{label}, {case} profile, real-time loop against the virtual rig: demand and "
-           "real position (top; dashed the simulation on the identified model), demand and "
-           "real speed (bottom).")
+    cap = (f"{label}, {case} profile, real-time loop against the virtual rig. Top: demand "
+           "(dashed), real position and the simulation on the identified model (solid); "
+           "bottom: demand (dashed) and real speed.")
+    d = np.asarray(res.d, float) if res.d is not None else np.zeros(0)
+    hit = np.flatnonzero(np.abs(d) > 0)
+    if hit.size:
+        t_d = float(np.asarray(res.t, float)[hit[0]])
+        mark_event(fig, t_d, f"load step {d[hit[0]]:+g} V")
+        cap += (f" The dotted vertical line marks the start of the {d[hit[0]]:g} V load "
+                f"step at the valve, t = {t_d:g} s.")
     name = f"loop_{ckey}_{case.replace('+', '_').replace('-', '_')}"
     if fnos:
         cap = f"Figs. {fnos[0]}-{fnos[1]}: " + cap
@@ -998,12 +1035,16 @@ def _stage_table57(s: _Study) -> None:
                       "(min, max, mean, std of position, cm)", pub[case][pk], lst,
                       f"real-time loop on the {_VIRTUAL}; the thesis' rig and profile differ")
         rows.append(row)
-    cols = ["profile"] + [f"{c} {w} {q}" for c in ("single", "cascade")
-                          for w in ("sim", "loop") for q in ("min", "max", "mean", "std")]
-    s.table("Table 5.7: position statistics (cm), simulation on the identified model vs "
-            "real-time loop", cols, rows,
-            note="Statistics of the position response over each run, as the thesis' Table 5.7 "
-                 "(its sim column is MATLAB's simulation, its loop column the real rig).")
+    # one table per controller: 9 columns read at a glance, 17 do not fit a page
+    cols = ["profile"] + [f"{w} {q}" for w in ("sim", "loop")
+                          for q in ("min", "max", "mean", "std")]
+    for i, (label, what) in enumerate((("single PID", "single"), ("cascaded PID", "cascade"))):
+        part = [[row[0], *row[1 + 8 * i: 9 + 8 * i]] for row in rows]
+        s.table(f"Table 5.7 ({label}): position statistics (cm), simulation on the identified "
+                "model vs real-time loop", cols, part,
+                note="Statistics of the position response over each run, as the thesis' "
+                     "Table 5.7 (its sim columns are MATLAB's simulation, its loop columns the "
+                     f"real rig); the published {what} values are in the next table.")
     pub_rows = [[case, *pub[case]["single"], *pub[case]["cascade"]] for case in pub]
     s.table("Table 5.7 as published (the pneumatic thesis; position in cm, real rig)",
             ["profile", "single min", "single max", "single mean", "single std",
