@@ -214,7 +214,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
          "this_run": last_gain,
          "note": f"of {design.nit} swarm iterations, then local refinement; "
                  f"{design.nfev} evaluations in all"},
-        {"quantity": "seed's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
+        {"quantity": "the paper's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
          "this_run": round(max(seed_pi.values()), 4),
          "note": "exact margin on the stand-in, read with either feedback sign "
                  "(0 = unstable loop): the paper's gains belong to its own plant"},
@@ -234,7 +234,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                f"{eps_runs.min():.4f}).")
     out = dict(results)
     out.update({
-        "title": "Seed 000: robust PI for the MIMO electro-hydraulic servo",
+        "title": "The EHS paper: robust PI for the MIMO electro-hydraulic servo",
         "summary": summary,
         "notes": [stand_in, "all controllers and PI parameters are for negative feedback "
                   "u = K (r - y); the paper writes positive feedback",
@@ -268,7 +268,7 @@ def _table1(swarm, design) -> dict[str, Any]:
             ["evaluations", "50,000", f"{design.nfev:,} (swarm + local search "
                                        f"+ {design.exact_checks} exact checks)"]]
     return {"title": "Table 1: PSO parameters and controller parameter ranges",
-            "columns": ["parameter", "seed 000", "this run"], "rows": rows,
+            "columns": ["parameter", "the EHS paper", "this run"], "rows": rows,
             "note": "iterations are cut so that swarm + local refinement stay within the "
                     "evaluation budget"}
 
@@ -337,7 +337,8 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     specs = [("fig7_step_position", G, 1, None, 0.4,
               "Fig. 7: unit step on the position command, nominal plant"),
              ("fig8_step_force", G, 0, None, 0.4,
-              "Fig. 8: unit step on the force command, nominal plant"),
+              "Fig. 8: unit step on the force command, nominal plant (time on a log axis "
+              "from 0.1 ms: the force transient is over within about 10 ms)"),
              ("fig9_perturbed_position", Gp, 1, dist, 0.8,
               f"Fig. 9: perturbed plant ({FIG9_CASE}), unit step on the position command "
               f"and input disturbance {dist} u(t)"),
@@ -345,7 +346,11 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
               f"Fig. 10: perturbed plant ({FIG9_CASE}), unit step on the force command "
               f"and input disturbance {dist} u(t)")]
     for fname, plant, ch, d, tend, cap in specs:
-        t = np.linspace(0, tend, 1601)
+        # the force loop is about 40x faster than the position loop: its step on a linear
+        # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
+        log_time = fname == "fig8_step_force"
+        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
+             else np.linspace(0, tend, 1601))
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
@@ -356,6 +361,9 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
                 axes[i].plot(t, s.y[k], sty, lw=1.2, label=lab)
                 axes[i].set_ylabel(names[k])
         for a in axes:
+            if log_time:
+                a.set_xscale("log")
+                a.set_xlim(1e-4, tend)
             a.set_xlabel("time (s)")
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)

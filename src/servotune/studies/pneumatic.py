@@ -92,7 +92,13 @@ PUBLISHED: dict[str, Any] = {
     "table_5_8": {"kp": 14.0, "ki": 6.0, "kd": 0.2},
 }
 
-_VIRTUAL = "virtual rig (servotune's nonlinear model), not the seed's hardware"
+_VIRTUAL = "virtual rig (servotune's nonlinear model), not the thesis' hardware"
+#: PID gain columns with their units: the error is in cm, the command in valve volts
+_PID_GAIN_COLUMNS = ("Kp (V/cm)", "Ki (V/(cm s))", "Kd (V s/cm)")
+#: what a negative gain margin of a stable loop means, for the tables that print one
+_NEGATIVE_GM = ("A negative GM (dB) of a stable loop is a gain-reduction margin: the phase "
+                "crosses -180 deg where the loop gain is above 1, so lowering the gain by that "
+                "many dB would make the loop unstable (raising it is what the PM and Ms cover).")
 _GM_NOTE = ("; GM < 0 dB: the loop is conditionally stable (integrating plant with PI "
             "action, phase -180 deg at low frequency) and would go unstable if its gain "
             "dropped by that factor")
@@ -295,8 +301,8 @@ def _stage_record(s: _Study) -> None:
                            lower={"valve deviation u (V)": rec.u}, lower_ylabel="u (V)",
                            title="Identification record (PRBS around mid-stroke)")
     s.fig(fig, "ident_record", "Identification data recorded from the virtual rig: PRBS "
-          "valve excitation under a low-gain stabilizing P loop (seed 001 sec. 5.3 ran the rig "
-          "open loop; an open-loop cylinder drifts into its stops).")
+          "valve excitation under a low-gain stabilizing P loop (the pneumatic thesis, sec. "
+          "5.3, ran the rig open loop; an open-loop cylinder drifts into its stops).")
 
 
 def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> dict:
@@ -380,12 +386,20 @@ def _stage_ident_rls(s: _Study) -> None:
     s.log(f"    RLS ARX({NA},{NB},{NK}): validation fit {num['fit_percent_sim']:.1f} % "
           f"(simulation), {num['fit_percent_pred']:.2f} % (one-step); max |pole| "
           f"{num['spectral_radius']:.5f}")
-    fig = plot_time_series(tv, {"actual (rig)": yv, "one-step prediction (RLS)": vrep.y_pred},
+    fit_p, fit_s = num["fit_percent_pred"], num["fit_percent_sim"]
+    fig = plot_time_series(tv, {f"simulation ({fit_s:.1f} % fit)": vrep.y_sim,
+                                "actual (rig)": yv,
+                                f"--one-step prediction ({fit_p:.1f} % fit)": vrep.y_pred},
                            ylabel="position deviation (cm)",
-                           lower={"error": yv - vrep.y_pred}, lower_ylabel="error (cm)",
-                           title="RLS ARX(4,4): one-step prediction on validation data")
-    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: on-line actual output, 4th-order RLS "
-          "model with one-step prediction, and the error (held-out 30 % of the record).")
+                           lower={"one-step error": yv - vrep.y_pred,
+                                  "simulation error": yv - vrep.y_sim},
+                           lower_ylabel="error (cm)",
+                           title="RLS ARX(4,4) on validation data")
+    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: actual output of the rig, the 4th-order "
+          f"RLS model's one-step prediction (dashed, {fit_p:.1f} % fit) and its free-run "
+          f"simulation ({fit_s:.1f} % fit), and both errors (held-out 30 % of the record). "
+          "At 1 ms sampling the one-step prediction follows the measurement closely whatever "
+          "the model; the simulation fit is the one a controller design relies on.")
 
 
 def _stage_ident_oe(s: _Study) -> None:
@@ -418,7 +432,7 @@ def _stage_ident_oe(s: _Study) -> None:
           f"{num['fit_percent_step']:.1f} %, ramp {num['fit_percent_ramp']:.1f} %")
     pub = PUBLISHED["table_5_1"]
     s.table("Table 5.1: PSO selection parameters (identification)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", pub["population"], npart],
              ["number of iterations", pub["iterations"], nit],
              ["c1, c2", "2, 2", "2, 2"],
@@ -428,7 +442,7 @@ def _stage_ident_oe(s: _Study) -> None:
              ["eq. (3.1) cost on the estimation data", None, float(est.cost_)]],
             note="The swarm starts from a simplified refined instrumental-variable (SRIV) "
                  "estimate and searches continuous-time pole coordinates where they exist; "
-                 "the raw-coefficient swarm of the seed lands in wrong minima at 1 kHz "
+                 "the raw-coefficient swarm of the thesis lands in wrong minima at 1 kHz "
                  "(servotune.ident.oe).")
     for kind, fig_no, err_no in (("step", "5.4", "5.5"), ("ramp", "5.6", "5.7")):
         v = s.data[f"val_{kind}"]
@@ -459,9 +473,9 @@ def _stage_models(s: _Study) -> None:
         p, z = _pz(G)
         gm, pm = _margins(G)
         recomputed[key] = {"poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm}
-        rows.append([f"seed 001 {label} (published)", _cstr(pub2[key]["poles"]),
+        rows.append([f"the pneumatic thesis {label} (published)", _cstr(pub2[key]["poles"]),
                      _cstr(pub2[key]["zeros"]), pubm[key]["gm_db"], pubm[key]["pm_deg"]])
-        rows.append([f"seed 001 {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
+        rows.append([f"the pneumatic thesis {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
         s.versus(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
                   _cstr(p), "recomputed from the coefficients printed in sec. 5.5")
         s.versus(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
@@ -486,7 +500,7 @@ def _stage_models(s: _Study) -> None:
                   [pubm[pk]["gm_db"], pubm[pk]["pm_deg"]], [n["gm_db"], n["pm_deg"]],
                   _VIRTUAL)
         s.versus(f"validation fit (%), {label}", None, n["fit_percent_sim"],
-                  "simulation fit on held-out data; the seed prints no fit")
+                  "simulation fit on held-out data; the thesis prints no fit")
     if "oe" in s.numbers:
         s.versus("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
                   s.numbers["oe"]["swarm"]["nit"], "swarm started from the SRIV estimate; "
@@ -520,11 +534,11 @@ def _stage_models(s: _Study) -> None:
             mags.append(np.abs(c))
             phs.append(np.degrees(np.unwrap(np.angle(c))))
         fig = plot_bode(w, np.vstack(mags), np.vstack(phs), gm_db=gm, pm_deg=pm,
-                        labels=[f"{label}, this run", f"{label}, seed 001 (printed)"],
+                        labels=[f"{label}, this run", f"{label}, the pneumatic thesis (printed)"],
                         title=f"Bode, {label} model")
         s.fig(fig, f"fig_{fno[1].replace('.', '_')}_bode_{key}",
               f"Fig. {fno[1]}: Bode plot of the 4th-order {label} model (this run, margins in "
-              "the title) next to the seed's printed model.")
+              "the title) next to the thesis' printed model.")
     v = s.data.get("val_step")
     if v is not None and ours:
         series = {"actual (rig)": v["y"]}
@@ -584,7 +598,7 @@ def _stage_tune_pid(s: _Study) -> None:
     _, r_step = reference("step", t_end, DT)
     rows = []
     evals = {}
-    for label, ctrl in (("seed 001 Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
+    for label, ctrl in (("thesis Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
         rb = robustness(ctrl, G)
         sim = simulate(ctrl, G, r_step, umin=-5, umax=5)
         pf = performance(sim)
@@ -594,15 +608,15 @@ def _stage_tune_pid(s: _Study) -> None:
         g = ctrl.gains
         rows.append([label, g[0], g[1], g[2], "yes" if rb.stable else "NO", rb.ms, rb.gm_db,
                      rb.pm_deg, pf.itae, pf.overshoot, pf.settling_time])
-    cols = ["controller", "Kp", "Ki", "Kd", "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
+    cols = ["controller", *_PID_GAIN_COLUMNS, "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
             "overshoot (%)", "settling 2 % (s)"]
     s.table(f"Table 5.4: single PID gains, evaluated on this run's {key.upper()} model "
             f"(unit step, {t_end:g} s, |u| <= 5 V)", cols, rows,
-            note="Gains in V per cm of position (this run's model maps valve volts to cm); the "
-                 "seed's gains were tuned for its own rig and model and are shown on ours for "
-                 "comparison only.")
+            note="Gains act on the position error in cm and give valve volts (this run's model "
+                 "maps valve volts to cm); the thesis' gains were tuned for its own rig and "
+                 "model and are shown on ours for comparison only. " + _NEGATIVE_GM)
     s.table("Table 5.3: PSO selection parameters (single PID)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_3"]["population"], npart],
              ["number of iterations", PUBLISHED["table_5_3"]["iterations"],
               f"{nit} (ran {res.swarm.nit}, early stop: {res.swarm.message})"],
@@ -617,11 +631,11 @@ def _stage_tune_pid(s: _Study) -> None:
                         "evaluation": evals}
     s.versus("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
-    s.versus("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
-              [evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
-              "both evaluated on this run's identified model (the seed prints no ITAE)")
+    s.versus("PID ITAE on this run's model: the thesis' Table 5.4 gains, servotune's", None,
+              [evals["thesis Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
+              "both evaluated on this run's identified model (the thesis prints no ITAE)")
     s.versus("PID Ms / GM (dB) / PM (deg)", None,
-              [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
+              [res.ms, res.gm_db, res.pm_deg], "the thesis prints no robustness figures"
               + (_GM_NOTE if res.gm_db < 0 else ""))
     s.versus("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
               int(res.swarm.nit), "early stop when the best cost stalls")
@@ -706,16 +720,18 @@ def _stage_tune_cascade(s: _Study) -> None:
                          r.value, r.ms, "yes" if r.stable else "NO"])
     for loop in ("inner", "outer"):
         g = pub[loop]
-        rows.append([f"seed 001 Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
+        rows.append([f"thesis Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
                      rb_seed.ms, "yes" if rb_seed.stable else "NO"])
     s.table(f"Table 5.6: cascaded PID gains (inner: velocity loop, outer: position loop), "
             f"on this run's {key.upper()} model",
             ["controller", "Kp", "Ki", "Kd", "ITAE", "Ms", "stable"], rows,
-            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). The seed's "
-                 "gains were tuned on its own rig; on this model they are shown for "
-                 "comparison only.")
+            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). Units: outer "
+                 "loop (position error in cm -> velocity reference in cm/s) Kp 1/s, Ki 1/s^2, "
+                 "Kd dimensionless; inner loop (velocity error in cm/s -> valve V) Kp V s/cm, "
+                 "Ki V/cm, Kd V s^2/cm. The thesis' gains were tuned on its own rig; on this "
+                 "model they are shown for comparison only.")
     s.table("Table 5.5: PSO selection parameters (cascaded PID)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_5"]["population"], npart],
              ["number of iterations", PUBLISHED["table_5_5"]["iterations"],
               ", ".join(f"{m}: {r.swarm.nit}" + (f" (+ inner {r.inner_swarm.nit})"
@@ -733,7 +749,7 @@ def _stage_tune_cascade(s: _Study) -> None:
                   [g["kp"], g["ki"], g["kd"]], f"{best_mode} mode; {_VIRTUAL}")
     s.versus("cascade ITAE, sequential vs simultaneous", None,
               [results["sequential"].value, results["simultaneous"].value],
-              f"the seed tunes sequentially only; {best_mode} wins here")
+              f"the thesis tunes sequentially only; {best_mode} wins here")
     s.versus("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
               PUBLISHED["table_5_5"]["iterations"],
               [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
@@ -748,10 +764,24 @@ def _stage_tune_cascade(s: _Study) -> None:
     hist = {k: np.asarray(v, float) for k, v in hist.items()
             if np.any(np.isfinite(np.asarray(v, float)))}
     if hist:
-        s.fig(plot_convergence(hist, title="PSO tuning: best ITAE (penalized) per iteration",
-                               ylabel="best cost"), "pso_convergence_tuning",
-              "Convergence of the tuning swarms (best penalized ITAE per iteration); the seed "
-              "prints its budgets (Tables 5.3, 5.5), not the convergence.")
+        finals = []
+        if "pid_result" in s.data:
+            finals.append(("single PID", s.data["pid_result"]))
+        finals += [("sequential cascade", results["sequential"]),
+                   ("simultaneous cascade", results["simultaneous"])]
+        explain = "; ".join(
+            f"{lab}: final cost {np.asarray(r.swarm.history, float)[-1]:.3g}, ITAE "
+            f"{r.value:.3g}, Ms {r.ms:.3g}" + ("" if r.feasible else " (Ms above 1.6, so "
+                                                "the cost carries the penalty)")
+            for lab, r in finals if np.size(r.swarm.history))
+        s.fig(plot_convergence(hist, title="PSO tuning: best penalized ITAE per iteration",
+                               ylabel="best cost = ITAE x Ms penalty factor"),
+              "pso_convergence_tuning",
+              "Convergence of the tuning swarms. The swarm minimizes ITAE x (1 + 100 max(0, "
+              "Ms/1.6 - 1)): a curve that stays above the ITAE of the tables means the best "
+              f"gains found still violate Ms <= 1.6 ({explain}). The sequential curve is the "
+              "outer stage only (the inner loop is tuned first). The thesis prints its "
+              "budgets (Tables 5.3, 5.5), not the convergence.")
     _sim_figures(s, "cascade", best.controller, G, f"cascaded PID ({best_mode})",
                  ("5.17", "5.18"))
 
@@ -771,9 +801,9 @@ def _stage_zn(s: _Study) -> None:
     t_end = s.budget["t_end"]
     pub = PUBLISHED["table_5_8"]
     tuned = s.data.get("pid_result")
-    cmp = rules.compare_rules(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
-                        extra={"seed 001 Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
-                               "seed 001 Table 5.4 (PSO)": tuple(
+    cmp = rules.versus(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
+                        extra={"thesis Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
+                               "thesis Table 5.4 (PSO)": tuple(
                                    PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
                         tuned=tuned)
     for line in cmp.summary().splitlines():
@@ -784,10 +814,10 @@ def _stage_zn(s: _Study) -> None:
             for r in cmp.rows]
     s.table(f"Table 5.8 and the classic rules on this run's {key.upper()} model (unit step, "
             f"{t_end:g} s, |u| <= 5 V, ITAE)",
-            ["tuning", "Kp", "Ki", "Kd", "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
+            ["tuning", *_PID_GAIN_COLUMNS, "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
              "overshoot (%)", "settling 2 % (s)", "note"], rows,
             note="Unstable rows are reported, not hidden: their saturated response is a limit "
-                 "cycle, not a controller.")
+                 "cycle, not a controller. " + _NEGATIVE_GM)
     s.numbers["rules"] = cmp.to_dict()
     from servotune.report.figures import plot_time_series
 
@@ -800,17 +830,17 @@ def _stage_zn(s: _Study) -> None:
                                ylabel="position (cm)",
                                title="Step responses on the identified model: rules vs PSO")
         s.fig(fig, "rules_step", "Classic rules (Ziegler-Nichols closed and open loop, "
-              "Cohen-Coon, AMIGO, SIMC), the seed's gains and servotune's PSO PID: step "
-              "responses of the stable rows on this run's model (the seed's Figs. 5.35-5.36 "
+              "Cohen-Coon, AMIGO, SIMC), the thesis' gains and servotune's PSO PID: step "
+              "responses of the stable rows on this run's model (the thesis' Figs. 5.35-5.36 "
               "show ZN on its real rig).")
     zn = cmp.row("ZN closed loop (Ku, Pu)")
-    seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
+    seed_zn = cmp.row("thesis Table 5.8 (ZN)")
     s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
                        "seed_gains_stable_on_model": seed_zn.stable}
     s.versus("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [zn.kp, zn.ki, zn.kd], "ZN closed-loop rule (ultimate gain and period) on this "
               "run's identified model of the " + _VIRTUAL)
-    s.versus("seed's ZN gains stable on this run's model", None, seed_zn.stable,
+    s.versus("the thesis' ZN gains stable on this run's model", None, seed_zn.stable,
               "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
     if tuned is not None:
         pso = cmp.row(f"servotune PSO ({tuned.criterion})")
@@ -956,7 +986,7 @@ def _stage_loop(s: _Study) -> None:
 
 
 def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
-    from servotune.report.figures import plot_time_series
+    from servotune.report.figures import mark_event, plot_time_series
 
     fnos = _LOOP_FIGS.get((ckey, case))
     label = "single PID" if ckey == "pid" else "cascaded PID"
@@ -967,15 +997,22 @@ def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
                                   "real speed": _speed(res.y, DT)},
                            lower_ylabel="speed (cm/s)",
                            title=f"{label}, {case}: real-time loop on the virtual rig")
-    cap = (f"{label}, {case} profile, real-time loop against the virtual rig: demand and "
-           "real position (top; dashed the simulation on the identified model), demand and "
-           "real speed (bottom).")
+    cap = (f"{label}, {case} profile, real-time loop against the virtual rig. Top: demand "
+           "(dashed), real position and the simulation on the identified model (solid); "
+           "bottom: demand (dashed) and real speed.")
+    d = np.asarray(res.d, float) if res.d is not None else np.zeros(0)
+    hit = np.flatnonzero(np.abs(d) > 0)
+    if hit.size:
+        t_d = float(np.asarray(res.t, float)[hit[0]])
+        mark_event(fig, t_d, f"load step {d[hit[0]]:+g} V")
+        cap += (f" The dotted vertical line marks the start of the {d[hit[0]]:g} V load "
+                f"step at the valve, t = {t_d:g} s.")
     name = f"loop_{ckey}_{case.replace('+', '_').replace('-', '_')}"
     if fnos:
         cap = f"Figs. {fnos[0]}-{fnos[1]}: " + cap
         name = f"fig_{fnos[0].replace('.', '_')}_{name}"
     else:
-        cap += " (no seed figure; run for Table 5.7)"
+        cap += " (no figure in the thesis; run for Table 5.7)"
     s.fig(fig, name, cap)
 
 
@@ -999,16 +1036,20 @@ def _stage_table57(s: _Study) -> None:
             row += [*sst, *lst]
             s.versus(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
                       "(min, max, mean, std of position, cm)", pub[case][pk], lst,
-                      f"real-time loop on the {_VIRTUAL}; the seed's rig and profile differ")
+                      f"real-time loop on the {_VIRTUAL}; the thesis' rig and profile differ")
         rows.append(row)
-    cols = ["profile"] + [f"{c} {w} {q}" for c in ("single", "cascade")
-                          for w in ("sim", "loop") for q in ("min", "max", "mean", "std")]
-    s.table("Table 5.7: position statistics (cm), simulation on the identified model vs "
-            "real-time loop", cols, rows,
-            note="Statistics of the position response over each run, as the seed's Table 5.7 "
-                 "(its sim column is MATLAB's simulation, its loop column the real rig).")
+    # one table per controller: 9 columns read at a glance, 17 do not fit a page
+    cols = ["profile"] + [f"{w} {q}" for w in ("sim", "loop")
+                          for q in ("min", "max", "mean", "std")]
+    for i, (label, what) in enumerate((("single PID", "single"), ("cascaded PID", "cascade"))):
+        part = [[row[0], *row[1 + 8 * i: 9 + 8 * i]] for row in rows]
+        s.table(f"Table 5.7 ({label}): position statistics (cm), simulation on the identified "
+                "model vs real-time loop", cols, part,
+                note="Statistics of the position response over each run, as the thesis' "
+                     "Table 5.7 (its sim columns are MATLAB's simulation, its loop columns the "
+                     f"real rig); the published {what} values are in the next table.")
     pub_rows = [[case, *pub[case]["single"], *pub[case]["cascade"]] for case in pub]
-    s.table("Table 5.7 as published (seed 001; position in cm, real rig)",
+    s.table("Table 5.7 as published (the pneumatic thesis; position in cm, real rig)",
             ["profile", "single min", "single max", "single mean", "single std",
              "cascade min", "cascade max", "cascade mean", "cascade std"], pub_rows)
     s.numbers["table_5_7"] = out
@@ -1059,7 +1100,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     failed = [st["name"] for st in s.stages if st["status"] != "ok"]
     design = s.numbers.get("design_model", {}).get("model")
     summary = (
-        "Seed 001 (servo-pneumatic rig thesis, chapter 5) repeated end to end on servotune's "
+        "The pneumatic thesis (chapter 5) repeated end to end on servotune's "
         "virtual rig: identification data recorded from the rig, 4th-order models identified "
         "by RLS and by PSO output-error, single and cascaded PID tuned by PSO on the "
         f"identified model{f' ({design.upper()}, the better validation fit)' if design else ''}"
@@ -1067,7 +1108,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "1 kHz loop against the rig. The rig is a simulation, not the thesis' hardware: "
         "numbers identified or measured here describe that virtual plant.")
     return to_jsonable({
-        "title": "Seed 001: servo-pneumatic rig, identification, PID tuning, real-time loop",
+        "title": "The pneumatic thesis: servo-pneumatic rig, identification, PID tuning, "
+                 "real-time loop",
         "summary": summary,
         "notes": [
             "Plant: " + _VIRTUAL + " (27 mm bore, 100 mm stroke, 5/3 valve 0-10 V, 2 ms "
