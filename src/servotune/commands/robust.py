@@ -25,7 +25,8 @@ def _plant(arg: str, flag: str = "--plant"):
     G = load_plant(arg)
     if G.dt not in (None, 0):  # loop shaping here is continuous-time (seed 000)
         raise ValueError(f"{flag}: {arg} is discrete (dt = {G.dt:g}); robust needs a "
-                         f"continuous model (\"dt\": 0)")
+                         f"continuous model (\"dt\": 0): convert it with 'servotune model "
+                         f"convert {arg} --to continuous --out MODEL_CT.json'")
     return G
 
 
