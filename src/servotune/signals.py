@@ -13,6 +13,7 @@ the end stops: a speed profile 1 -> 7 cm at up to 5 cm/s, a multi-speed profile 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -27,7 +28,8 @@ from servotune._checks import (
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-__all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "random_steps", "trapezoid",
+__all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "periodic_multisine",
+           "PeriodicMultisine", "chirp", "crest_factor", "random_steps", "trapezoid",
            "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
            "STROKE_CM"]
 
@@ -110,6 +112,161 @@ def multisine(t: np.ndarray, *, amplitude: float = 1.0, f_min: float = 0.1,
     peak = np.max(np.abs(x))
     return amplitude * x / peak if peak > 0 else x
 
+
+
+def crest_factor(x: np.ndarray) -> float:
+    """Peak over rms of ``x`` (``sqrt(2)`` for a single sine; 1 for a square wave)."""
+    x = np.asarray(x, dtype=float)
+    rms = float(np.sqrt(np.mean(x * x))) if x.size else 0.0
+    if rms == 0:
+        raise ValueError("x: the signal is zero; its crest factor is undefined")
+    return float(np.max(np.abs(x)) / rms)
+
+
+@dataclass(frozen=True)
+class PeriodicMultisine:
+    """A multisine whose tones sit exactly on the DFT lines of one period.
+
+    Attributes
+    ----------
+    signal : ndarray
+        ``n_periods * period_samples`` samples.
+    dt : float
+        Sampling period (s).
+    period_samples : int
+        Samples per period; the period is ``period_samples * dt`` s and the frequency
+        resolution ``1 / period`` Hz.
+    n_periods : int
+    lines : ndarray of int
+        Excited DFT lines ``k`` (tone frequency ``k / period``).
+    freqs : ndarray
+        Tone frequencies (Hz).
+    amplitude : float
+        Peak of the signal.
+    crest_factor : float
+        Peak / rms of one period (a single sine has ``sqrt(2)`` = 1.41).
+    """
+
+    signal: np.ndarray
+    dt: float
+    period_samples: int
+    n_periods: int
+    lines: np.ndarray
+    freqs: np.ndarray
+    amplitude: float
+    crest_factor: float
+
+    @property
+    def period(self) -> float:
+        """Length of one period (s)."""
+        return self.period_samples * self.dt
+
+    def summary(self) -> str:
+        return (f"multisine: {self.freqs.size} tones {self.freqs[0]:.4g} .. {self.freqs[-1]:.4g} "
+                f"Hz (resolution {1 / self.period:.4g} Hz), period {self.period:g} s x "
+                f"{self.n_periods}, peak {self.amplitude:g}, crest factor "
+                f"{self.crest_factor:.3f}")
+
+
+def periodic_multisine(period: float, dt: float, *, f_min: float, f_max: float,
+                       n_periods: int = 1, amplitude: float = 1.0, spacing: str = "linear",
+                       n_tones: int | None = None,
+                       seed: int | None = None) -> PeriodicMultisine:
+    r"""Periodic multisine for frequency-response measurement, Schroeder phases.
+
+    Tones are placed on the DFT lines ``k / period`` inside ``[f_min, f_max]`` (every line
+    with ``spacing="linear"``; about ``n_tones`` log-spaced distinct lines with ``"log"``),
+    all with one amplitude and Schroeder's phases :math:`\varphi_k = -\pi k(k-1)/K`
+    (Schroeder 1970), which give a crest factor near 1.7 against :math:`\sqrt{2K}` for
+    equal phases. Because every tone completes whole cycles in a period, a record of whole
+    periods has no leakage, and averaging over periods separates the noise
+    (:func:`servotune.ident.frf.frf_periodic`).
+
+    Parameters
+    ----------
+    period : float
+        Length of one period (s); rounded to a whole number of samples.
+    dt : float
+        Sampling period (s).
+    f_min, f_max : float
+        Excited band (Hz), ``1/period <= f_min < f_max < 1/(2 dt)``.
+    n_periods : int, default 1
+        Periods in the returned signal (discard the first as transient when measuring).
+    amplitude : float, default 1.0
+        Peak value of the signal.
+    spacing : {"linear", "log"}, default "linear"
+    n_tones : int, optional
+        With ``"log"``: the number of log-spaced lines (default 30); duplicates merge.
+    seed : int, optional
+        Adds one random phase offset to every tone (a different realisation, same crest
+        factor class).
+
+    Returns
+    -------
+    PeriodicMultisine
+    """
+    period = check_positive_float("period", period)
+    dt = check_positive_float("dt", dt)
+    n_periods = check_positive_int("n_periods", n_periods)
+    amplitude = check_positive_float("amplitude", amplitude)
+    f_min = check_positive_float("f_min", f_min)
+    f_max = check_positive_float("f_max", f_max)
+    n = int(round(period / dt))
+    if n < 4:
+        raise ValueError(f"period: expected at least 4 samples of dt = {dt:g} s, got {n}")
+    df = 1.0 / (n * dt)
+    if f_max <= f_min:
+        raise ValueError(f"f_max: expected > f_min ({f_min:g}), got {f_max:g}")
+    if f_max >= 0.5 / dt:
+        raise ValueError(f"f_max: expected below the Nyquist frequency {0.5 / dt:g} Hz, got "
+                         f"{f_max:g}")
+    k_lo, k_hi = max(1, int(np.ceil(f_min / df - 1e-9))), int(np.floor(f_max / df + 1e-9))
+    if k_hi < k_lo:
+        raise ValueError(f"f_min: no DFT line of the {n * dt:g} s period (resolution {df:g} "
+                         f"Hz) lies in [{f_min:g}, {f_max:g}] Hz; lengthen the period")
+    if spacing == "linear":
+        lines = np.arange(k_lo, k_hi + 1)
+    elif spacing == "log":
+        nt = 30 if n_tones is None else check_positive_int("n_tones", n_tones)
+        lines = np.unique(np.round(np.geomspace(k_lo, k_hi, nt)).astype(int))
+    else:
+        raise ValueError(f"spacing: expected 'linear' or 'log', got {spacing!r}")
+    K = lines.size
+    j = np.arange(1, K + 1)
+    phases = -np.pi * j * (j - 1) / K
+    if seed is not None:
+        phases = phases + _rng(seed).uniform(0, 2 * np.pi)
+    tt = np.arange(n) * dt
+    x = np.cos(2 * np.pi * (lines * df)[:, None] * tt[None, :] + phases[:, None]).sum(axis=0)
+    x *= amplitude / np.max(np.abs(x))
+    return PeriodicMultisine(np.tile(x, n_periods), dt, n, n_periods, lines, lines * df,
+                             amplitude, crest_factor(x))
+
+
+def chirp(t: np.ndarray, *, f0: float, f1: float, amplitude: float = 1.0,
+          method: str = "logarithmic", t1: float | None = None) -> np.ndarray:
+    """Swept sine from ``f0`` to ``f1`` Hz over ``t[0] .. t1`` (``scipy.signal.chirp``).
+
+    ``"logarithmic"`` spends equal time per decade (what a Bode plot wants);
+    ``"linear"`` equal time per Hz. Crest factor ``sqrt(2)``. For an FRF from a chirp use
+    :func:`servotune.ident.frf.frf_welch` (the sweep is not periodic).
+    """
+    import scipy.signal as sig
+
+    t = np.asarray(t, dtype=float)
+    f0 = check_positive_float("f0", f0)
+    f1 = check_positive_float("f1", f1)
+    amplitude = check_finite_float("amplitude", amplitude)
+    if method not in ("logarithmic", "linear"):
+        raise ValueError(f"method: expected 'logarithmic' or 'linear', got {method!r}")
+    if t.size < 2:
+        raise ValueError("t: expected at least 2 samples")
+    t_end = float(t[-1]) if t1 is None else check_positive_float("t1", t1)
+    if t_end <= t[0]:
+        raise ValueError(f"t1: expected after t[0] = {t[0]:g}, got {t_end:g}")
+    if f1 == f0:
+        raise ValueError("f1: expected a different frequency from f0")
+    return amplitude * sig.chirp(t - t[0], f0, t_end - t[0], f1, method=method, phi=-90)
 
 
 def _rng(seed):
