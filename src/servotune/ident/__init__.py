@@ -3,14 +3,21 @@
 Estimators in scikit-learn style (``fit`` returns self, learned values end in ``_``):
 :class:`ARX` (least squares), :class:`RLS` (recursive, forgetting, on-line ``update``),
 :class:`OutputErrorPSO` (seed 001 eq. (3.1) by particle swarm, SRIV start, pole
-parametrization, least-squares polish). Data: :func:`load_data`; validation:
-:func:`fit_percent`, :func:`validate`, :func:`residual_test`; order selection:
-:func:`order_scan`.
+parametrization, least-squares polish), :class:`ARMAX` (prediction error),
+:class:`TFEst` (continuous-time transfer functions by SRIVC, from records or from an
+FRF); frequency responses: :func:`frf_welch`, :func:`frf_periodic`. Data:
+:func:`load_data`; validation: :func:`fit_percent`, :func:`validate`,
+:func:`residual_test`; order selection:
+:func:`order_scan`, :func:`tf_order_scan`.
 """
 
+from servotune.ident.armax import ARMAX
 from servotune.ident.arx import ARX, RLS
 from servotune.ident.data import IdentData, as_data, load_data
+from servotune.ident.frf import FRF, frf_periodic, frf_welch, read_frf
 from servotune.ident.oe import OEStage, OutputErrorPSO, oe_cost, sriv
+from servotune.ident.order_ct import TFOrderScan, tf_order_scan
+from servotune.ident.tfest import TFEst, TFStage
 from servotune.ident.validate import (
     OrderScan,
     ResidualTest,
@@ -28,6 +35,8 @@ from servotune.ident.validate import (
 
 __all__ = [
     "ARX", "RLS", "OutputErrorPSO", "OEStage", "sriv", "oe_cost",
+    "ARMAX", "TFEst", "TFStage", "FRF", "frf_welch", "frf_periodic", "read_frf",
+    "tf_order_scan", "TFOrderScan",
     "IdentData", "load_data", "as_data",
     "fit_percent", "mse", "validate", "ValidationReport", "residual_test", "ResidualTest",
     "simulate_ic", "compare",

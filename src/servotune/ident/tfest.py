@@ -201,8 +201,9 @@ class TFStage:
 
     def line(self) -> str:
         it = f" ({self.n_iter} iterations)" if self.n_iter else ""
-        return (f"{self.name:<7} cost {self.cost:12.6g}   fit {self.fit_percent:7.3f} %   "
-                f"{self.elapsed:7.3f} s{it}")
+        fit = (f"fit {self.fit_percent:7.3f} %" if np.isfinite(self.fit_percent)
+               else "fit       - " if np.isnan(self.fit_percent) else "fit  diverges")
+        return f"{self.name:<7} cost {self.cost:12.6g}   {fit}   {self.elapsed:7.3f} s{it}"
 
 
 class TFEst:
@@ -358,7 +359,7 @@ class TFEst:
         # 2. SRIVC iterations
         t1 = time.perf_counter()
         it = 0
-        for it in range(1, self.max_iter + 1):
+        for it in range(1, self.max_iter + 1):  # noqa: B007 - the count is reported
             den, num = self._split(theta)
             den_f = _stable_poly(den)
             with np.errstate(all="ignore"):
@@ -483,7 +484,7 @@ class TFEst:
 
         ``dt`` (default: ``frf.dt``; 0 or None: none): the FRF was measured on data
         sampled at ``dt`` behind a zero-order hold, so the model's response is taken as
-        that of its ZOH-sampled version, :math:`G_{zoh}(e^{j\omega T})` (the hold adds
+        that of its ZOH-sampled version, :math:`G_{zoh}(e^{j\\omega T})` (the hold adds
         half a sample of delay and a sinc roll-off, 18 degrees at a tenth of the sampling
         rate); the linear start uses the half-sample correction only.
         """
@@ -518,7 +519,7 @@ class TFEst:
         Vn = np.column_stack([sj ** (m - j) for j in range(m + 1)])
         weight = np.sqrt(wt)
         theta = None
-        for it in range(1, 21):
+        for it in range(1, 21):  # noqa: B007 - the count is reported
             if theta is not None:
                 den = np.r_[1.0, theta[:n]]
                 weight = np.sqrt(wt) / np.abs(np.polyval(den, sj))

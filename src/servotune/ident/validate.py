@@ -254,7 +254,7 @@ class ValidationReport:
         ax[1, 0].set_title("simulation error")
         ax[1, 0].set_xlabel("t (s)")
         self.residuals.plot(axes=[ax[2, 0], ax[2, 1]])
-        dt = self.model.dt
+        dt = self.model.dt or float(self.t[1] - self.t[0])  # continuous: the data's rate
         w = np.logspace(np.log10(2 * np.pi * 0.01), np.log10(np.pi / dt), 400)
         mag, ph, w = ct.frequency_response(self.model, w)
         ax01 = ax[0, 1]
@@ -302,7 +302,12 @@ def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = No
     if u.size != y.size:
         raise ValueError(f"y: expected {u.size} samples like u, got {y.size}")
     sys = model.model_ if hasattr(model, "model_") else model
-    y_sim = simulate_ic(sys, u, y if initial == "estimate" else None)
+    # a continuous estimate (tfest) is simulated as the data saw it: ZOH-sampled, delayed
+    sim_sys = getattr(model, "sampled_model_", sys)
+    if sim_sys.dt in (None, 0):
+        raise ValueError("model: continuous (dt = 0); validate it through its estimator "
+                         "(which knows the sampling period) or sample it first (c2d)")
+    y_sim = simulate_ic(sim_sys, u, y if initial == "estimate" else None)
     is_arx = hasattr(model, "predict") and hasattr(model, "na")
     if is_arx:
         # the first samples have no complete regressor: taken as measured, not scored
@@ -316,7 +321,7 @@ def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = No
         y_pred = y_sim
         res = residual_test(y - y_sim, u, max_lag=max_lag)
     gm, pm, wg, wp = margins(sys)
-    dt = float(sys.dt) if sys.dt not in (None, True) else 1.0
+    dt = float(sim_sys.dt) if sim_sys.dt not in (None, True) else 1.0
     tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)
     return ValidationReport(fit_percent(y, y_sim), fit_percent(y, y_pred), mse(y, y_sim),
                             mse(y, y_pred), np.asarray(sys.poles()), np.asarray(sys.zeros()),
