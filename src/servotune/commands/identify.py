@@ -1,4 +1,5 @@
-"""``servotune identify``: a plant model from a CSV record (seed 001 sections 5.3-5.5).
+"""``servotune identify``: a plant model from a CSV record (the pneumatic thesis, sections
+5.3-5.5).
 
 Discrete models (ARX, RLS, PSO output-error, ARMAX), continuous transfer functions
 (``--method tfest``, SRIVC; also from an FRF file) and frequency responses
@@ -22,33 +23,44 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "frequency response (frf) and write frf.csv. tfest also accepts an FRF "
                     "file (columns f_hz, re, im or mag_db, phase_deg, coherence) as DATA.")
     p.add_argument("data", help="CSV file with a header row")
-    p.add_argument("--u", default="u", help="input column (default: u)")
-    p.add_argument("--y", default="y", help="output column (default: y)")
+    p.add_argument("--u", default="u", help="input column, valve deviation in V (default: u)")
+    p.add_argument("--y", default="y", help="output column, position in cm (default: y)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--t", dest="tcol", help="time column (s), uniform within 1 %%")
-    g.add_argument("--ts", type=float, help="sampling period (s) when there is no time column")
+    g.add_argument("--t", dest="tcol", help="time column in s, uniform within 1 %% (one of --t "
+                   "or --ts is required, except for an FRF file)")
+    g.add_argument("--ts", type=float, help="sampling period in s when there is no time column")
     p.add_argument("--method", choices=["arx", "rls", "oe", "armax", "tfest", "frf"],
-                   default="arx")
-    p.add_argument("--na", type=int, default=4, help="denominator order (nf for oe)")
-    p.add_argument("--nb", type=int, default=4, help="number of numerator coefficients")
-    p.add_argument("--nk", type=int, default=1, help="input delay in samples (0: direct term)")
-    p.add_argument("--nc", type=int, default=1, help="armax: noise-model coefficients")
-    p.add_argument("--np", dest="n_poles", type=int, default=2, help="tfest: number of poles")
+                   default="arx",
+                   help="least-squares ARX, recursive least squares, output error by particle "
+                        "swarm, ARMAX by prediction error, continuous transfer function by "
+                        "SRIVC (tfest), or frequency-response estimate (frf) (default: arx)")
+    p.add_argument("--na", type=int, default=4, help="denominator order (nf for oe) (default: 4)")
+    p.add_argument("--nb", type=int, default=4, help="number of numerator coefficients "
+                   "(default: 4)")
+    p.add_argument("--nk", type=int, default=1, help="input delay in samples, 0 for a direct "
+                   "term (default: 1)")
+    p.add_argument("--nc", type=int, default=1, help="armax: number of noise-model "
+                   "coefficients (default: 1)")
+    p.add_argument("--np", dest="n_poles", type=int, default=2,
+                   help="tfest: number of poles (default: 2)")
     p.add_argument("--nz", dest="n_zeros", type=int, default=0,
-                   help="tfest: number of zeros (< --np unless --proper)")
+                   help="tfest: number of zeros, fewer than --np unless --proper (default: 0)")
     p.add_argument("--proper", action="store_true",
-                   help="tfest: allow --nz = --np (direct feedthrough)")
+                   help="tfest: allow --nz equal to --np, a direct feedthrough (default: off)")
     p.add_argument("--delay", type=float, default=0.0,
-                   help="tfest: known input delay (s), a whole number of samples")
+                   help="tfest: known input delay in s, a whole number of samples (default: 0)")
     p.add_argument("--cutoff", type=float, default=None,
-                   help="tfest: state-variable-filter cut-off (rad/s; default from the data)")
+                   help="tfest: state-variable-filter cut-off in rad/s (default: from the data)")
     p.add_argument("--segments", type=int, default=8,
-                   help="frf: Welch segments (default 8; more: less noise, coarser lines)")
-    p.add_argument("--window", default="hann", help="frf: Welch window (default hann)")
+                   help="frf: Welch segments; more give less noise and coarser lines "
+                        "(default: 8)")
+    p.add_argument("--window", default="hann", help="frf: Welch window (default: hann)")
     p.add_argument("--period", type=float, default=None,
-                   help="frf: period (s) of a periodic excitation (multisine): average "
-                        "whole periods instead of Welch, with the noise variance per line")
-    p.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor")
+                   help="frf: period in s of a periodic excitation (multisine): average whole "
+                        "periods instead of Welch, with the noise variance per line (default: "
+                        "Welch)")
+    p.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor, 0 < "
+                   "lambda <= 1 (default: 1.0, no forgetting)")
     p.add_argument("--detrend", choices=["none", "mean", "linear"], default="none",
                    help="remove mean or a line from u and y first (default: none)")
     p.add_argument("--validate-fraction", type=float, default=0.3,
@@ -56,20 +68,25 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "0 validates on the estimation data)")
     p.add_argument("--validate-data", metavar="VAL.csv",
                    help="validate on this separate record instead (same columns; e.g. a step "
-                        "or ramp test, seed 001 Figs. 5.4-5.7); the whole DATA is then used "
-                        "for estimation")
-    p.add_argument("--seed", type=int, default=None, help="random seed of the swarm (oe)")
-    p.add_argument("--particles", type=int, default=500, help="swarm size (oe; seed 001: 500)")
+                        "or ramp test, as in the pneumatic thesis Figs. 5.4-5.7); the whole "
+                        "DATA is "
+                        "then used for estimation (default: hold out --validate-fraction)")
+    p.add_argument("--seed", type=int, default=None, help="random seed of the swarm, oe only "
+                   "(default: none, fresh entropy)")
+    p.add_argument("--particles", type=int, default=500, help="swarm size, oe only (default: "
+                   "500, as in the pneumatic thesis)")
     p.add_argument("--iterations", type=int, default=100,
-                   help="swarm iterations (oe; seed 001: 100)")
+                   help="swarm iterations, oe only (default: 100, as in the pneumatic thesis)")
     p.add_argument("--parametrization", choices=["auto", "ct", "sos", "poly"], default="auto",
-                   help="oe swarm coordinates (default auto)")
+                   help="oe swarm coordinates (default: auto)")
     p.add_argument("--order-scan", metavar="LO..HI",
-                   help="scan na = nb over orders (e.g. 1..8; tfest: --np over the range, "
-                        "every --nz < --np), rank, and use the best")
-    p.add_argument("--out", help="write the model JSON here (frf: the FRF CSV)")
-    p.add_argument("--plot", metavar="FILE.png",
-                   help="write the validation figure (frf: the Bode plot)")
+                   help="scan na = nb over orders (e.g. 1..8; tfest: --np over the range with "
+                        "every --nz < --np), rank, and use the best (default: no scan, use "
+                        "--na/--nb or --np/--nz)")
+    p.add_argument("--out", help="write the model JSON here; frf: the FRF CSV (default: not "
+                   "written)")
+    p.add_argument("--plot", metavar="FILE.png", help="write the validation figure; frf: the "
+                   "Bode plot (default: no figure)")
     p.set_defaults(func=run)
 
 

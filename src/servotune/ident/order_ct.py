@@ -15,6 +15,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from servotune._checks import check_1d_finite, check_positive_float
+from servotune.ident.metrics import fit_percent
+from servotune.ident.selection import parse_orders
+from servotune.ident.tfest import TFEst
+from servotune.ident.validate import simulate_ic
 
 __all__ = ["TFOrderScan", "tf_order_scan"]
 
@@ -71,9 +75,6 @@ def tf_order_scan(u: ArrayLike, y: ArrayLike, u_val: ArrayLike, y_val: ArrayLike
     :math:`AIC = \\log V + 2d/N` with ``V`` the estimation mean squared simulation error,
     ``d = np + nz + 1`` parameters and ``N`` samples.
     """
-    from servotune.ident.tfest import TFEst
-    from servotune.ident.validate import fit_percent, parse_orders, simulate_ic
-
     dt = check_positive_float("dt", dt)
     u, y = check_1d_finite("u", u), check_1d_finite("y", y)
     u_val, y_val = check_1d_finite("u_val", u_val), check_1d_finite("y_val", y_val)

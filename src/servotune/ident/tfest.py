@@ -54,6 +54,7 @@ from servotune._checks import (
     check_positive_float,
     check_positive_int,
 )
+from servotune.ident.metrics import fit_percent
 
 if TYPE_CHECKING:
     import control as ct
@@ -326,8 +327,6 @@ class TFEst:
         return u, y, k
 
     def _stage(self, name, theta, u, y, h, t0, wc, n_iter=0):
-        from servotune.ident.validate import fit_percent
-
         num, den = self._unscale(theta, wc)
         with np.errstate(all="ignore"):
             yh = self._simulate_scaled(theta, u, h)
