@@ -26,7 +26,7 @@ def test_parse_spec():
     assert parse_spec("udp://h:1?mode=request") == ("udp", {"host": "h", "port": 1,
                                                             "mode": "request"})
     for bad in ("udp://h:1?mode=poll", "udp://h:1?rate=5", "udp://h:1?mode=push&x=1"):
-        with pytest.raises(ValueError, match=r"rig: expected udp://HOST:PORT\?mode=push"):
+        with pytest.raises(ValueError, match=r"rig: expected udp://HOST:PORT\[\?mode=push"):
             parse_spec(bad)
     assert parse_spec("nidaqmx:Dev1/ai0,Dev1/ao0") == ("nidaqmx", {"ai": "Dev1/ai0",
                                                                     "ao": "Dev1/ao0"})

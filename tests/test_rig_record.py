@@ -99,7 +99,7 @@ def test_cli_record_missing_directory(tmp_path, capsys):
 
 
 def test_record_over_udp_server(tmp_path):
-    from test_rig_server import start_server, stop
+    from rig_helpers import start_server, stop
 
     proc, port = start_server("--seed", "4")
     try:
@@ -136,7 +136,7 @@ def test_cli_serve_user_errors(tmp_path, capsys):
     finally:
         busy.close()
     err = capsys.readouterr().err
-    assert rc == 2 and "cannot bind" in err and len(err.strip().splitlines()) == 1
+    assert rc == 2 and "is in use" in err and len(err.strip().splitlines()) == 1
     rc = main(["rig", "serve", "--params", str(tmp_path / "none.json"), "--port", "0"])
     assert rc == 2 and "none.json" in capsys.readouterr().err
 

@@ -8,55 +8,20 @@ import select
 import signal
 import socket
 import struct
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
+from rig_helpers import FakeServer, RawSession, recv_all, start_server, stop, unpack_state
 from servotune.hil.io.base import IOBackend, LinkLost
 from servotune.hil.io.udp import UDPRig, parse_udp_url
 from servotune.hil.rig.client import RigClient
-from servotune.hil.rig.protocol import CMD, CMD_FMT, HEADER, MAGIC, READ, VERSION
+from servotune.hil.rig.protocol import CMD, CMD_FMT, HEADER, MAGIC, READ, SUBSCRIBE
+from servotune.hil.rig.protocol import VERSION_1 as VERSION
 from servotune.hil.rig.server import RigServer
 from servotune.hil.rig.server import main as server_main
 from servotune.models.pneumatic import RIG_CALIBRATION
-
-STARTUP = 30.0  # s: first start may compile/load the numba cache on a busy machine
-
-
-def start_server(*args: str, module: str = "servotune.hil.rig.server"):
-    """Start a server on a free loopback port (``--port 0``); return (process, port)."""
-    cmd = [sys.executable, "-m", module, *args]
-    if module == "servotune.cli":
-        cmd = [sys.executable, "-m", module, "rig", "serve", *args]
-    proc = subprocess.Popen([*cmd, "--port", "0", "--quiet"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        ready, _, _ = select.select([proc.stdout], [], [], STARTUP)
-        line = proc.stdout.readline() if ready else ""
-        if "listening on" not in line:
-            raise RuntimeError(f"server did not start: {line!r} {proc.stderr.read()}")
-        port = int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
-    except BaseException:
-        stop(proc)
-        raise
-    return proc, port
-
-
-def stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-    for f in (proc.stdout, proc.stderr):
-        if f:
-            f.close()
-    return proc.returncode
 
 
 @pytest.fixture
@@ -71,8 +36,8 @@ def server():
 def test_round_trip_and_plant_runs_on_its_own_clock(server):
     proc, port = server
     with RigClient("127.0.0.1", port, timeout=0.5) as c:
-        r1 = c.read()
-        assert r1.seq == 1 and not math.isnan(r1.sensor_volts)
+        r1 = c.read()  # (the handshake went first, with sequence 1)
+        assert r1.seq == 2 and not math.isnan(r1.sensor_volts)
         assert RIG_CALIBRATION.to_units(r1.sensor_volts) == pytest.approx(5.0, abs=0.05)
         assert r1.watchdog and r1.valve_volts == 5.0  # no command yet: safe centre
         time.sleep(0.3)
@@ -83,8 +48,8 @@ def test_round_trip_and_plant_runs_on_its_own_clock(server):
         assert 0.25 < wall < 1.0
         assert ticks == pytest.approx(1000 * wall, rel=0.2)
         r3 = c.exchange(5.2)
-        assert r3.seq == 3 and not r3.watchdog
-        assert c.stats.received == 3 and c.stats.lost == 0 and c.stats.rtt_max < 0.5
+        assert r3.seq == 4 and not r3.watchdog
+        assert c.stats.received == 4 and c.stats.lost == 0 and c.stats.rtt_max < 0.5
 
 
 def test_commands_move_the_piston_and_silent_client_trips_watchdog(server):
@@ -243,7 +208,7 @@ def test_server_in_process_and_argument_errors():
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     busy.bind(("127.0.0.1", 0))
     try:
-        with pytest.raises(ValueError, match="cannot bind"):
+        with pytest.raises(ValueError, match="port: [0-9]+ is in use on 127.0.0.1"):
             RigServer(port=busy.getsockname()[1]).bind()
     finally:
         busy.close()
@@ -256,7 +221,7 @@ def test_server_in_process_and_argument_errors():
             parse_udp_url(bad)
     assert parse_udp_url("udp://[::1]:6000") == ("::1", 6000)
     assert parse_udp_url("udp://h:6000?mode=request") == ("h", 6000)
-    with pytest.raises(ValueError, match=r"url: expected udp://HOST:PORT\?mode=push"):
+    with pytest.raises(ValueError, match=r"url: expected udp://HOST:PORT\[\?mode=push"):
         parse_udp_url("udp://h:6000?mode=fast")
     assert UDPRig("udp://h:6000?mode=request").mode == "request"
     assert UDPRig("udp://h:6000", mode="request").mode == "request"
@@ -283,50 +248,31 @@ def test_cli_serve_bad_numbers_one_line_exit_2(capsys, argv, needle):
 # ------------------------------------------------------------------ push mode
 
 
-def _recv_all(sock: socket.socket, wait: float) -> list[tuple]:
-    """Every STATE/SAMPLE datagram arriving within ``wait`` s, unpacked."""
-    from servotune.hil.rig.protocol import STATE_FMT
-
-    out, t_end = [], time.perf_counter() + wait
-    while (left := t_end - time.perf_counter()) > 0:
-        ready, _, _ = select.select([sock], [], [], left)
-        if ready:
-            out.append(STATE_FMT.unpack(sock.recv(2048)))
-    return out
-
-
-def _raw_subscriber(port: int, seq: int) -> socket.socket:
-    """A bare UDP socket that has sent SUBSCRIBE (sequence ``seq``) to the server."""
-    from servotune.hil.rig.protocol import SUBSCRIBE
-
-    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    raw.connect(("127.0.0.1", port))
-    raw.send(HEADER.pack(MAGIC, VERSION, SUBSCRIBE, seq))
-    return raw
-
-
 def test_push_stream_quiet_commands_and_unsubscribe(server):
     from servotune.hil.rig.protocol import SAMPLE, STATE, UNSUBSCRIBE
 
     _, port = server
-    raw = _raw_subscriber(port, 7)
+    raw = RawSession(port)
     try:
-        got = _recv_all(raw, 0.3)
-        assert got[0][2] == STATE and got[0][3] == 7  # the answer echoes the sequence
-        samples = [m for m in got[1:] if m[2] == SAMPLE]
-        assert len(samples) == len(got) - 1 and len(samples) > 100  # ~1 per ms
-        idx = [m[4] for m in samples]
+        raw.send(SUBSCRIBE, bytes(1024))  # padded: push credit for ~50 samples
+        got = [unpack_state(m) for m in recv_all(raw.sock, 0.3)]
+        assert got[0][0] == STATE and got[0][1] == raw.seq  # the answer echoes the sequence
+        samples = [m for m in got[1:] if m[0] == SAMPLE]
+        # ~1 per ms while the subscriber has push credit (4 x the bytes it sent)
+        assert len(samples) == len(got) - 1 and len(samples) > 30
+        idx = [m[2] for m in samples]
         assert np.all(np.diff(idx) > 0)  # one per tick, in order
-        assert all(m[3] == 0 for m in samples)
+        assert all(m[1] == 0 for m in samples)
         # a subscriber's CMD is not answered: the stream carries its effect
-        raw.send(CMD_FMT.pack(MAGIC, VERSION, CMD, 8, 6.5))
-        got = _recv_all(raw, 0.02)  # well inside the 50 ms watchdog
-        assert got and all(m[2] == SAMPLE for m in got)
-        assert got[-1][7] == pytest.approx(6.5, abs=1e-3)  # applied valve volts
-        raw.send(HEADER.pack(MAGIC, VERSION, UNSUBSCRIBE, 9))
-        got = _recv_all(raw, 0.05)
-        assert [m[3] for m in got if m[2] == STATE] == [9]
-        assert not _recv_all(raw, 0.1)  # the stream has stopped
+        for _ in range(5):
+            raw.cmd(6.5)
+        got = [unpack_state(m) for m in recv_all(raw.sock, 0.02)]  # inside the watchdog
+        assert got and all(m[0] == SAMPLE for m in got)
+        assert got[-1][5] == pytest.approx(6.5, abs=1e-3)  # applied valve volts
+        raw.send(UNSUBSCRIBE)
+        got = [unpack_state(m) for m in recv_all(raw.sock, 0.05)]
+        assert [m[1] for m in got if m[0] == STATE] == [raw.seq]
+        assert not recv_all(raw.sock, 0.1)  # the stream has stopped
     finally:
         raw.close()
 
@@ -335,6 +281,7 @@ def test_silent_subscriber_lapses_and_server_limits_subscribers(server):
     from servotune.hil.rig.protocol import (
         FLAG_REFUSED,
         MAX_SUBSCRIBERS,
+        ROLE_OBSERVE,
         SUBSCRIPTION_TIMEOUT,
         SubscriptionRefused,
     )
@@ -343,54 +290,34 @@ def test_silent_subscriber_lapses_and_server_limits_subscribers(server):
     socks = []
     try:
         for _ in range(MAX_SUBSCRIBERS):
-            socks.append(_raw_subscriber(port, 1))
-            assert not _recv_all(socks[-1], 0.02)[0][8] & FLAG_REFUSED
-        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+            socks.append(RawSession(port, ROLE_OBSERVE))
+            socks[-1].send(SUBSCRIBE, bytes(1024))
+            assert not unpack_state(recv_all(socks[-1].sock, 0.02)[0])[6] & FLAG_REFUSED
+        with RigClient("127.0.0.1", port, timeout=0.5, role="observe") as c:
             with pytest.raises(SubscriptionRefused, match="refused the subscription"):
                 c.subscribe()
             assert not c.subscribed
-        with pytest.raises(SubscriptionRefused, match=f"{MAX_SUBSCRIBERS} subscribers"):
-            UDPRig("127.0.0.1", port).open()
+        with pytest.raises(SubscriptionRefused, match=f"{MAX_SUBSCRIBERS} read-only"):
+            UDPRig("127.0.0.1", port, role="observe").open()
         # the raw subscribers say nothing more: after SUBSCRIPTION_TIMEOUT the pushes stop
         time.sleep(SUBSCRIPTION_TIMEOUT + 0.3)
         for s in socks:
-            while select.select([s], [], [], 0)[0]:
-                s.recv(2048)
+            while select.select([s.sock], [], [], 0)[0]:
+                s.sock.recv(2048)
         time.sleep(0.05)
-        assert not any(select.select([s], [], [], 0)[0] for s in socks)
-        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+        assert not any(select.select([s.sock], [], [], 0)[0] for s in socks)
+        with RigClient("127.0.0.1", port, timeout=0.5, role="observe") as c:
             assert c.subscribe().flags & FLAG_REFUSED == 0  # room again
     finally:
         for s in socks:
             s.close()
 
 
-class _FakeServer:
-    """A bare UDP socket standing in for the rig server: the test writes its datagrams."""
-
-    def __init__(self):
-        from servotune.hil.rig.protocol import STATE_FMT
-
-        self.fmt = STATE_FMT
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.peer = None
-
-    def recv(self):
-        data, self.peer = self.sock.recvfrom(2048)
-        return HEADER.unpack_from(data)
-
-    def send(self, kind, seq, sample, volts=1.0):
-        self.sock.sendto(self.fmt.pack(MAGIC, VERSION, kind, seq, sample, 0.001 * sample,
-                                       volts, 5.0, 0, 0), self.peer)
-
-
 def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
     from servotune.hil.rig.client import RENEW_AFTER
     from servotune.hil.rig.protocol import SAMPLE, STATE, SUBSCRIBE
 
-    fake = _FakeServer()
+    fake = FakeServer()
     c = RigClient("127.0.0.1", fake.port, timeout=1.0)
     try:
         with pytest.raises(RuntimeError, match="subscribe"):
@@ -414,7 +341,7 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
             fake.send(SAMPLE, 0, k, 0.1 * k)
         fake.send(SAMPLE, 0, 14, 9.0)  # late, older than 15
         fake.sock.sendto(b"junk", fake.peer)
-        time.sleep(0.05)
+        time.sleep(0.02)
         r = c.latest()
         assert r.sample == 15 and r.sensor_volts == pytest.approx(1.5)
         st = c.stats
@@ -428,7 +355,7 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
         assert c.latest() is None
         assert fake.recv()[2] == SUBSCRIBE
         c.close()  # ends the push
-        assert fake.recv()[2] == 7  # UNSUBSCRIBE
+        assert fake.recv()[2] == 11  # BYE: the session ends, and its push
     finally:
         fake.sock.close()
 
@@ -436,7 +363,7 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
 def test_push_backend_holds_then_raises_when_samples_stop():
     from servotune.hil.rig.protocol import SAMPLE, STATE
 
-    fake = _FakeServer()
+    fake = FakeServer()
     io = UDPRig("127.0.0.1", fake.port, link_timeout=0.02)
     import threading
 
@@ -491,10 +418,11 @@ def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(serv
     from servotune.hil.rig.protocol import FLAG_WATCHDOG
 
     _, port = server
-    raw = _raw_subscriber(port, 1)
+    raw = RawSession(port)
     try:
-        raw.send(CMD_FMT.pack(MAGIC, VERSION, CMD, 2, 6.5))
-        with RigClient("127.0.0.1", port, timeout=0.5) as c:
+        raw.send(SUBSCRIBE, bytes(1024))
+        raw.cmd(6.5)
+        with RigClient("127.0.0.1", port, timeout=0.5, role="observe") as c:
             c.read()  # the first may wait for the tick; from then on the server answers now
             rtt = []
             for _ in range(60):
@@ -504,9 +432,11 @@ def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(serv
                 time.sleep(0.0013)
             # answered at the tick, the round trip would be uniform on 0-1 ms (median 0.5)
             assert np.median(rtt) < 0.35e-3, np.median(rtt)
-        # the subscriber fell silent after its one CMD: the watchdog puts the valve safe
-        got = _recv_all(raw, 0.15)
-        assert got[-1][8] & FLAG_WATCHDOG and got[-1][7] == 5.0
+            # the subscriber fell silent after its one CMD: the watchdog puts the valve
+            # safe (its pushes stopped earlier: no credit without datagrams from it)
+            time.sleep(0.15)
+            r = c.read()
+            assert r.flags & FLAG_WATCHDOG and r.valve_volts == 5.0
     finally:
         raw.close()
 
@@ -516,7 +446,7 @@ def test_samples_left_behind_by_a_long_pause_are_not_taken_as_current(server):
 
     _, port = server
     with RigClient("127.0.0.1", port, timeout=0.5) as c, \
-            RigClient("127.0.0.1", port, timeout=0.5) as probe:
+            RigClient("127.0.0.1", port, timeout=0.5, role="observe") as probe:
         c.subscribe()
         c.command(5.0)  # (keeps the subscription alive: any datagram does)
         time.sleep(0.8)  # the socket buffer fills up; the kernel drops the newer samples
@@ -556,12 +486,11 @@ def test_client_resubscribes_when_its_commands_get_answered_and_reports_refusal(
     from servotune.hil.rig.protocol import (
         FLAG_REFUSED,
         STATE,
-        STATE_FMT,
         SUBSCRIBE,
         SubscriptionRefused,
     )
 
-    fake = _FakeServer()
+    fake = FakeServer()
     c = RigClient("127.0.0.1", fake.port, timeout=1.0)
     try:
         th = _answering(fake, lambda kind, seq: fake.send(STATE, seq, 5), 1)
@@ -574,35 +503,11 @@ def test_client_resubscribes_when_its_commands_get_answered_and_reports_refusal(
         assert c.latest() is None
         _, _, kind, sub_seq = fake.recv()
         assert kind == SUBSCRIBE  # asked again at once
-        fake.sock.sendto(STATE_FMT.pack(MAGIC, VERSION, STATE, sub_seq, 7, 0.007, 1.0, 5.0,
-                                        FLAG_REFUSED, 0), fake.peer)  # ... and refused
+        fake.send(STATE, sub_seq, 7, flags=FLAG_REFUSED)  # ... and refused
         time.sleep(0.02)
         assert c.latest() is None  # the refusal is read with this drain
         with pytest.raises(SubscriptionRefused, match="refused to renew"):
             c.latest()
     finally:
         c.close()
-        fake.sock.close()
-
-
-def test_push_mode_falls_back_to_requests_on_a_server_without_push():
-    from servotune.hil.rig.protocol import STATE, SUBSCRIBE
-
-    fake = _FakeServer()
-
-    def old_server(kind, seq):  # answers READ, drops SUBSCRIBE (malformed to it)
-        if kind != SUBSCRIBE:
-            fake.send(STATE, seq, 3, 2.0)
-
-    th = _answering(fake, old_server, 3)
-    io = UDPRig("127.0.0.1", fake.port, link_timeout=0.05)
-    io.OPEN_TIMEOUT = 0.1
-    try:
-        with pytest.warns(RuntimeWarning, match="did not answer SUBSCRIBE"):
-            io.open()
-        assert io.mode == "request" and io.read_volts() == 2.0
-        assert io.stats.mode == "request"
-    finally:
-        io.close()
-        th.join(1)
         fake.sock.close()

@@ -313,11 +313,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from servotune.hil.rig.server import serve
+    from servotune.hil.rig.server import serve_args
 
-    serve(host=args.host, port=args.port, params=args.params, seed=args.seed, rate=args.rate,
-          watchdog=args.watchdog, duration=args.duration, quiet=args.quiet,
-          realtime=args.realtime, cpu=args.cpu)
+    serve_args(args)
     return 0
 
 

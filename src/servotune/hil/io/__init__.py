@@ -11,7 +11,8 @@ spec                            backend
 ``udp://HOST:PORT``             :class:`~servotune.hil.io.udp.UDPRig`, a ``servotune rig
                                 serve`` process; samples pushed by the server each tick,
                                 or ``udp://HOST:PORT?mode=request`` for one READ round
-                                trip per tick
+                                trip per tick; ``&key-file=PATH`` for a server started
+                                with ``--key-file``
 ``nidaqmx:AI,AO``               :class:`~servotune.hil.io.nidaqmx.NIDAQmxBackend`, e.g.
                                 ``nidaqmx:Dev1/ai0,Dev1/ao0``
 ==============================  =============================================================
@@ -44,15 +45,13 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
             port = None
         if not parts.hostname or port is None or parts.path not in ("", "/"):
             raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (bad host or port)")
-        from servotune.hil.io.udp import udp_url_mode
+        from servotune.hil.io.udp import udp_url_options
 
         args: dict[str, Any] = {"host": parts.hostname, "port": port}
         try:
-            mode = udp_url_mode(spec)
+            args.update(udp_url_options(spec))
         except ValueError as e:
             raise ValueError(f"rig: {str(e).removeprefix('url: ')}") from None
-        if mode is not None:
-            args["mode"] = mode
         return "udp", args
     if spec.startswith("nidaqmx:"):
         chans = [c.strip() for c in spec[len("nidaqmx:"):].split(",")]

@@ -13,31 +13,46 @@ Two modes (``mode=``, or ``udp://host:port?mode=request`` in a rig spec):
 
 Either way a read that finds nothing new is bridged with the previous sample and
 counted (``held``); only when reads have found nothing new for ``link_timeout``,
-measured from the first such read, does ``read()`` raise :class:`LinkLost`, which the
-HIL runner treats like a broken DAQ cable: safe state and stop.
+measured from the first such read, does ``read()`` raise :class:`LinkLost` (counted as
+``late``). The HIL runner then holds the last command and, once the link has been silent
+for the safety configuration's ``link_timeout``, treats it like a broken DAQ cable: safe
+state and stop.
+
+The client performs the protocol's handshake on ``open()`` and asks for control (the
+owner lease). A server started with ``--key-file`` needs the same key:
+``udp://HOST:PORT?key-file=PATH`` or ``key_file=`` (docs/reference/rig-protocol.md).
 """
 
 from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import dataclass
-from urllib.parse import urlsplit
+from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
 
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import Calibration, LinkLost
-from servotune.hil.rig.protocol import ServerNotRunning, SubscriptionRefused
+from servotune.hil.rig.protocol import (
+    AuthFailed,
+    NotOwner,
+    RigBusy,
+    ServerNotRunning,
+    SubscriptionRefused,
+    load_key,
+)
 
-__all__ = ["UDPRig", "UDPRigStats", "parse_udp_url", "udp_url_mode", "MODES"]
+__all__ = ["UDPRig", "UDPRigStats", "parse_udp_url", "udp_url_mode", "udp_url_options",
+           "MODES"]
+
+_URL_HELP = "udp://HOST:PORT[?mode=push|request][&key-file=PATH]"
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
-    """``"udp://host:port[?mode=...]"`` -> ``(host, port)``; IPv6 hosts in brackets.
+    """``"udp://host:port[?mode=...&key-file=...]"`` -> ``(host, port)``; IPv6 in brackets.
 
-    The mode query, if any, is checked here and read with :func:`udp_url_mode`.
+    The query, if any, is checked here and read with :func:`udp_url_options`.
     """
     if not isinstance(url, str):
         raise TypeError(f"url: expected a string like udp://127.0.0.1:5555, got {url!r}")
@@ -49,20 +64,33 @@ def parse_udp_url(url: str) -> tuple[str, int]:
     if parts.scheme != "udp" or not parts.hostname or port is None:
         raise ValueError(f"url: expected udp://HOST:PORT (e.g. udp://127.0.0.1:5555), "
                          f"got {url!r}")
-    udp_url_mode(url)
+    udp_url_options(url)
     return parts.hostname, port
 
 
-def udp_url_mode(url: str) -> str | None:
-    """The ``mode`` of ``udp://HOST:PORT?mode=push|request``, None without a query."""
+def udp_url_options(url: str) -> dict[str, str]:
+    """The query of ``udp://HOST:PORT?mode=push|request&key-file=PATH`` as keywords of
+    :class:`UDPRig` (``mode``, ``key_file``); ValueError naming ``url`` otherwise."""
     query = urlsplit(url).query
     if not query:
-        return None
-    mode = query.removeprefix("mode=")
-    if not query.startswith("mode=") or mode not in MODES:
-        raise ValueError(f"url: expected udp://HOST:PORT?mode=push or ?mode=request, "
-                         f"got {url!r}")
-    return mode
+        return {}
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=True)
+    except ValueError:
+        pairs = [("", "")]
+    out: dict[str, str] = {}
+    for name, value in pairs:
+        key = {"mode": "mode", "key-file": "key_file"}.get(name)
+        if key is None or key in out or not value or \
+                (key == "mode" and value not in MODES):
+            raise ValueError(f"url: expected {_URL_HELP}, got {url!r}")
+        out[key] = value
+    return out
+
+
+def udp_url_mode(url: str) -> str | None:
+    """The ``mode`` of ``udp://HOST:PORT?mode=push|request``, None without one."""
+    return udp_url_options(url).get("mode")
 
 
 MODES = ("push", "request")
@@ -74,8 +102,12 @@ class UDPRigStats:
 
     ``answered`` counts received samples (pushed ones and answers); ``lost`` the ones
     that never came (unanswered requests, gaps in the pushed sample indices); ``held``
-    the reads that found nothing new and repeated the previous sample; ``superseded``
-    pushed samples replaced by a newer one before a read took them.
+    the reads that found nothing new and repeated the previous sample; ``late`` the reads
+    that found nothing new for ``link_timeout`` and raised :class:`LinkLost` (the HIL
+    runner held the command for those periods); ``longest_gap`` the longest time (s)
+    between two new samples seen by reads; ``superseded`` pushed samples replaced by a
+    newer one before a read took them. ``server_late_max`` (s) and ``server_overruns``
+    are the server's own tick lateness as it reported it: a slow server, not a lost link.
     """
 
     sent: int
@@ -89,12 +121,20 @@ class UDPRigStats:
     last_sample: int
     mode: str = "push"
     superseded: int = 0
+    late: int = 0
+    longest_gap: float = 0.0
+    server_late_max: float = 0.0
+    server_overruns: int = 0
+    authenticated: bool = False
 
     def summary(self) -> str:
         n = self.answered + self.lost
         rate = self.lost / n if n else 0.0
-        text = (f"udp link ({self.mode}): {self.answered} received, {self.lost} lost "
-                f"({100 * rate:.3f} %), {self.held} samples held")
+        text = (f"udp link ({self.mode}{', authenticated' if self.authenticated else ''}): "
+                f"{self.answered} received, {self.lost} lost ({100 * rate:.3f} %), "
+                f"{self.held} samples held, {self.late} periods late, longest gap "
+                f"{1e3 * self.longest_gap:.1f} ms, server tick late max "
+                f"{1e3 * self.server_late_max:.1f} ms ({self.server_overruns} overruns)")
         if self.mode == "push":
             return f"{text}, {self.superseded} superseded"
         return (f"{text}, rtt mean {1e6 * self.rtt_mean:.0f} us, "
@@ -107,8 +147,8 @@ class UDPRig:
     Parameters
     ----------
     host : str
-        Server host, or a ``udp://host:port[?mode=push|request]`` URL (then ``port`` is
-        ignored, and a mode in the URL wins over ``mode``).
+        Server host, or a ``udp://host:port[?mode=push|request][&key-file=PATH]`` URL
+        (then ``port`` is ignored, and options in the URL win over the keywords).
     port : int
         Server UDP port.
     calibration : Calibration, optional
@@ -126,20 +166,36 @@ class UDPRig:
         Valve command of the safe state (5 V, closed centre).
     u_min, u_max : float
         Commands are clipped to this range (the valve's 0-10 V).
+    key_file : path, optional
+        Pre-shared key of a server started with ``--key-file``.
+    key : bytes, optional
+        The key itself (instead of ``key_file``).
+    role : {"control", "observe"}
+        Ask for the owner lease (default) or only read.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 5555, *,
                  calibration: Calibration | None = None, mode: str = "push",
                  reply_timeout: float = 0.002, link_timeout: float = 0.05,
-                 safe_volts: float = 5.0, u_min: float = 0.0, u_max: float = 10.0) -> None:
+                 safe_volts: float = 5.0, u_min: float = 0.0, u_max: float = 10.0,
+                 key_file: str | None = None, key: bytes | None = None,
+                 role: str = "control") -> None:
         if host.startswith("udp://"):
-            mode = udp_url_mode(host) or mode
+            opts = udp_url_options(host)
+            mode = opts.get("mode", mode)
+            key_file = opts.get("key_file", key_file)
             host, port = parse_udp_url(host)
         if mode not in MODES:
             raise ValueError(f"mode: expected 'push' or 'request', got {mode!r}")
+        if role not in ("control", "observe"):
+            raise ValueError(f"role: expected 'control' or 'observe', got {role!r}")
         self.mode = mode
+        self.role = role
         self.host = host
         self.port = int(port)
+        if key is None and key_file is not None:
+            key = load_key(key_file)
+        self._key = key
         if calibration is None:
             from servotune.models.pneumatic import RIG_CALIBRATION
 
@@ -156,9 +212,13 @@ class UDPRig:
         self.u_min, self.u_max = float(u_min), float(u_max)
         self._client = None
         self._t_miss: float | None = None
+        self._t_fresh: float | None = None  # when a read last found a new sample
+        self._longest_gap = 0.0
         self._y_volts = math.nan
         self._held = 0
+        self._late = 0
         self._link_stats = None
+        self._authenticated = False
         self.last_reply = None
 
     #: the connection check of :meth:`open` waits at least this long (s): it is not a
@@ -166,50 +226,37 @@ class UDPRig:
     OPEN_TIMEOUT = 0.5
 
     def open(self) -> None:
-        """Connect and check that the server answers (within ``max(link_timeout, 0.5 s)``)."""
+        """Handshake, subscribe (push mode) and check that the server answers (within
+        ``max(link_timeout, 0.5 s)``).
+
+        Raises :class:`LinkLost` (no server), :class:`RigBusy` (another client controls the
+        rig), :class:`AuthFailed` (keys differ) or :class:`SubscriptionRefused`.
+        """
         from servotune.hil.rig.client import RigClient
 
         if self._client is not None:
             return
-        self._client = RigClient(self.host, self.port, timeout=self.reply_timeout)
-        self._link_stats = self._client.stats
+        client = RigClient(self.host, self.port, timeout=self.reply_timeout, key=self._key,
+                           role=self.role)
+        self._link_stats = client.stats
         timeout = max(self.link_timeout, self.OPEN_TIMEOUT)
         try:
+            client.hello(timeout=timeout)
             if self.mode == "push":
-                try:
-                    reply = self._client.subscribe(timeout=timeout)
-                except (SubscriptionRefused, ServerNotRunning):
-                    raise
-                except LinkLost:  # no answer: perhaps a server without push
-                    reply = self._fall_back_to_request(timeout)
+                reply = client.subscribe(timeout=timeout)
             else:
-                reply = self._client.read(timeout=timeout)
-        except SubscriptionRefused:
-            self._client.close()
-            self._client = None
+                reply = client.read(timeout=timeout)
+        except (SubscriptionRefused, RigBusy, AuthFailed, ServerNotRunning):
+            client.close()
             raise
         except LinkLost as e:
-            self._client.close()
-            self._client = None
-            raise LinkLost(f"{e}; is `servotune rig serve --port {self.port}` running?") \
-                from None
+            client.close()
+            raise LinkLost(f"{e}; is `servotune rig serve --port {self.port}` (protocol "
+                           "version 2) running?") from None
+        self._client = client
+        self._authenticated = client.authenticated
         self._accept(reply)
-
-    def _fall_back_to_request(self, timeout: float):
-        """A server that answers READ but not SUBSCRIBE predates push mode: use requests.
-
-        Raises LinkLost (from the READ) when the server does not answer at all.
-        """
-        from servotune.hil.rig.protocol import UNSUBSCRIBE
-
-        # if only the answer was lost, the server does push: stop it before going on
-        self._client._send_unanswered(UNSUBSCRIBE)
-        reply = self._client.read(timeout=timeout)
-        warnings.warn(f"rig server {self.host}:{self.port} answers READ but did not answer "
-                      "SUBSCRIBE (an older servotune rig server?): using request mode, one "
-                      "READ round trip per tick", RuntimeWarning, stacklevel=3)
-        self.mode = "request"
-        return reply
+        self._t_fresh = None  # the gap figures start with the first read
 
     def _accept(self, reply) -> None:
         self.last_reply = reply
@@ -237,20 +284,31 @@ class UDPRig:
         t_req = time.perf_counter()
         try:
             reply = client.latest() if self.mode == "push" else client.read()
-        except SubscriptionRefused:
+        except (SubscriptionRefused, NotOwner, AuthFailed):
             raise  # permanent: nothing to bridge
         except LinkLost as e:
             return self._hold(t_req, e)
         if reply is None:  # push: nothing new since the last read
             return self._hold(t_req, None)
         self._accept(reply)
+        if self._t_fresh is not None:
+            gap = t_req - self._t_fresh
+            if gap > self._longest_gap:
+                self._longest_gap = gap
+        self._t_fresh = t_req
         return self._y_volts
 
     def _hold(self, t_req: float, error: LinkLost | None) -> float:
         """Repeat the previous sample, or raise LinkLost after ``link_timeout``."""
         if self._t_miss is None:
             self._t_miss = t_req
+        if self._t_fresh is None:
+            self._t_fresh = t_req
+        gap = time.perf_counter() - self._t_fresh
+        if gap > self._longest_gap:
+            self._longest_gap = gap
         if time.perf_counter() - self._t_miss > self.link_timeout:
+            self._late += 1
             ms = f"{1e3 * self.link_timeout:g} ms"
             if self.mode == "request":
                 raise LinkLost(f"{error}; no answer for {ms}")
@@ -286,9 +344,13 @@ class UDPRig:
             pass
 
     def close(self) -> None:
+        """Safe state, end the session (the owner lease is released) and close."""
         if self._client is not None:
             self.safe_state()
-            self._client.close()
+            try:
+                self._client.close()
+            except Exception:  # noqa: BLE001 - closing must not hide the run's outcome
+                pass
             self._client = None
 
     @property
@@ -300,7 +362,8 @@ class UDPRig:
         return UDPRigStats(s.sent, s.received, s.lost, self._held, s.acks, s.stale,
                            s.rtt_mean, s.rtt_max,
                            self.last_reply.sample if self.last_reply else -1,
-                           self.mode, s.superseded)
+                           self.mode, s.superseded, self._late, self._longest_gap,
+                           s.server_late_max, s.server_overruns, self._authenticated)
 
     def __enter__(self) -> UDPRig:
         self.open()

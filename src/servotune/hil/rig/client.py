@@ -1,45 +1,79 @@
 """The client side of the UDP rig protocol (used by :class:`servotune.hil.io.udp.UDPRig`).
 
 The protocol is specified in docs/reference/rig-protocol.md; its layouts and constants are
-in :mod:`servotune.hil.rig.protocol`.
+in :mod:`servotune.hil.rig.protocol`. The client speaks version 2: a handshake (HELLO /
+WELCOME) opens a session, every datagram carries the session id and a counter, and with a
+pre-shared key a truncated HMAC-SHA256 tag that the client checks on every answer too.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import select
 import socket
 import time
 from dataclasses import dataclass
+from hmac import compare_digest
 
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import LinkLost
 from servotune.hil.rig.protocol import (
+    BYE,
     CMD,
-    CMD_FMT,
+    FLAG_NOT_OWNER,
+    FLAG_OVERRUN,
     FLAG_REFUSED,
     HEADER,
+    HELLO,
+    HELLO_PAD,
     MAGIC,
+    MAX_PAD,
     MAX_SUBSCRIBERS,
+    PUSH_CREDIT_MAX,
+    PUSH_FACTOR,
     READ,
+    REJECT,
+    REJECT_AUTH,
+    REJECT_NO_SESSION,
     RESET,
+    ROLE_CONTROL,
+    ROLE_OBSERVE,
     RX_BUF,
     SAMPLE,
     STATE,
-    STATE_FMT,
     SUBSCRIBE,
-    SUBSCRIPTION_TIMEOUT,
+    TAG_SIZE,
+    TRAILER,
     UNSUBSCRIBE,
-    VERSION,
+    V2_CMD,
+    V2_HELLO,
+    V2_REJECT,
+    V2_STATE,
+    V2_WELCOME,
+    VERSION_2,
+    WELCOME,
+    WELCOME_BUSY,
+    WELCOME_FULL,
+    AuthFailed,
+    NotOwner,
+    RigBusy,
     RigReply,
     ServerNotRunning,
     SubscriptionRefused,
+    session_key,
+    tag,
 )
 
 __all__ = ["RigClient", "LinkStats", "RENEW_AFTER", "MAX_SAMPLE_AGE", "RigReply",
-           "SubscriptionRefused", "ServerNotRunning"]
+           "SubscriptionRefused", "ServerNotRunning", "RigBusy", "NotOwner", "AuthFailed"]
 
-_RX_BUF = RX_BUF
+_NO_TAG = bytes(TAG_SIZE)
+_STATE_SIZE = HEADER.size + V2_STATE.size + TRAILER.size
+_WELCOME_SIZE = HEADER.size + V2_WELCOME.size + TRAILER.size
+_REJECT_SIZE = HEADER.size + V2_REJECT.size
+_STATE_AT = HEADER.size  # offset of the STATE payload
+_TRAILER_AT = HEADER.size + V2_STATE.size
 
 
 @dataclass
@@ -49,7 +83,10 @@ class LinkStats:
     ``received`` counts answered requests and pushed samples; ``lost`` counts requests
     that got no answer in time and, in push mode, samples missing from the sequence of
     sample indices (dropped on the way); ``superseded`` counts pushed samples that
-    arrived but were replaced by a newer one before anybody read them.
+    arrived but were replaced by a newer one before anybody read them. ``server_late_max``
+    is the largest lateness the server reported for the tick of a received sample and
+    ``server_overruns`` the samples flagged with a late server tick: a slow server, as
+    opposed to a lost link. ``auth_failed`` counts datagrams whose tag did not verify.
     """
 
     sent: int = 0
@@ -62,6 +99,9 @@ class LinkStats:
     rtt_sum: float = 0.0
     rtt_max: float = 0.0
     answers: int = 0
+    server_late_max: float = 0.0
+    server_overruns: int = 0
+    auth_failed: int = 0
 
     @property
     def rtt_mean(self) -> float:
@@ -78,24 +118,30 @@ class LinkStats:
         return (f"sent {self.sent}, received {self.received}, lost {self.lost} "
                 f"({100 * self.loss_rate:.3f} %), command acks {self.acks}, "
                 f"stale {self.stale}, superseded {self.superseded}, malformed {self.bad}, "
-                f"rtt mean {1e6 * self.rtt_mean:.0f} us max {1e6 * self.rtt_max:.0f} us")
+                f"rtt mean {1e6 * self.rtt_mean:.0f} us max {1e6 * self.rtt_max:.0f} us, "
+                f"server tick late max {1e3 * self.server_late_max:.2f} ms")
 
 
-#: a subscribed client renews its subscription when it has sent nothing for this long
-RENEW_AFTER = SUBSCRIPTION_TIMEOUT / 4
+#: a subscribed client renews its subscription (padded to MAX_PAD bytes: push credit)
+#: when it has sent nothing for this long; an owner commanding every tick never needs to
+RENEW_AFTER = 0.04
 #: a pushed sample older than this (s) on arrival was left behind in a full socket buffer
 #: (the kernel drops the newer ones) and is not taken as the rig's present state
 MAX_SAMPLE_AGE = 0.05
 #: allowed drift of the server's clock against the client's (s/s) in that age estimate
 _CLOCK_DRIFT = 1e-3
+#: a renewal (padded SUBSCRIBE) is sent when the push credit estimate falls below this
+_LOW_CREDIT = PUSH_CREDIT_MAX / 4
+_SUBSCRIBE_SIZE = HEADER.size + MAX_PAD + TRAILER.size
+_ROLES = {"control": ROLE_CONTROL, "observe": ROLE_OBSERVE}
 
 
 class RigClient:
-    """UDP client of a :class:`RigServer` (used by :class:`servotune.hil.io.udp.UDPRig`).
+    """UDP client of a :class:`~servotune.hil.rig.server.RigServer`.
 
-    Two ways to read (module doc): :meth:`read` / :meth:`exchange` ask and wait for the
-    answer; after :meth:`subscribe`, :meth:`latest` takes the newest sample the server
-    pushed, without waiting.
+    Two ways to read: :meth:`read` / :meth:`exchange` ask and wait for the answer; after
+    :meth:`subscribe`, :meth:`latest` takes the newest sample the server pushed, without
+    waiting. The first message performs the handshake (:meth:`hello`).
 
     Parameters
     ----------
@@ -103,13 +149,26 @@ class RigClient:
         Server address.
     timeout : float
         Seconds to wait for the answer of one request before raising :class:`LinkLost`.
+    key : bytes, optional
+        The pre-shared key of a server started with ``--key-file``
+        (:func:`~servotune.hil.rig.protocol.load_key`).
+    role : {"control", "observe"}
+        ``"control"`` asks for the right to command (the owner lease is taken by the first
+        CMD or RESET); ``"observe"`` reads and subscribes only.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 5555, *,
-                 timeout: float = 0.05) -> None:
+                 timeout: float = 0.05, key: bytes | None = None,
+                 role: str = "control") -> None:
+        if role not in _ROLES:
+            raise ValueError(f"role: expected 'control' or 'observe', got {role!r}")
+        if key is not None and (not isinstance(key, bytes) or not key):
+            raise TypeError("key: expected non-empty bytes (see protocol.load_key)")
         self.host = host
         self.port = int(port)
         self.timeout = check_positive_float("timeout", timeout)
+        self.role = role
+        self._psk = key
         self.stats = LinkStats()
         self._seq = 0
         # fire-and-forget messages whose STATE answer may still arrive: seq -> type
@@ -121,11 +180,22 @@ class RigClient:
         self._unread: RigReply | None = None  # newest push taken while awaiting a request
         self._t_sent = -math.inf
         self._t_nudged = -math.inf
-        self._refusal: str | None = None  # why the server stopped pushing to us, if it did
+        self._refusal: LinkLost | None = None  # raised by the next latest()/request
         self._conn_refused = False  # an ICMP refusal seen by a send
         # min over samples of (local arrival time - server time): the age reference
         self._offset = math.inf
         self._t_offset = 0.0
+        # the session (after hello())
+        self.session: int | None = None
+        self.granted: str | None = None
+        self.authenticated = False
+        self._skey: bytes | None = None
+        self._tx = 0
+        self._rx = 0
+        self._session_lost = False
+        # mirror of the server's push budget for us (bytes): a padded renewal before the
+        # server would have to skip pushes (protocol: PUSH_FACTOR)
+        self._credit = 0.0
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         # connect(): only the server's datagrams arrive, and a dead server's ICMP
@@ -134,11 +204,110 @@ class RigClient:
         self._sock.setblocking(False)
         self._rlist = [self._sock]  # select()'s argument, built once
 
+    @property
+    def _name(self) -> str:
+        return f"rig server {self.host}:{self.port}"
+
+    # ---- handshake -------------------------------------------------------------------
+
+    def hello(self, *, timeout: float | None = None) -> str:
+        """Open a session (HELLO / WELCOME); returns the granted role.
+
+        Raises :class:`RigBusy` when control was asked for and another client holds the
+        owner lease, :class:`AuthFailed` when the keys do not match (or only one side has
+        one), :class:`LinkLost` when the server does not answer.
+        """
+        timeout = self.timeout if timeout is None else timeout
+        seq = self._next_seq()
+        cnonce = os.urandom(16)
+        body = HEADER.pack(MAGIC, VERSION_2, HELLO, seq) + \
+            V2_HELLO.pack(_ROLES[self.role], cnonce) + bytes(HELLO_PAD)
+        t = _NO_TAG if self._psk is None else tag(self._psk, body, 0, 0)
+        self.session = None
+        self.subscribed = False
+        t0 = time.perf_counter()
+        self._send(body + TRAILER.pack(0, 0, t))
+        deadline = t0 + timeout
+        perf = time.perf_counter
+        while True:
+            remaining = deadline - perf()
+            if remaining <= 0:
+                self.stats.lost += 1
+                raise LinkLost(f"{self._name}: no answer to the handshake within "
+                               f"{1e3 * timeout:.1f} ms")
+            ready, _, _ = select.select(self._rlist, (), (), remaining)
+            if not ready:
+                continue
+            try:
+                data = self._sock.recv(RX_BUF)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except ConnectionRefusedError:
+                raise ServerNotRunning(f"{self._name}: connection refused (server not "
+                                       "running)") from None
+            if len(data) == _REJECT_SIZE and data[3] == REJECT and \
+                    HEADER.unpack_from(data)[3] == seq:
+                if V2_REJECT.unpack_from(data, HEADER.size)[0] == REJECT_AUTH:
+                    raise AuthFailed(f"{self._name} rejected the handshake: wrong key, or "
+                                     "the server needs one (udp://...?key-file=PATH)")
+                continue
+            if len(data) != _WELCOME_SIZE or data[:2] != MAGIC or data[2] != VERSION_2 or \
+                    data[3] != WELCOME or HEADER.unpack_from(data)[3] != seq:
+                continue  # a late answer of an earlier session, or garbage
+            return self._welcome(data, cnonce, perf() - t0)
+
+    def _welcome(self, data: bytes, cnonce: bytes, rtt: float) -> str:
+        result, role, _, _, _, auth, snonce = V2_WELCOME.unpack_from(data, HEADER.size)
+        end = HEADER.size + V2_WELCOME.size
+        sid, _, t = TRAILER.unpack_from(data, end)
+        if result == WELCOME_FULL:
+            raise LinkLost(f"{self._name} refused the handshake: it holds the most sessions "
+                           "it serves")
+        if auth and self._psk is None:
+            raise AuthFailed(f"{self._name} authenticates every datagram: give its key "
+                             "(udp://HOST:PORT?key-file=PATH)")
+        if not auth and self._psk is not None:
+            raise AuthFailed(f"{self._name} was started without a key (--key-file) but a "
+                             "key was given: refusing an unauthenticated link")
+        skey = None
+        if self._psk is not None:
+            skey = session_key(self._psk, cnonce, snonce, sid)
+            if not compare_digest(tag(skey, data[:end], sid, 0), t):
+                raise AuthFailed(f"{self._name}: the handshake answer does not verify "
+                                 "(wrong key?)")
+        if result == WELCOME_BUSY:
+            raise RigBusy(f"{self._name} is controlled by another client (one owner at a "
+                          "time); try again when its run has ended")
+        self.session = sid
+        self._skey = skey
+        self._tx = 0
+        self._rx = 0
+        self._session_lost = False
+        self.authenticated = skey is not None
+        self.granted = "control" if role == ROLE_CONTROL else "observe"
+        self.stats.received += 1
+        self.stats.answers += 1
+        self.stats.rtt_sum += rtt
+        self.stats.rtt_max = max(self.stats.rtt_max, rtt)
+        return self.granted
+
+    def _ensure_session(self) -> None:
+        if self.session is None or self._session_lost:
+            was_subscribed = self.subscribed
+            self.hello()
+            if was_subscribed:
+                self.subscribe()
+
+    # ---- sending ---------------------------------------------------------------------
+
     def _next_seq(self) -> int:
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         return self._seq
 
     def _send(self, data: bytes) -> None:
+        if self.subscribed or self._subscribing:
+            c = self._credit + PUSH_FACTOR * len(data)
+            self._credit = c if c < PUSH_CREDIT_MAX else PUSH_CREDIT_MAX
         try:
             self._sock.send(data)
         except ConnectionRefusedError:
@@ -148,15 +317,29 @@ class RigClient:
         self.stats.sent += 1
         self._t_sent = time.perf_counter()
 
+    def _message(self, kind: int, seq: int, payload: bytes = b"") -> bytes:
+        body = HEADER.pack(MAGIC, VERSION_2, kind, seq) + payload
+        self._tx += 1
+        sid = self.session or 0
+        t = _NO_TAG if self._skey is None else tag(self._skey, body, sid, self._tx)
+        return body + TRAILER.pack(sid, self._tx, t)
+
+    @staticmethod
+    def _payload(kind: int, volts: float) -> bytes:
+        if kind == CMD:
+            return V2_CMD.pack(float(volts))
+        if kind == SUBSCRIBE:
+            return bytes(MAX_PAD)  # push credit (protocol: PUSH_FACTOR)
+        return b""
+
     def _send_unanswered(self, kind: int, volts: float = 0.0) -> int:
+        if self.session is None:
+            self._ensure_session()
         seq = self._next_seq()
         if len(self._pending) > 1024:
             self._pending.clear()
         self._pending[seq] = kind
-        if kind == CMD:
-            self._send(CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts)))
-        else:
-            self._send(HEADER.pack(MAGIC, VERSION, kind, seq))
+        self._send(self._message(kind, seq, self._payload(kind, volts)))
         return seq
 
     def command(self, volts: float) -> int:
@@ -165,20 +348,32 @@ class RigClient:
 
     def request(self, kind: int, volts: float = 0.0, *, timeout: float | None = None
                 ) -> RigReply:
-        """Send CMD/READ/RESET/SUBSCRIBE and wait for the STATE with the same sequence."""
-        seq = self._next_seq()
-        if kind == CMD:
-            if self.subscribed:
-                raise RuntimeError("exchange: the server does not answer a subscriber's "
-                                   "commands; use command() and latest()")
-            msg = CMD_FMT.pack(MAGIC, VERSION, CMD, seq, float(volts))
-        elif kind in (READ, RESET, SUBSCRIBE):
-            msg = HEADER.pack(MAGIC, VERSION, kind, seq)
-        else:
+        """Send CMD/READ/RESET/SUBSCRIBE and wait for the STATE with the same sequence.
+
+        Raises :class:`NotOwner` when the server refused a CMD or RESET.
+        """
+        if kind == CMD and self.subscribed:
+            raise RuntimeError("exchange: the server does not answer a subscriber's "
+                               "commands; use command() and latest()")
+        if kind not in (CMD, READ, RESET, SUBSCRIBE):
             raise ValueError(f"kind: expected CMD, READ, RESET or SUBSCRIBE, got {kind!r}")
+        self._ensure_session()
+        if self._refusal is not None:
+            err, self._refusal = self._refusal, None
+            raise err
+        seq = self._next_seq()
         t0 = time.perf_counter()
-        self._send(msg)
-        return self._await(seq, t0, self.timeout if timeout is None else timeout)
+        self._send(self._message(kind, seq, self._payload(kind, volts)))
+        reply = self._await(seq, t0, self.timeout if timeout is None else timeout)
+        if kind in (CMD, RESET) and reply.flags & FLAG_NOT_OWNER:
+            raise NotOwner(self._not_owner_text())
+        return reply
+
+    def _not_owner_text(self) -> str:
+        if self.granted == "observe":
+            return f"{self._name}: this client observes only; it may not command the rig"
+        return (f"{self._name} refused the command: another client holds the owner lease "
+                "(one controlling client at a time)")
 
     def read(self, *, timeout: float | None = None) -> RigReply:
         """Latest sample (does not feed the server's watchdog)."""
@@ -205,10 +400,11 @@ class RigClient:
             self._subscribing = False
         if reply.flags & FLAG_REFUSED:
             raise SubscriptionRefused(
-                f"rig server {self.host}:{self.port} refused the subscription: it serves "
-                f"{MAX_SUBSCRIBERS} subscribers already")
+                f"{self._name} refused the subscription: it serves {MAX_SUBSCRIBERS} "
+                "read-only subscribers already")
         self.subscribed = True
         self._refusal = None
+        self._credit = PUSH_FACTOR * (_SUBSCRIBE_SIZE)
         # the stream starts after this answer: no gap to count before it, nothing older kept
         self._last_sample = reply.sample
         self._last_server_time = reply.server_time
@@ -231,35 +427,38 @@ class RigClient:
         older than :data:`MAX_SAMPLE_AGE` on arrival (left behind by a pause that filled
         the socket buffer) as ``stale``. Renews the subscription when nothing was sent for
         :data:`RENEW_AFTER` s, and at once when the server shows it no longer pushes to
-        this client (it answered a CMD). Raises :class:`LinkLost` when the server's port is
-        closed (ICMP port unreachable), :class:`SubscriptionRefused` when a renewal was
-        refused.
+        this client (it answered a CMD). Raises :class:`ServerNotRunning` when the
+        server's port is closed (ICMP port unreachable), :class:`SubscriptionRefused` when
+        a renewal was refused, :class:`NotOwner` when a command was refused.
         """
         if not self.subscribed:
             raise RuntimeError("latest: call subscribe() first")
         if self._refusal is not None:
-            raise SubscriptionRefused(self._refusal)
+            err, self._refusal = self._refusal, None
+            raise err
         if self._conn_refused:
             self._conn_refused = False
-            raise ServerNotRunning(f"rig server {self.host}:{self.port}: connection refused "
-                           "(server not running)")
+            raise ServerNotRunning(f"{self._name}: connection refused (server not running)")
+        if self._session_lost:
+            self._ensure_session()  # the server forgot us (restarted): a new session
         perf = time.perf_counter
-        if perf() - self._t_sent > RENEW_AFTER:
+        if perf() - self._t_sent > RENEW_AFTER or self._credit < _LOW_CREDIT:
             self._send_unanswered(SUBSCRIBE)
         newest, self._unread = self._unread, None
         recv = self._sock.recv
         take = self._take
         while True:
             try:
-                data = recv(_RX_BUF)
+                data = recv(RX_BUF)
             except (BlockingIOError, InterruptedError):
                 return newest
             except ConnectionRefusedError:
-                raise ServerNotRunning(f"rig server {self.host}:{self.port}: connection refused "
-                               "(server not running)") from None
+                raise ServerNotRunning(f"{self._name}: connection refused (server not "
+                                       "running)") from None
             reply = take(data, -1)
             if reply is None:
                 continue
+            self._credit -= _STATE_SIZE
             # age on arrival against the least (arrival - server time) seen, allowed to
             # creep by _CLOCK_DRIFT so a slowly drifting server clock is not "old"
             now = perf()
@@ -283,29 +482,59 @@ class RigClient:
             self._t_nudged = now
             self._send_unanswered(kind)
 
+    # ---- receiving -------------------------------------------------------------------
+
+    def _verify(self, data: bytes, end: int) -> bool:
+        """Our session, a counter above the last one, and (with a key) a valid tag."""
+        sid, ctr, t = TRAILER.unpack_from(data, end)
+        if sid != self.session:
+            self.stats.stale += 1  # an earlier session's datagram
+            return False
+        if self._skey is not None and not compare_digest(tag(self._skey, data[:end], sid,
+                                                             ctr), t):
+            self.stats.auth_failed += 1
+            return False
+        if ctr <= self._rx:
+            self.stats.stale += 1  # replayed or reordered
+            return False
+        self._rx = ctr
+        return True
+
     def _take(self, data: bytes, seq: int) -> RigReply | None:
         """Sort one datagram: the awaited answer ``seq`` or a new SAMPLE is returned,
         acks, stale answers, old samples and garbage are counted."""
         st = self.stats
-        if len(data) != STATE_FMT.size:
+        n = len(data)
+        if n == _REJECT_SIZE and data[:2] == MAGIC and data[2] == VERSION_2 and \
+                data[3] == REJECT:
+            reason = V2_REJECT.unpack_from(data, HEADER.size)[0]
+            if reason == REJECT_NO_SESSION:
+                self._session_lost = True  # the server forgot the session: hello again
+            elif reason == REJECT_AUTH:
+                self._refusal = AuthFailed(f"{self._name} rejected our datagrams (key)")
+            return None
+        if n != _STATE_SIZE or data[:2] != MAGIC or data[2] != VERSION_2:
             st.bad += 1
             return None
-        magic, ver, kind, rseq, *rest = STATE_FMT.unpack(data)
-        if magic != MAGIC or ver != VERSION:
-            st.bad += 1
+        kind = data[3]
+        if kind not in (SAMPLE, STATE) or not self._verify(data, _TRAILER_AT):
+            if kind not in (SAMPLE, STATE):
+                st.bad += 1
             return None
+        rseq = HEADER.unpack_from(data)[3]
+        sample, t_srv, yv, vv, flags, bad, late = V2_STATE.unpack_from(data, _STATE_AT)
+        late_s = late * 1e-6
         if kind == SAMPLE:
             if not (self.subscribed or self._subscribing):
                 # the server still pushes to us (an answer to SUBSCRIBE was lost and we went
                 # on without push): tell it to stop, at most every 10 ms; not a sample of ours
                 self._nudge(UNSUBSCRIBE)
                 return None
-            sample, server_time = rest[0], rest[1]
-            if server_time < self._last_server_time - 0.1:
+            if t_srv < self._last_server_time - 0.1:
                 # the server's clock went back: a restarted server, a new sample stream
                 self._last_sample = -1
                 self._offset = math.inf
-            self._last_server_time = server_time
+            self._last_server_time = t_srv
             if sample <= self._last_sample:
                 st.stale += 1  # reordered: older than one already taken
                 if sample < self._last_sample and st.lost > 0:
@@ -315,31 +544,40 @@ class RigClient:
                 st.lost += sample - self._last_sample - 1
             self._last_sample = sample
             st.received += 1
-            return RigReply(rseq, *rest)
-        if kind != STATE:
-            st.bad += 1
-            return None
+            self._server_timing(flags, late_s)
+            return RigReply(rseq, sample, t_srv, yv, vv, flags, bad, late_s)
         if rseq == seq:
-            return RigReply(rseq, *rest)
+            self._server_timing(flags, late_s)
+            return RigReply(rseq, sample, t_srv, yv, vv, flags, bad, late_s)
         sent = self._pending.pop(rseq, None)
         if sent is None:
             st.stale += 1  # a late answer to a request that already timed out
             return None
         st.acks += 1  # the answer to a fire-and-forget message
+        if sent == CMD and flags & FLAG_NOT_OWNER:
+            self._refusal = NotOwner(self._not_owner_text())
+            return None
         if self.subscribed:
             if sent == SUBSCRIBE:
-                if rest[4] & FLAG_REFUSED:
-                    self._refusal = (f"rig server {self.host}:{self.port} refused to renew "
-                                     f"the subscription: it serves {MAX_SUBSCRIBERS} "
-                                     "subscribers already")
+                if flags & FLAG_REFUSED:
+                    self._refusal = SubscriptionRefused(
+                        f"{self._name} refused to renew the subscription: it serves "
+                        f"{MAX_SUBSCRIBERS} read-only subscribers already")
                 else:  # pushes resume after this sample: no gap to count before it
-                    self._last_sample = max(self._last_sample, rest[0])
+                    self._last_sample = max(self._last_sample, sample)
             elif sent == CMD:
-                # a subscriber's CMDs are not answered: the server has lost the
-                # subscription (lapsed, restarted); ask again, at most every 10 ms
-                self._last_sample = max(self._last_sample, rest[0])
+                # a subscriber's accepted CMDs are not answered: the server has lost the
+                # subscription (lapsed); ask again, at most every 10 ms
+                self._last_sample = max(self._last_sample, sample)
                 self._nudge(SUBSCRIBE)
         return None
+
+    def _server_timing(self, flags: int, late: float) -> None:
+        st = self.stats
+        if late > st.server_late_max:
+            st.server_late_max = late
+        if flags & FLAG_OVERRUN:
+            st.server_overruns += 1
 
     def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
         deadline = t0 + timeout
@@ -351,23 +589,26 @@ class RigClient:
             remaining = deadline - perf()
             if remaining <= 0:
                 st.lost += 1
-                raise LinkLost(f"rig server {self.host}:{self.port}: no answer within "
-                               f"{1e3 * timeout:.1f} ms (request {seq})")
+                raise LinkLost(f"{self._name}: no answer within {1e3 * timeout:.1f} ms "
+                               f"(request {seq})")
             # select, not poll/epoll: their millisecond timeouts would round a 0.5 ms
             # reply timeout up to 1 ms
             ready, _, _ = select.select(rlist, (), (), remaining)
             if not ready:
                 continue
             try:
-                data = recv(_RX_BUF)
+                data = recv(RX_BUF)
             except (BlockingIOError, InterruptedError):
                 continue
             except ConnectionRefusedError:
                 st.lost += 1
-                raise ServerNotRunning(f"rig server {self.host}:{self.port}: connection refused "
-                               "(server not running)") from None
+                raise ServerNotRunning(f"{self._name}: connection refused (server not "
+                                       "running)") from None
             reply = self._take(data, seq)
             if reply is None:
+                if self._session_lost:
+                    st.lost += 1
+                    raise LinkLost(f"{self._name} no longer knows this session (restarted?)")
                 continue
             if reply.seq != seq or data[3] == SAMPLE:
                 if self._unread is not None:
@@ -389,10 +630,15 @@ class RigClient:
             return reply
 
     def close(self) -> None:
-        try:
-            self.unsubscribe()
-        except OSError:
-            pass
+        """End the session (BYE, twice: UDP) and close the socket."""
+        if self.session is not None and not self._session_lost:
+            try:
+                for _ in range(2):
+                    self._send(self._message(BYE, self._next_seq()))
+            except OSError:
+                pass
+        self.subscribed = False
+        self.session = None
         self._sock.close()
 
     def __enter__(self) -> RigClient:
