@@ -300,7 +300,8 @@ def test_output_is_clamped_to_valve_range():
 def test_every_fault_name_is_exercised_above():
     tested = {"link_lost", "overrun", "sensor_nan", "sensor_range", "soft_limit",
               "sensor_frozen", "controller", "interrupt", "terminate", "backend",
-              "log"}  # "log": tests/test_hil_engine.py (a full disk)
+              "saturation", "chatter",  # tests/test_hil_saturation.py
+              "log"}  # tests/test_hil_engine.py (a full disk)
     assert set(FAULT_NAMES) == tested
 
 

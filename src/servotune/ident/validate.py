@@ -202,8 +202,20 @@ class ValidationReport:
             self.residuals.summary(),
         ])
 
-    def plot(self) -> Figure:
-        """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map."""
+    def plot(self, y_unit: str = "") -> Figure:
+        """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map.
+
+        Parameters
+        ----------
+        y_unit : str, optional
+            Unit of the output ``y`` for the axis labels (e.g. ``"cm"``); none by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            Six panels: validation data, simulation error, Bode with margins, pole-zero
+            map, residual autocorrelation and input cross-correlation.
+        """
         import control as ct
         import matplotlib.pyplot as plt
 
@@ -212,13 +224,16 @@ class ValidationReport:
         ax[0, 0].plot(self.t, self.y_sim, "C0", lw=1, label=f"simulated ({self.fit_sim:.1f} %)")
         ax[0, 0].plot(self.t, self.y_pred, "C1--", lw=0.8,
                       label=f"1-step ({self.fit_pred:.1f} %)")
+        unit = f" ({y_unit})" if y_unit else ""
         ax[0, 0].set_title("validation data")
+        ax[0, 0].set_ylabel(f"output y{unit}")
         ax[0, 0].legend(fontsize=8)
         ax[1, 0].plot(self.t, self.y - self.y_sim, "C3", lw=0.8)
         ax[1, 0].set_title("simulation error")
+        ax[1, 0].set_ylabel(f"y - simulated{unit}")
         ax[1, 0].set_xlabel("t (s)")
         self.residuals.plot(axes=[ax[2, 0], ax[2, 1]])
-        dt = self.model.dt
+        dt = self.model.dt or float(self.t[1] - self.t[0])  # continuous: the data's rate
         w = np.logspace(np.log10(2 * np.pi * 0.01), np.log10(np.pi / dt), 400)
         mag, ph, w = ct.frequency_response(self.model, w)
         ax01 = ax[0, 1]
@@ -241,7 +256,11 @@ class ValidationReport:
         ax[1, 1].plot(self.zeros.real, self.zeros.imag, "o", mfc="none", label="zeros")
         ax[1, 1].set_aspect("equal")
         ax[1, 1].set_title("pole-zero map")
-        ax[1, 1].legend(fontsize=8)
+        ax[1, 1].set_xlabel("Re z")
+        ax[1, 1].set_ylabel("Im z")
+        # outside the axes: inside, the legend box hides zeros near the unit circle
+        ax[1, 1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                        borderaxespad=0.0)
         for a in ax.flat:
             a.grid(True, alpha=0.3)
         fig.tight_layout()
@@ -266,7 +285,12 @@ def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = No
     if u.size != y.size:
         raise ValueError(f"y: expected {u.size} samples like u, got {y.size}")
     sys = model.model_ if hasattr(model, "model_") else model
-    y_sim = simulate_ic(sys, u, y if initial == "estimate" else None)
+    # a continuous estimate (tfest) is simulated as the data saw it: ZOH-sampled, delayed
+    sim_sys = getattr(model, "sampled_model_", sys)
+    if sim_sys.dt in (None, 0):
+        raise ValueError("model: continuous (dt = 0); validate it through its estimator "
+                         "(which knows the sampling period) or sample it first (c2d)")
+    y_sim = simulate_ic(sim_sys, u, y if initial == "estimate" else None)
     is_arx = hasattr(model, "predict") and hasattr(model, "na")
     if is_arx:
         # the first samples have no complete regressor: taken as measured, not scored
@@ -278,7 +302,7 @@ def validate(model: Any, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | None = No
         y_pred = y_sim
         res = residual_test(y - y_sim, u, max_lag=max_lag)
     gm, pm, wg, wp = margins(sys)
-    dt = float(sys.dt) if sys.dt not in (None, True) else 1.0
+    dt = float(sim_sys.dt) if sim_sys.dt not in (None, True) else 1.0
     tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)
     return ValidationReport(fit_percent(y, y_sim), fit_percent(y, y_pred), mse(y, y_sim),
                             mse(y, y_pred), np.asarray(sys.poles()), np.asarray(sys.zeros()),
