@@ -331,7 +331,10 @@ def test_cascade_and_lti_controllers_run_unchanged_and_match_simulation():
                          PID(0.321653, 0.5442, 5.9563e-4, dt=DT, umin=-5, umax=5), nv=200.0)
     lti = LTIController.from_system(ct.tf([2.0, 4.0], [1.0, 0.0]), DT)
     for ctrl in (cascade, lti):
-        res = run(ctrl, VirtualRig(mode="lockstep", seed=2), r)
+        # the Table 5.6 cascade bangs its inner loop between the valve's rails at this
+        # step (chatter, hil.safety): off here, this test is about the arithmetic
+        res = run(ctrl, VirtualRig(mode="lockstep", seed=2), r,
+                  safety=SafetyConfig(max_reversals=0))
         sim = simulate(ctrl, DeviationPlant(PneumaticRig(seed=2), RIG_CALIBRATION), r,
                        umin=-5, umax=5)
         assert res.exit_reason == "completed", res.fault

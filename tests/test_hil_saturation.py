@@ -118,8 +118,14 @@ def _virtual_run(kp: float, profile: str, duration: float):
 
 def test_absurd_gain_on_the_virtual_rig_trips_chatter_quickly():
     res = _virtual_run(1e6, "step", 1.0)
+    # the loop engine calls check_command every tick: the run itself stops on chatter,
+    # through the safe state, exit 3
+    assert res.fault is not None and res.fault.name == "chatter" and res.fault.time < 0.5
+    assert res.exit_code == 3
+    # and the monitor replayed on the commands written (all before the fault) agrees that
+    # the fault came on the very next rail reversal
     f = first_fault(SafetyMonitor(SafetyConfig(), CAL, DT, 5.0), res.v)
-    assert f is not None and f.name == "chatter" and f.time < 0.5
+    assert f is None
 
 
 @pytest.mark.parametrize("profile", ["step", "multi-speed"])

@@ -831,6 +831,7 @@ class _Loop:
                   if callable(getattr(ob, "on_tick_end", None))]
         controller = eng.controller
         step = controller.step
+        check_command = monitor.check_command
         clock.start()
         while True:
             tick = clock.wait()
@@ -917,6 +918,10 @@ class _Loop:
                 vk = valve_command(safe, uk + dk, v_lo, v_hi)
                 if vk != safe + (uk + dk):
                     monitor.clamped += 1
+                fault = check_command(tk, vk)  # saturation / chatter of the limited command
+                if fault:
+                    self.fault = fault
+                    break
             t_w0 = perf_ns()
             io.write(vk)
             t_w1 = perf_ns()

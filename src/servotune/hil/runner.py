@@ -58,6 +58,7 @@ from servotune.hil.engine import (
 from servotune.hil.io.base import IOBackend, link_stats
 from servotune.hil.log import summary_path_for, table57_stats, write_summary
 from servotune.hil.safety import Fault, SafetyConfig
+from servotune.hil.verdict import run_warnings
 
 __all__ = ["RunResult", "run", "run_profile", "profile_reference", "PROFILE_OPTIONS",
            "Comparison", "compare", "disturbance_signal", "reference_signal",
@@ -181,9 +182,11 @@ class RunResult:
         s = self.stats()
         lat, work = s["lateness_us"], s["work_us"]
         ty, te = s["tracking"]["y"], s["tracking"]["abs_e"]
+        warns = self.info.get("warnings") or []
         lines = [
             f"HIL run: {self.exit_reason}"
-            + (f" ({self.fault})" if self.fault else ""),
+            + (f" ({self.fault})" if self.fault else "")
+            + (f", {len(warns)} warning{'s' if len(warns) > 1 else ''}" if warns else ""),
             f"  samples {self.samples} at {self.rate_hz:g} Hz ({s['duration_s']:.3f} s of "
             f"profile in {self.elapsed:.3f} s wall)",
             f"  lateness p50 {lat['p50']:.1f} us  p99 {lat['p99']:.1f} us  "
@@ -197,6 +200,7 @@ class RunResult:
             f"    |e|     {te['min']:10.5g} {te['max']:10.5g} {te['mean']:10.5g} "
             f"{te['std']:10.5g}",
         ]
+        lines.extend(f"  warning: {w}" for w in warns)
         if self.info.get("phase_shifts"):
             lines.append(f"  grid shifted by half a period {self.info['phase_shifts']} time(s) "
                          "off a periodic disturbance (servotune.hil.clock)")
@@ -504,8 +508,12 @@ def _result(end: RunEnd, engine: Engine, recorder: ArrayRecorder, log_obs: Any,
         run_info["link"] = link
     if end.phase_shifts:  # the Ticker moved its grid off a periodic disturbance (hil.clock)
         run_info["phase_shifts"] = end.phase_shifts
-    run_info.update(info or {})
     a = recorder.arrays()
+    run_info["warnings"] = run_warnings(
+        a["t"], a["r"], a["y"], a["v"], end.samples, end.missed, engine.safety.v_min,
+        engine.safety.v_max, period=engine.period, safe=engine.safe_volts,
+        rail_band=engine.safety.rail_band, unit=engine.caps.calibration.unit)
+    run_info.update(info or {})
     result = RunResult(t=a["t"], r=a["r"], y=a["y"], u=a["u"], v=a["v"], d=a["d"],
                        lateness=a["lateness"], work=a["work"], io_time=a["io_time"],
                        samples=end.samples, missed=end.missed, clamped=end.clamped,
