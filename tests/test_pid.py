@@ -181,9 +181,8 @@ def test_cascade_dict_roundtrip():
 
 
 def test_pid_file_without_gains_is_refused():
-    with pytest.raises(ValueError, match=r"pid: no gains, expected at least one of 'kp', "
-                                         r"'ki', 'kd' \(keys are lower case: got 'Ki', 'Kp'\)"):
+    with pytest.raises(ValueError, match=r"pid: unknown key 'Kp' \(did you mean 'kp'\?\)"):
         PID.from_dict({"type": "pid", "Kp": 1.0, "Ki": 2.0, "dt": 0.001})
-    with pytest.raises(ValueError, match="pid: no gains"):
+    with pytest.raises(ValueError, match="pid: missing key 'kp'"):
         controller_from_dict({"type": "pid", "dt": 0.001})
     assert PID.from_dict({"type": "pid", "kp": 2.0, "dt": 0.001}).kp == 2.0

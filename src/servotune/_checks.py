@@ -28,7 +28,12 @@ def check_positive_int(name: str, value: Any, *, minimum: int = 1) -> int:
 
 
 def check_finite_float(name: str, value: Any) -> float:
-    """Return ``value`` as a finite float or raise ValueError naming ``name``."""
+    """Return ``value`` as a finite float or raise ValueError naming ``name``.
+
+    Booleans are refused: ``"ki": true`` in a JSON file is a mistake, not 1.0.
+    """
+    if isinstance(value, bool | np.bool_):
+        raise ValueError(f"{name}: expected a number, got the boolean {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -70,10 +75,20 @@ def check_1d_finite(name: str, value: Any, *, min_len: int = 1) -> np.ndarray:
     return a
 
 
-def read_json_file(path: Any, what: str) -> Any:
-    """Parse a JSON file; a missing file or malformed JSON gets a one-line error naming it.
+#: the largest JSON file :func:`read_json_file` reads (bytes). Controller, plant, safety
+#: and parameter files are kilobytes, a study's results.json well under a megabyte; a file
+#: larger than this is a mistake (or an attack) that would take minutes to parse.
+MAX_JSON_BYTES = 16 * 2**20
 
-    ``what`` names the file's role in the message ("plant file not found: ...").
+
+def read_json_file(path: Any, what: str, *, max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """Parse a JSON file; every way it can be wrong gets a one-line ValueError naming it.
+
+    The one JSON reader of the package (plant, controller, safety, rig parameter, summary
+    and results files). ``what`` names the file's role in the message ("plant file not
+    found: ..."). A UTF-8 byte-order mark (as Windows editors write) is accepted; a file
+    larger than ``max_bytes``, nested too deeply for the parser, not UTF-8 or not JSON is
+    refused before anything is built from it.
     """
     import json
     from pathlib import Path
@@ -83,12 +98,61 @@ def read_json_file(path: Any, what: str) -> Any:
         raise ValueError(f"{what} file: {p} is a directory, expected a JSON file")
     if not p.is_file():
         raise FileNotFoundError(f"{what} file not found: {p}")
+    size = p.stat().st_size
+    if size > max_bytes:
+        raise ValueError(f"{what} file {p}: {size / 2**20:.1f} MB, larger than the "
+                         f"{max_bytes / 2**20:g} MB a {what} file may have")
     try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+        text = p.read_bytes().decode("utf-8-sig")
     except UnicodeDecodeError:
         raise ValueError(f"{p}: not a text (UTF-8) JSON file") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    except RecursionError:
+        raise ValueError(f"{p}: JSON nested too deeply to read (a {what} file has a few "
+                         f"levels)") from None
+    except MemoryError:
+        raise ValueError(f"{p}: JSON too large to read") from None
+
+
+#: most samples of one signal or fixed-length run (20 million: 5.5 h at 1 kHz, 160 MB per
+#: float array; a HIL run keeps nine). Longer runs are open-ended engine runs, which keep no
+#: per-tick arrays.
+MAX_SAMPLES = 20_000_000
+
+
+def check_alloc(name: str, count: Any, limit: int, *, what: str = "samples") -> int:
+    """Return ``count`` as an int, or raise ValueError when it exceeds ``limit``.
+
+    Called with the number of elements an array will have *before* it is allocated, so an
+    absurd duration or time step fails with the limit in the message instead of a
+    MemoryError (or minutes of swapping).
+    """
+    try:
+        n = float(count)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number of {what}, got {count!r}") from None
+    if not math.isfinite(n) or n > limit:
+        shown = f"{n:.3g}" if math.isfinite(n) else "an unbounded number of"
+        raise ValueError(f"{name}: {shown} {what}, more than the limit of {limit:,}")
+    return int(n)
+
+
+def check_samples(duration: Any, dt: Any, *, names: tuple[str, str] = ("duration", "dt"),
+                  limit: int = MAX_SAMPLES) -> int:
+    """``round(duration / dt)`` samples, refused (naming both) above ``limit``.
+
+    Both must be positive finite numbers; the count is checked before anything is allocated.
+    """
+    d = check_positive_float(names[0], duration)
+    h = check_positive_float(names[1], dt)
+    n = d / h
+    if not math.isfinite(n) or n > limit:
+        raise ValueError(f"{names[0]}, {names[1]}: {d:g} s at {h:g} s is {n:.3g} samples, "
+                         f"more than the limit of {limit:,}")
+    return int(round(n))
 
 
 #: figure formats ``Figure.savefig`` writes with the Agg backend

@@ -18,10 +18,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import (
+    MAX_SAMPLES,
+    check_alloc,
     check_finite_float,
     check_nonneg_float,
     check_positive_float,
     check_positive_int,
+    check_samples,
 )
 
 if TYPE_CHECKING:
@@ -37,9 +40,7 @@ STROKE_CM = 10.0
 
 def time_vector(duration: float, dt: float) -> np.ndarray:
     """Sample times ``0, dt, ..., < duration + dt/2`` (``round(duration/dt) + 1`` samples)."""
-    duration = check_positive_float("duration", duration)
-    dt = check_positive_float("dt", dt)
-    n = int(round(duration / dt)) + 1
+    n = check_samples(duration, dt) + 1
     return np.arange(n) * dt
 
 
@@ -65,7 +66,7 @@ def prbs(n: int, *, amplitude: float = 1.0, hold: int = 1, order: int = 10,
     is held for ``hold`` samples, so the spectrum is flat up to about ``fs / (2 hold)``.
     ``seed`` picks the (non-zero) initial register state, i.e. a shift of the sequence.
     """
-    n = check_positive_int("n", n)
+    n = check_alloc("n", check_positive_int("n", n), MAX_SAMPLES)
     hold = check_positive_int("hold", hold)
     taps = _LFSR_TAPS.get(order)
     if taps is None:
@@ -122,7 +123,7 @@ def _rng(seed):
 def random_steps(n: int, *, amplitude: float = 1.0, min_hold: int = 50, max_hold: int = 500,
                  seed: int | None = None) -> np.ndarray:
     """Piecewise-constant levels uniform in ``[-amplitude, amplitude]``, random hold lengths."""
-    n = check_positive_int("n", n)
+    n = check_alloc("n", check_positive_int("n", n), MAX_SAMPLES)
     min_hold = check_positive_int("min_hold", min_hold)
     max_hold = check_positive_int("max_hold", max_hold, minimum=min_hold)
     rng = _rng(seed)

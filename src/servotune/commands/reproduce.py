@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import platform
 import sys
 import time
@@ -53,9 +52,11 @@ def study_status(result: dict[str, Any]) -> str:
 
 
 def _previous(path: Path) -> dict[str, Any]:
+    from servotune._checks import read_json_file
+
     try:
-        old = json.loads(path.read_text())
-    except (OSError, ValueError):
+        old = read_json_file(path, "results")
+    except (OSError, ValueError):  # missing, malformed, too deep, too large: start afresh
         return {}
     studies = old.get("studies") if isinstance(old, dict) else None
     return studies if isinstance(studies, dict) else {}
@@ -70,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} exists and is not a directory")
+    if (out / "results.json").is_dir():  # found now, not after the studies have run
+        raise ValueError(f"--out: {out / 'results.json'} is a directory; the results file "
+                         f"goes there")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

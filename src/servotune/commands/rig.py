@@ -33,11 +33,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from servotune._checks import (
+    MAX_SAMPLES,
+    check_alloc,
     check_finite_float,
     check_nonneg_float,
     check_output_path,
     check_positive_float,
     check_positive_int,
+    check_samples,
 )
 
 if TYPE_CHECKING:
@@ -182,7 +185,11 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
     if hold is None:
         hold = 0.2 if signal == "steps" else 0.02
     hold = check_positive_float("hold", hold)
+    check_samples(duration, dt)  # the size limits, before anything is allocated
+    check_alloc("settle", settle / dt, MAX_SAMPLES, what="samples (settle / dt)")
     n = int(round(duration / dt))
+    if dt > 1.0:  # a sampling period; the UDP loop would sleep for it
+        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     if n < 2:
         raise ValueError(f"duration: {duration:g} s at dt = {dt:g} s gives {n} samples; "
                          "need at least 2")

@@ -51,6 +51,32 @@ def _limit(name: str, value: Any) -> float | None:
     return None if value is None else check_finite_float(name, value)
 
 
+#: the keys of a pid controller file (other keys are metadata: criterion, ms, source, ...)
+PID_KEYS = ("type", "kp", "ki", "kd", "n", "dt", "umin", "umax", "b", "c", "derivative",
+            "antiwindup", "kt", "bias")
+#: the keys of a cascade controller file
+CASCADE_KEYS = ("type", "outer", "inner", "dt", "velocity", "nv")
+
+
+def _refuse_misspelt_keys(d: dict, known: tuple[str, ...], where: str) -> None:
+    """Refuse a key that is almost a known one ("kP", "Ki", "umax ", "antiwindp").
+
+    Controller files carry metadata keys that are ignored, so an unknown key alone is not an
+    error; one that differs from a parameter only by case, spaces or a typo is, because it
+    would be ignored and the parameter would silently keep its default.
+    """
+    import difflib
+
+    for k in d:
+        if not isinstance(k, str) or k in known:
+            continue
+        norm = k.strip().lower().replace("-", "_")
+        near = [c for c in known if c == norm] or \
+            difflib.get_close_matches(norm, known, n=1, cutoff=0.8)
+        if near:
+            raise ValueError(f"{where}: unknown key {k!r} (did you mean {near[0]!r}?)")
+
+
 class PID:
     """Discrete parallel-form PID, seed 001 eq. (2.6) (discretization in the module doc).
 
@@ -162,9 +188,15 @@ class PID:
         return self._compute(float(r), float(y))[0]
 
     def step(self, r: float, y: float) -> float:
-        """One period: reference ``r`` and measurement ``y`` in, command ``u`` (volts) out."""
+        """One period: reference ``r`` and measurement ``y`` in, command ``u`` (volts) out.
+
+        Raises ValueError for a non-finite ``r`` or ``y`` (a NaN would stay in the
+        integrator for ever; the state is left unchanged).
+        """
         r = float(r)
         y = float(y)
+        if not (math.isfinite(r) and math.isfinite(y)):
+            raise ValueError(f"pid.step: expected finite r and y, got r = {r}, y = {y}")
         u, v, i_new, d, ep, p = self._compute(r, y)
         if self.antiwindup == "backcalc":
             i_new += self.kt * self.dt * (u - v)
@@ -271,13 +303,14 @@ class PID:
             raise ValueError("pid: expected a JSON object")
         if d.get("type", "pid") != "pid":
             raise ValueError(f"pid: type must be 'pid', got {d.get('type')!r}")
+        _refuse_misspelt_keys(d, PID_KEYS, "pid")
         if "dt" not in d:
             raise ValueError("pid: missing key 'dt'")
-        if not any(k in d for k in ("kp", "ki", "kd")):
-            # all three would default to 0: a controller that does nothing, silently
-            near = sorted(k for k in d if isinstance(k, str) and k.lower() in ("kp", "ki", "kd"))
-            hint = f" (keys are lower case: got {', '.join(map(repr, near))})" if near else ""
-            raise ValueError(f"pid: no gains, expected at least one of 'kp', 'ki', 'kd'{hint}")
+        if "kp" not in d:
+            # a missing kp would default to 0: a controller that does much less than meant,
+            # silently (write "kp": 0 for pure I or D control)
+            raise ValueError("pid: missing key 'kp' (the proportional gain; write \"kp\": 0 "
+                             "for none)")
         kw = {k: d[k] for k in ("n", "b", "umin", "umax", "antiwindup", "kt", "bias",
                                  "derivative") if k in d}
         if d.get("derivative", "error") != "measurement" and "c" in d:
@@ -393,6 +426,7 @@ class CascadePID:
     def from_dict(cls, d: dict[str, Any]) -> CascadePID:
         if not isinstance(d, dict):
             raise ValueError("cascade: expected a JSON object")
+        _refuse_misspelt_keys(d, CASCADE_KEYS, "cascade")
         for key in ("outer", "inner"):
             if not isinstance(d.get(key), dict):
                 raise ValueError(f"cascade: missing object {key!r}")
@@ -403,7 +437,10 @@ class CascadePID:
             sub["type"] = "pid"
             if sub["dt"] is None:
                 raise ValueError(f"cascade: missing key 'dt' in {key!r}")
-            loops.append(PID.from_dict(sub))
+            try:
+                loops.append(PID.from_dict(sub))
+            except ValueError as e:
+                raise ValueError(f"cascade: {key}: {e}") from None
         return cls(loops[0], loops[1], velocity=d.get("velocity", "derivative"),
                    nv=d.get("nv"))
 

@@ -580,8 +580,8 @@ def write_summary(path: str | Path, summary: dict[str, Any]) -> Path:
 
 
 def read_summary(path: str | Path) -> dict[str, Any]:
-    """Read a summary JSON written by :func:`write_summary`."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"summary file not found: {p}")
-    return json.loads(p.read_text())
+    """Read a summary JSON written by :func:`write_summary` (one-line errors, as every
+    JSON file: :func:`servotune._checks.read_json_file`)."""
+    from servotune._checks import read_json_file
+
+    return read_json_file(path, "summary")

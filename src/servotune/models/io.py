@@ -22,12 +22,21 @@ import numpy as np
 
 from servotune._checks import read_json_file
 
-__all__ = ["plant_from_dict", "plant_to_dict", "load_plant", "save_plant"]
+__all__ = ["plant_from_dict", "plant_to_dict", "load_plant", "save_plant", "MAX_ORDER"]
+
+#: highest plant order read from a file (states, or denominator degree). The identified
+#: models are 4th order, the EHS paper's loop-shaping controllers a few tens; every
+#: analysis is O(n^3), so a file with millions of coefficients is refused, not worked on.
+MAX_ORDER = 1000
 
 
 def _matrix(d: dict, key: str) -> np.ndarray:
     if key not in d:
         raise ValueError(f"plant: missing key {key!r}")
+    v = d[key]
+    if isinstance(v, list) and len(v) > MAX_ORDER + 1:  # before converting millions
+        raise ValueError(f"plant: {key} has {len(v):,} entries; the order is limited to "
+                         f"{MAX_ORDER} (servotune.models.io.MAX_ORDER)")
     try:
         m = np.atleast_2d(np.asarray(d[key], dtype=float))
     except (TypeError, ValueError):
@@ -59,6 +68,10 @@ def plant_from_dict(d: dict[str, Any]) -> ct.LTI:
     if kind == "tf":
         num = _matrix(d, "num").ravel()
         den = _matrix(d, "den").ravel()
+        for key, c in (("num", num), ("den", den)):
+            if c.size > MAX_ORDER + 1:
+                raise ValueError(f"plant: {key} has {c.size:,} coefficients; the order is "
+                                 f"limited to {MAX_ORDER} (servotune.models.io.MAX_ORDER)")
         if not np.any(den):
             raise ValueError("plant: den must not be all zeros")
         if not np.any(num):
@@ -73,6 +86,10 @@ def plant_from_dict(d: dict[str, Any]) -> ct.LTI:
         A, B, C = _matrix(d, "A"), _matrix(d, "B"), _matrix(d, "C")
         D = _matrix(d, "D") if "D" in d else np.zeros((C.shape[0], B.shape[1]))
         n = A.shape[0]
+        if max(A.shape + B.shape + C.shape) > MAX_ORDER:
+            raise ValueError(f"plant: state space of size A{A.shape} B{B.shape} C{C.shape}; "
+                             f"each dimension is limited to {MAX_ORDER} "
+                             f"(servotune.models.io.MAX_ORDER)")
         if A.shape != (n, n) or B.shape[0] != n or C.shape[1] != n or D.shape != (
             C.shape[0], B.shape[1]
         ):

@@ -59,6 +59,8 @@ __all__ = [
 
 #: valve command of the closed centre (V): the rig's safe state (seed 001 sec. 5.2)
 SAFE_VOLTS = 5.0
+#: longest single step of the rig model (s): 10 s is 100 000 substeps at the default 100 us
+MAX_STEP = 10.0
 
 
 def _p(default, unit: str, source: str):
@@ -745,6 +747,9 @@ class PneumaticRig:
             raise ValueError(f"u_volts: expected a finite number, got {u_volts!r}")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt: expected a positive number, got {dt!r}")
+        if dt > MAX_STEP:  # the substeps below would run for hours
+            raise ValueError(f"dt: {dt:g} s in one step of the rig model, more than "
+                             f"{MAX_STEP:g} s (a sampling period, not a run length)")
         # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range
         u = round(u / self._dac_lsb) * self._dac_lsb
         u = min(max(u, 0.0), min(10.0, self._dac_max))

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from servotune._checks import check_nonneg_float, check_positive_int
+from servotune._checks import check_alloc, check_nonneg_float, check_positive_int
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -23,7 +23,12 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds"]
+__all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds", "MAX_SWARM_COORDINATES"]
+
+#: most particles x dimensions of one swarm: positions, velocities and personal bests are
+#: arrays of this size, and the cost is called on all particles at once (10 million: 240 MB
+#: for the three; the studies use at most a few thousand)
+MAX_SWARM_COORDINATES = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -396,6 +401,8 @@ def minimize(
     """
     b = as_bounds(bounds, names)
     n_particles = check_positive_int("n_particles", n_particles, minimum=2)
+    check_alloc("n_particles", n_particles * b.shape[0], MAX_SWARM_COORDINATES,
+                what=f"swarm coordinates ({n_particles:,} particles x {b.shape[0]} dimensions)")
     max_iter = check_positive_int("max_iter", max_iter)
     c1 = check_nonneg_float("c1", c1)
     c2 = check_nonneg_float("c2", c2)

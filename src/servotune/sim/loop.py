@@ -222,6 +222,21 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
     raise RuntimeError("algebraic loop (plant feedthrough) did not converge")
 
 
+def _initial_state(x0: Any, nx: int) -> np.ndarray:
+    """``x0`` as a finite state vector of the plant's ``nx`` states (any 1-D-like shape)."""
+    try:
+        x = np.asarray(x0, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("x0: expected an array of numbers") from None
+    if x.size != nx or (x.ndim > 1 and max(x.shape) != x.size):
+        raise ValueError(f"x0: expected {nx} initial state value{'s' * (nx != 1)} (the "
+                         f"plant's state dimension), got shape {x.shape}")
+    x = x.reshape(nx)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("x0: non-finite initial state")
+    return x
+
+
 def simulate(controller: Controller, plant: Any,
              reference: ArrayLike | tuple[ArrayLike, ArrayLike], *, dt: float | None = None,
              umin: float | None = None, umax: float | None = None,
@@ -346,7 +361,7 @@ def simulate(controller: Controller, plant: Any,
         return u
 
     if is_lti(plant):
-        x = np.zeros(nx) if x0 is None else np.asarray(x0, dtype=float).reshape(nx)
+        x = np.zeros(nx) if x0 is None else _initial_state(x0, nx)
         feedthrough = bool(np.any(D != 0))
         peek = _peek_fn(controller) if feedthrough else None
         u_prev = np.zeros(nu)

@@ -26,7 +26,13 @@ from typing import TYPE_CHECKING, Any
 import control as ct
 import numpy as np
 
-from servotune._checks import check_finite_float, check_positive_float, check_positive_int
+from servotune._checks import (
+    check_alloc,
+    check_finite_float,
+    check_positive_float,
+    check_positive_int,
+    check_samples,
+)
 from servotune.controllers.pid import PID, CascadePID
 from servotune.optim.pso import SwarmResult, as_bounds, minimize
 from servotune.sim.batch import FEATURES, simulate_batch
@@ -205,13 +211,16 @@ def parse_bounds(bounds: Any, defaults: dict[str, tuple[float, float]]) -> np.nd
 
 #: shortest tuning horizon, in samples, for a named reference profile
 _MIN_SAMPLES = 10
+#: longest tuning horizon, in samples: every particle of every iteration simulates all of
+#: it (1000 s at 1 ms is already hours of swarm; the thesis tunes over 1-2 s)
+MAX_TUNE_SAMPLES = 1_000_000
 
 
 def _reference(reference: Any, t_end: float, dt: float) -> np.ndarray:
     from servotune import signals
 
     if isinstance(reference, str):
-        n = int(round(t_end / dt))
+        n = check_samples(t_end, dt, names=("t_end", "dt"), limit=MAX_TUNE_SAMPLES)
         if n < _MIN_SAMPLES:
             raise ValueError(f"t_end: {t_end:g} s is {n} samples at dt = {dt:g} s; the "
                              f"criterion needs at least {_MIN_SAMPLES} (t_end >= "
@@ -225,6 +234,7 @@ def _reference(reference: Any, t_end: float, dt: float) -> np.ndarray:
     r = np.asarray(reference, dtype=float)
     if r.ndim != 1 or r.size < 2 or not np.all(np.isfinite(r)):
         raise ValueError("reference: expected a name or a finite 1-D array of >= 2 samples")
+    check_alloc("reference", r.size, MAX_TUNE_SAMPLES)
     return r
 
 
