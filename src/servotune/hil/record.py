@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import (
+    MAX_SAMPLES,
     check_finite_float,
     check_nonneg_float,
     check_positive_float,
@@ -48,8 +49,6 @@ __all__ = ["record", "RecordResult", "SIGNALS"]
 
 #: excitation names of :func:`record` (``servotune rig record --signal``)
 SIGNALS = EXCITATIONS
-#: most samples in one record (seven float arrays of this length are kept)
-MAX_SAMPLES = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -242,6 +241,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         Ctrl-C during the record (after the safe state).
     """
     dt = check_positive_float("dt", dt)
+    if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
+        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     kp = check_finite_float("kp", kp)
     if kp < 0:
         raise ValueError(f"kp: expected >= 0 (negative feedback), got {kp}")
