@@ -89,9 +89,11 @@ class RawSession:
     """A bare UDP socket speaking protocol version 2 by hand (handshake included)."""
 
     def __init__(self, port: int, role: int = ROLE_CONTROL, key: bytes | None = None,
-                 timeout: float = 2.0) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.connect(("127.0.0.1", port))
+                 timeout: float = 2.0, sock: socket.socket | None = None) -> None:
+        if sock is None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.connect(("127.0.0.1", port))
+        self.sock = sock
         self.key = None
         self.ctr = 0
         self.seq = 0
@@ -168,3 +170,21 @@ class FakeServer:
         body = HEADER.pack(MAGIC, VERSION_2, kind, seq) + V2_STATE.pack(
             sample, 0.001 * sample, volts, 5.0, flags, 0, 0)
         self.sock.sendto(body + TRAILER.pack(self.sid, self.ctr, bytes(16)), self.peer)
+
+
+def stop_and_stats(proc: subprocess.Popen) -> dict[str, int]:
+    """Stop a server started with ``quiet=False``; the counters of its last log line."""
+    import re
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    err = proc.stderr.read()
+    stop(proc)
+    line = [x for x in err.splitlines() if "stopped:" in x]
+    assert line, err
+    text = line[-1].split("stopped:", 1)[1]
+    out = {}
+    for name, value in re.findall(r"([a-z -]+?) \(?(\d+)", text):
+        out[name.strip().split(" (")[0]] = int(value)
+    return out

@@ -166,21 +166,46 @@ def test_frozen_sensor_with_closed_valve_is_not_a_fault():
     assert res.exit_reason == "completed" and res.fault is None
 
 
-def test_link_lost_for_three_periods_is_bridged():
-    io = FaultyIO("lost", at=100, count=3)
+def test_link_silent_within_link_timeout_is_ridden_through():
+    io = FaultyIO("lost", at=100, count=40)  # 40 ms < the default 50 ms link timeout
     res = run(P(), io, np.full(300, 6.0), safety=NO_LIMITS)
     assert res.exit_reason == "completed" and res.samples == 300
-    assert np.isnan(res.y[100:103]).all() and np.isfinite(res.y[103:]).all()
+    assert np.isnan(res.y[100:140]).all() and np.isfinite(res.y[140:]).all()
     # the command is held (not recomputed) while no sample arrives
-    np.testing.assert_allclose(res.v[100:103], res.v[99])
+    np.testing.assert_allclose(res.v[100:140], res.v[99])
 
 
-def test_link_lost_for_more_than_three_periods_stops(tmp_path):
-    io = FaultyIO("lost", at=100, count=10)
+def test_link_silent_for_longer_than_link_timeout_stops(tmp_path):
+    io = FaultyIO("lost", at=100, count=200)
     res = run(P(), io, np.full(300, 6.0), safety=NO_LIMITS, log=tmp_path / "run.csv")
     _assert_safe_exit(io, res, "link_lost", tmp_path)
-    assert res.fault.time == pytest.approx(0.103)
-    assert "no reply" in res.fault.detail and "4 periods" in res.fault.detail
+    assert res.fault.time == pytest.approx(0.150)  # 51 silent periods > 50 ms
+    assert "no reply" in res.fault.detail and "51 periods; link timeout 50 ms" in \
+        res.fault.detail
+
+
+@pytest.mark.parametrize("safety, t_fault, periods", [
+    ({"link_timeout": 0.005}, 0.105, 6),
+    ({"link_lost_periods": 3}, 0.103, 4),  # the older form, in periods
+])
+def test_link_timeout_is_configurable(safety, t_fault, periods):
+    io = FaultyIO("lost", at=100, count=200)
+    res = run(P(), io, np.full(300, 6.0), safety={**NO_LIMITS.to_dict(), **safety})
+    assert res.fault.name == "link_lost" and res.fault.time == pytest.approx(t_fault)
+    assert f"{periods} periods" in res.fault.detail
+    with pytest.raises(ValueError, match="link_timeout: expected a positive number"):
+        SafetyConfig(link_timeout=0.0)
+
+
+def test_monitor_counts_held_periods_and_the_longest_gap():
+    from servotune.hil.safety import SafetyMonitor
+
+    mon = SafetyMonitor(SafetyConfig(), Calibration(), 0.001, 5.0)
+    for k in range(10):
+        assert mon.check_link_lost(0.2 + 0.001 * k, LinkLost("x")) is None
+    mon.link_ok()
+    assert mon.check_link_lost(0.5, LinkLost("x")) is None
+    assert mon.link_held == 11 and mon.link_longest == pytest.approx(0.010)
 
 
 def test_link_lost_on_write_stops():

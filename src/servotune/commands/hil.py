@@ -58,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--log", default="run.csv", help="log file, .csv or .parquet (default "
                    "run.csv)")
     r.add_argument("--safety", metavar="JSON", help="safety limits (SafetyConfig keys)")
+    r.add_argument("--link-timeout", type=float, default=None, metavar="S",
+                   help="a rig link silent for longer than this is a link_lost fault "
+                        "(default 0.05 s, riding through stalls; ~0.01 on real hardware)")
     r.add_argument("--ident", metavar="NA,NB[,NK]", default=None,
                    help="on-line RLS identification of ARX(na, nb, nk) from (u, y)")
     r.add_argument("--forgetting", type=float, default=1.0, help="RLS forgetting factor")
@@ -181,6 +184,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         from servotune._checks import read_json_file
 
         safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
+    if args.link_timeout is not None:  # wins over the safety file's link_timeout
+        from dataclasses import replace
+
+        from servotune._checks import check_positive_float
+
+        lt = check_positive_float("--link-timeout", args.link_timeout)
+        safety = replace(safety or SafetyConfig(), link_timeout=lt,
+                         link_lost_periods=None)
     kw = {}
     if args.calibration and kind == "virtual":
         raise ValueError("--calibration: the virtual rig has its own (RIG_CALIBRATION)")

@@ -132,7 +132,7 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
            reference: float = 5.0, hold: float | None = None, settle: float = 1.0,
            guard: float = 4.0, seed: int | None = 0,
            params: RigParams | str | Path | None = None,
-           reset: bool = True) -> RecordResult:
+           reset: bool = True, link_timeout: float = 0.05) -> RecordResult:
     """Excite the rig around ``reference`` and record valve deviation and position.
 
     Parameters
@@ -163,6 +163,9 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
         Virtual rig parameters (ignored for a UDP rig).
     reset : bool
         Put the (virtual or remote) rig back to rest first.
+    link_timeout : float
+        A UDP rig silent for longer than this (s) aborts the record (LinkLost); shorter
+        gaps repeat the last sample and are counted in the link figures.
     """
     from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig, RigParams
 
@@ -177,6 +180,7 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
     if seed is not None:
         seed = check_positive_int("seed", seed, minimum=0)
     guard = check_positive_float("guard", guard)
+    link_timeout = check_positive_float("link_timeout", link_timeout)
     if signal not in SIGNALS:
         raise ValueError(f"signal: expected one of {', '.join(SIGNALS)}, got {signal!r}")
     if hold is None:
@@ -217,7 +221,7 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
     elif isinstance(rig, str) and rig.startswith("udp://"):
         from servotune.hil.io.udp import UDPRig
 
-        with UDPRig(rig) as io:
+        with UDPRig(rig, link_timeout=link_timeout) as io:
             if reset:
                 io.reset_rig()
             t0 = time.perf_counter()
@@ -299,6 +303,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (0)")
     pr.add_argument("--params", default=None, help="virtual rig parameter JSON")
     pr.add_argument("--no-reset", action="store_true", help="do not reset the rig first")
+    pr.add_argument("--link-timeout", type=float, default=0.05, metavar="S",
+                    help="abort when a udp rig is silent for longer (0.05 s)")
     pr.add_argument("--plot", default=None, help="also save a figure (PNG/PDF)")
     pr.add_argument("--out", required=True, help="CSV file to write")
     pr.set_defaults(func=_record)
@@ -329,7 +335,8 @@ def _record(args: argparse.Namespace) -> int:
         res = record(args.rig, args.signal, args.duration, dt=args.dt,
                      amplitude=args.amplitude, kp=args.kp, reference=args.reference,
                      hold=args.hold, settle=args.settle, seed=args.seed,
-                     params=args.params, reset=not args.no_reset)
+                     params=args.params, reset=not args.no_reset,
+                     link_timeout=args.link_timeout)
     except LinkLost as e:  # no server at --rig, or it stopped answering
         raise ValueError(f"--rig: {e}") from None
     res.to_csv(out)

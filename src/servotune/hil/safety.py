@@ -9,8 +9,9 @@ state (valve centre, 5 V on the seed's 5/3 valve), stops, flushes the log and re
 ==================  =========================================================================
 name                fires when
 ==================  =========================================================================
-``link_lost``       the backend raised ``LinkLost`` for more than ``link_lost_periods``
-                    consecutive periods (the rig stopped answering)
+``link_lost``       the backend has raised ``LinkLost`` for longer than ``link_timeout`` s
+                    (the rig stopped answering); shorter gaps are ridden through with the
+                    last command held, and counted
 ``overrun``         ``max_missed`` or more consecutive deadlines were missed
 ``sensor_nan``      a measurement is NaN or infinite
 ``sensor_range``    a measurement is outside the backend calibration's volt range
@@ -35,7 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from servotune._checks import check_finite_float, check_nonneg_float, check_positive_int
+from servotune._checks import (
+    check_finite_float,
+    check_nonneg_float,
+    check_positive_float,
+    check_positive_int,
+)
 from servotune.hil.io.base import Calibration
 
 __all__ = ["Fault", "SafetyConfig", "SafetyMonitor", "FAULT_NAMES"]
@@ -80,8 +86,15 @@ class SafetyConfig:
         The valve counts as open when ``|v - safe_volts| > open_band`` (V).
     max_missed : int
         Consecutive missed deadlines that trip ``overrun`` (10 = 10 ms blind at 1 kHz).
-    link_lost_periods : int
-        A link silent for more than this many periods trips ``link_lost``.
+    link_timeout : float
+        A link silent for longer than this (s, from the first period the backend reported
+        it late) trips ``link_lost``. 50 ms rides through the stalls of a non-real-time
+        process on a virtual machine (a few ms at p99.9, tens of ms at worst) with the
+        last command held; on real hardware use about ten periods or fewer (e.g. 0.01 at
+        1 kHz), bounded by how far the plant may drift with the valve held.
+    link_lost_periods : int, optional
+        Older form of the same limit, in periods; when given it replaces
+        ``link_timeout`` (``link_lost_periods`` x period).
     """
 
     v_min: float = 0.0
@@ -92,7 +105,8 @@ class SafetyConfig:
     frozen_tol: float = 0.0
     open_band: float = 1.0
     max_missed: int = 10
-    link_lost_periods: int = 3
+    link_timeout: float = 0.05
+    link_lost_periods: int | None = None
 
     def __post_init__(self) -> None:
         v_min = check_finite_float("v_min", self.v_min)
@@ -109,7 +123,9 @@ class SafetyConfig:
         check_nonneg_float("frozen_tol", self.frozen_tol)
         check_nonneg_float("open_band", self.open_band)
         check_positive_int("max_missed", self.max_missed)
-        check_positive_int("link_lost_periods", self.link_lost_periods)
+        check_positive_float("link_timeout", self.link_timeout)
+        if self.link_lost_periods is not None:
+            check_positive_int("link_lost_periods", self.link_lost_periods)
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -147,6 +163,10 @@ class SafetyMonitor:
     def reset(self) -> None:
         self._missed_run = 0
         self._lost_run = 0
+        self._t_lost: float | None = None
+        #: periods ridden through with the command held, and the longest such gap (s)
+        self.link_held = 0
+        self.link_longest = 0.0
         self._last_y = math.nan
         self._same = 0
         self.clamped = 0
@@ -173,13 +193,30 @@ class SafetyMonitor:
 
     def link_ok(self) -> None:
         self._lost_run = 0
+        self._t_lost = None
+
+    @property
+    def link_timeout(self) -> float:
+        """The effective link timeout (s): ``link_lost_periods`` periods when given."""
+        c = self.config
+        return c.link_lost_periods * self.period if c.link_lost_periods is not None \
+            else c.link_timeout
 
     def check_link_lost(self, t: float, error: BaseException) -> Fault | None:
-        """One more period without an answer from the rig."""
+        """One more period without an answer from the rig: ridden through (counted) while
+        the link has been silent for at most ``link_timeout``, a fault after that."""
         self._lost_run += 1
-        if self._lost_run > self.config.link_lost_periods:
-            return Fault("link_lost", t, f"no answer from the rig for {self._lost_run} periods "
-                         f"(> {self.config.link_lost_periods}): {error}")
+        if self._t_lost is None:
+            self._t_lost = t
+        gap = t - self._t_lost + self.period  # this period included
+        limit = self.link_timeout
+        if gap > limit + 1e-9 * self.period:
+            return Fault("link_lost", t, f"no answer from the rig for {1e3 * gap:.4g} ms "
+                         f"({self._lost_run} periods; link timeout {1e3 * limit:g} ms): "
+                         f"{error}")
+        self.link_held += 1
+        if gap > self.link_longest:
+            self.link_longest = gap
         return None
 
     def check_measurement(self, t: float, y: np.ndarray, v_prev: float) -> Fault | None:

@@ -745,7 +745,10 @@ class PneumaticRig:
             raise ValueError(f"u_volts: expected a finite number, got {u_volts!r}")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt: expected a positive number, got {dt!r}")
-        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range
+        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range;
+        # clamped to the converter's range first, so that a huge finite command (1e305 V)
+        # cannot overflow the quantization (the same result for every in-range command)
+        u = min(max(u, -self._dac_max - self._dac_lsb), self._dac_max)
         u = round(u / self._dac_lsb) * self._dac_lsb
         u = min(max(u, 0.0), min(10.0, self._dac_max))
         q = self._queue

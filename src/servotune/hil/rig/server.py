@@ -819,14 +819,16 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
         if not quiet:
             print(f"rig server: {msg}", file=sys.stderr, flush=True)
 
+    h, p = server.bind()
     if not server.loopback:
         warnings.warn(f"rig server: {server.host} is not a loopback address: the port is "
                       "reachable from the network" + (
                           "; --insecure: commands are NOT authenticated" if server.insecure
                           else " (every datagram authenticated with the key)"),
                       RuntimeWarning, stacklevel=2)
-    h, p = server.bind()
-    rig.step(5.0, 1.0 / rate)  # compile/load the jitted kernel before the clock starts
+    # compile/load the jitted kernel before the clock starts (one short step: a step of
+    # 1/rate at a very low rate would simulate minutes of plant)
+    rig.step(5.0, min(1.0 / rate, 1e-3))
     rig.reset()
     print(f"rig server listening on {h}:{p} (pid {os.getpid()}, {rate:g} Hz, "
           f"watchdog {1e3 * watchdog:g} ms, "
