@@ -17,6 +17,8 @@ import time
 import pytest
 
 from rig_helpers import RawSession, recv_all, start_server, stop, stop_and_stats, unpack_state
+from servotune.controllers.base import save_controller
+from servotune.controllers.pid import PID
 from servotune.hil.io.base import LinkLost
 from servotune.hil.io.udp import UDPRig
 from servotune.hil.rig.client import RigClient
@@ -438,22 +440,28 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
     templates = [_v1(READ), _v1(RESET), _v1(SUBSCRIBE), _v1(CMD, volts=9.0),
                  obs.message(READ), obs.message(SUBSCRIBE, bytes(64)),
                  obs.message(CMD, V2_CMD.pack(9.0)), obs.message(RESET), obs.hello_datagram]
-    pid = tmp_path / "pid.json"
-    pid.write_text(json.dumps({"kind": "pid", "kp": 2.0, "ki": 0.0, "kd": 0.0, "dt": 0.001,
-                               "umin": -5.0, "umax": 5.0}))
-    # a loaded shared machine may miss deadlines in the client; that is not what this
-    # test is about, so the overrun limit is wide; the link limits are the defaults
+    pid = save_controller(PID(1.5, 4.7568, 0.00062219, dt=0.001, umin=-5, umax=5),
+                          tmp_path / "pid.json")
+    # a loaded shared machine starves the client and the server for tens of ms at times;
+    # the loop's timing is not what this test is about (test_rig_link is), so the overrun
+    # and link limits are wide here
     safety = tmp_path / "safety.json"
-    safety.write_text(json.dumps({"max_missed": 1000}))
+    safety.write_text(json.dumps({"max_missed": 1000, "link_timeout": 0.5}))
     log = tmp_path / "run.csv"
     run = subprocess.Popen(
-        [sys.executable, "-m", "servotune", "hil", "run", "--rig", f"udp://127.0.0.1:{port}",
-         "--controller", str(pid), "--profile", "step", "--duration", "6", "--log", str(log),
+        [sys.executable, "-m", "servotune.cli", "hil", "run", "--rig", f"udp://127.0.0.1:{port}",
+         "--controller", str(pid), "--profile", "step", "--duration", "8", "--log", str(log),
          "--safety", str(safety)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     socks = [_v1_socket(port) for _ in range(3)] + [obs.sock]
     sent = 0
     try:
-        time.sleep(1.5)  # the run has started and holds the owner lease
+        # wait until the run commands the valve (it holds the owner lease): before that
+        # the lease is free, and anybody on loopback may take it (the threat model)
+        with RigClient("127.0.0.1", port, timeout=0.5, role="observe") as probe:
+            t_wait = time.perf_counter() + 60.0
+            while probe.read().watchdog:
+                assert time.perf_counter() < t_wait and run.poll() is None
+                time.sleep(0.005)
         rng = random.Random(20261217)
         t0 = time.perf_counter()
         for i, data in enumerate(_fuzz_datagrams(rng, 100_000, templates)):
@@ -462,15 +470,19 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
                 sent += 1
             except OSError:
                 pass
-            if i % 2000 == 0:
+            if i % 1000 == 999:
                 for s in socks:  # keep the receive buffers empty
                     while select.select([s], [], [], 0)[0]:
                         try:
                             s.recv(4096)
                         except OSError:
                             break
-                if time.perf_counter() - t0 > 3.5:
-                    time.sleep(0)  # the run is still going: keep sending
+                # 20,000 datagrams/s: a hostile stream, not a CPU hog starving the loop
+                # on a shared two-core machine (the flood test is separate)
+                ahead = (i + 1) / 20_000 - (time.perf_counter() - t0)
+                if ahead > 0:
+                    time.sleep(ahead)
+        fuzz_ended_first = run.poll() is None  # the fuzz happened during the run
         out, err = run.communicate(timeout=120)
     finally:
         if run.poll() is None:
@@ -481,6 +493,7 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
         stats = stop_and_stats(proc)
     assert sent >= 100_000
     assert run.returncode == 0, out + err
+    assert fuzz_ended_first
     summary = json.loads(log.with_name("run.summary.json").read_text())
     assert summary["exit_reason"] == "completed" and summary.get("fault") is None
     # every command the server applied came from the run (one lease, nothing unowned)
