@@ -78,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "hil run (default: none)")
     pr.add_argument("--overwrite", action="store_true",
                     help="replace an existing --log file (default: refuse)")
+    pr.add_argument("--link-timeout", type=float, default=0.05, metavar="S",
+                    help="end the record when a udp rig is silent for longer, in s (default: "
+                         "0.05)")
     pr.add_argument("--out", required=True, help="CSV file to write")
     pr.set_defaults(func=_record)
 
@@ -114,7 +117,8 @@ def _record(args: argparse.Namespace) -> int:
     res = record(args.rig, args.signal, args.duration, dt=args.dt,
                  amplitude=args.amplitude, kp=args.kp, reference=args.reference,
                  hold=args.hold, settle=args.settle, seed=args.seed,
-                 params=args.params, reset=not args.no_reset, log=args.log)
+                 params=args.params, reset=not args.no_reset, log=args.log,
+                 link_timeout=args.link_timeout)
     res.to_csv(out)
     print(res.summary())
     print(f"wrote {out} (columns t,u,u_volts,y,y_volts,e; for servotune identify: "

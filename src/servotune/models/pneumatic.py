@@ -749,7 +749,10 @@ class PneumaticRig:
         if dt > MAX_STEP:  # the substeps below would run for hours
             raise ValueError(f"dt: {dt:g} s in one step of the rig model, more than "
                              f"{MAX_STEP:g} s (a sampling period, not a run length)")
-        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range
+        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range;
+        # clamped to the converter's range first, so that a huge finite command (1e305 V)
+        # cannot overflow the quantization (the same result for every in-range command)
+        u = min(max(u, -self._dac_max - self._dac_lsb), self._dac_max)
         u = round(u / self._dac_lsb) * self._dac_lsb
         u = min(max(u, 0.0), min(10.0, self._dac_max))
         q = self._queue
