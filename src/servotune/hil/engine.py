@@ -74,7 +74,14 @@ EXIT_REASONS = ("completed", "fault", "interrupt", "terminate", "stopped")
 
 
 class RigUnavailable(ValueError):
-    """The backend could not be opened because nothing answers at its address."""
+    """The backend could not be opened because nothing answers at its address.
+
+    ``detail`` is the backend's own reason (e.g. "connection refused").
+    """
+
+    def __init__(self, message: str, detail: str = "") -> None:
+        super().__init__(message)
+        self.detail = detail
 
 
 # --------------------------------------------------------------------------------------
@@ -530,7 +537,8 @@ class Engine:
         try:
             self.backend.open()
         except LinkLost as e:
-            raise RigUnavailable(f"rig: no rig server at {self.name} ({e})") from None
+            raise RigUnavailable(f"rig: no rig server at {self.name} ({e})", str(e)) \
+                from None
         self._configured = True
 
     def state(self) -> dict[str, Any]:
@@ -823,6 +831,7 @@ class _Loop:
                   if callable(getattr(ob, "on_tick_end", None))]
         controller = eng.controller
         step = controller.step
+        check_command = monitor.check_command
         clock.start()
         while True:
             tick = clock.wait()
@@ -909,6 +918,10 @@ class _Loop:
                 vk = valve_command(safe, uk + dk, v_lo, v_hi)
                 if vk != safe + (uk + dk):
                     monitor.clamped += 1
+                fault = check_command(tk, vk)  # saturation / chatter of the limited command
+                if fault:
+                    self.fault = fault
+                    break
             t_w0 = perf_ns()
             io.write(vk)
             t_w1 = perf_ns()

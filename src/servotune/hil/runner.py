@@ -50,6 +50,7 @@ from servotune.hil.engine import (
     Engine,
     IdentObserver,
     LogObserver,
+    RigUnavailable,
     RunEnd,
     StatusObserver,
     choose_clock,
@@ -57,6 +58,7 @@ from servotune.hil.engine import (
 from servotune.hil.io.base import IOBackend, link_stats
 from servotune.hil.log import summary_path_for, table57_stats, write_summary
 from servotune.hil.safety import Fault, SafetyConfig
+from servotune.hil.verdict import run_warnings
 
 __all__ = ["RunResult", "run", "run_profile", "profile_reference", "PROFILE_OPTIONS",
            "Comparison", "compare", "disturbance_signal", "reference_signal",
@@ -180,9 +182,11 @@ class RunResult:
         s = self.stats()
         lat, work = s["lateness_us"], s["work_us"]
         ty, te = s["tracking"]["y"], s["tracking"]["abs_e"]
+        warns = self.info.get("warnings") or []
         lines = [
             f"HIL run: {self.exit_reason}"
-            + (f" ({self.fault})" if self.fault else ""),
+            + (f" ({self.fault})" if self.fault else "")
+            + (f", {len(warns)} warning{'s' if len(warns) > 1 else ''}" if warns else ""),
             f"  samples {self.samples} at {self.rate_hz:g} Hz ({s['duration_s']:.3f} s of "
             f"profile in {self.elapsed:.3f} s wall)",
             f"  lateness p50 {lat['p50']:.1f} us  p99 {lat['p99']:.1f} us  "
@@ -196,6 +200,7 @@ class RunResult:
             f"    |e|     {te['min']:10.5g} {te['max']:10.5g} {te['mean']:10.5g} "
             f"{te['std']:10.5g}",
         ]
+        lines.extend(f"  warning: {w}" for w in warns)
         if self.info.get("phase_shifts"):
             lines.append(f"  grid shifted by half a period {self.info['phase_shifts']} time(s) "
                          "off a periodic disturbance (servotune.hil.clock)")
@@ -220,7 +225,7 @@ class RunResult:
         ax.plot(self.t, self.y, label="y (measured)")
         if self.fault:
             ax.axvline(self.fault.time, color="red", ls="--", label=f"fault: {self.fault.name}")
-        ax.set_ylabel("position")
+        ax.set_ylabel("position (cm)")
         ax.legend(loc="best")
         axes[1].plot(self.t, self.v, label="v (valve, absolute)")
         if np.any(self.d):
@@ -503,8 +508,12 @@ def _result(end: RunEnd, engine: Engine, recorder: ArrayRecorder, log_obs: Any,
         run_info["link"] = link
     if end.phase_shifts:  # the Ticker moved its grid off a periodic disturbance (hil.clock)
         run_info["phase_shifts"] = end.phase_shifts
-    run_info.update(info or {})
     a = recorder.arrays()
+    run_info["warnings"] = run_warnings(
+        a["t"], a["r"], a["y"], a["v"], end.samples, end.missed, engine.safety.v_min,
+        engine.safety.v_max, period=engine.period, safe=engine.safe_volts,
+        rail_band=engine.safety.rail_band, unit=engine.caps.calibration.unit)
+    run_info.update(info or {})
     result = RunResult(t=a["t"], r=a["r"], y=a["y"], u=a["u"], v=a["v"], d=a["d"],
                        lateness=a["lateness"], work=a["work"], io_time=a["io_time"],
                        samples=end.samples, missed=end.missed, clamped=end.clamped,
@@ -567,7 +576,8 @@ class Comparison:
     plant: str
 
     def summary(self) -> str:
-        lines = [f"HIL run vs off-line simulation ({self.plant}), seed 001 Table 5.7 layout",
+        lines = [f"HIL run vs off-line simulation ({self.plant}), in the layout of Table 5.7 "
+                 "of the pneumatic thesis",
                  f"{'':8s}{'run':>44s}{'simulation':>44s}",
                  f"{'':8s}" + "".join(f"{c:>11s}" for c in ("min", "max", "mean", "std") * 2)]
         for key, label in (("y", "y"), ("abs_e", "|e|")):
@@ -590,7 +600,7 @@ class Comparison:
         axes[0].plot(self.t, self.r, label="r")
         axes[0].plot(self.t, self.y_run, label="y (HIL run)")
         axes[0].plot(self.t, self.y_sim, "--", label=f"y (simulation, {self.plant})")
-        axes[0].set_ylabel("position")
+        axes[0].set_ylabel("position (cm)")
         axes[0].legend(loc="best")
         axes[1].plot(self.t, self.u_run, label="u (HIL run)")
         axes[1].plot(self.t, self.u_sim, "--", label="u (simulation)")
@@ -720,15 +730,44 @@ def profile_reference(name: str, duration: float, dt: float,
     return reference(name, duration, dt, **{**PROFILE_OPTIONS[name], **options})
 
 
-def run_profile(controller: Any, profile: str = "step", *, duration: float = 10.0,
-                disturbance: Any = None, rig: str = "virtual", fast: bool = True,
-                seed: int | None = 0, log: str | Path | None = None, **kw: Any) -> RunResult:
+def run_profile(controller: Controller, profile: str | tuple = "step", *,
+                duration: float = 10.0, disturbance: Any = None, rig: str = "virtual",
+                fast: bool = True, seed: int | None = 0, log: str | Path | None = None,
+                rate_hz: float | None = None, calibration: Any = None,
+                **kw: Any) -> RunResult:
     """One seed 001 experiment (section 5.7): a profile, with or without load disturbance.
 
-    The entry point of the reproduce study: builds the profile (:func:`profile_reference`),
-    on the virtual rig starts the piston where the profile starts (``fast`` = lockstep, as
-    fast as the CPU allows, else real time) and calls :func:`run` (``kw`` passed on, e.g.
-    ``safety=``, ``online_ident=``, ``realtime_mode=``).
+    The entry point of the reproduce study and of ``servotune hil run``: builds the profile
+    (:func:`profile_reference`), on the virtual rig starts the piston where the profile
+    starts (``fast`` = lockstep, as fast as the CPU allows, else real time) and calls
+    :func:`run` (``kw`` passed on, e.g. ``safety=``, ``online_ident=``,
+    ``realtime_mode=``).
+
+    Parameters
+    ----------
+    controller : Controller
+    profile : str or (t, r) pair
+        A profile name (``"step"``, ``"ramp"``, ``"speed"``, ``"multi-speed"``) or a
+        reference as sample times and values (interpolated onto the tick grid).
+    duration : float
+        Seconds of profile.
+    disturbance : str, array, callable or number, optional
+        Load disturbance (:func:`disturbance_signal`).
+    rig : str
+        Rig spec (:func:`servotune.hil.io.open_backend`).
+    fast : bool
+        Virtual rig only: lockstep with the simulated clock.
+    seed : int, optional
+        The virtual rig's sensor-noise seed.
+    log : path, optional
+    rate_hz : float, optional
+        Loop rate; default ``1 / controller.dt`` (another rate is refused by :func:`run`).
+    calibration : Calibration, optional
+        Sensor calibration of a UDP / NI rig (default: the backend's).
+
+    Returns
+    -------
+    RunResult
 
     Examples
     --------
@@ -740,20 +779,34 @@ def run_profile(controller: Any, profile: str = "step", *, duration: float = 10.
     """
     from servotune.hil.io import open_backend, parse_spec
 
-    dt = float(controller.dt)
-    t, r = profile_reference(profile, duration, dt)
+    rate = 1.0 / float(controller.dt) if rate_hz is None else \
+        check_positive_float("rate_hz", rate_hz)
+    if isinstance(profile, str):
+        t, r = profile_reference(profile, duration, 1.0 / rate)
+        name: str | None = profile
+    else:
+        t, r = (np.asarray(a, dtype=float) for a in profile)
+        name = None
     kind, _ = parse_spec(rig)
-    info = {"profile": profile, "rig": rig}
+    info = {"profile": name, "rig": rig}
     if kind == "virtual":
-        position = min(max(float(r[0]), 0.0), 10.0) / 100.0
-        io = open_backend(rig, rate_hz=1.0 / dt, seed=seed, position=position,
+        if calibration is not None:
+            raise ValueError("calibration: the virtual rig has its own (RIG_CALIBRATION)")
+        # the virtual piston starts where the profile starts (a real rig is positioned by
+        # hand or by its own homing before a run)
+        position = min(max(float(np.interp(0.0, t, r)), 0.0), 10.0) / 100.0
+        io = open_backend(rig, rate_hz=rate, seed=seed, position=position,
                           mode="lockstep" if fast else "realtime")
         info.update(rig_seed=seed, rig_position_m=position,
                     rig_mode="lockstep" if fast else "realtime")
     else:
         if fast:
             raise ValueError("fast: only with the virtual rig (a real rig runs in real time)")
-        io = open_backend(rig, rate_hz=1.0 / dt)
+        io = open_backend(rig, rate_hz=rate,
+                          **({"calibration": calibration} if calibration is not None else {}))
     info.update(kw.pop("info", None) or {})
-    return run(controller, io, (t, r), rate_hz=1.0 / dt, duration=duration,
-               disturbance=disturbance, log=log, info=info, **kw)
+    try:
+        return run(controller, io, (t, r), rate_hz=rate, duration=duration,
+                   disturbance=disturbance, log=log, info=info, **kw)
+    except RigUnavailable as e:  # name the rig as the user wrote it
+        raise RigUnavailable(f"rig: no rig server at {rig} ({e.detail})", e.detail) from None
