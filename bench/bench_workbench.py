@@ -13,11 +13,12 @@ the page and the commands are.
      <= 2 periods);
    - memory: resident memory of the loop and the web process and the page's JS heap
      (Chromium DevTools protocol, after a forced GC) every 10 s for ``--minutes``
-     (goal: flat within +-5 %: last minute vs. first minute after a 30 s warm-up), with a
+     (goal: flat within +-5 %: the last minute vs. the first after a 150 s warm-up, the
+     time the page's 130 s buffer of decimated data takes to fill), with a
      speed profile restarted every 12 s so the page has something to draw.
    The session ends with SIGINT (Ctrl-C) and must exit 130 with its log closed.
 
-    python bench/bench_workbench.py                      # 3 pairs x 20 s, 3 min session
+    python bench/bench_workbench.py                      # 3 pairs x 20 s, 5 min session
     python bench/bench_workbench.py --minutes 30         # the 30-minute memory run
 Writes bench/results/bench_workbench.json.
 """
@@ -44,6 +45,8 @@ PID_JSON = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.00
             "umin": -5, "umax": 5}
 # overruns and link losses are counted, not stopping the run: a loaded machine is measured
 SAFETY = {"max_missed": 1000000, "frozen_time": 0}
+#: seconds before the memory figures count (the page's 130 s data buffer fills first)
+WARM_S = 150.0
 
 
 def env() -> dict:
@@ -232,7 +235,9 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                                                "p95": 1e3 * pct(lat_old, 95),
                                                "max": 1e3 * float(np.max(lat_old))},
                              "frames": len(lat)}
-        warm = [s for s in samples if s["t"] >= 30] or samples
+        # the page keeps 130 s of decimated data (for its largest window): its heap fills
+        # for that long, then must stay flat
+        warm = [s for s in samples if s["t"] >= WARM_S] or samples
         n = max(1, min(6, len(warm) // 3))
 
         def drift(key):
@@ -265,7 +270,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--minutes", type=float, default=3.0)
+    ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--skip-timing", action="store_true",
                     help="only the workbench session (latency, commands, memory)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_workbench.json"))

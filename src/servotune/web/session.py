@@ -56,6 +56,8 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 SCOPE_COMMANDS = ("gains", "estop", "reset")
 #: seconds the bridge waits for a command to be applied at a tick
 APPLY_TIMEOUT = 2.0
+#: the interpreter's thread switch interval while a page is open (s)
+SWITCH_INTERVAL = 0.0005
 
 
 class _Running:
@@ -336,6 +338,11 @@ class LivePage:
         self.port = int(msg["ready"])
         shown = f"[{self.host}]" if ":" in self.host else self.host
         self.url = f"http://{shown}:{self.port}/?token={self.token}"
+        # a command waits for the interpreter lock while the tick thread runs; at the
+        # default 5 ms switch interval that wait is several periods on a busy machine, at
+        # 0.5 ms it is under one (restored when the page closes)
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL))
         self._bridge = threading.Thread(target=self._serve_requests, name="workbench-bridge",
                                         daemon=True)
         self._bridge.start()
@@ -352,6 +359,7 @@ class LivePage:
                 pass
         if self._bridge is not None:
             self._bridge.join(2.0)
+            sys.setswitchinterval(self._switch)
         p = self.proc
         if p is not None and p.poll() is None:
             p.terminate()
@@ -433,7 +441,8 @@ class LivePage:
             "session": self.mode, "rate_hz": self.rate_hz,
             "limits": {"y_min": cfg.y_min, "y_max": cfg.y_max, "v_min": cfg.v_min,
                        "v_max": cfg.v_max},
-            "safe_volts": float(getattr(self.backend, "safe_volts", 5.0)),
+            "safe_volts": float(getattr(self.backend, "safe_volts", None) or
+                                getattr(pub.info, "safe_volts", None) or 5.0),
             "link": _link_text(self.backend), "running": self._running,
         })
         return _finite(out)
