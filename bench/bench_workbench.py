@@ -95,6 +95,20 @@ def wait_line(proc: subprocess.Popen, pattern: str, timeout: float = 60.0) -> st
     raise RuntimeError(f"no {pattern!r} within {timeout} s")
 
 
+def drain(proc: subprocess.Popen) -> list[str]:
+    """Keep reading the child's stderr (a full pipe would stall it); the lines so far."""
+    import threading
+
+    lines: list[str] = []
+
+    def run():
+        for line in proc.stderr:
+            lines.append(line.rstrip())
+
+    threading.Thread(target=run, daemon=True).start()
+    return lines
+
+
 def pct(a, q) -> float:
     a = np.asarray(a, dtype=float)
     return float(np.percentile(a, q)) if a.size else float("nan")
@@ -116,6 +130,7 @@ def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser) -> dict:
     try:
         if scope:
             url = wait_line(proc, r"scope: (\S+)")
+            drain(proc)
             page = browser.new_page()
             page.goto(url)
         proc.wait(duration + 120)
@@ -127,7 +142,7 @@ def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser) -> dict:
         if proc.poll() is None:
             proc.kill()
     if proc.returncode != 0:
-        raise RuntimeError(f"hil run {tag} exited {proc.returncode}: {proc.stderr.read()}")
+        raise RuntimeError(f"hil run {tag} exited {proc.returncode}")
     s = json.loads((tmp / f"{tag}.summary.json").read_text())
     return {"lateness_p99_us": s["lateness_us"]["p99"], "lateness_p50_us":
             s["lateness_us"]["p50"], "work_p50_us": s["work_us"]["p50"],
@@ -183,6 +198,7 @@ def session(tmp: Path, browser, minutes: float) -> dict:
     page = None
     try:
         url = wait_line(proc, r"workbench: (\S+)")
+        stderr_lines = drain(proc)
         api = Api(url)
         web_pid = web_child(proc.pid)
         page = browser.new_page()
@@ -220,8 +236,12 @@ def session(tmp: Path, browser, minutes: float) -> dict:
             if not samples or el - samples[-1]["t"] >= 10:
                 cdp.send("HeapProfiler.collectGarbage")
                 heap = cdp.send("Runtime.getHeapUsage")["usedSize"] / 2**20
-                samples.append({"t": el, "loop_mb": rss_mb(proc.pid),
-                                "web_mb": rss_mb(web_pid) if web_pid else float("nan"),
+                try:
+                    web_mb = rss_mb(web_pid)
+                except OSError:
+                    raise RuntimeError(f"the web process is gone after {el:.0f} s; stderr: "
+                                       f"{stderr_lines[-20:]}") from None
+                samples.append({"t": el, "loop_mb": rss_mb(proc.pid), "web_mb": web_mb,
                                 "js_heap_mb": heap})
                 print(f"  {el:6.0f} s  loop {samples[-1]['loop_mb']:6.1f} MB  web "
                       f"{samples[-1]['web_mb']:6.1f} MB  JS heap {heap:6.2f} MB", flush=True)

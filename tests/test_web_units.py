@@ -179,3 +179,27 @@ def test_cli_bad_arguments_are_one_line_exit_2(capsys, tmp_path):
     assert parse_scope("[::1]:9000") == ("::1", 9000)
     with pytest.raises(ValueError, match="--scope"):
         parse_scope("host:port")
+
+
+def test_cascade_velocity_reaches_the_ring():
+    from types import SimpleNamespace
+
+    from servotune.controllers.pid import PID, CascadePID
+    from servotune.web.session import LivePage
+
+    casc = CascadePID(PID(2.0, 0.0, dt=0.001), PID(0.5, 1.0, dt=0.001), nv=200.0)
+    page = LivePage(casc, rate_hz=1000)
+    try:
+        for k, y in enumerate((1.0, 1.001, 1.003)):
+            casc.step(2.0, y)
+            page.publisher.on_tick(SimpleNamespace(k=k, t=k / 1000, r=2.0, y=y, u=0.0, v=5.0,
+                                                   lateness=0.0, extra=(), safe=False,
+                                                   mode="hold", held=False))
+        vel = page.ring.rows[:3, COLUMNS.index("vel")]
+        assert vel[-1] == casc.v_state and vel[-1] > 0
+        assert page.state()["editable_gains"] == ["kp", "ki", "kd"]
+        pid_page = LivePage(PID(1.0, 1.0, dt=0.001), rate_hz=1000)
+        assert pid_page.state()["editable_gains"] == ["kp", "ki", "kd", "n", "b", "c"]
+        pid_page.close()
+    finally:
+        page.close()

@@ -153,7 +153,8 @@ class PID:
         self.i_state = 0.0
         self.d_state = 0.0
         self._ed_prev: float | None = None
-        self._last = (0.0, 0.0, 0.0)  # (ep, P, D) of the last step, for bumpless changes
+        # (ep, P, D, r, y) of the last step, for bumpless changes (r, y None before one)
+        self._last: tuple = (0.0, 0.0, 0.0, None, None)
 
     def _coeffs(self) -> tuple[float, float]:
         """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``."""
@@ -208,26 +209,40 @@ class PID:
         self.i_state = i_new
         self.d_state = d
         self._ed_prev = self.c * r - y
-        self._last = (ep, p, d)
+        self._last = (ep, p, d, r, y)
         return u
 
     def set_gains(self, kp: float | None = None, ki: float | None = None,
-                  kd: float | None = None) -> None:
+                  kd: float | None = None, n: float | None = None, b: float | None = None,
+                  c: float | None = None) -> None:
         """Change gains without a bump: the integrator absorbs the change of ``P + D``.
 
         The last output is kept: ``I += (P_old + D_old) - (P_new + D_new)`` evaluated at
-        the last error, with the derivative state rescaled by ``kd_new / kd_old``.
+        the last sample, with the derivative state rescaled by ``kd_new / kd_old``. A new
+        set-point weight ``b`` changes ``P`` at the last sample (absorbed the same way), a
+        new ``c`` the derivative's previous input (no kick on the next step), a new filter
+        coefficient ``n`` (rad/s, > 0) only the filter's future dynamics. ``None`` keeps a
+        value; ``c`` must stay 0 with ``derivative="measurement"``.
         """
-        ep, p_old, d_old = self._last
+        ep, p_old, d_old, r_last, y_last = self._last
         kp = self.kp if kp is None else check_finite_float("kp", kp)
         ki = self.ki if ki is None else check_finite_float("ki", ki)
         kd = self.kd if kd is None else check_finite_float("kd", kd)
+        n = self.n if n is None else (None if n == math.inf else check_positive_float("n", n))
+        b = self.b if b is None else check_finite_float("b", b)
+        c = self.c if c is None else check_finite_float("c", c)
+        if self.derivative == "measurement" and c != 0.0:
+            raise ValueError(f"c: derivative='measurement' means c = 0, got c = {c!r}")
+        if r_last is not None:  # the weights act on the last sample's reference
+            ep = b * r_last - y_last
+            if self._ed_prev is not None:
+                self._ed_prev = c * r_last - y_last
         d_new = d_old * kd / self.kd if self.kd != 0 else 0.0
         p_new = kp * ep
         self.i_state += (p_old + d_old) - (p_new + d_new)
         self.d_state = d_new if self.kd != 0 else 0.0
-        self.kp, self.ki, self.kd = kp, ki, kd
-        self._last = (ep, p_new, d_new)
+        self.kp, self.ki, self.kd, self.n, self.b, self.c = kp, ki, kd, n, b, c
+        self._last = (ep, p_new, d_new, r_last, y_last)
 
     def bumpless_init(self, r: float, y: float, u: float) -> None:
         """Take over a running loop: the next ``step`` continues the command ``u``.
@@ -255,7 +270,7 @@ class PID:
         self._ed_prev = self.c * r - y
         # the integral of the next step adds ki dt e: take it out so u continues exactly
         self.i_state = u - p - self.bias - self.ki * self.dt * (r - y)
-        self._last = (ep, p, 0.0)
+        self._last = (ep, p, 0.0, r, y)
 
     # -- forms -------------------------------------------------------------------------
     @classmethod

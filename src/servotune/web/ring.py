@@ -137,10 +137,16 @@ class Publisher:
     Parameters
     ----------
     ring : SampleRing
+    velocity : callable, optional
+        ``velocity() -> float`` for the ``vel`` column of ticks without a measured second
+        channel (default nan).
     """
 
-    def __init__(self, ring: SampleRing) -> None:
+    def __init__(self, ring: SampleRing, velocity: Any = None) -> None:
         self.ring = ring
+        # the velocity channel when the rig has no second sensor: e.g. a cascade's own
+        # derived velocity (a cheap attribute read, no computation in the tick)
+        self.velocity = velocity or (lambda: math.nan)
         self._wall = time.time
         self._codes = MODE_CODES
         self.started = False
@@ -155,7 +161,7 @@ class Publisher:
     def on_tick(self, s: Any) -> None:
         extra = s.extra
         self.ring.write((s.k, s.t, s.r, s.y, s.u, s.v, s.lateness,
-                         extra[0] if extra else math.nan,
+                         extra[0] if extra else self.velocity(),
                          5 if s.safe else self._codes.get(s.mode, 0), 1.0 if s.held else 0.0,
                          self._wall()))
 

@@ -269,7 +269,7 @@ class LivePage:
         self.title = title or ("servotune workbench" if mode == "workbench"
                                else "servotune hil run")
         self.ring = SampleRing()
-        self.publisher = Publisher(self.ring)
+        self.publisher = Publisher(self.ring, velocity=self._derived_velocity)
         self.channel = self.eng.CommandChannel()
         self.recorder = Recorder(self.session_dir, self.rate_hz) \
             if self.session_dir is not None and mode == "workbench" else None
@@ -279,6 +279,11 @@ class LivePage:
         self._stop = threading.Event()
         self._events = (self.session_dir / "events.jsonl") if self.session_dir else None
         self._sock = None
+
+    def _derived_velocity(self) -> float:
+        """A cascade's derived velocity (cm/s) for the scope; nan for other controllers."""
+        v = getattr(self.controller, "v_state", None)
+        return float(v) if isinstance(v, float) else math.nan
 
     @property
     def observers(self) -> list:
