@@ -44,7 +44,7 @@ PAGE = os.sysconf("SC_PAGE_SIZE")
 PID_JSON = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.001,
             "umin": -5, "umax": 5}
 # overruns and link losses are counted, not stopping the run: a loaded machine is measured
-SAFETY = {"max_missed": 1000000, "frozen_time": 0}
+SAFETY = {"max_missed": 1000000, "frozen_time": 0, "rail_time": 0, "max_reversals": 0}
 #: seconds before the memory figures count (the page's 130 s data buffer fills first)
 WARM_S = 150.0
 
@@ -239,8 +239,11 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                 try:
                     web_mb = rss_mb(web_pid)
                 except OSError:
-                    raise RuntimeError(f"the web process is gone after {el:.0f} s; stderr: "
-                                       f"{stderr_lines[-20:]}") from None
+                    time.sleep(1.0)
+                    raise RuntimeError(f"the web process is gone after {el:.0f} s (loop "
+                                       f"process: exit {proc.poll()}, stdout "
+                                       f"{proc.stdout.read() if proc.poll() is not None else ''!r}"
+                                       f"); stderr: {stderr_lines[-20:]}") from None
                 samples.append({"t": el, "loop_mb": rss_mb(proc.pid), "web_mb": web_mb,
                                 "js_heap_mb": heap})
                 print(f"  {el:6.0f} s  loop {samples[-1]['loop_mb']:6.1f} MB  web "

@@ -34,8 +34,9 @@ def wb(tmp_path_factory):
     (d / "high.csv").write_text("t,r\n0,5\n1,20\n")
     (d.parent / "outside.json").write_text((d / "pid2.json").read_text())
     io = open_backend("virtual", rate_hz=1000, position=0.05, seed=0)
-    # a loaded 2-core machine misses deadlines in runs of more than 10: count, don't stop
-    safety = SafetyConfig(max_missed=10**6)
+    # a loaded 2-core machine misses deadlines in runs of more than 10, and a starved loop
+    # may ring against the valve's rails: count, don't stop (the safety layer has its tests)
+    safety = SafetyConfig(max_missed=10**6, rail_time=0, max_reversals=0)
     s = WorkbenchSession(pid, io, reference=5.0, rate_hz=1000, session_dir=d, port=0,
                          safety=safety,
                          engine_kw={"handle_signals": False})

@@ -71,20 +71,26 @@ class LoopLink:
         self._waiting: dict[int, asyncio.Future] = {}
         self.closed = asyncio.Event()
 
-    async def read_replies(self) -> None:
-        """Resolve waiting requests until the loop process hangs up."""
+    async def read_replies(self) -> str:
+        """Resolve waiting requests until the loop process hangs up; returns why it ended."""
+        why = "the loop process hung up"
         try:
             while True:
                 line = await self.reader.readline()
                 if not line:
                     break
-                msg = json.loads(line)
-                fut = self._waiting.pop(msg.get("id"), None)
+                try:
+                    msg = json.loads(line)
+                    rid, status, payload = msg.get("id"), int(msg["status"]), msg.get("payload")
+                except (ValueError, KeyError, TypeError, AttributeError):
+                    continue  # one unreadable reply is that request's timeout, no more
+                fut = self._waiting.pop(rid, None)
                 if fut is not None and not fut.done():
-                    fut.set_result((int(msg["status"]), msg.get("payload")))
-        except (ConnectionError, ValueError):
-            pass
+                    fut.set_result((status, payload))
+        except (ConnectionError, ValueError) as e:
+            why = f"the loop process's socket failed ({type(e).__name__}: {e})"
         self.closed.set()
+        return why
 
     async def ask(self, kind: str, body: Any = None) -> tuple[int, Any]:
         if self.closed.is_set():
@@ -359,6 +365,7 @@ def serve(fd: int) -> int:
     requests and replies. When the loop process hangs up, this process exits.
     """
     import socket
+    import sys
 
     sock = socket.socket(fileno=fd)
 
@@ -390,8 +397,10 @@ def serve(fd: int) -> int:
         port = site._server.sockets[0].getsockname()[1]
         writer.write(json.dumps({"ready": port}).encode() + b"\n")
         await writer.drain()
-        await link.read_replies()  # until the loop process hangs up
+        why = await link.read_replies()  # until the loop process hangs up
         await runner.cleanup()
+        if not why.endswith("hung up"):
+            print(f"servotune web: stopping: {why}", file=sys.stderr, flush=True)
         return 0
 
     return asyncio.run(main())
