@@ -114,6 +114,44 @@ def pct(a, q) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
+# ---------------------------------------------------------------------- channel choice
+
+def channel_cost(n: int = 100_000) -> dict:
+    """Cost in the tick of publishing one sample: the shared-memory ring (the choice) vs. a
+    multiprocessing queue with non-blocking puts (its feeder thread pickles and writes in
+    the loop process, taking the interpreter lock from the tick)."""
+    import multiprocessing as mp
+    import queue
+    from types import SimpleNamespace
+
+    from servotune.web.ring import Publisher, SampleRing
+
+    s = SimpleNamespace(k=0, t=0.0, r=5.0, y=5.0, u=0.1, v=5.1, d=0.0, lateness=1e-5,
+                        extra=(), safe=False, mode="hold", held=False)
+    ring = SampleRing()
+    pub = Publisher(ring)
+    t0 = time.perf_counter_ns()
+    for k in range(n):
+        s.k = k
+        pub.on_tick(s)
+    ring_ns = (time.perf_counter_ns() - t0) / n
+    ring.close()
+    q = mp.get_context("spawn").Queue(maxsize=4096)
+    dropped = 0
+    t0 = time.perf_counter_ns()
+    for k in range(n):
+        try:
+            q.put_nowait((k, k * 1e-3, 5.0, 5.0, 0.1, 5.1, 1e-5, float("nan"), 1, 0,
+                          time.time()))
+        except queue.Full:  # nobody reads: the producer cannot drop the oldest, only this
+            dropped += 1
+    queue_ns = (time.perf_counter_ns() - t0) / n
+    q.cancel_join_thread()
+    q.close()
+    return {"ring_ns_per_tick": ring_ns, "mp_queue_ns_per_tick": queue_ns,
+            "mp_queue_dropped_newest": dropped, "n": n}
+
+
 # ------------------------------------------------------------------------------- timing
 
 def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser) -> dict:
@@ -304,6 +342,11 @@ def main() -> int:
     from conftest import CHROMIUM_ARGS, chromium_path  # the test suite's chromium setup
 
     result: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}}
+    result["channel"] = channel_cost()
+    c = result["channel"]
+    print(f"publishing a sample: shared-memory ring {c['ring_ns_per_tick']:.0f} ns/tick, "
+          f"multiprocessing queue {c['mp_queue_ns_per_tick']:.0f} ns/tick (+ its feeder "
+          f"thread; {c['mp_queue_dropped_newest']} newest samples dropped when full)")
     with tempfile.TemporaryDirectory(prefix="bench-workbench-") as td, sync_playwright() as pw:
         tmp = Path(td)
         (tmp / "pid.json").write_text(json.dumps(PID_JSON))

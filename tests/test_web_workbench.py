@@ -174,15 +174,23 @@ def test_malformed_and_oversized_bodies(wb):
     assert state(wb)["controller"] == before["controller"]
 
 
-def test_scope_mode_refuses_workbench_commands():
+def test_scope_mode_refuses_workbench_commands_and_other_hosts_warn():
+    from types import SimpleNamespace
+
     from servotune.web.session import LivePage
 
-    page = LivePage(PID(KP, KI, 0.0, dt=0.001), rate_hz=1000, mode="scope")
+    page = LivePage(PID(KP, KI, 0.0, dt=0.001), rate_hz=1000, mode="scope", host="0.0.0.0",
+                    port=0)
     try:
-        status, msg = page.handle("profile", {"name": "step"})
-        assert status == 400 and "hil run --scope" in msg
-        assert page.handle("record", {"on": True})[0] == 400
-        assert page.handle("gains", {"kp": -1})[0] == 400
+        with pytest.warns(UserWarning, match="reachable from other machines"):
+            page.start_web()
+        page.publisher.on_start(SimpleNamespace(safe_volts=5.0))  # a run has started
+        page.url = page.url.replace("0.0.0.0", "127.0.0.1")
+        status, reply = jcall(page, "/api/profile", {"name": "step"})
+        assert status == 400 and "hil run --scope" in reply["error"]
+        assert jcall(page, "/api/record", {"on": True})[0] == 400
+        assert jcall(page, "/api/gains", {"kp": -1})[0] == 400
+        assert jcall(page, "/api/state")[1]["session"] == "scope"
     finally:
         page.close()
 
