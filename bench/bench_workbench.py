@@ -255,12 +255,18 @@ def session(tmp: Path, browser, minutes: float) -> dict:
             time.sleep(0.2)
         api.post("/api/record", {"on": False})
         ev = [json.loads(x) for x in (sdir / "events.jsonl").read_text().splitlines()]
-        eff = {k: [e["applied_at"] - e["arrived_tick"] for e in ev
-                   if e["command"] == k and e["error"] is None and e["applied_at"] is not None]
-               for k in ("gains", "estop")}
-        out["command_effect_periods"] = {k: {"n": len(v), "max": int(max(v)),
-                                             "p95": pct(v, 95), "values": v}
-                                         for k, v in eff.items()}
+        ok = [e for e in ev if e["error"] is None and e["applied_at"] is not None]
+        out["command_effect_periods"] = {}
+        for k in ("gains", "estop"):
+            mine = [e for e in ok if e["command"] == k]
+            v = [e["applied_at"] - e["arrived_tick"] for e in mine]
+            out["command_effect_periods"][k] = {
+                "n": len(v), "max": int(max(v)), "p95": pct(v, 95), "values": v,
+                # the parts: web server -> engine channel, channel -> effect (periods), and
+                # the ticks the loop executed between arrival and effect
+                "to_channel": [e["queued_tick"] - e["arrived_tick"] for e in mine],
+                "channel_to_effect": [e["applied_at"] - e["queued_tick"] for e in mine],
+                "executed_ticks_between": [e["ticks_between"] for e in mine]}
         # latency and memory while a speed profile plays again and again
         page.evaluate("window.__wb.latencies = []; window.__wb.latOldest = []")
         samples = []
@@ -278,6 +284,16 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                     web_mb = rss_mb(web_pid)
                 except OSError:
                     time.sleep(1.0)
+                    ps = subprocess.run(["ps", "-ef", "--forest"], capture_output=True,
+                                        text=True).stdout
+                    print("\n".join(x for x in ps.splitlines() if "servotune" in x or
+                                    str(proc.pid) in x), flush=True)
+                    try:
+                        print("state:", urllib.request.urlopen(urllib.request.Request(
+                            api.base + "/api/state", headers={"Authorization": "Bearer "
+                                                              + api.token}), timeout=5).read()[:200])
+                    except Exception as e:
+                        print("state failed:", e)
                     raise RuntimeError(f"the web process is gone after {el:.0f} s (loop "
                                        f"process: exit {proc.poll()}, stdout "
                                        f"{proc.stdout.read() if proc.poll() is not None else ''!r}"
@@ -373,7 +389,9 @@ def main() -> int:
           f"of a frame), {lat['oldest_sample']['p95']:.1f} ms (oldest); goal <= 100 ms")
     for k, v in s["command_effect_periods"].items():
         print(f"  {k}: applied {v['max']} periods after arrival at most (p95 {v['p95']:.1f}, "
-              f"n {v['n']}); goal <= 2")
+              f"n {v['n']}); goal <= 2; of which web -> channel max "
+              f"{max(v['to_channel'])}, channel -> effect max {max(v['channel_to_effect'])}; "
+              f"ticks executed in between max {max(v['executed_ticks_between'])}")
     d = s["memory"]["drift_pct"]
     print(f"  memory drift over {args.minutes:g} min: loop {d['loop_mb']:+.2f} %, web "
           f"{d['web_mb']:+.2f} %, JS heap {d['js_heap_mb']:+.2f} %; goal +-5 %")

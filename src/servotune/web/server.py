@@ -399,8 +399,9 @@ def serve(fd: int) -> int:
         await writer.drain()
         why = await link.read_replies()  # until the loop process hangs up
         await runner.cleanup()
-        if not why.endswith("hung up"):
-            print(f"servotune web: stopping: {why}", file=sys.stderr, flush=True)
+        # the loop process stops this process with SIGTERM before hanging up, so getting
+        # here means the loop side went away on its own: say so
+        print(f"servotune web: stopping: {why}", file=sys.stderr, flush=True)
         return 0
 
     return asyncio.run(main())
@@ -408,9 +409,11 @@ def serve(fd: int) -> int:
 
 if __name__ == "__main__":
     import argparse
+    import faulthandler
     import signal
     import sys
 
+    faulthandler.enable()  # a crash of this process leaves its reason on stderr
     # the loop process owns Ctrl-C and stops this process itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     ap = argparse.ArgumentParser(prog="python -m servotune.web.server")

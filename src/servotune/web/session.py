@@ -354,8 +354,16 @@ class LivePage:
         return self.url
 
     def close_web(self) -> None:
-        """Stop the bridge and the web process (by its own handle), free the socket."""
+        """Stop the web process (by its own handle), then the bridge; free the socket."""
         self._stop.set()
+        p = self.proc
+        if p is not None and p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(3.0)
+            except Exception:
+                p.kill()
+                p.wait(2.0)
         sock = getattr(self, "_sock", None)
         if sock is not None:
             try:
@@ -365,14 +373,6 @@ class LivePage:
         if self._bridge is not None:
             self._bridge.join(2.0)
             sys.setswitchinterval(self._switch)
-        p = self.proc
-        if p is not None and p.poll() is None:
-            p.terminate()
-            try:
-                p.wait(3.0)
-            except Exception:
-                p.kill()
-                p.wait(2.0)
         if sock is not None:
             self._rfile.close()
             sock.close()

@@ -55,7 +55,7 @@
     const tmax = X.length ? X[X.length - 1] : 0;
     let cut = 0;
     while (cut < X.length && X[cut] < tmax - KEEP_S) cut++;
-    if (cut > 2000 || cut > X.length / 2) {
+    if (cut > 0) {  // every frame: the buffers keep one size, the heap stays flat
       X.splice(0, cut);
       for (const c in CH) CH[c].splice(0, cut);
     }
