@@ -289,9 +289,9 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                     print("\n".join(x for x in ps.splitlines() if "servotune" in x or
                                     str(proc.pid) in x), flush=True)
                     try:
-                        print("state:", urllib.request.urlopen(urllib.request.Request(
-                            api.base + "/api/state", headers={"Authorization": "Bearer "
-                                                              + api.token}), timeout=5).read()[:200])
+                        req = urllib.request.Request(api.base + "/api/state", headers={
+                            "Authorization": "Bearer " + api.token})
+                        print("state:", urllib.request.urlopen(req, timeout=5).read()[:200])
                     except Exception as e:
                         print("state failed:", e)
                     raise RuntimeError(f"the web process is gone after {el:.0f} s (loop "
