@@ -1,5 +1,5 @@
 """``servotune workbench`` as a process: Ctrl-C stops it safely with the recording closed,
-and the loop outlives its web process."""
+and the loop outlives its web process, which comes back at the same address."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 
@@ -35,7 +34,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_path):
+def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_path):  # noqa: E501
     (tmp_path / "pid.json").write_text(json.dumps(
         {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.0, "dt": 0.001, "umin": -5,
          "umax": 5}))
@@ -61,7 +60,11 @@ def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_p
         os.kill(web[0], signal.SIGKILL)  # the web process dies: the loop goes on
         warning = proc.stderr.readline()
         assert "web process exited" in warning and "loop goes on" in warning
-        time.sleep(1.0)
+        assert "back at the same address" in proc.stderr.readline()  # restarted
+        req = urllib.request.Request(base + "/api/state",
+                                     headers={"Authorization": "Bearer " + token})
+        st = json.loads(urllib.request.urlopen(req, timeout=10).read())
+        assert st["recording"] == name and st["mode"] == "hold"
         assert proc.poll() is None
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)

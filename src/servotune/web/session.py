@@ -56,6 +56,8 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 SCOPE_COMMANDS = ("gains", "estop", "reset")
 #: seconds the bridge waits for a command to be applied at a tick
 APPLY_TIMEOUT = 2.0
+#: web process restarts allowed within a minute before the page is given up
+MAX_RESTARTS = 3
 #: the interpreter's thread switch interval while a page is open (s)
 SWITCH_INTERVAL = 0.0005
 
@@ -297,13 +299,29 @@ class LivePage:
     # -- web process -----------------------------------------------------------------
     def start_web(self, timeout: float = 30.0) -> str:
         """Start the web process and the bridge; returns the page's address (with token)."""
+        if self.host not in LOCAL_HOSTS:
+            warnings.warn(f"--host {self.host}: the page is reachable from other machines; "
+                          f"anyone with the address (token) can drive the rig", stacklevel=2)
+        self._send_lock = threading.Lock()
+        self._spawn_web(timeout)
+        shown = f"[{self.host}]" if ":" in self.host else self.host
+        self.url = f"http://{shown}:{self.port}/?token={self.token}"
+        # a command waits for the interpreter lock while the tick thread runs; at the
+        # default 5 ms switch interval that wait is several periods on a busy machine, at
+        # 0.5 ms it is under one (restored when the page closes)
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL))
+        self._bridge = threading.Thread(target=self._serve_requests, name="workbench-bridge",
+                                        daemon=True)
+        self._bridge.start()
+        return self.url
+
+    def _spawn_web(self, timeout: float) -> None:
+        """Start ``python -m servotune.web.server`` on a new socket pair; wait until ready."""
         import os
         import socket
         import subprocess
 
-        if self.host not in LOCAL_HOSTS:
-            warnings.warn(f"--host {self.host}: the page is reachable from other machines; "
-                          f"anyone with the address (token) can drive the rig", stacklevel=2)
         ours, theirs = socket.socketpair()
         ring = self.ring.info
         config = {"token": self.token, "mode": self.mode, "rate_hz": self.rate_hz,
@@ -326,7 +344,6 @@ class LivePage:
         theirs.close()
         self._sock = ours
         self._rfile = ours.makefile("rb")
-        self._send_lock = threading.Lock()
         ours.sendall(json.dumps(config).encode() + b"\n")
         ours.settimeout(timeout)
         try:
@@ -340,18 +357,28 @@ class LivePage:
             if "error" in msg:
                 raise ValueError(msg["error"])
             raise RuntimeError(f"the web process did not start within {timeout:g} s")
-        self.port = int(msg["ready"])
-        shown = f"[{self.host}]" if ":" in self.host else self.host
-        self.url = f"http://{shown}:{self.port}/?token={self.token}"
-        # a command waits for the interpreter lock while the tick thread runs; at the
-        # default 5 ms switch interval that wait is several periods on a busy machine, at
-        # 0.5 ms it is under one (restored when the page closes)
-        self._switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL))
-        self._bridge = threading.Thread(target=self._serve_requests, name="workbench-bridge",
-                                        daemon=True)
-        self._bridge.start()
-        return self.url
+        self.port = int(msg["ready"])  # a restart listens on the same port, same token
+
+    def _restart_web(self) -> bool:
+        """After the web process died: start another (same address), at most a few times."""
+        now = time.monotonic()
+        self._restarts = [t for t in getattr(self, "_restarts", []) if now - t < 60.0]
+        if len(self._restarts) >= MAX_RESTARTS or self._stop.is_set():
+            return False
+        self._restarts.append(now)
+        old_sock, old_rfile = self._sock, self._rfile
+        try:
+            self._spawn_web(30.0)
+        except (OSError, ValueError, RuntimeError) as e:
+            print(f"servotune: warning: could not restart the web process ({e})",
+                  file=sys.stderr, flush=True)
+            return False
+        finally:
+            old_rfile.close()
+            old_sock.close()
+        print("servotune: the web process is back at the same address", file=sys.stderr,
+              flush=True)
+        return True
 
     def close_web(self) -> None:
         """Stop the web process (by its own handle), then the bridge; free the socket."""
@@ -384,14 +411,22 @@ class LivePage:
 
     # -- bridge ----------------------------------------------------------------------
     def _serve_requests(self) -> None:
-        """Bridge thread: one request line in, one reply line out, until the web side ends."""
+        """Bridge thread: one request line in, one reply line out; restarts a dead web side."""
         while not self._stop.is_set():
             try:
                 line = self._rfile.readline()
             except (OSError, ValueError):
                 line = b""
             if not line:
+                if self._stop.is_set():
+                    break
+                code = self.proc.wait() if self.proc is not None else None
+                print(f"servotune: warning: the web process exited (code {code}); the loop "
+                      f"goes on, Ctrl-C stops it", file=sys.stderr, flush=True)
+                if self._restart_web():
+                    continue
                 break
+            req: Any = {}
             try:
                 req = json.loads(line)
                 status, payload = self.handle(req["kind"], req.get("body"),
@@ -405,11 +440,7 @@ class LivePage:
                 with self._send_lock:
                     self._sock.sendall(reply)
             except OSError:
-                break
-        if not self._stop.is_set():
-            code = self.proc.poll() if self.proc is not None else None
-            print(f"servotune: warning: the web process exited (code {code}); the loop "
-                  f"goes on, Ctrl-C stops it", file=sys.stderr, flush=True)
+                pass  # the web side went away: the next readline says so
 
     def state(self) -> dict[str, Any]:
         """``GET /api/state``, from the newest ring rows (no call into the engine)."""
