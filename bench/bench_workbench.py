@@ -270,6 +270,7 @@ def session(tmp: Path, browser, minutes: float) -> dict:
         # latency and memory while a speed profile plays again and again
         page.evaluate("window.__wb.latencies = []; window.__wb.latOldest = []")
         samples = []
+        restarts: list[dict] = []
         t0 = time.monotonic()
         next_profile = 0.0
         while time.monotonic() - t0 < minutes * 60:
@@ -282,24 +283,16 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                 heap = cdp.send("Runtime.getHeapUsage")["usedSize"] / 2**20
                 try:
                     web_mb = rss_mb(web_pid)
-                except OSError:
-                    time.sleep(1.0)
-                    ps = subprocess.run(["ps", "-ef", "--forest"], capture_output=True,
-                                        text=True).stdout
-                    print("\n".join(x for x in ps.splitlines() if "servotune" in x or
-                                    str(proc.pid) in x), flush=True)
-                    try:
-                        req = urllib.request.Request(api.base + "/api/state", headers={
-                            "Authorization": "Bearer " + api.token})
-                        print("state:", urllib.request.urlopen(req, timeout=5).read()[:200])
-                    except Exception as e:
-                        print("state failed:", e)
-                    raise RuntimeError(f"the web process is gone after {el:.0f} s (loop "
-                                       f"process: exit {proc.poll()}, stdout "
-                                       f"{proc.stdout.read() if proc.poll() is not None else ''!r}"
-                                       f"); stderr: {stderr_lines[-20:]}") from None
+                except OSError:  # killed (the workbench starts another at the same address)
+                    restarts.append({"t": el, "stderr": stderr_lines[-3:]})
+                    time.sleep(5.0)
+                    web_pid = web_child(proc.pid)
+                    if web_pid is None:
+                        raise RuntimeError(f"the web process is gone after {el:.0f} s and not "
+                                           f"back; stderr: {stderr_lines[-20:]}") from None
+                    web_mb = rss_mb(web_pid)
                 samples.append({"t": el, "loop_mb": rss_mb(proc.pid), "web_mb": web_mb,
-                                "js_heap_mb": heap})
+                                "js_heap_mb": heap, "web_pid": web_pid})
                 print(f"  {el:6.0f} s  loop {samples[-1]['loop_mb']:6.1f} MB  web "
                       f"{samples[-1]['web_mb']:6.1f} MB  JS heap {heap:6.2f} MB", flush=True)
             time.sleep(1.0)
@@ -315,13 +308,17 @@ def session(tmp: Path, browser, minutes: float) -> dict:
         # the page keeps 130 s of decimated data (for its largest window): its heap fills
         # for that long, then must stay flat
         warm = [s for s in samples if s["t"] >= WARM_S] or samples
-        n = max(1, min(6, len(warm) // 3))
 
         def drift(key):
-            a = np.mean([s[key] for s in warm[:n]])
-            b = np.mean([s[key] for s in warm[-n:]])
+            pts = warm
+            if key == "web_mb":  # over the last web process (a restarted one starts afresh)
+                pts = [s for s in warm if s["web_pid"] == warm[-1]["web_pid"]]
+            m = max(1, min(6, len(pts) // 3))
+            a = np.mean([s[key] for s in pts[:m]])
+            b = np.mean([s[key] for s in pts[-m:]])
             return 100 * (b - a) / a
 
+        out["web_restarts"] = restarts
         out["memory"] = {"minutes": minutes, "samples": samples,
                          "drift_pct": {k: float(drift(k)) for k in
                                        ("loop_mb", "web_mb", "js_heap_mb")}}

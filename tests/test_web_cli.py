@@ -17,7 +17,8 @@ import pytest
 
 from servotune.hil.log import read_log, read_summary
 
-pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]  # a process start and a minute of CPU under load
+# a process start and most of a minute of CPU on a loaded machine
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 
