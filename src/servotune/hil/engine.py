@@ -878,6 +878,8 @@ class _Loop:
                 # a sample it did not get
                 t_r = perf_ns()
                 rk = self.reference(k, math.nan)
+                if self.estop:  # latched: the safe value, whatever the link does
+                    self.u_prev, self.v_prev, dk = 0.0, safe, 0.0
                 t_w0 = perf_ns()
                 io.write(self.v_prev)
                 t_w1 = perf_ns()

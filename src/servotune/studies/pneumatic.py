@@ -794,7 +794,7 @@ def _stage_zn(s: _Study) -> None:
     t_end = s.budget["t_end"]
     pub = PUBLISHED["table_5_8"]
     tuned = s.data.get("pid_result")
-    cmp = rules.versus(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
+    cmp = rules.compare_rules(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
                         extra={"thesis Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
                                "thesis Table 5.4 (PSO)": tuple(
                                    PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
