@@ -80,7 +80,24 @@ class ProportionalExcitation:
     def from_signal(cls, kp: float, name: str, n: int, *, dt: float, amplitude: float = 0.5,
                     hold: float | None = None, seed: int | None = 0, settle: int = 0,
                     **kw: Any) -> ProportionalExcitation:
-        """``settle`` ticks of loop only, then ``n`` samples of a named excitation."""
+        """``settle`` ticks of loop only, then ``n`` samples of a named excitation.
+
+        Parameters
+        ----------
+        kp : float
+        name : {"prbs", "multisine", "steps"}
+            For :func:`servotune.signals.excitation`.
+        n : int
+            Excitation samples.
+        dt : float
+        amplitude : float
+        hold : float, optional
+        seed : int, optional
+        settle : int
+            Lead-in ticks.
+        **kw
+            ``guard``, ``centre`` of the constructor.
+        """
         from servotune.signals import excitation
 
         e = excitation(name, n, dt, amplitude=amplitude, hold=hold, seed=seed)
@@ -94,7 +111,20 @@ class ProportionalExcitation:
         self.k = 0
 
     def step(self, r: float, y: Any) -> float:
-        """One period: ``kp (r - y) + e_k`` (volts of valve deviation)."""
+        """One period: ``kp (r - y) + e_k`` (volts of valve deviation).
+
+        Parameters
+        ----------
+        r : float
+            Reference (cm).
+        y : float or array
+            Measured position (its first element).
+
+        Raises
+        ------
+        GuardExceeded
+            ``|y - r| > guard``.
+        """
         pos = y if type(y) is float else float(np.asarray(y, dtype=float).reshape(-1)[0])
         k = self.k
         if self.guard is not None and abs(pos - r) > self.guard:
@@ -108,10 +138,17 @@ class ProportionalExcitation:
         return ((c + self.kp * (r - pos)) + e) - c
 
     def bumpless_init(self, r: float, y: Any, u: float) -> None:
-        """Nothing to initialise: a P loop has no state (the excitation restarts)."""
+        """Nothing to initialise: a P loop has no state (the excitation restarts).
+
+        Parameters
+        ----------
+        r, y, u : float
+            Unused.
+        """
         self.reset()
 
     def to_dict(self) -> dict[str, Any]:
+        """The controller file: the signal recipe, or the samples of an array."""
         d: dict[str, Any] = {"type": "excitation", "kp": self.kp, "dt": self.dt,
                              "settle": self.settle, "guard": self.guard,
                              "centre": self.centre}
@@ -123,6 +160,12 @@ class ProportionalExcitation:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ProportionalExcitation:
+        """The controller a :meth:`to_dict` dict describes.
+
+        Parameters
+        ----------
+        d : dict
+        """
         for key in ("kp", "dt"):
             if key not in d:
                 raise ValueError(f"controller: excitation needs {key!r}")

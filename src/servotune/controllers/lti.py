@@ -172,6 +172,13 @@ class LTIController:
         ``x`` is the least-squares (minimum-norm) solution, exact whenever ``u - D e`` is in
         the range of ``C`` (a PI's integrator state, for example); a controller without
         states cannot be initialised and only its ``D e`` acts.
+
+        Parameters
+        ----------
+        r, y : float or array
+            Reference and measurement of the tick before the takeover.
+        u : float
+            The command that was applied.
         """
         if not self.n_states:
             return

@@ -413,6 +413,15 @@ class CascadePID:
         The derived velocity starts at rest at position ``y`` (or the measured velocity),
         the outer PID is initialised to ask for that velocity, the inner one to continue
         ``u`` (:meth:`PID.bumpless_init`).
+
+        Parameters
+        ----------
+        r : float
+            Position reference.
+        y : float or pair
+            Position, or ``[position, velocity]``.
+        u : float
+            The command that was applied (volts of deviation).
         """
         pos, vel = self._split(y)
         if vel is None:
@@ -424,6 +433,12 @@ class CascadePID:
 
     def set_gains(self, **gains: float) -> None:
         """Change gains without a bump: ``outer_kp=...``, ``inner_ki=...`` and so on.
+
+        Parameters
+        ----------
+        **gains : float
+            ``outer_`` or ``inner_`` followed by ``kp``, ``ki`` or ``kd``
+            (:meth:`PID.set_gains` of that loop).
 
         Raises
         ------

@@ -76,7 +76,12 @@ EXIT_REASONS = ("completed", "fault", "interrupt", "terminate", "stopped")
 class RigUnavailable(ValueError):
     """The backend could not be opened because nothing answers at its address.
 
-    ``detail`` is the backend's own reason (e.g. "connection refused").
+    Parameters
+    ----------
+    message : str
+        The one-line error (``"rig: no rig server at ..."``).
+    detail : str
+        The backend's own reason (e.g. "connection refused"), also as ``.detail``.
     """
 
     def __init__(self, message: str, detail: str = "") -> None:
@@ -206,11 +211,29 @@ class Observer(Protocol):
     an ``OSError`` of this observer a safety fault of that name instead of disabling it.
     """
 
-    def on_start(self, info: RunInfo) -> None: ...
+    def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
 
-    def on_tick(self, s: TickSample) -> None: ...
+        Parameters
+        ----------
+        info : RunInfo
+        """
 
-    def on_stop(self, end: RunEnd) -> None: ...
+    def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
+
+    def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
 
 
 # --------------------------------------------------------------------------------------
@@ -234,7 +257,18 @@ class Command:
     _done: threading.Event = field(default_factory=threading.Event, init=False, repr=False)
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Block the caller (never the loop) until the command was applied or refused."""
+        """Block the caller (never the loop) until the command was applied or refused.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds; None waits for good.
+
+        Returns
+        -------
+        bool
+            True when the command was handled (look at ``applied_at`` / ``error``).
+        """
         return self._done.wait(timeout)
 
     @property
@@ -252,14 +286,26 @@ class Command:
 
 @dataclass(eq=False)
 class SetPoint(Command):
-    """Hold the reference ``r`` from the next tick (mode ``"hold"``)."""
+    """Hold the reference ``r`` from the next tick (mode ``"hold"``).
+
+    Attributes
+    ----------
+    r : float
+    """
 
     r: float = 0.0
 
 
 @dataclass(eq=False)
 class StartProfile(Command):
-    """Play ``r(t)`` from the next tick (``t`` relative to it), then hold its last value."""
+    """Play ``r(t)`` from the next tick (``t`` relative to it), then hold its last value.
+
+    Attributes
+    ----------
+    t, r : array_like
+        Increasing times (s) and reference values, interpolated onto the tick grid.
+    name : str
+    """
 
     t: Any = None
     r: Any = None
@@ -273,14 +319,26 @@ class StopProfile(Command):
 
 @dataclass(eq=False)
 class SetGains(Command):
-    """``controller.set_gains(**gains)`` at a tick boundary (bumpless in PID)."""
+    """``controller.set_gains(**gains)`` at a tick boundary (bumpless in PID).
+
+    Attributes
+    ----------
+    gains : dict
+        Gain name -> finite number (``kp``, ``ki``, ``kd``; ``outer_kp``, ... for a cascade).
+    """
 
     gains: dict = field(default_factory=dict)
 
 
 @dataclass(eq=False)
 class SwapController(Command):
-    """Replace the controller at a tick; the new one continues the command (bumpless)."""
+    """Replace the controller at a tick; the new one continues the command (bumpless).
+
+    Attributes
+    ----------
+    controller : Controller
+        Same ``dt``, one output, with ``bumpless_init(r, y, u)``.
+    """
 
     controller: Any = None
 
@@ -297,7 +355,12 @@ class Reset(Command):
 
 @dataclass(eq=False)
 class Stop(Command):
-    """End the run (safe state, close, ``on_stop``)."""
+    """End the run (safe state, close, ``on_stop``).
+
+    Attributes
+    ----------
+    reason : str
+    """
 
     reason: str = "stopped"
 
@@ -319,7 +382,17 @@ class CommandChannel:
         self._lock = threading.Lock()
 
     def put(self, cmd: Command) -> Command:
-        """Queue ``cmd`` for the next tick (any thread) and return it."""
+        """Queue ``cmd`` for the next tick (any thread) and return it.
+
+        Parameters
+        ----------
+        cmd : Command
+
+        Returns
+        -------
+        Command
+            ``cmd``, to ``wait()`` on.
+        """
         if not isinstance(cmd, Command):
             raise TypeError(f"cmd: expected a Command, got {type(cmd).__name__}")
         with self._lock:
@@ -368,8 +441,22 @@ def choose_clock(clock: Any, io: IOBackend, period: float, spin: float = DEFAULT
                  spin_max: float | None = None, dodge: bool = False) -> Any:
     """The loop's clock: given, named, or the backend's default.
 
-    Default: simulated for a lockstep backend, external for one that paces the loop
-    (hardware-timed DAQ), otherwise the wall-clock :class:`~servotune.hil.clock.Ticker`.
+    Parameters
+    ----------
+    clock : {"realtime", "simulated", "external"}, clock object or None
+        None: simulated for a lockstep backend, external for one that paces the loop
+        (hardware-timed DAQ), otherwise the wall-clock :class:`~servotune.hil.clock.Ticker`.
+    io : IOBackend
+    period : float
+        Loop period (s).
+    spin, spin_max : float
+        The Ticker's smallest and largest busy-wait margin (s).
+    dodge : bool
+        The Ticker's opt-in grid shift off a periodic disturbance.
+
+    Returns
+    -------
+    clock object with ``start()`` and ``wait()``
     """
     if clock is None:
         caps = capabilities(io)
@@ -1066,9 +1153,21 @@ class ArrayRecorder:
         self.safe_sample: TickSample | None = None
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self.i = 0
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.safe:
             self.safe_sample = s
             return
@@ -1081,12 +1180,25 @@ class ArrayRecorder:
         self.io_time[i] = s.t_read + s.t_write
 
     def on_tick_end(self, work: float) -> None:
+        """The tick's total work time.
+
+        Parameters
+        ----------
+        work : float
+            Wake-up to the end of the observers (s).
+        """
         i = self.i
         if i < self.n:
             self.work[i] = work
             self.i = i + 1
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -1134,6 +1246,12 @@ class LogObserver:
         return self.writer is not None
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         from servotune.hil.log import LogWriter
 
         cols = ["t", "r", "y", "u", "v", "d", "lateness_us", *info.channels[1:], "safe"]
@@ -1142,12 +1260,24 @@ class LogObserver:
         self._append = self.writer.append
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6)
         if s.extra:
             row += s.extra
         self._append(row + ((1.0,) if s.safe else (0.0,)))
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         if self.writer is not None:
             self.writer.close()
 
@@ -1157,6 +1287,11 @@ class IdentObserver:
 
     ``v - safe`` is the valve deviation actually applied (after the limits, with the
     disturbance). An error disables the observer (the engine records it); the rig goes on.
+
+    Parameters
+    ----------
+    model : object
+        With ``update(u, y)``, e.g. :class:`servotune.ident.RLS`.
     """
 
     name = "ident"
@@ -1168,18 +1303,43 @@ class IdentObserver:
         self.safe = 0.0
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self.safe = info.safe_volts
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if not s.held and not s.safe:
             self.model.update(s.v - self.safe, s.y)
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass
 
 
 class StatusObserver:
-    """Calls ``status(t, r, y, u, lateness)`` every ``every`` seconds of ticks."""
+    """Calls ``status(t, r, y, u, lateness)`` every ``every`` seconds of ticks.
+
+    Parameters
+    ----------
+    status : callable
+    every : float
+        Seconds of ticks between calls.
+    """
 
     name = "status"
 
@@ -1193,10 +1353,22 @@ class StatusObserver:
         self._i = 0
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self._n = max(1, int(round(self.every * info.rate_hz)))
         self._i = 0
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.safe:
             return
         if self._i % self._n == 0:
@@ -1204,4 +1376,10 @@ class StatusObserver:
         self._i += 1
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass

@@ -54,7 +54,34 @@ MAX_SAMPLES = 50_000_000
 
 @dataclass(frozen=True)
 class RecordResult:
-    """One excitation run: samples at ``t`` and the settings that produced them."""
+    """One excitation run: samples at ``t`` and the settings that produced them.
+
+    Attributes
+    ----------
+    t : ndarray (n,)
+        Sample times from the end of the lead-in (s).
+    u, u_volts : ndarray (n,)
+        Valve deviation applied (V) and the absolute command (V).
+    y, y_volts : ndarray (n,)
+        Position (cm) and sensor volts.
+    e : ndarray (n,)
+        The excitation (V).
+    rig, signal : str
+        Where it was recorded; the excitation's name (``"array"`` for given samples).
+    dt, kp, amplitude, reference : float
+        Period (s), loop gain (V/cm), excitation amplitude (V), held position (cm).
+    seed : int or None
+    elapsed : float
+        Wall time of the record (s).
+    settle : float
+        Lead-in (s).
+    link : str
+        A network rig's link figures.
+    log_path : Path or None
+        The engine's run log, when one was asked for.
+    missed : int
+        Deadlines missed (real time; every sample is kept).
+    """
 
     t: np.ndarray
     u: np.ndarray
@@ -87,7 +114,12 @@ class RecordResult:
         return s + (f"\n{self.link}" if self.link else "")
 
     def to_csv(self, path: str | Path) -> None:
-        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample)."""
+        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample).
+
+        Parameters
+        ----------
+        path : str or Path
+        """
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(["t", "u", "u_volts", "y", "y_volts", "e"])
@@ -97,7 +129,17 @@ class RecordResult:
                             f"{row[3]:.6f}", f"{row[4]:.6f}", f"{row[5]:.6f}"])
 
     def plot(self, ax: Any = None) -> Figure:
-        """Valve deviation and position versus time (two axes; ``ax`` a pair, optional)."""
+        """Valve deviation and position versus time.
+
+        Parameters
+        ----------
+        ax : pair of Axes, optional
+            Where to draw; default a new figure.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib.pyplot as plt  # optional dependency, only for figures
 
         if ax is None:

@@ -97,6 +97,14 @@ OPTIONAL_CAPABILITIES: dict[str, Any] = {"lockstep": False, "paces_loop": False,
 def capabilities(io: Any) -> Capabilities:
     """The declared optional capabilities of ``io`` (defaults for the ones it lacks).
 
+    Parameters
+    ----------
+    io : IOBackend
+
+    Returns
+    -------
+    Capabilities
+
     Raises
     ------
     TypeError
