@@ -59,6 +59,7 @@ from servotune.optim.pso import SwarmResult, as_bounds, minimize
 
 if TYPE_CHECKING:
     import control as ct
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["OutputErrorPSO", "OEStage", "sriv", "oe_cost"]
@@ -728,11 +729,11 @@ class OutputErrorPSO:
         lines += ["  " + s.line() for s in self.stages_]
         return "\n".join(lines)
 
-    def plot(self) -> Figure:
+    def plot(self, ax: Axes | None = None) -> Figure:
         """Swarm best cost per iteration, with the cost after each stage marked."""
         self._fitted()
-        fig = self.result_.plot(label="swarm best")
-        ax = fig.axes[0]
+        fig = self.result_.plot(ax, label="swarm best")
+        ax = fig.axes[0] if ax is None else ax
         for i, st in enumerate(self.stages_):
             ax.axhline(st.cost, color=f"C{i + 1}", ls="--", lw=1,
                        label=f"{st.name}: {st.cost:.4g} ({st.fit_percent:.1f} %)")

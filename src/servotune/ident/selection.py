@@ -12,12 +12,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from servotune._checks import check_1d_finite
+from servotune._plotting import axes_for
 from servotune.ident.arx import ARX, RLS, n_start
 from servotune.ident.metrics import fit_percent
 from servotune.ident.oe import OutputErrorPSO
 from servotune.ident.validate import simulate_ic
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["parse_orders", "OrderScan", "order_scan"]
@@ -72,11 +74,10 @@ class OrderScan:
                      f"by FPE: n = {self.best_fpe}")
         return "\n".join(lines)
 
-    def plot(self) -> Figure:
-        import matplotlib.pyplot as plt
-
+    def plot(self, ax: Axes | None = None) -> Figure:
+        """Validation fit and AIC versus order."""
         n = [r["n"] for r in self.rows]
-        fig, ax = plt.subplots(figsize=(6, 3.5))
+        fig, (ax,) = axes_for(ax, figsize=(6, 3.5))
         ax.plot(n, [r["fit_val"] for r in self.rows], "o-", label="validation fit %")
         ax.set_xlabel("order n (na = nb)")
         ax.set_ylabel("fit %")

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike
 from scipy import stats
 
 from servotune._checks import check_1d_finite, check_positive_int
+from servotune._plotting import axes_for
 from servotune.ident.arx import n_start
 from servotune.ident.metrics import fit_percent, mse
 from servotune.lti import margins
@@ -83,12 +84,9 @@ class ResidualTest:
                 f"({out_c} of {self.ccf.size} cross-correlation lags outside), "
                 f"{100 * self.confidence:g} % bounds")
 
-    def plot(self, axes: Sequence[Axes] | None = None) -> Figure:
-        import matplotlib.pyplot as plt
-
-        if axes is None:
-            fig, axes = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
-        fig = axes[0].figure
+    def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
+        """Residual autocorrelation and input cross-correlation with their bounds (two axes)."""
+        fig, axes = axes_for(ax, 2, figsize=(6, 5), sharex=True)
         for ax, r, title in ((axes[0], self.acf, "residual autocorrelation"),
                              (axes[1], self.ccf, "input-residual cross-correlation")):
             ax.stem(self.lags, r, basefmt=" ")
@@ -202,12 +200,13 @@ class ValidationReport:
             self.residuals.summary(),
         ])
 
-    def plot(self) -> Figure:
-        """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map."""
+    def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
+        """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map
+        (six axes, three rows of two)."""
         import control as ct
-        import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(3, 2, figsize=(11, 9))
+        fig, flat = axes_for(ax, 6, nrows=3, ncols=2, figsize=(11, 9))
+        ax = np.array(flat, dtype=object).reshape(3, 2)
         ax[0, 0].plot(self.t, self.y, "k", lw=1, label="measured")
         ax[0, 0].plot(self.t, self.y_sim, "C0", lw=1, label=f"simulated ({self.fit_sim:.1f} %)")
         ax[0, 0].plot(self.t, self.y_pred, "C1--", lw=0.8,
@@ -217,7 +216,7 @@ class ValidationReport:
         ax[1, 0].plot(self.t, self.y - self.y_sim, "C3", lw=0.8)
         ax[1, 0].set_title("simulation error")
         ax[1, 0].set_xlabel("t (s)")
-        self.residuals.plot(axes=[ax[2, 0], ax[2, 1]])
+        self.residuals.plot(ax=[ax[2, 0], ax[2, 1]])
         dt = self.model.dt
         w = np.logspace(np.log10(2 * np.pi * 0.01), np.log10(np.pi / dt), 400)
         mag, ph, w = ct.frequency_response(self.model, w)
@@ -334,12 +333,9 @@ def plot_model_fits(models: dict, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | 
     -------
     matplotlib.figure.Figure
     """
-    import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
-
     u, y = _check_uy(u, y)
     systems = _systems(models)
-    if ax is None:
-        _, ax = plt.subplots(figsize=(7, 4))
+    _, (ax,) = axes_for(ax, figsize=(7, 4))
     first = next(iter(systems.values()))
     dt = float(first.dt) if first.dt not in (None, True) else 1.0
     tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)

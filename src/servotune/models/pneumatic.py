@@ -46,9 +46,13 @@ from servotune._checks import (
     check_positive_int,
     read_json_file,
 )
+from servotune._plotting import axes_for
 from servotune.models.interface import SAFE_VOLTS, Calibration
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = [
@@ -581,14 +585,14 @@ class RigLinearization:
                          f"{s.real:.1f} {s.imag:+.1f}j 1/s")
         return "\n".join(lines)
 
-    def plot(self, dt: float = 0.001) -> Figure:
-        """Bode magnitude/phase of this model (with delay) and seed 001's G1 and G2."""
+    def plot(self, ax: Sequence[Axes] | None = None, *, dt: float = 0.001) -> Figure:
+        """Bode magnitude/phase of this model (with delay) and the pneumatic thesis' G1 and
+        G2 (two axes)."""
         import control as ct
-        import matplotlib.pyplot as plt
 
         from servotune.models.catalog import seed001_pso_model, seed001_rls_model
 
-        fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+        fig, (ax1, ax2) = axes_for(ax, 2, sharex=True, figsize=(7, 6))
         w = np.logspace(-1, math.log10(math.pi / dt), 400)
         disc = self.discrete if self.discrete is not None else _discretize(self, dt)
         for sys, label in ((disc, "virtual rig (linearized)"),

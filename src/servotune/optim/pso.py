@@ -7,6 +7,7 @@ solver class does the work, and a small frozen :class:`SwarmResult` comes back.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -23,6 +24,9 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from numpy.typing import ArrayLike
+
+#: progress lines (``progress=True``) go to this logger at INFO level
+log = logging.getLogger(__name__)
 
 __all__ = ["SwarmResult", "SwarmState", "minimize", "as_bounds", "params_at_bounds"]
 
@@ -131,7 +135,7 @@ def as_bounds(bounds: Any, names: Sequence[str] | None = None) -> np.ndarray:
 
 
 def params_at_bounds(x: ArrayLike, bounds: ArrayLike, names: Sequence[str] | None = None, *,
-                     rel: float = 1e-2) -> tuple[str, ...]:
+                     rel: float = 1e-2, skip_zero: bool = False) -> tuple[str, ...]:
     """Names of the parameters of ``x`` that lie on a bound of the box (within ``rel`` of
     its span): a sign that the optimum may lie outside the search box.
 
@@ -145,6 +149,9 @@ def params_at_bounds(x: ArrayLike, bounds: ArrayLike, names: Sequence[str] | Non
         Parameter names (default ``x0, x1, ...``).
     rel : float
         Tolerance as a fraction of each parameter's span.
+    skip_zero : bool
+        Do not report bounds equal to 0 (a sign constraint such as ``kd >= 0`` rather than
+        a limit of the search).
 
     Returns
     -------
@@ -157,9 +164,9 @@ def params_at_bounds(x: ArrayLike, bounds: ArrayLike, names: Sequence[str] | Non
     out = []
     for i, (v, (lo, hi)) in enumerate(zip(x, b, strict=True)):
         tol = rel * (hi - lo)
-        if v <= lo + tol:
+        if v <= lo + tol and not (skip_zero and lo == 0):
             out.append(f"{names[i]} = {v:.4g} (lower bound {lo:g})")
-        elif v >= hi - tol:
+        elif v >= hi - tol and not (skip_zero and hi == 0):
             out.append(f"{names[i]} = {v:.4g} (upper bound {hi:g})")
     return tuple(out)
 
@@ -311,7 +318,7 @@ class _Swarm:
             g = int(np.argmin(pbest_f))
             history.append(pbest_f[g])
             if self.progress and (nit % self.progress == 0 or nit == self.max_iter):
-                print(f"  pso iter {nit:5d}/{self.max_iter}  best {pbest_f[g]:.6g}", flush=True)
+                log.info("  pso iter %5d/%d  best %.6g", nit, self.max_iter, pbest_f[g])
             if self.callback is not None:
                 state = SwarmState(nit, pbest_x[g].copy(), float(pbest_f[g]), self.x.copy(),
                                    f.copy(), nfev)
@@ -396,7 +403,9 @@ def minimize(
     callback : callable, optional
         ``callback(state: SwarmState)`` after every iteration; returning True stops.
     progress : bool or int
-        Print the best cost every iteration (True) or every ``progress`` iterations.
+        Report the best cost every iteration (True) or every ``progress`` iterations, as
+        INFO records of the ``servotune.optim.pso`` logger (``logging``; nothing is
+        printed). For a value per iteration use ``callback``.
     names : sequence of str, optional
         Parameter names, used in error messages and ``summary()``.
 

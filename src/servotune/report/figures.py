@@ -26,6 +26,20 @@ FIGSIZE = (7.0, 3.6)
 DPI = 110
 
 
+def agg_figure(figsize: tuple[float, float] | None = None) -> Figure:
+    """An empty non-interactive Figure on an Agg canvas (pyplot's defaults, no GUI window).
+
+    What library code draws on instead of ``pyplot.subplots``: no global backend switch
+    (``matplotlib.use``) and no pyplot figure registry to close.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None,
                sharex: bool = False) -> tuple[Figure, Axes | np.ndarray]:
     """A non-interactive Figure and its axes (Agg canvas, never a GUI window)."""

@@ -10,7 +10,8 @@ A study dict (the contract of ``servotune.studies.<name>.run``) may hold:
 - ``"title"`` (str) and ``"summary"`` (str, a paragraph), ``"notes"`` (list of str);
 - ``"status"``: ``"ok"``, ``"partial"`` (some stage failed), ``"failed"`` or
   ``"unavailable"``; ``"error"`` (str) for the last two;
-- ``"stages"``: ``[{"name", "status", "seconds", "message"}]``;
+- ``"stages"``: ``[{"name", "status", "seconds", "message"}]``, status ``"ok"``, ``"warning"``
+  (completed with a caveat in ``message``), ``"failed"`` or ``"skipped"``;
 - ``"published_vs_run"``: ``[{"quantity", "published", "this_run", "note"}]``;
 - ``"tables"``: ``[{"title", "columns", "rows", "note"?}]``;
 - ``"figures"``: ``[{"file", "caption"}]`` with ``file`` relative to the output directory.
@@ -30,7 +31,8 @@ from typing import Any
 
 __all__ = ["build_report", "render_report", "format_value"]
 
-_STATUS_CLASS = {"ok": "ok", "partial": "warn", "failed": "bad", "unavailable": "warn",
+_STATUS_CLASS = {"ok": "ok", "warning": "warn", "partial": "warn", "failed": "bad",
+                 "unavailable": "warn",
                  "skipped": "warn"}
 
 _CSS = """
@@ -158,7 +160,7 @@ def _section(name: str, study: Mapping[str, Any], out_dir: Path) -> str:
             [[s.get("name"), s.get("status"), s.get("seconds"), s.get("message", "")]
              for s in stages], title="Stages"))
         # colour the status cells: cheap post-pass instead of a special cell type
-        for s in ("ok", "failed", "skipped"):
+        for s in ("ok", "warning", "failed", "skipped"):
             out[-1] = out[-1].replace(f"<td>{s}</td>", f"<td>{_status(s)}</td>")
     pvr = study.get("published_vs_run") or []
     if pvr:

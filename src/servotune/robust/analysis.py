@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import control as ct
 import numpy as np
 
+from servotune._plotting import axes_for
 from servotune.robust.hinf import balance, is_stable, ss_data
 from servotune.robust.ncf import _ss, nugap, shape_plant, shaped_margin
 
@@ -72,14 +73,11 @@ class StepResponse:
             lines.append(f"  y{i + 1}: final {yi[-1]:.4g}, peak {yi[np.argmax(np.abs(yi))]:.4g}")
         return "\n".join(lines)
 
-    def plot(self, axes: Axes | Sequence[Axes] | None = None,
+    def plot(self, ax: Axes | Sequence[Axes] | None = None,
              names: Sequence[str] | None = None, **kw: Any) -> Figure:
-        import matplotlib.pyplot as plt
-
+        """One axis per output, side by side (``ax``: that many axes to draw on)."""
         p = self.y.shape[0]
-        if axes is None:
-            fig, axes = plt.subplots(1, p, figsize=(4 * p, 3.2))
-        axes = np.atleast_1d(axes)
+        _, axes = axes_for(ax, p, nrows=1, ncols=p, figsize=(4 * p, 3.2))
         for i in range(p):
             axes[i].plot(self.t, self.y[i], label=self.label or None, **kw)
             axes[i].set_xlabel("time (s)")
@@ -154,10 +152,9 @@ class RobustnessTable:
         lines += [" | ".join(str(v) for v in row) for row in self.rows()]
         return "\n".join(lines)
 
-    def plot(self) -> Figure:
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 3.5))
+    def plot(self, ax: Axes | None = None) -> Figure:
+        """Margins and nu-gap of every plant of the table."""
+        fig, (ax,) = axes_for(ax, figsize=(7, 3.5))
         x = np.arange(len(self.plants))
         ax.plot(x, self.nu_gap, "ks-", label="nu-gap to nominal")
         for j, c in enumerate(self.controllers):

@@ -24,18 +24,21 @@ import scipy.linalg as sla
 from numpy.typing import ArrayLike
 
 from servotune._checks import check_finite_float
+from servotune._plotting import axes_for
 from servotune.robust.hinf import (
     _freqresp_data,
     balance,
     default_grid,
     hinf_norm,
     is_stable,
+    sigma,
     ss_data,
 )
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["FEEDBACK", "rncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSynResult",
@@ -314,14 +317,11 @@ class NCFSynResult:
             f"  controller order {self.order}, {self.feedback} feedback",
         ])
 
-    def plot(self, G: ct.LTI | None = None, w: ArrayLike | None = None) -> Figure:
+    def plot(self, ax: Axes | None = None, *, G: ct.LTI | None = None,
+             w: ArrayLike | None = None) -> Figure:
         """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given)."""
-        import matplotlib.pyplot as plt
-
-        from servotune.robust.hinf import sigma
-
         w = default_grid(self.Gs, 500) if w is None else w
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, (ax,) = axes_for(ax, figsize=(6, 4))
         if G is not None:
             ax.semilogx(w, 20 * np.log10(sigma(G, w)), "k--", lw=1)
         ax.semilogx(w, 20 * np.log10(sigma(self.Gs, w)), "b", lw=1)

@@ -14,12 +14,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_float
+from servotune._plotting import axes_for
 from servotune.lti import discrete_ss, is_lti
 from servotune.metrics import performance
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterator, Sequence
 
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from numpy.typing import ArrayLike
 
@@ -72,14 +74,9 @@ class SimResult:
             head += " (DIVERGED)"
         return head + "\n" + perf.summary()
 
-    def plot(self, fig: Figure | None = None, *, title: str | None = None) -> Figure:
+    def plot(self, ax: Sequence[Axes] | None = None, *, title: str | None = None) -> Figure:
         """Output and reference, command, error: three stacked axes; returns the Figure."""
-        import matplotlib.pyplot as plt
-
-        if fig is None:
-            fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
-        else:
-            axes = fig.subplots(3, 1, sharex=True)
+        fig, axes = axes_for(ax, 3, figsize=(7, 6.5), sharex=True)
         y = self.y if self.y.ndim == 1 else self.y[:, : (1 if self.r.ndim == 1 else
                                                          self.r.shape[1])]
         axes[0].plot(self.t, self.r, "k--", lw=1, label="reference")

@@ -48,6 +48,10 @@ def _ssdict(sys) -> dict[str, Any]:
             "C": np.asarray(sys.C, float).tolist(), "D": np.asarray(sys.D, float).tolist()}
 
 
+#: stage statuses of a stage that ran to the end ("warning": with a caveat)
+_DONE = ("ok", "warning")
+
+
 class _Stages:
     def __init__(self, log):
         self.log = log
@@ -71,6 +75,14 @@ class _Stages:
         self.log(f"  {name}: {dt:.1f} s")
         return out
 
+    def warn(self, name: str, message: str) -> None:
+        """Stage ``name`` completed, but its result needs a caveat (status "warning")."""
+        for item in self.items:
+            if item["name"] == name:
+                item["status"] = "warning"
+                item["message"] = "; ".join(m for m in (item["message"], message) if m)
+        self.log(f"  {name}: WARNING {message}")
+
 
 def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         log: Callable[[str], None] = print) -> dict:
@@ -93,10 +105,6 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         Everything in results.json, plus ``figures``, ``tables``, ``published_vs_run``,
         ``stages``, ``title``, ``summary``, ``notes``, ``status``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-
     from servotune.models.hydraulic import (
         SEED_DISTURBANCE,
         ehs_plant,
@@ -139,6 +147,9 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                                                              **swarm))
     log(f"    structured PI: eps {design.eps:.4f} ({design.nfev} evaluations, "
         f"{design.elapsed:.1f} s)")
+    if design.at_bounds:
+        st.warn("structured", f"{', '.join(design.at_bounds)} ended on a bound of the search "
+                "box; the optimum may lie outside it")
 
     def seeds():
         rows = []
@@ -242,7 +253,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                       f"{k} {v:.3g} rad/s" for k, v in fastest.items())
                   + " (the stand-in's force loop is very fast: a discrete implementation "
                     "needs a period of a few microseconds, far below the HIL's 1 ms)"],
-        "status": "ok" if all(s["status"] == "ok" for s in st.items) else "partial",
+        "status": "ok" if all(s["status"] in _DONE for s in st.items) else "partial",
         "stages": st.items,
         "figures": figures,
         "tables": tables,
@@ -292,14 +303,13 @@ def _params_table(design) -> dict[str, Any]:
 
 
 def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[dict[str, str]]:
-    import matplotlib.pyplot as plt
-
-    from servotune.report.figures import save_figure
+    from servotune.report.figures import agg_figure, save_figure
     from servotune.robust import sigma, step_response
 
     figs = []
     w = np.logspace(-2, 4, 600)
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig = agg_figure((6.5, 4))
+    ax = fig.subplots()
     ax.semilogx(w, 20 * np.log10(sigma(G, w)), "k--", lw=1)
     ax.semilogx(w, 20 * np.log10(sigma(Gs, w)), "b-", lw=1.2)
     ax.plot([], [], "k--", label="plant G")
@@ -312,9 +322,9 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     figs.append(save_figure(fig, out_dir, "ehs/fig5_singular_values.png",
                             "Fig. 5: singular values of the plant (dashed) and the shaped "
                             "plant (solid)"))
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    fig = agg_figure((6.5, 3.6))
+    ax = fig.subplots()
     for r in runs:
         if r is not design:
             ax.plot(r.history, color="0.75", lw=0.8)
@@ -328,7 +338,6 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     figs.append(save_figure(fig, out_dir, "ehs/fig6_eps_vs_iteration.png",
                             "Fig. 6: exact eps of the swarm's best per iteration (grey: "
                             "other seeds), and after the local refinement"))
-    plt.close(fig)
 
     names = ["force F2 (kN)", "position y1 (cm)"]
     Gp = plants.get(FIG9_CASE, G)
@@ -347,7 +356,8 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        fig = agg_figure((10, 3.6))
+        axes = fig.subplots(1, 2)
         for K, lab, sty in ((full.K, "H-inf loop shaping", "b-"), (design.K, "PSO PI", "r--")):
             s = step_response(plant, K, t, reference=r, disturbance=dv, label=lab)
             for i, k in enumerate((1, 0)):
@@ -359,12 +369,10 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
             a.legend(fontsize=8)
         fig.tight_layout()
         figs.append(save_figure(fig, out_dir, f"ehs/{fname}.png", cap))
-        plt.close(fig)
 
     if table is not None:
         fig = table.plot()
         figs.append(save_figure(fig, out_dir, "ehs/fig_margins_nugap.png",
                                 "Margins b of both designs on perturbed plants, and the "
                                 "nu-gap of each plant from the nominal"))
-        plt.close(fig)
     return figs

@@ -31,13 +31,12 @@ choices where the thesis is vague are in the module-level constants below and in
 from __future__ import annotations
 
 import contextlib
-import io
+import logging
 import math
-import sys
 import time
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -117,22 +116,29 @@ def _budgets(quick: bool) -> dict[str, Any]:
 # stage machinery
 
 
-class _ToLog(io.TextIOBase):
-    """stdout replacement that forwards complete lines (the swarms' progress) to ``log``."""
+class _ToLog(logging.Handler):
+    """Forwards the swarms' progress records (``servotune.optim.pso`` at INFO) to ``log``."""
 
-    def __init__(self, log: Callable[[str], None], real: Any) -> None:
-        self._log, self._real, self._buf = log, real, ""
+    def __init__(self, log: Callable[[str], None]) -> None:
+        super().__init__(logging.INFO)
+        self._log = log
 
-    def write(self, s: str) -> int:
-        self._buf += s
-        while "\n" in self._buf:
-            line, self._buf = self._buf.split("\n", 1)
-            saved, sys.stdout = sys.stdout, self._real  # log may print: no recursion
-            try:
-                self._log("    " + line.strip())
-            finally:
-                sys.stdout = saved
-        return len(s)
+    def emit(self, record: logging.LogRecord) -> None:
+        self._log("    " + record.getMessage().strip())
+
+
+@contextlib.contextmanager
+def _progress_to(log: Callable[[str], None]) -> Iterator[None]:
+    """The swarms' progress lines go to ``log`` while the block runs."""
+    logger = logging.getLogger("servotune.optim.pso")
+    handler, level = _ToLog(log), logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
 
 
 class _Study:
@@ -160,6 +166,11 @@ class _Study:
     def table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = ""):
         self.tables.append({"title": title, "columns": columns, "rows": rows, "note": note})
 
+    def warn(self, message: str) -> None:
+        """The running stage completes with a caveat (status "warning", ``message``)."""
+        self._warnings.append(message)
+        self.log(f"    WARNING: {message}")
+
     def versus(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
         """One row of the published-versus-this-run table."""
         self.pvr.append({"quantity": quantity, "published": published, "this_run": this_run,
@@ -179,9 +190,9 @@ class _Study:
         self.log(f"[pneumatic] {name} ...")
         t0 = time.perf_counter()
         status, msg = "ok", ""
+        self._warnings: list[str] = []
         try:
-            with contextlib.redirect_stdout(_ToLog(self.log, sys.stdout)), \
-                    warnings.catch_warnings():
+            with _progress_to(self.log), warnings.catch_warnings():
                 # python-control's margin falls back to a frequency grid near z = 1 and says
                 # so on every call; the numbers are checked against the printed ones
                 warnings.simplefilter("ignore", UserWarning)
@@ -198,6 +209,8 @@ class _Study:
             with open(self.dir / "errors.txt", "a", encoding="utf-8") as fh:
                 fh.write(f"--- stage {name}\n{traceback.format_exc()}\n")
         dt = time.perf_counter() - t0
+        if status == "ok" and self._warnings:
+            status, msg = "warning", "; ".join(self._warnings)
         self.stages.append({"name": name, "status": status, "seconds": round(dt, 2),
                             "message": msg})
         self.log(f"[pneumatic] {name}: {status} in {dt:.1f} s" + (f" -- {msg}" if msg else ""))
@@ -573,6 +586,7 @@ def _stage_tune_pid(s: _Study) -> None:
                    progress=_progress(nit))
     for line in res.summary().splitlines():
         s.log("    " + line)
+    _warn_tuning(s, "single PID", res)
     path = save_controller(res.controller, s.dir / "pid.json", **res.report(),
                            plant=f"model_{key}.json",
                            source="servotune reproduce pneumatic")
@@ -654,6 +668,23 @@ def _sim_figures(s: _Study, key: str, ctrl, G, label: str, fnos: tuple[str, str]
           "on the identified model).")
 
 
+def _warn_tuning(s: _Study, what: str, res: Any) -> None:
+    """A tuned loop that violates its Ms constraint or ends on the search box: a caveat."""
+    if res.stable and not res.feasible:
+        s.warn(f"{what}: Ms {res.ms:.3g} violates the constraint Ms <= {res.ms_max:g}")
+    if res.at_bounds:
+        s.warn(f"{what}: {', '.join(res.at_bounds)} ended on a bound of the search box")
+
+
+def _stable_cell(res: Any) -> str:
+    """The tables' "stable" cell: a stable loop above its Ms limit is a violation, not a yes."""
+    if not res.stable:
+        return "NO"
+    if not res.feasible:
+        return f"yes, but Ms {res.ms:.3g} > {res.ms_max:g} (constraint violated)"
+    return "yes"
+
+
 def _stage_tune_cascade(s: _Study) -> None:
     from servotune.controllers.base import save_controller
     from servotune.controllers.pid import PID, CascadePID
@@ -683,6 +714,7 @@ def _stage_tune_cascade(s: _Study) -> None:
         results[mode] = res
         for line in res.summary().splitlines():
             s.log("    " + line)
+        _warn_tuning(s, f"{mode} cascade", res)
     if box_note:
         s.notes.append(box_note)
     ok = {m: r for m, r in results.items() if r.stable}
@@ -703,7 +735,7 @@ def _stage_tune_cascade(s: _Study) -> None:
         for loop in ("inner", "outer"):
             g = r.gains[loop]
             rows.append([f"servotune PSO, {mode} ({loop} loop)", g["kp"], g["ki"], g["kd"],
-                         r.value, r.ms, "yes" if r.stable else "NO"])
+                         r.value, r.ms, _stable_cell(r)])
     for loop in ("inner", "outer"):
         g = pub[loop]
         rows.append([f"seed 001 Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
@@ -1056,7 +1088,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     s.stage("table57", _stage_table57, needs=("loop",))
     from servotune.report.results import to_jsonable
 
-    failed = [st["name"] for st in s.stages if st["status"] != "ok"]
+    failed = [st["name"] for st in s.stages if st["status"] not in ("ok", "warning")]
     design = s.numbers.get("design_model", {}).get("model")
     summary = (
         "Seed 001 (servo-pneumatic rig thesis, chapter 5) repeated end to end on servotune's "

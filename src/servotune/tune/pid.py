@@ -27,15 +27,18 @@ import control as ct
 import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float, check_positive_int
+from servotune._plotting import axes_for
 from servotune.controllers.pid import PID, CascadePID
-from servotune.optim.pso import SwarmResult, as_bounds, minimize
+from servotune.lti import to_discrete
+from servotune.optim.pso import SwarmResult, as_bounds, minimize, params_at_bounds
 from servotune.sim.batch import FEATURES, simulate_batch
 from servotune.sim.loop import SimResult, discrete_ss, is_lti, simulate
 from servotune.tune import criteria as cr
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterator, Sequence
 
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["TuningResult", "tune_pid", "tune_cascade", "DEFAULT_PID_BOUNDS",
@@ -73,6 +76,11 @@ class TuningResult:
     swarm : SwarmResult or None
         The swarm (the outer or simultaneous one for a cascade); ``inner_swarm`` for the
         sequential cascade's first stage.
+    at_bounds : tuple of str
+        Gains that ended on a bound of the search box (the optimum may lie outside it).
+    x, fun, nit, nfev
+        scipy ``OptimizeResult`` names (properties): the gain vector, the swarm's best cost,
+        iterations and evaluations of all swarms.
     simulation : SimResult
         The response used for the figures.
     """
@@ -96,6 +104,27 @@ class TuningResult:
     elapsed: float
     mode: str = "single"
     inner_swarm: SwarmResult | None = field(default=None)
+    at_bounds: tuple[str, ...] = ()
+
+    @property
+    def x(self) -> np.ndarray:
+        """The gains as a vector: ``(kp, ki, kd)``, or outer then inner for a cascade."""
+        return _gain_vector(self.controller)
+
+    @property
+    def fun(self) -> float:
+        """The swarm's (penalized) best cost, the value it minimized (``cost``)."""
+        return self.cost
+
+    @property
+    def nit(self) -> int:
+        """Swarm iterations, both stages of a sequential cascade together."""
+        return sum(sw.nit for sw in (self.inner_swarm, self.swarm) if sw is not None)
+
+    @property
+    def nfev(self) -> int:
+        """Cost evaluations, both stages of a sequential cascade together."""
+        return sum(sw.nfev for sw in (self.inner_swarm, self.swarm) if sw is not None)
 
     def __iter__(self) -> Iterator[Any]:
         return iter((self.controller, self.value))
@@ -134,17 +163,18 @@ class TuningResult:
                     break
         if self.ms_max is not None and not self.feasible and self.stable:
             lines.append(f"  WARNING: Ms {self.ms:.4g} exceeds the constraint {self.ms_max:g}")
+        if self.at_bounds:
+            lines.append(f"  WARNING: {', '.join(self.at_bounds)} ended on a bound of the "
+                         "search box; the optimum may lie outside it (widen the bounds)")
         for sw, label in ((self.inner_swarm, "inner swarm"), (self.swarm, "swarm")):
             if sw is not None:
                 lines.append(f"  {label}: {sw.nit} iterations, {sw.nfev} evaluations, "
                              f"{sw.elapsed:.2f} s ({sw.message})")
         return "\n".join(lines)
 
-    def plot(self) -> Figure:
-        """Response (output, command) and the swarm's best cost per iteration."""
-        import matplotlib.pyplot as plt
-
-        fig, axes = plt.subplots(3, 1, figsize=(7, 7.5))
+    def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
+        """Response (output, command) and the swarm's best cost per iteration (three axes)."""
+        fig, axes = axes_for(ax, 3, figsize=(7, 7.5))
         s = self.simulation
         axes[0].plot(s.t, s.r, "k--", lw=1, label="reference")
         axes[0].plot(s.t, s.y if s.y.ndim == 1 else s.y[:, 0], lw=1.2, label="output")
@@ -388,7 +418,7 @@ def _swarm(cost, bounds, names, *, n_particles, max_iter, patience, tol, seed, i
 
 
 def _finish(controller, plant, r, weights, criterion, ms_max, swarm, elapsed, mode,
-            load_disturbance, inner_swarm=None) -> TuningResult:
+            load_disturbance, inner_swarm=None, bounds=None, names=()) -> TuningResult:
     sim = simulate(controller, plant, r, load_disturbance=load_disturbance, label=mode)
     perf = cr.performance(sim)
     rob = cr.robustness(controller, plant)
@@ -405,7 +435,16 @@ def _finish(controller, plant, r, weights, criterion, ms_max, swarm, elapsed, mo
                         overshoot=perf.overshoot, settling_time=perf.settling_time,
                         rise_time=perf.rise_time, stable=rob.stable, feasible=feasible,
                         ms_max=ms_max, swarm=swarm, simulation=sim, elapsed=elapsed, mode=mode,
-                        inner_swarm=inner_swarm)
+                        inner_swarm=inner_swarm,
+                        # a zero lower bound is the gains' sign, not a search limit
+                        at_bounds=() if bounds is None else params_at_bounds(
+                            _gain_vector(controller), bounds, names, skip_zero=True))
+
+
+def _gain_vector(controller) -> np.ndarray:
+    if isinstance(controller, CascadePID):
+        return np.array([*controller.outer.gains, *controller.inner.gains])
+    return np.array(controller.gains)
 
 
 def _common(criterion, ms_max, penalty, n_particles, max_iter, patience):
@@ -501,7 +540,7 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
     pid = PID(*sw.x, dt=dt, n=n, derivative=derivative, umin=umin, umax=umax,
               antiwindup=antiwindup)
     return _finish(pid, plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
-                   "single", load_disturbance)
+                   "single", load_disturbance, bounds=b, names=_NAMES)
 
 
 def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequential",
@@ -560,8 +599,7 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
         if velocity == "measured":
             gv = ct.ss(plant)[1, 0]
         else:
-            gv = template.velocity_tf() * ct.tf(plant if plant.isdtime(strict=True)
-                                                 else ct.c2d(ct.ss(plant), dt))
+            gv = template.velocity_tf() * ct.tf(to_discrete(plant, dt))
         inner_template = PID(1.0, 0.0, 0.0, dt=dt, n=n_inner, umin=umin, umax=umax)
         rv = np.full(r.size, check_finite_float("velocity_step", velocity_step))
         icost = _Cost(inner_template, lambda X: X, gv, rv, weights, ms_max, penalty, n_grid,
@@ -582,5 +620,7 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
         names = [f"outer_{k}" for k in _NAMES] + [f"inner_{k}" for k in _NAMES]
         sw = _swarm(cost, np.vstack([bo, bi]), names, init=None, **opts)
         g = sw.x
+    names6 = [f"outer {k}" for k in _NAMES] + [f"inner {k}" for k in _NAMES]
     return _finish(make(g), plant, r, weights, name, ms_max, sw, time.perf_counter() - t0,
-                   mode, load_disturbance, inner_swarm=inner_sw)
+                   mode, load_disturbance, inner_swarm=inner_sw, bounds=np.vstack([bo, bi]),
+                   names=names6)

@@ -26,12 +26,16 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from servotune._checks import check_nonneg_float, check_positive_float
+from servotune._plotting import axes_for
 from servotune.controllers.pid import PID
 from servotune.lti import loop_margins, to_discrete
 from servotune.sim.loop import simulate
 from servotune.tune import criteria as cr
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
     from servotune.tune.pid import TuningResult
@@ -112,10 +116,9 @@ class RelayResult:
                 f"{self.amplitude:.4g}, period {self.pu:.4g} s over {self.periods} periods "
                 f"-> Ku {self.ku:.4g}")
 
-    def plot(self) -> Figure:
-        import matplotlib.pyplot as plt
-
-        fig, (a0, a1) = plt.subplots(2, 1, sharex=True, figsize=(7, 4.5))
+    def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
+        """Output and command of the relay experiment (``ax``: two axes to draw on)."""
+        fig, (a0, a1) = axes_for(ax, 2, sharex=True, figsize=(7, 4.5))
         a0.plot(self.t, self.y)
         a0.set_ylabel("y")
         a1.step(self.t, self.u, where="post")
@@ -322,11 +325,9 @@ class Comparison:
                 "rows": [{k: (num(v) if isinstance(v, float) else v)
                           for k, v in r.__dict__.items()} for r in self.rows]}
 
-    def plot(self) -> Figure:
+    def plot(self, ax: Axes | None = None) -> Figure:
         """Step responses of the stable rows."""
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig, (ax,) = axes_for(ax, figsize=(7, 4))
         for r in self.rows:
             sim = self.simulations.get(r.method)
             if sim is not None and r.stable:
