@@ -17,13 +17,8 @@ from servotune.hil.log import read_log
 
 
 @pytest.fixture
-def pid_json(tmp_path):
-    from servotune.controllers.base import save_controller
-    from servotune.controllers.pid import PID
-
-    # seed 001 Table 5.4 gains, valve deviation limited to the 0-10 V range
-    return save_controller(PID(1.5, 4.7568, 0.00062219, dt=0.001, umin=-5, umax=5),
-                           tmp_path / "pid.json")
+def pid_json(seed_pid_json):
+    return seed_pid_json
 
 
 def _one_line(err: str) -> str:
@@ -59,6 +54,7 @@ def test_hil_run_fast_writes_log_summary_and_rls_model(tmp_path, pid_json, capsy
     assert rc == 0 and "rms = 0" in out and "simulation" in out
 
 
+@pytest.mark.realtime
 def test_hil_run_realtime_short_with_status_and_parquet(tmp_path, pid_json, capsys):
     log = tmp_path / "rt.parquet"
     rc = main(["hil", "run", "--controller", str(pid_json), "--profile", "step",

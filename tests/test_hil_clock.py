@@ -12,6 +12,7 @@ import pytest
 from servotune.hil.clock import ExternalClock, SimulatedClock, Ticker, realtime
 
 
+@pytest.mark.realtime
 def test_ticker_keeps_the_period_on_the_monotonic_clock():
     period = 0.002
     tk = Ticker(period)
@@ -265,7 +266,7 @@ def test_dodge_moves_the_grid_off_a_periodic_disturbance(monkeypatch):
     class FakeTime:
         @staticmethod
         def perf_counter_ns():
-            now[0] = held(now[0] + 50)
+            now[0] = held(now[0] + 500)  # 0.5 us per reading: fine against 20 us
             return now[0]
 
         @staticmethod

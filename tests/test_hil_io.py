@@ -283,6 +283,7 @@ def rig_server():
         proc.wait(timeout=10)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("query", ["", "?mode=request"])
 def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path, query):
     from servotune.controllers.pid import PID

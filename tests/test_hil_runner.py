@@ -114,6 +114,7 @@ def test_virtual_rig_run_agrees_exactly_with_sim_simulate():
     assert res.y[-1] == pytest.approx(6.0, abs=0.3)  # it tracks
 
 
+@pytest.mark.realtime
 def test_short_realtime_run_agrees_with_simulation_within_tolerance(tmp_path):
     """1 s at 1 kHz on the wall clock. While every tick wakes less than half a period late,
     the virtual rig has advanced exactly k periods at tick k, so the run equals the off-line
@@ -265,6 +266,7 @@ def test_input_errors():
         VirtualRig(object(), CAL)
 
 
+@pytest.mark.realtime
 def test_virtual_rig_defaults_to_pneumatic_rig_and_realtime_catch_up():
     import time
 

@@ -94,6 +94,7 @@ def test_round_trip_and_plant_runs_on_its_own_clock(server):
         assert c.stats.received == 3 and c.stats.lost == 0 and c.stats.rtt_max < 0.5
 
 
+@pytest.mark.realtime
 def test_commands_move_the_piston_and_silent_client_trips_watchdog(server):
     _, port = server
     with RigClient("127.0.0.1", port, timeout=0.5) as c:
@@ -152,6 +153,7 @@ def test_sigterm_shuts_down_cleanly():
         stop(proc)
 
 
+@pytest.mark.realtime
 def test_server_killed_client_times_out_clearly():
     proc, port = start_server()
     try:
@@ -169,6 +171,7 @@ def test_server_killed_client_times_out_clearly():
         stop(proc)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("mode", ["push", "request"])
 def test_udp_backend_reads_cm_and_raises_link_lost_after_timeout(mode):
     proc, port = start_server("--seed", "3")
@@ -439,6 +442,7 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
         fake.sock.close()
 
 
+@pytest.mark.realtime
 def test_push_backend_holds_then_raises_when_samples_stop():
     from servotune.hil.rig_server import SAMPLE, STATE
 
@@ -493,6 +497,7 @@ def test_reset_while_subscribed_never_returns_the_pre_reset_sample(server):
                 r.sensor_volts) == pytest.approx(5.0, abs=0.2))
 
 
+@pytest.mark.realtime
 def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(server):
     from servotune.hil.rig_server import FLAG_WATCHDOG
 
@@ -517,6 +522,7 @@ def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(serv
         raw.close()
 
 
+@pytest.mark.realtime
 def test_samples_left_behind_by_a_long_pause_are_not_taken_as_current(server):
     from servotune.hil.rig_server import MAX_SAMPLE_AGE
 

@@ -5,13 +5,11 @@ import json
 import pytest
 
 from servotune.cli import main
-from servotune.models.catalog import seed001_rls_model
-from servotune.models.io import save_plant
 
 
 @pytest.fixture()
-def plant_file(tmp_path):
-    return str(save_plant(seed001_rls_model(), tmp_path / "model.json"))
+def plant_file(rls_plant_file):
+    return rls_plant_file
 
 
 def test_tune_pid_writes_controller_with_figures(tmp_path, plant_file, capsys):
