@@ -125,7 +125,7 @@ def test_out_is_a_file(tmp_path, capsys):
     assert "not a directory" in capsys.readouterr().err
 
 
-# -- the real quick run -----------------------------------------------------------------
+# -- the real quick run (slow: about two minutes on two cores; CI runs it with -m slow) ---
 
 
 @pytest.fixture(scope="module")
@@ -144,6 +144,7 @@ def _closed_loop_rho(loop_tf) -> float:
     return float(np.max(np.abs(np.roots(char))))
 
 
+@pytest.mark.slow
 def test_quick_run_succeeds_and_writes_files(quick_run):
     from servotune.controllers.base import load_controller
     from servotune.models.io import load_plant
@@ -162,6 +163,7 @@ def test_quick_run_succeeds_and_writes_files(quick_run):
         load_controller(out / "pneumatic" / f"{name}.json")
 
 
+@pytest.mark.slow
 def test_quick_run_numbers_finite(quick_run):
     from servotune.report.results import iter_numbers, non_finite
 
@@ -181,6 +183,7 @@ def test_quick_run_numbers_finite(quick_run):
         assert row["this_run"] is not None or row["published"] is None, row["quantity"]
 
 
+@pytest.mark.slow
 def test_quick_run_identified_models_stable(quick_run):
     from servotune.models.io import load_plant
 
@@ -192,6 +195,7 @@ def test_quick_run_identified_models_stable(quick_run):
         assert np.max(np.abs(np.roots(den))) < 1.0, name
 
 
+@pytest.mark.slow
 def test_quick_run_controllers_stable_on_identified_model(quick_run):
     from servotune.controllers.base import load_controller
     from servotune.models.io import load_plant
@@ -215,6 +219,7 @@ def test_quick_run_controllers_stable_on_identified_model(quick_run):
     assert _closed_loop_rho(C * G) < 1.0
 
 
+@pytest.mark.slow
 def test_quick_run_loop_without_safety_fault(quick_run):
     _, out, res = quick_run
     loop = res["studies"]["pneumatic"]["loop"]
@@ -225,6 +230,7 @@ def test_quick_run_loop_without_safety_fault(quick_run):
         assert summary["fault"] is None and summary["exit_code"] == 0
 
 
+@pytest.mark.slow
 def test_quick_run_has_the_seed_figures(quick_run):
     _, out, res = quick_run
     files = [f["file"] for f in res["studies"]["pneumatic"]["figures"]]

@@ -13,7 +13,7 @@ def study(tmp_path_factory, request):
     out = tmp_path_factory.mktemp("ehs")
     mp = pytest.MonkeyPatch()
     # a small swarm keeps the test fast; the numbers' meaning does not depend on it
-    mp.setattr(ehs, "QUICK", {"swarm": {"n_particles": 40, "max_evaluations": 2000},
+    mp.setattr(ehs, "QUICK", {"swarm": {"n_particles": 30, "max_evaluations": 800},
                               "seeds": 2})
     logs = []
     res = ehs.run(out, quick=True, seed=0, log=logs.append)
@@ -35,7 +35,7 @@ def test_results_json_layout(study):
     assert d["eps_max"] == pytest.approx(0.484, abs=0.001)
     assert d["full_order"]["order"] == 8
     assert 0 < d["structured"]["eps"] <= d["full_order"]["eps"] < d["eps_max"]
-    assert d["structured"]["evaluations"] <= 2000
+    assert d["structured"]["evaluations"] <= 800
     assert np.asarray(d["plant"]["A"]).shape == (4, 4)
     for k, v in d.items():
         assert res[k] == v

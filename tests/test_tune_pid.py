@@ -141,6 +141,7 @@ def test_cascade_with_measured_velocity_channel():
         tune_cascade(G, velocity="measured", max_iter=1)
 
 
+@pytest.mark.slow
 def test_default_budget_is_the_seeds_with_early_stop(seed_case):
     perf, _ = seed_case
     res = tune_pid(G, seed=0)          # 200 x 5000 (seed 001 Table 5.3), patience 200
