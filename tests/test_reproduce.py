@@ -245,7 +245,9 @@ def test_quick_run_has_the_seed_figures(quick_run):
 
 
 def test_stage_failures_are_isolated(tmp_path):
-    from servotune.studies.pneumatic import _Study
+    import logging
+
+    from servotune.studies.pneumatic import LoopOutput, _Study
 
     lines = []
     s = _Study(tmp_path, True, 0, lines.append)
@@ -257,8 +259,8 @@ def test_stage_failures_are_isolated(tmp_path):
         raise RuntimeError("bad data")
 
     def good(st):
-        print("swarm progress line")
-        st.data["x"] = 1
+        logging.getLogger("servotune.optim.pso").info("  swarm progress line")
+        st.out.loop = LoopOutput({"x": 1})
 
     s.stage("a", missing)
     s.stage("b", broken)
@@ -269,10 +271,12 @@ def test_stage_failures_are_isolated(tmp_path):
     assert "needs servotune._no_such_piece, not available" in st["a"]["message"]
     assert st["b"]["status"] == "failed" and st["b"]["message"] == "RuntimeError: bad data"
     assert "bad data" in (tmp_path / "pneumatic" / "errors.txt").read_text()
-    assert st["c"]["status"] == "ok" and s.data["x"] == 1
+    assert st["c"]["status"] == "ok" and s.out.loop.runs == {"x": 1}
     assert st["d"]["status"] == "skipped" and "needs y" in st["d"]["message"]
-    # stdout of a stage (the swarms' progress) reaches the study's log, not the terminal
+    # the swarms' progress (logging) reaches the study's log while a stage runs, and only then
     assert "    swarm progress line" in lines
+    logging.getLogger("servotune.optim.pso").info("after the stage")
+    assert not any("after the stage" in ln for ln in lines)
 
 
 def test_loop_run_stopped_by_overruns_falls_back_to_simulated_clock(tmp_path, monkeypatch):
@@ -303,11 +307,11 @@ def test_loop_run_stopped_by_overruns_falls_back_to_simulated_clock(tmp_path, mo
     monkeypatch.setattr(P, "LOOP_RETRY_PAUSE", 0.0)
     s = P._Study(tmp_path, True, 0, lambda m: None)
     s.budget["loop_step_s"] = 0.6
-    s.data["pid"] = PID(1.7, 1.1, 0.0228, dt=0.001, umin=-5, umax=5)
-    s.data["oe"] = seed001_rls_model()
+    s.out.pid = P.PIDOutput(PID(1.7, 1.1, 0.0228, dt=0.001, umin=-5, umax=5))
+    s.out.oe = P.ModelOutput(seed001_rls_model(), {})
     s.numbers["oe"] = {"fit_percent_sim": 50.0, "spectral_radius": 0.97}
     P._stage_loop(s)
-    run = s.data["loop"]["pid/step"]
+    run = s.out.loop.runs["pid/step"]
     assert calls == [True] * (1 + P.LOOP_RETRIES) + [False]
     assert run["clock"].startswith("simulated") and run["fault"] is None
     assert [f["name"] for f in run["overrun_retries"]] == ["overrun"] * (1 + P.LOOP_RETRIES)

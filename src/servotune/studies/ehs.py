@@ -28,6 +28,27 @@ from typing import Any
 
 import numpy as np
 
+from servotune.models.hydraulic import (
+    SEED_DISTURBANCE,
+    ehs_plant,
+    ehs_weights,
+    perturbed_plants,
+)
+from servotune.report.figures import agg_figure, save_figure
+from servotune.report.results import write_json
+from servotune.robust import (
+    MIMOPI,
+    closed_loop,
+    eps_max,
+    loopsyn_structured,
+    ncfsyn,
+    robustness_table,
+    shape_plant,
+    shaped_margin,
+    sigma,
+    step_response,
+)
+
 __all__ = ["run", "PUBLISHED", "SEED_PI"]
 
 #: numbers printed in seed 000 (its own plant)
@@ -105,22 +126,6 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         Everything in results.json, plus ``figures``, ``tables``, ``published_vs_run``,
         ``stages``, ``title``, ``summary``, ``notes``, ``status``.
     """
-    from servotune.models.hydraulic import (
-        SEED_DISTURBANCE,
-        ehs_plant,
-        ehs_weights,
-        perturbed_plants,
-    )
-    from servotune.report.results import write_json
-    from servotune.robust import (
-        MIMOPI,
-        eps_max,
-        loopsyn_structured,
-        ncfsyn,
-        robustness_table,
-        shape_plant,
-        shaped_margin,
-    )
 
     out_dir = Path(out_dir)
     root = out_dir / "ehs"
@@ -174,7 +179,6 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                "sign flipped (negative feedback)": shaped_margin(G, Kseed, W1, W2)}
 
     # the fastest closed-loop pole of each design says how fast it must be sampled
-    from servotune.robust import closed_loop
 
     fastest = {name: float(np.max(np.abs(np.linalg.eigvals(np.asarray(
         closed_loop(G, K).A))))) for name, K in controllers.items()}
@@ -303,9 +307,6 @@ def _params_table(design) -> dict[str, Any]:
 
 
 def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[dict[str, str]]:
-    from servotune.report.figures import agg_figure, save_figure
-    from servotune.robust import sigma, step_response
-
     figs = []
     w = np.logspace(-2, 4, 600)
     fig = agg_figure((6.5, 4))

@@ -37,12 +37,39 @@ import time
 import traceback
 import warnings
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import control as ct
 import numpy as np
 
+from servotune.controllers.base import save_controller
+from servotune.controllers.pid import PID, CascadePID
+from servotune.hil import runner
+from servotune.hil.io import open_backend
+from servotune.hil.record import RecordResult, record
+from servotune.hil.runner import profile_reference
+from servotune.ident import RLS, OutputErrorPSO, validate
+from servotune.ident.metrics import fit_percent
+from servotune.lti import margins
+from servotune.models.catalog import seed001_pso_model, seed001_rls_model
 from servotune.models.interface import SAFE_VOLTS, clip_valve
+from servotune.models.io import save_plant
+from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
+from servotune.report.figures import (
+    plot_bode,
+    plot_convergence,
+    plot_pzmap,
+    plot_time_series,
+    save_figure,
+)
+from servotune.report.results import to_jsonable
+from servotune.signals import reference
+from servotune.sim.loop import simulate
+from servotune.tune import rules
+from servotune.tune.criteria import performance, robustness
+from servotune.tune.pid import TuningResult, tune_cascade, tune_pid
 
 __all__ = ["run", "PUBLISHED"]
 
@@ -118,7 +145,6 @@ def _budgets(quick: bool) -> dict[str, Any]:
 
 class _ToLog(logging.Handler):
     """Forwards the swarms' progress records (``servotune.optim.pso`` at INFO) to ``log``."""
-
     def __init__(self, log: Callable[[str], None]) -> None:
         super().__init__(logging.INFO)
         self._log = log
@@ -141,6 +167,80 @@ def _progress_to(log: Callable[[str], None]) -> Iterator[None]:
         logger.setLevel(level)
 
 
+# --------------------------------------------------------------------------------------
+# what each stage hands on (typed: a stage reads the fields it needs, never string keys)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A validation experiment in the record's stabilizing loop: excitation ``e`` added to
+    the valve command ``u`` (deviation from the centre), position ``y`` (cm) at ``t``."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    e: np.ndarray
+
+
+@dataclass(frozen=True)
+class RecordOutput:
+    """Stage ``record``: the identification record and the step/ramp experiments."""
+    rec: RecordResult
+    validation: dict[str, Experiment]
+
+
+@dataclass(frozen=True)
+class ModelOutput:
+    """Stages ``ident_rls`` / ``ident_oe``: the identified model and its simulated outputs
+    on the validation experiments (by experiment kind)."""
+
+    model: ct.TransferFunction
+    simulated: dict[str, np.ndarray]
+    history: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PIDOutput:
+    """Stage ``tune_pid``: the tuned single PID and the tuning that produced it."""
+
+    controller: PID
+    result: TuningResult | None = None
+
+
+@dataclass(frozen=True)
+class CascadeOutput:
+    """Stage ``tune_cascade``: both modes' results and the better one's controller."""
+    results: dict[str, TuningResult]
+    best_mode: str
+
+    @property
+    def controller(self) -> CascadePID:
+        return self.results[self.best_mode].controller
+
+
+@dataclass(frozen=True)
+class LoopOutput:
+    """Stage ``loop``: the real-time runs by ``"<controller>/<case>"``, filled as they
+    complete (a stage that fails half-way leaves the runs done so far)."""
+
+    runs: dict[str, Any]
+
+
+@dataclass
+class _Outputs:
+    """The stages' outputs so far; a field is None until its stage has succeeded."""
+    rec: RecordOutput | None = None
+    rls: ModelOutput | None = None
+    oe: ModelOutput | None = None
+    pid: PIDOutput | None = None
+    cascade: CascadeOutput | None = None
+    loop: LoopOutput | None = None
+
+    def models(self) -> dict[str, ModelOutput]:
+        """The identified models so far, RLS first."""
+        return {k: m for k, m in (("rls", self.rls), ("oe", self.oe)) if m is not None}
+
+
 class _Study:
     def __init__(self, out_dir: Path, quick: bool, seed: int, log: Callable[[str], None]):
         self.root = out_dir
@@ -148,7 +248,7 @@ class _Study:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.quick, self.seed, self.log = quick, seed, log
         self.budget = _budgets(quick)
-        self.data: dict[str, Any] = {}
+        self.out = _Outputs()
         self.stages: list[dict[str, Any]] = []
         self.figures: list[dict[str, str]] = []
         self.tables: list[dict[str, Any]] = []
@@ -159,8 +259,6 @@ class _Study:
 
     # -- helpers used by the stages
     def fig(self, fig, name: str, caption: str) -> None:
-        from servotune.report.figures import save_figure
-
         self.figures.append(save_figure(fig, self.root, f"pneumatic/{name}.png", caption))
 
     def table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = ""):
@@ -180,7 +278,7 @@ class _Study:
         self.files[key] = path.relative_to(self.root).as_posix()
 
     def stage(self, name: str, fn: Callable[[_Study], None], needs: tuple[str, ...] = ()):
-        missing = [k for k in needs if k not in self.data]
+        missing = [k for k in needs if getattr(self.out, k, None) is None]
         if missing:
             msg = f"skipped: needs {', '.join(missing)} from an earlier stage that failed"
             self.log(f"[pneumatic] {name}: {msg}")
@@ -242,8 +340,6 @@ def _cstr(v) -> str:
 
 
 def _margins(sys_) -> tuple[float, float]:
-    from servotune.ident.validate import margins
-
     gm, pm, _, _ = margins(sys_)
     return gm, pm
 
@@ -283,26 +379,21 @@ def _root_locus(sys_, gains: np.ndarray) -> np.ndarray:
 
 
 def _stage_record(s: _Study) -> None:
-    from servotune.hil.record import record
-    from servotune.models.pneumatic import PneumaticRig
-
     rec = record("virtual", "prbs", s.budget["record_s"], dt=DT, seed=s.seed)
     s.log(f"    {rec.summary().splitlines()[0]}")
     csv = s.dir / "ident_data.csv"
     rec.to_csv(csv)
     s.file("ident_data", csv)
-    s.data["rec"] = rec
     # validation experiments: the same stabilizing loop, a step and then a ramp in the valve
     # excitation (seed 001 Figs. 5.4 and 5.6 use a step and a ramp input)
     rig = PneumaticRig(seed=s.seed + 1)
-    for kind in ("step", "ramp"):
-        s.data[f"val_{kind}"] = _excite(rig, kind, rec.kp, rec.reference)
+    s.out.rec = RecordOutput(rec, {kind: _excite(rig, kind, rec.kp, rec.reference)
+                                   for kind in ("step", "ramp")})
     s.numbers["record"] = {"samples": int(rec.t.size), "duration_s": float(rec.t[-1] + DT),
                            "signal": rec.signal, "amplitude_v": rec.amplitude,
                            "kp_v_per_cm": rec.kp, "reference_cm": rec.reference,
                            "y_min_cm": float(rec.y.min()), "y_max_cm": float(rec.y.max()),
                            "u_rms_v": float(np.sqrt(np.mean(rec.u**2)))}
-    from servotune.report.figures import plot_time_series
 
     fig = plot_time_series(rec.t, {"position y (cm)": rec.y}, ylabel="position (cm)",
                            lower={"valve deviation u (V)": rec.u}, lower_ylabel="u (V)",
@@ -312,10 +403,8 @@ def _stage_record(s: _Study) -> None:
           "open loop; an open-loop cylinder drifts into its stops).")
 
 
-def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> dict:
+def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> Experiment:
     """Step or ramp valve excitation added to the stabilizing loop of ``rig record``."""
-    from servotune.models.pneumatic import RIG_CALIBRATION
-
     n = int(round(duration / DT))
     t = np.arange(n) * DT
     if kind == "step":
@@ -333,11 +422,11 @@ def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) 
         u[k] = clip_valve(SAFE_VOLTS + kp * (reference - yc) + e[k])
         yy[k] = yc
         y = rig.step(u[k], DT)
-    return {"t": t, "u": u - SAFE_VOLTS, "y": yy, "e": e}
+    return Experiment(t=t, u=u - SAFE_VOLTS, y=yy, e=e)
 
 
 def _split(s: _Study):
-    rec = s.data["rec"]
+    rec = s.out.rec.rec
     n = rec.u.size
     ntr = int(round((1 - VALIDATE_FRACTION) * n))
     u0, y0 = float(rec.u[:ntr].mean()), float(rec.y[:ntr].mean())
@@ -345,7 +434,7 @@ def _split(s: _Study):
             rec.t[ntr:], u0, y0)
 
 
-def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
+def _validation_rows(s: _Study, est, vrep) -> tuple[dict, dict[str, np.ndarray]]:
     """Numbers of one identified model: fit, poles/zeros, margins, step/ramp fits.
 
     The step and ramp experiments ran inside the stabilizing P loop of the record (an
@@ -354,9 +443,7 @@ def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
     integrating model from the measured ``u`` would grow any small bias into a drift and
     measure that instead of the dynamics.
     """
-    import control as ct
 
-    from servotune.ident.validate import fit_percent
 
     sys_ = est.model_
     p, z = _pz(sys_)
@@ -365,27 +452,24 @@ def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
            "mse_sim": float(vrep.mse_sim), "poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm,
            "spectral_radius": _rho(sys_), "num": np.asarray(sys_.num[0][0], float),
            "den": np.asarray(sys_.den[0][0], float)}
-    loop = ct.feedback(sys_, s.data["rec"].kp)
+    loop = ct.feedback(sys_, s.out.rec.rec.kp)
+    simulated = {}
     for kind in ("step", "ramp"):
-        v = s.data[f"val_{kind}"]
-        y0 = v["y"][0]
-        ysim = y0 + np.asarray(ct.forced_response(loop, T=v["t"], U=v["e"]).outputs).ravel()
-        out[f"fit_percent_{kind}"] = float(fit_percent(v["y"], ysim))
-        s.data[f"{name}_{kind}_sim"] = ysim
-    return out
+        v = s.out.rec.validation[kind]
+        y0 = v.y[0]
+        ysim = y0 + np.asarray(ct.forced_response(loop, T=v.t, U=v.e).outputs).ravel()
+        out[f"fit_percent_{kind}"] = float(fit_percent(v.y, ysim))
+        simulated[kind] = ysim
+    return out, simulated
 
 
 def _stage_ident_rls(s: _Study) -> None:
-    from servotune.ident import RLS, validate
-    from servotune.models.io import save_plant
-    from servotune.report.figures import plot_time_series
-
     ut, yt, uv, yv, tv, _, _ = _split(s)
     est = RLS(NA, NB, NK, dt=DT).fit(ut, yt)
     vrep = validate(est, uv, yv, t=tv)
-    num = _validation_rows(s, "rls", est, vrep)
+    num, simulated = _validation_rows(s, est, vrep)
     s.numbers["rls"] = num
-    s.data["rls"] = est.model_
+    s.out.rls = ModelOutput(est.model_, simulated)
     path = save_plant(est.model_, s.dir / "model_rls.json", method="rls", na=NA, nb=NB, nk=NK,
                       fit_percent=num["fit_percent_sim"], mse=num["mse_sim"],
                       source="servotune reproduce pneumatic: " + _VIRTUAL)
@@ -402,10 +486,6 @@ def _stage_ident_rls(s: _Study) -> None:
 
 
 def _stage_ident_oe(s: _Study) -> None:
-    from servotune.ident import OutputErrorPSO, validate
-    from servotune.models.io import save_plant
-    from servotune.report.figures import plot_time_series
-
     ut, yt, uv, yv, tv, _, _ = _split(s)
     npart, nit = s.budget["oe"]
     est = OutputErrorPSO(NA, NB, NK, n_particles=npart, max_iter=nit, seed=s.seed,
@@ -413,7 +493,7 @@ def _stage_ident_oe(s: _Study) -> None:
     for line in est.summary().splitlines():
         s.log(f"    {line}")
     vrep = validate(est, uv, yv, t=tv)
-    num = _validation_rows(s, "oe", est, vrep)
+    num, simulated = _validation_rows(s, est, vrep)
     num["swarm"] = {"n_particles": npart, "max_iter": nit, "nit": int(est.result_.nit),
                     "nfev": int(est.result_.nfev), "elapsed_s": float(est.result_.elapsed),
                     "parametrization": est.parametrization_,
@@ -421,8 +501,7 @@ def _stage_ident_oe(s: _Study) -> None:
                                 "elapsed_s": st.elapsed} for st in est.stages_]}
     num["cost_eq_3_1"] = float(est.cost_)
     s.numbers["oe"] = num
-    s.data["oe"] = est.model_
-    s.data["oe_history"] = np.asarray(est.result_.history, float)
+    s.out.oe = ModelOutput(est.model_, simulated, np.asarray(est.result_.history, float))
     path = save_plant(est.model_, s.dir / "model_oe.json", method="oe", na=NA, nb=NB, nk=NK,
                       fit_percent=num["fit_percent_sim"], mse=num["mse_sim"],
                       source="servotune reproduce pneumatic: " + _VIRTUAL)
@@ -444,10 +523,10 @@ def _stage_ident_oe(s: _Study) -> None:
                  "the raw-coefficient swarm of the seed lands in wrong minima at 1 kHz "
                  "(servotune.ident.oe).")
     for kind, fig_no, err_no in (("step", "5.4", "5.5"), ("ramp", "5.6", "5.7")):
-        v = s.data[f"val_{kind}"]
-        ysim = s.data[f"oe_{kind}_sim"]
-        fig = plot_time_series(v["t"], {"actual (rig)": v["y"], "PSO OE model": ysim},
-                               ylabel="position (cm)", lower={"error": v["y"] - ysim},
+        v = s.out.rec.validation[kind]
+        ysim = s.out.oe.simulated[kind]
+        fig = plot_time_series(v.t, {"actual (rig)": v.y, "PSO OE model": ysim},
+                               ylabel="position (cm)", lower={"error": v.y - ysim},
                                lower_ylabel="error (cm)",
                                title=f"{kind} input: PSO output-error model vs rig "
                                      f"(fit {num[f'fit_percent_{kind}']:.1f} %)")
@@ -458,11 +537,6 @@ def _stage_ident_oe(s: _Study) -> None:
 
 
 def _stage_models(s: _Study) -> None:
-    import control as ct
-
-    from servotune.models.catalog import seed001_pso_model, seed001_rls_model
-    from servotune.report.figures import plot_bode, plot_pzmap, plot_time_series
-
     printed = {"rls": seed001_rls_model(), "pso": seed001_pso_model()}
     pub2, pubm = PUBLISHED["table_5_2"], PUBLISHED["margins"]
     rows = []
@@ -484,7 +558,7 @@ def _stage_models(s: _Study) -> None:
         s.versus(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
                   "printed model, recomputed")
     s.numbers["printed_models"] = recomputed
-    ours = {k: s.data[k] for k in ("rls", "oe") if k in s.data}
+    ours = {k: m.model for k, m in s.out.models().items()}
     for key, label in (("rls", "RLS"), ("oe", "PSO output-error")):
         if key not in ours:
             continue
@@ -538,13 +612,13 @@ def _stage_models(s: _Study) -> None:
         s.fig(fig, f"fig_{fno[1].replace('.', '_')}_bode_{key}",
               f"Fig. {fno[1]}: Bode plot of the 4th-order {label} model (this run, margins in "
               "the title) next to the seed's printed model.")
-    v = s.data.get("val_step")
+    v = s.out.rec.validation.get("step") if s.out.rec is not None else None
     if v is not None and ours:
-        series = {"actual (rig)": v["y"]}
+        series = {"actual (rig)": v.y}
         for key, label in (("rls", "RLS model"), ("oe", "PSO model")):
-            if f"{key}_step_sim" in s.data:
-                series[label] = s.data[f"{key}_step_sim"]
-        fig = plot_time_series(v["t"], series, ylabel="position (cm)",
+            if key in s.out.models():
+                series[label] = s.out.models()[key].simulated["step"]
+        fig = plot_time_series(v.t, series, ylabel="position (cm)",
                                title="Step input: rig and identified models")
         s.fig(fig, "fig_5_12_step_models", "Fig. 5.12: step responses of the rig (actual) and "
               "the models identified by RLS and PSO, same valve input.")
@@ -555,13 +629,14 @@ def _stage_models(s: _Study) -> None:
 
 def _design_model(s: _Study):
     """The identified model with the better validation fit: the plant for tuning."""
-    cands = [(s.numbers[k]["fit_percent_sim"], k) for k in ("oe", "rls") if k in s.data
+    models = s.out.models()
+    cands = [(s.numbers[k]["fit_percent_sim"], k) for k in ("oe", "rls") if k in models
              and s.numbers[k]["spectral_radius"] < 1.0]
     if not cands:
         raise RuntimeError("no stable identified model to tune on")
     fit, key = max(cands)
     s.numbers["design_model"] = {"model": key, "fit_percent_sim": fit}
-    return key, s.data[key]
+    return key, models[key].model
 
 
 def _progress(nit: int) -> int:
@@ -569,13 +644,6 @@ def _progress(nit: int) -> int:
 
 
 def _stage_tune_pid(s: _Study) -> None:
-    from servotune.controllers.base import save_controller
-    from servotune.controllers.pid import PID
-    from servotune.signals import reference
-    from servotune.sim.loop import simulate
-    from servotune.tune.criteria import performance, robustness
-    from servotune.tune.pid import tune_pid
-
     key, G = _design_model(s)
     npart, nit, pat = s.budget["pid"]
     t_end = s.budget["t_end"]
@@ -591,8 +659,7 @@ def _stage_tune_pid(s: _Study) -> None:
                            plant=f"model_{key}.json",
                            source="servotune reproduce pneumatic")
     s.file("pid", path)
-    s.data["pid"] = res.controller
-    s.data["pid_result"] = res
+    s.out.pid = PIDOutput(res.controller, res)
     pub = PUBLISHED["table_5_4"]
     seed_pid = PID(pub["kp"], pub["ki"], pub["kd"], dt=DT, umin=-5, umax=5)
     _, r_step = reference("step", t_end, DT)
@@ -643,10 +710,6 @@ def _stage_tune_pid(s: _Study) -> None:
 
 
 def _sim_figures(s: _Study, key: str, ctrl, G, label: str, fnos: tuple[str, str]) -> None:
-    from servotune.report.figures import plot_time_series
-    from servotune.signals import reference
-    from servotune.sim.loop import simulate
-
     t_end = s.budget["t_end"]
     t, r = reference("step", t_end, DT)
     sim = simulate(ctrl, G, r, umin=-5, umax=5)
@@ -686,11 +749,6 @@ def _stable_cell(res: Any) -> str:
 
 
 def _stage_tune_cascade(s: _Study) -> None:
-    from servotune.controllers.base import save_controller
-    from servotune.controllers.pid import PID, CascadePID
-    from servotune.tune.criteria import robustness
-    from servotune.tune.pid import tune_cascade
-
     key, G = _design_model(s)
     npart, nit, pat = s.budget["cascade"]
     t_end = s.budget["t_end"]
@@ -726,7 +784,7 @@ def _stage_tune_cascade(s: _Study) -> None:
                            plant=f"model_{key}.json",
                            source="servotune reproduce pneumatic")
     s.file("cascade", path)
-    s.data["cascade"] = best.controller
+    s.out.cascade = CascadeOutput(results, best_mode)
     pub = PUBLISHED["table_5_6"]
     seed_c = CascadePID(PID(**pub["outer"], dt=DT), PID(**pub["inner"], dt=DT, umin=-5, umax=5))
     rb_seed = robustness(seed_c, G)
@@ -770,11 +828,10 @@ def _stage_tune_cascade(s: _Study) -> None:
               PUBLISHED["table_5_5"]["iterations"],
               [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
                results["simultaneous"].swarm.nit], "early stop when the best cost stalls")
-    from servotune.report.figures import plot_convergence
 
     hist = {}
-    if "pid_result" in s.data:
-        hist["single PID"] = s.data["pid_result"].swarm.history
+    if s.out.pid is not None and s.out.pid.result is not None:
+        hist["single PID"] = s.out.pid.result.swarm.history
     hist["cascade, sequential (outer stage)"] = results["sequential"].swarm.history
     hist["cascade, simultaneous"] = results["simultaneous"].swarm.history
     hist = {k: np.asarray(v, float) for k, v in hist.items()
@@ -797,12 +854,10 @@ def _box_around(gains: dict) -> tuple[dict, dict]:
 
 
 def _stage_zn(s: _Study) -> None:
-    from servotune.tune import rules
-
     key, G = _design_model(s)
     t_end = s.budget["t_end"]
     pub = PUBLISHED["table_5_8"]
-    tuned = s.data.get("pid_result")
+    tuned = None if s.out.pid is None else s.out.pid.result
     cmp = rules.compare_rules(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
                         extra={"seed 001 Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
                                "seed 001 Table 5.4 (PSO)": tuple(
@@ -821,7 +876,6 @@ def _stage_zn(s: _Study) -> None:
             note="Unstable rows are reported, not hidden: their saturated response is a limit "
                  "cycle, not a controller.")
     s.numbers["rules"] = cmp.to_dict()
-    from servotune.report.figures import plot_time_series
 
     stable = {r.method: cmp.simulations[r.method] for r in cmp.rows
               if r.stable and r.method in cmp.simulations}
@@ -872,7 +926,6 @@ def _profile(s: _Study, case: str, profile: str) -> tuple[np.ndarray, float]:
     The profiles of ``servotune hil run --profile`` (:func:`servotune.hil.runner.
     profile_reference`), so a user can repeat any run from the command line.
     """
-    from servotune.hil.runner import profile_reference
 
     b = s.budget
     if profile == "step":
@@ -888,17 +941,15 @@ def _profile(s: _Study, case: str, profile: str) -> tuple[np.ndarray, float]:
 
 
 def _stage_loop(s: _Study) -> None:
-    from servotune.hil import runner
-    from servotune.hil.io import open_backend
-
-    ctrls = {k: s.data[k] for k in ("pid", "cascade") if k in s.data}
+    ctrls = {k: o.controller for k, o in (("pid", s.out.pid), ("cascade", s.out.cascade))
+             if o is not None}
     if not ctrls:
         raise RuntimeError("no tuned controller to run")
     _, G = _design_model(s)
     logdir = s.dir / "loop"
     logdir.mkdir(exist_ok=True)
     runs: dict[str, Any] = {}
-    s.data["loop"] = runs
+    s.out.loop = LoopOutput(runs)
     k = 0
     for ckey, ctrl in ctrls.items():
         for case, profile, dist in _CASES:
@@ -988,8 +1039,6 @@ def _stage_loop(s: _Study) -> None:
 
 
 def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
-    from servotune.report.figures import plot_time_series
-
     fnos = _LOOP_FIGS.get((ckey, case))
     label = "single PID" if ckey == "pid" else "cascaded PID"
     fig = plot_time_series(res.t, {"--demand": res.r, "real (loop)": res.y,
@@ -1012,7 +1061,7 @@ def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
 
 
 def _stage_table57(s: _Study) -> None:
-    runs = s.data["loop"]
+    runs = s.out.loop.runs
     pub = PUBLISHED["table_5_7"]
     rows = []
     out: dict[str, Any] = {}
@@ -1086,7 +1135,6 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     s.stage("zn", _stage_zn, needs=("rec",))
     s.stage("loop", _stage_loop, needs=("rec",))
     s.stage("table57", _stage_table57, needs=("loop",))
-    from servotune.report.results import to_jsonable
 
     failed = [st["name"] for st in s.stages if st["status"] not in ("ok", "warning")]
     design = s.numbers.get("design_model", {}).get("model")
