@@ -238,3 +238,49 @@ def test_no_import_cycles():
     cycles = _cycles(dict(edges))
     assert not cycles, "import cycles (function-level imports included):\n" + "\n".join(
         " <-> ".join(c) for c in cycles)
+
+
+#: modules other work is rewriting (the loop engine, the rig protocol, the hardening); their
+#: function-level imports get their reasons there
+REASONS_PENDING = {
+    "servotune.commands.hil", "servotune.commands.rig", "servotune.hil.runner",
+    "servotune.hil.rig_server", "servotune.hil.io.udp", "servotune.hil.log",
+    "servotune.hil.safety",
+}
+
+
+def _unexplained_function_imports(path: Path) -> list[int]:
+    """Lines of function-level imports with no reason comment (on the line, on the line
+    above, or above the run of imports it belongs to)."""
+    src = path.read_text(encoding="utf-8").split("\n")
+    tree = ast.parse("\n".join(src))
+    lines: list[int] = []
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            nested = in_function or isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef)
+            if in_function and isinstance(child, ast.Import | ast.ImportFrom):
+                lines.append(child.lineno)
+            visit(child, nested)
+
+    visit(tree, False)
+    bad = []
+    for n in lines:
+        k = n
+        while True:
+            here, above = src[k - 1], src[k - 2].strip()
+            if "#" in here or above.startswith("#"):
+                break
+            if above.startswith(("import ", "from ")) or above.endswith(","):
+                k -= 1  # part of a run of imports: the run's comment counts
+                continue
+            bad.append(n)
+            break
+    return bad
+
+
+def test_function_level_imports_say_why():
+    bad = [f"{m}:{n}" for m, p in MODULES.items() if m not in REASONS_PENDING
+           for n in _unexplained_function_imports(p)]
+    assert not bad, ("function-level imports are for optional dependencies and start-up "
+                     "time, with a one-line reason comment: " + ", ".join(bad))

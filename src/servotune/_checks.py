@@ -6,13 +6,13 @@ one line (ARCHITECTURE.md, "Errors").
 
 from __future__ import annotations
 
+import json
 import math
-from typing import TYPE_CHECKING, Any
+import os
+from pathlib import Path
+from typing import Any
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from pathlib import Path
 
 
 def check_positive_int(name: str, value: Any, *, minimum: int = 1) -> int:
@@ -75,9 +75,6 @@ def read_json_file(path: Any, what: str) -> Any:
 
     ``what`` names the file's role in the message ("plant file not found: ...").
     """
-    import json
-    from pathlib import Path
-
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{what} file: {p} is a directory, expected a JSON file")
@@ -105,9 +102,6 @@ def check_output_path(name: str, path: Any, *, figure: bool = False,
     writable, or (``figure=True``) the suffix is not a figure format. Called before any
     long computation so a bad ``--out`` fails at once, not after the run.
     """
-    import os
-    from pathlib import Path
-
     p = Path(path)
     if figure:
         ext = p.suffix.lower().lstrip(".")

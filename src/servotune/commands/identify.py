@@ -46,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _estimator(method: str, na: int, nb: int, nk: int, args, dt: float):
+    # loaded on use: the CLI starts without it
     from servotune.ident import ARX, RLS, OutputErrorPSO
 
     if method == "arx":
@@ -57,6 +58,7 @@ def _estimator(method: str, na: int, nb: int, nk: int, args, dt: float):
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.ident import load_data, order_scan, validate
     from servotune.models.io import save_plant
 
@@ -113,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         path = save_plant(model.model_, args.out, **extra)
         print(f"wrote {path}")
     if args.plot:
+        # loaded on use: the CLI starts without it
         import matplotlib
 
         matplotlib.use("Agg")

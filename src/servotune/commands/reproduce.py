@@ -62,6 +62,7 @@ def _previous(path: Path) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.report.html import build_report
     from servotune.report.results import to_jsonable, write_json
 

@@ -17,9 +17,11 @@ import numpy as np
 
 def _plant(arg: str, flag: str = "--plant"):
     if arg == "ehs":
+        # loaded on use: the CLI starts without it
         from servotune.models.hydraulic import ehs_plant
 
         return ehs_plant()
+    # loaded on use: the CLI starts without it
     from servotune.models.io import load_plant
 
     G = load_plant(arg)
@@ -33,6 +35,7 @@ def _weight(arg: str | None, which: int):
     if arg is None:
         return None
     if arg == "ehs":
+        # loaded on use: the CLI starts without it
         from servotune.models.hydraulic import ehs_weights
 
         return ehs_weights()[which - 1]
@@ -48,8 +51,10 @@ def _controller_file(K, dt: float, **extra) -> dict:
 
 
 def _load_continuous_controller(path: str):
+    # loaded on use: the CLI starts without it
     import control as ct
 
+    # loaded on use: the CLI starts without it
     from servotune._checks import read_json_file
 
     p = Path(path)
@@ -70,6 +75,7 @@ def _load_continuous_controller(path: str):
     if d.get("type") not in ("tf", "ss"):
         raise ValueError(f"{p}: --controller: expected a continuous controller (type 'lti', "
                          f"or a 'tf'/'ss' plant-format file), got type {d.get('type')!r}")
+    # loaded on use: the CLI starts without it
     from servotune.models.io import plant_from_dict
 
     return plant_from_dict(d)
@@ -125,6 +131,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_eps_max(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import eps_max, shape_plant
 
     G = _plant(args.plant)
@@ -135,6 +142,7 @@ def run_eps_max(args: argparse.Namespace) -> int:
 
 
 def _check_out(args) -> None:
+    # loaded on use: the CLI starts without it
     from servotune._checks import check_output_path, check_positive_float
 
     check_positive_float("--dt", args.dt)
@@ -142,6 +150,7 @@ def _check_out(args) -> None:
 
 
 def run_ncfsyn(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import ncfsyn
 
     _check_out(args)
@@ -158,6 +167,7 @@ def run_ncfsyn(args: argparse.Namespace) -> int:
 
 
 def run_structured(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import MIMOPI, PIDF, DecentralizedPI, loopsyn_structured
 
     _check_out(args)
@@ -185,6 +195,7 @@ def run_structured(args: argparse.Namespace) -> int:
 
 
 def run_margin(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import shaped_margin
 
     G = _plant(args.plant)
@@ -196,6 +207,7 @@ def run_margin(args: argparse.Namespace) -> int:
 
 
 def run_nugap(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import nugap
 
     print(f"nu-gap = {nugap(_plant(args.plant), _plant(args.plant2, '--plant2')):.6g}")

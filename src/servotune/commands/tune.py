@@ -36,6 +36,7 @@ def _load_disturbance(args, dt: float):
     """``--load 0.5@1.0`` -> a step of 0.5 V from t = 1.0 s over the horizon (None if unset)."""
     if not args.load:
         return None
+    # loaded on use: the CLI starts without it
     from servotune.signals import load_step, time_vector
 
     amp, _, t0 = args.load.partition("@")
@@ -108,6 +109,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _load(args):
+    # loaded on use: the CLI starts without it
     from servotune._checks import check_output_path
     from servotune.models.io import load_plant
 
@@ -132,6 +134,7 @@ def _save_plot(fig, path: str) -> None:
 
 
 def _finish(args, res, *, show: bool = True) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.controllers.base import save_controller
 
     save_controller(res.controller, args.out, **res.report())
@@ -140,6 +143,7 @@ def _finish(args, res, *, show: bool = True) -> int:
             print(res.summary())
         print(f"wrote {args.out}")
     if args.plot:
+        # loaded on use: the CLI starts without it
         import matplotlib
 
         matplotlib.use("Agg")
@@ -148,6 +152,7 @@ def _finish(args, res, *, show: bool = True) -> int:
 
 
 def run_pid(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.tune.pid import tune_pid
 
     plant = _load(args)
@@ -161,6 +166,7 @@ def run_pid(args: argparse.Namespace) -> int:
 
 
 def run_cascade(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.tune.pid import tune_cascade
 
     plant = _load(args)
@@ -192,6 +198,7 @@ def run_cascade(args: argparse.Namespace) -> int:
 
 
 def run_rules(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.tune.pid import tune_pid
     from servotune.tune.rules import SEED001_GAINS, compare_rules
 
@@ -211,6 +218,7 @@ def run_rules(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(table.to_dict(), indent=2) + "\n")
     if args.plot:
+        # loaded on use: the CLI starts without it
         import matplotlib
 
         matplotlib.use("Agg")

@@ -18,16 +18,14 @@ and MATLAB's ``ncfsyn``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import control as ct
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.signal import cont2discrete
 
 from servotune._checks import check_positive_float
-
-if TYPE_CHECKING:
-    import control as ct
 
 __all__ = ["LTIController"]
 
@@ -126,8 +124,6 @@ class LTIController:
                     feedback: str = "negative") -> LTIController:
         """From a python-control system: continuous ones are discretized at ``dt``;
         discrete ones are used as they are (``dt`` must then match or be None)."""
-        import control as ct
-
         if not isinstance(sys, ct.LTI):
             raise TypeError(f"sys: expected a python-control system, got {type(sys).__name__}")
         s = sys if isinstance(sys, ct.StateSpace) else ct.ss(sys)
@@ -196,8 +192,6 @@ class LTIController:
 
     def to_system(self) -> ct.StateSpace:
         """The discrete python-control ``StateSpace`` (negative-feedback sign applied)."""
-        import control as ct
-
         return ct.ss(self.A, self.B, self._sign * self.C, self._sign * self.D, self.dt) \
             if self.n_states else ct.ss([], [], [], self._sign * self.D, self.dt)
 

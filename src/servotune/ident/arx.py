@@ -19,16 +19,19 @@ Parameter vector ``params_ = [a_1 .. a_na, b_0 .. b_{nb-1}]``; regressor
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
+import control as ct
 import numba
 import numpy as np
+import scipy.signal as sig
 from numpy.typing import ArrayLike
 
-from servotune._checks import check_nonneg_float, check_positive_float, check_positive_int
-
-if TYPE_CHECKING:
-    import control as ct
+from servotune._checks import (
+    check_1d_finite,
+    check_nonneg_float,
+    check_positive_float,
+    check_positive_int,
+)
 
 __all__ = ["ARX", "RLS", "regressors", "arx_tf", "n_start"]
 
@@ -66,8 +69,6 @@ def arx_tf(a: np.ndarray, b: np.ndarray, nk: int, dt: float) -> ct.TransferFunct
     coefficients; trailing zeros of num are kept (a pole-free zero at z = 0, as the
     seed prints it).
     """
-    import control as ct
-
     na, nb = a.size, b.size
     order = max(na, nk + nb - 1)
     den = np.zeros(order + 1)
@@ -86,8 +87,6 @@ def _check_orders(na, nb, nk) -> tuple[int, int, int]:
 
 
 def _check_io(u, y, na: int, nb: int, nk: int) -> tuple[np.ndarray, np.ndarray]:
-    from servotune._checks import check_1d_finite
-
     u = check_1d_finite("u", u)
     y = check_1d_finite("y", y)
     if u.size != y.size:
@@ -229,8 +228,6 @@ class ARX:
         Same length as ``u``; samples before the record are taken as zero.
         """
         self._fitted()
-        from servotune._checks import check_1d_finite
-
         u = check_1d_finite("u", u)
         y = check_1d_finite("y", y)
         if u.size != y.size:
@@ -240,10 +237,6 @@ class ARX:
     def simulate(self, u: ArrayLike) -> np.ndarray:
         """Simulated (free-run) output :math:`B/A\\, u` from zero initial conditions."""
         self._fitted()
-        import scipy.signal as sig
-
-        from servotune._checks import check_1d_finite
-
         u = check_1d_finite("u", u)
         num = np.concatenate([np.zeros(self.nk), self.b_])
         return sig.lfilter(num, self.a_, u)

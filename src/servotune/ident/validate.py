@@ -16,7 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import control as ct
 import numpy as np
+import scipy.signal as sig
 from numpy.typing import ArrayLike
 from scipy import stats
 
@@ -29,7 +31,6 @@ from servotune.lti import margins
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    import control as ct
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
@@ -145,8 +146,6 @@ def simulate_ic(sys: ct.TransferFunction, u: ArrayLike,
     initial state would charge the model for the cut (the "high error at the beginning"
     of seed 001 Fig. 5.7).
     """
-    import scipy.signal as sig
-
     num = np.asarray(sys.num[0][0], float)
     den = np.asarray(sys.den[0][0], float)
     # python-control drops leading zeros of num; lfilter reads both in powers of z^-1
@@ -203,8 +202,6 @@ class ValidationReport:
     def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
         """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map
         (six axes, three rows of two)."""
-        import control as ct
-
         fig, flat = axes_for(ax, 6, nrows=3, ncols=2, figsize=(11, 9))
         ax = np.array(flat, dtype=object).reshape(3, 2)
         ax[0, 0].plot(self.t, self.y, "k", lw=1, label="measured")

@@ -564,6 +564,7 @@ class RigLinearization:
 
     def summary(self) -> str:
         """Rest point, poles and modes, and the seed 001 sec. 5.5 RLS model's poles."""
+        # the catalog needs python-control, which the rig server starts without
         from servotune.models.catalog import TS_RIG, seed001_rls_model
 
         lines = [f"linearization at x = {100 * self.position:.2f} cm: u_eq = {self.u_eq:.4f} V, "
@@ -588,9 +589,9 @@ class RigLinearization:
     def plot(self, ax: Sequence[Axes] | None = None, *, dt: float = 0.001) -> Figure:
         """Bode magnitude/phase of this model (with delay) and the pneumatic thesis' G1 and
         G2 (two axes)."""
-        import control as ct
+        import control as ct  # on use: the rig server starts without python-control
 
-        from servotune.models.catalog import seed001_pso_model, seed001_rls_model
+        from servotune.models.catalog import seed001_pso_model, seed001_rls_model  # (the same)
 
         fig, (ax1, ax2) = axes_for(ax, 2, sharex=True, figsize=(7, 6))
         w = np.logspace(-1, math.log10(math.pi / dt), 400)
@@ -614,7 +615,7 @@ class RigLinearization:
 
 
 def _discretize(lin: RigLinearization, dt: float):
-    import control as ct
+    import control as ct  # on use: the rig server starts without python-control
 
     d = ct.c2d(lin.sys, dt, method="zoh")
     nd = int(round(lin.delay / dt))
@@ -797,6 +798,7 @@ class PneumaticRig:
         the spool offset. Because the annulus is smaller than the cap area, the closed
         centre (5 V, equal pressures) pushes the rod out; holding needs a small offset.
         """
+        # scipy.optimize loads only for the equilibrium solve (start-up time)
         from scipy.optimize import fsolve
 
         P = self._P
@@ -830,7 +832,7 @@ class PneumaticRig:
         With ``dt`` the ZOH discretization including the transport delay is attached, ready
         to hold next to seed 001 sec. 5.5's G1/G2 (``summary()``, ``plot()``).
         """
-        import control as ct
+        import control as ct  # on use: the rig server starts without python-control
 
         P = self._P
         x = 0.5 * P[_L] if position is None else check_finite_float("position", position)

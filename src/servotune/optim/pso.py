@@ -99,7 +99,7 @@ class SwarmResult:
     def plot(self, ax: Axes | None = None, *, maximize: bool = False,
              label: str | None = None) -> Figure:
         """Best cost versus iteration; ``maximize=True`` plots ``-history`` (e.g. eps)."""
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
 
         if ax is None:
             fig, ax = plt.subplots(figsize=(6, 3.5))

@@ -16,7 +16,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # (the same)
 
 __all__ = ["new_figure", "save_figure", "plot_time_series", "plot_pzmap", "plot_bode",
            "plot_convergence"]
@@ -32,8 +32,11 @@ def agg_figure(figsize: tuple[float, float] | None = None) -> Figure:
     What library code draws on instead of ``pyplot.subplots``: no global backend switch
     (``matplotlib.use``) and no pyplot figure registry to close.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    # matplotlib loads only when a figure is drawn
+    from matplotlib.backends.backend_agg import (
+        FigureCanvasAgg,  # matplotlib loads only when a figure is drawn
+    )
+    from matplotlib.figure import Figure  # (the same)
 
     fig = Figure(figsize=figsize)
     FigureCanvasAgg(fig)
@@ -43,8 +46,11 @@ def agg_figure(figsize: tuple[float, float] | None = None) -> Figure:
 def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None,
                sharex: bool = False) -> tuple[Figure, Axes | np.ndarray]:
     """A non-interactive Figure and its axes (Agg canvas, never a GUI window)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    # matplotlib loads only when a figure is drawn
+    from matplotlib.backends.backend_agg import (
+        FigureCanvasAgg,  # matplotlib loads only when a figure is drawn
+    )
+    from matplotlib.figure import Figure  # (the same)
 
     if figsize is None:
         figsize = (FIGSIZE[0], FIGSIZE[1] * (1 + 0.55 * (nrows - 1)))

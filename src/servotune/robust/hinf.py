@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import control as ct
 import numpy as np
+import scipy.linalg as sla
 from numpy.typing import ArrayLike
 from slycot import ab13dd, tb01id
 
@@ -142,8 +143,6 @@ def freqresp(sys: ct.LTI, w: ArrayLike) -> np.ndarray:
 
 
 def _freqresp_data(A, B, C, D, dt, w) -> np.ndarray:
-    import scipy.linalg as sla
-
     n = A.shape[0]
     s = np.exp(1j * w * dt) if dt else 1j * w
     if n == 0:

@@ -22,6 +22,7 @@ import control as ct
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
+from slycot import tb01pd
 
 from servotune._checks import check_finite_float
 from servotune._plotting import axes_for
@@ -222,8 +223,6 @@ def _minreal(sys, tol=1e-9) -> ct.StateSpace:
     A, B, C, D, dt = ss_data(sys)
     if A.shape[0] == 0:
         return ct.ss(A, B, C, D, dt)
-    from slycot import tb01pd
-
     n, m, p = A.shape[0], B.shape[1], C.shape[0]
     Ab, Bb, Cb, _ = balance(A, B, C)
     w = max(m, p)

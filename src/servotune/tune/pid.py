@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import control as ct
 import numpy as np
 
+from servotune import signals
 from servotune._checks import check_finite_float, check_positive_float, check_positive_int
 from servotune._plotting import axes_for
 from servotune.controllers.pid import PID, CascadePID
@@ -238,8 +239,6 @@ _MIN_SAMPLES = 10
 
 
 def _reference(reference: Any, t_end: float, dt: float) -> np.ndarray:
-    from servotune import signals
-
     if isinstance(reference, str):
         n = int(round(t_end / dt))
         if n < _MIN_SAMPLES:

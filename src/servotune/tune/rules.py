@@ -31,6 +31,7 @@ from servotune.controllers.pid import PID
 from servotune.lti import loop_margins, to_discrete
 from servotune.sim.loop import simulate
 from servotune.tune import criteria as cr
+from servotune.tune.pid import _reference
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -359,8 +360,6 @@ def compare_rules(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
     look bounded: it is a limit cycle, not a controller). ``load_disturbance`` (volts at the
     plant input, per sample) is present in every run.
     """
-    from servotune.tune.pid import _reference
-
     G = _discrete(plant, dt)
     ts = float(G.dt)
     r = _reference(reference, check_positive_float("t_end", t_end), ts)

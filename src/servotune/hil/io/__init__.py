@@ -44,7 +44,7 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
             port = None
         if not parts.hostname or port is None or parts.path not in ("", "/"):
             raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (bad host or port)")
-        from servotune.hil.io.udp import udp_url_mode
+        from servotune.hil.io.udp import udp_url_mode  # the network backend loads on use
 
         args: dict[str, Any] = {"host": parts.hostname, "port": port}
         try:
@@ -87,13 +87,13 @@ def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBac
         }[kind]
         kw = {**defaults, **kw}
     if kind == "virtual":
-        from servotune.hil.io.virtual import VirtualRig
+        from servotune.hil.io.virtual import VirtualRig  # each backend loads on use (start-up time)
 
         return VirtualRig(**kw)
     if kind == "udp":
-        from servotune.hil.io.udp import UDPRig
+        from servotune.hil.io.udp import UDPRig  # each backend loads on use (start-up time)
 
         return UDPRig(**{**kw, **args})  # the spec's ?mode= wins, as in UDPRig
-    from servotune.hil.io.nidaqmx import NIDAQmxBackend
+    from servotune.hil.io.nidaqmx import NIDAQmxBackend  # on use: nidaqmx is an optional extra
 
     return NIDAQmxBackend(args["ai"], args["ao"], **kw)

@@ -38,7 +38,7 @@ __all__ = ["NIDAQmxBackend"]
 
 def _default_task_factory() -> Callable[[str], Any]:
     try:
-        import nidaqmx
+        import nidaqmx  # optional extra (servotune[daq])
     except ImportError:
         raise ValueError("the nidaqmx backend needs NI's nidaqmx package: "
                          "pip install 'servotune[daq]'") from None
@@ -105,7 +105,7 @@ class NIDAQmxBackend:
 
     def open(self) -> None:
         factory = self._factory or _default_task_factory()
-        from nidaqmx.constants import AcquisitionType
+        from nidaqmx.constants import AcquisitionType  # optional extra (servotune[daq])
 
         try:
             self._ao_task = factory("servotune-ao")

@@ -28,14 +28,13 @@ import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float
 from servotune.hil.io.base import Calibration
+from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
 
 __all__ = ["VirtualRig", "DeviationPlant", "default_rig"]
 
 
 def default_rig(**kw: Any) -> tuple[Any, Calibration]:
     """The seed 001 servo-pneumatic rig model and its calibration (volts -> cm)."""
-    from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
-
     return PneumaticRig(**kw), RIG_CALIBRATION
 
 

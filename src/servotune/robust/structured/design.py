@@ -122,7 +122,7 @@ class StructuredResult:
 
     def plot(self, ax: Axes | None = None, label: str | None = None) -> Figure:
         """Best eps versus iteration (seed 000 Fig. 6)."""
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
 
         if ax is None:
             fig, ax = plt.subplots(figsize=(6, 3.5))
