@@ -26,6 +26,7 @@ LAYERS: dict[str, int] = {
     "_checks": 0,
     "lti": 0,
     "metrics": 0,
+    "_plotting": 0,
     # building blocks
     "signals": 1,
     "models": 1,
@@ -106,8 +107,10 @@ def _known(target: str) -> str:
 
 def layer_key(module: str) -> str:
     rel = module.split(".", 1)[1] if "." in module else ""
-    parts = rel.split(".") if rel else []
-    for k in range(len(parts), -1, -1):
+    if not rel:
+        return ""
+    parts = rel.split(".")
+    for k in range(len(parts), 0, -1):  # the package itself ("") is no catch-all
         key = ".".join(parts[:k])
         if key in LAYERS:
             return key
