@@ -32,6 +32,7 @@ import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float
 from servotune.hil.io.base import Calibration
+from servotune.models.interface import SAFE_VOLTS, VALVE_MAX_VOLTS, VALVE_MIN_VOLTS
 
 __all__ = ["NIDAQmxBackend"]
 
@@ -70,8 +71,8 @@ class NIDAQmxBackend:
 
     def __init__(self, ai: str, ao: str, *, calibration: Calibration | None = None,
                  rate_hz: float = 1000.0, ai_range: tuple[float, float] = (-10.0, 10.0),
-                 ao_range: tuple[float, float] = (0.0, 10.0), timing: str = "auto",
-                 safe_volts: float = 5.0, task_factory: Callable[[str], Any] | None = None,
+                 ao_range: tuple[float, float] = (VALVE_MIN_VOLTS, VALVE_MAX_VOLTS),
+                 timing: str = "auto", safe_volts: float = SAFE_VOLTS, task_factory: Callable[[str], Any] | None = None,
                  read_timeout: float = 0.1) -> None:
         for name, chan in (("ai", ai), ("ao", ao)):
             if not isinstance(chan, str) or "/" not in chan:

@@ -28,6 +28,7 @@ import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float
 from servotune.hil.io.base import Calibration
+from servotune.models.interface import SAFE_VOLTS, VALVE_MAX_VOLTS, VALVE_MIN_VOLTS
 from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
 
 __all__ = ["VirtualRig", "DeviationPlant", "default_rig"]
@@ -71,7 +72,7 @@ class VirtualRig:
     """
 
     def __init__(self, plant: Any = None, calibration: Calibration | None = None, *,
-                 dt: float = 0.001, mode: str = "realtime", safe_volts: float = 5.0,
+                 dt: float = 0.001, mode: str = "realtime", safe_volts: float = SAFE_VOLTS,
                  **rig_kw: Any) -> None:
         if mode not in ("realtime", "lockstep"):
             raise ValueError(f"mode: expected 'realtime' or 'lockstep', got {mode!r}")
@@ -155,8 +156,8 @@ class DeviationPlant:
     before the call, as the runner adds ``d_k`` to the command.
     """
 
-    def __init__(self, plant: Any, calibration: Calibration, *, safe_volts: float = 5.0,
-                 v_min: float = 0.0, v_max: float = 10.0) -> None:
+    def __init__(self, plant: Any, calibration: Calibration, *, safe_volts: float = SAFE_VOLTS,
+                 v_min: float = VALVE_MIN_VOLTS, v_max: float = VALVE_MAX_VOLTS) -> None:
         self.plant = plant
         self.calibration = calibration
         self.safe_volts = float(safe_volts)
