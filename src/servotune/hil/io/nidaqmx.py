@@ -72,7 +72,8 @@ class NIDAQmxBackend:
     def __init__(self, ai: str, ao: str, *, calibration: Calibration | None = None,
                  rate_hz: float = 1000.0, ai_range: tuple[float, float] = (-10.0, 10.0),
                  ao_range: tuple[float, float] = (VALVE_MIN_VOLTS, VALVE_MAX_VOLTS),
-                 timing: str = "auto", safe_volts: float = SAFE_VOLTS, task_factory: Callable[[str], Any] | None = None,
+                 timing: str = "auto", safe_volts: float = SAFE_VOLTS,
+                 task_factory: Callable[[str], Any] | None = None,
                  read_timeout: float = 0.1) -> None:
         for name, chan in (("ai", ai), ("ao", ao)):
             if not isinstance(chan, str) or "/" not in chan:
