@@ -26,7 +26,7 @@ def test_parse_spec():
     assert parse_spec("udp://h:1?mode=request") == ("udp", {"host": "h", "port": 1,
                                                             "mode": "request"})
     for bad in ("udp://h:1?mode=poll", "udp://h:1?rate=5", "udp://h:1?mode=push&x=1"):
-        with pytest.raises(ValueError, match=r"rig: expected udp://HOST:PORT\?mode=push"):
+        with pytest.raises(ValueError, match=r"rig: expected udp://HOST:PORT\[\?mode=push"):
             parse_spec(bad)
     assert parse_spec("nidaqmx:Dev1/ai0,Dev1/ao0") == ("nidaqmx", {"ai": "Dev1/ai0",
                                                                     "ao": "Dev1/ao0"})
@@ -261,12 +261,12 @@ def _free_port():
 @pytest.fixture
 def rig_server():
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "servotune.hil.rig_server", "--port",
+    proc = subprocess.Popen([sys.executable, "-m", "servotune.hil.rig.server", "--port",
                              str(port), "--seed", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 30
     from servotune.hil.io.base import LinkLost
-    from servotune.hil.rig_server import RigClient
+    from servotune.hil.rig.client import RigClient
 
     with RigClient("127.0.0.1", port, timeout=0.2) as c:
         while True:

@@ -247,7 +247,8 @@ def test_no_import_cycles():
 #: function-level imports get their reasons there
 REASONS_PENDING = {
     "servotune.commands.hil", "servotune.commands.rig", "servotune.hil.runner",
-    "servotune.hil.rig_server", "servotune.hil.io.udp", "servotune.hil.log",
+    "servotune.hil.rig.server", "servotune.hil.rig.client", "servotune.hil.io.udp",
+    "servotune.hil.log",
     "servotune.hil.safety",
 }
 

@@ -1,6 +1,6 @@
 """``servotune rig``: the virtual servo-pneumatic rig (serve, record, info).
 
-- ``rig serve``: the rig model as a real-time UDP server (:mod:`servotune.hil.rig_server`).
+- ``rig serve``: the rig model as a real-time UDP server (:mod:`servotune.hil.rig.server`).
 - ``rig record``: identification data from the virtual rig (in-process, as fast as the
   CPU allows) or from a rig server (``udp://host:port``, in real time), written as CSV
   with columns ``t, u, u_volts, y, y_volts, e`` for ``servotune identify --u u --y y
@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rig", help="virtual servo-pneumatic rig: serve, record, info")
     rs = p.add_subparsers(dest="rig_command", metavar="ACTION", parser_class=type(p))
 
-    from servotune.hil.rig_server import add_arguments
+    from servotune.hil.rig.server import add_arguments
 
     ps = rs.add_parser("serve", help="run the rig model as a real-time UDP server")
     add_arguments(ps)
@@ -54,40 +54,43 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pr = rs.add_parser("record", help="record identification data (CSV)")
     pr.add_argument("--rig", default="virtual",
-                    help="virtual or udp://HOST:PORT[?mode=request]")
-    pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation")
-    pr.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
-    pr.add_argument("--dt", type=float, default=0.001, help="sampling period s (0.001)")
+                    help="virtual or udp://HOST:PORT[?mode=request] (default: virtual)")
+    pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation (default: prbs)")
+    pr.add_argument("--duration", type=float, default=20.0, help="record length in s (default: 20)")
+    pr.add_argument("--dt", type=float, default=0.001, help="sampling period in s (default: 0.001)")
     pr.add_argument("--amplitude", type=float, default=0.5,
-                    help="excitation amplitude, V of valve deviation (0.5)")
+                    help="excitation amplitude in V of valve deviation (default: 0.5)")
     pr.add_argument("--kp", type=float, default=0.5,
-                    help="stabilizing P gain, V/cm (0.5)")
-    pr.add_argument("--reference", type=float, default=5.0, help="held position cm (5)")
+                    help="stabilizing P gain in V/cm (default: 0.5)")
+    pr.add_argument("--reference", type=float, default=5.0, help="held position in cm (default: 5)")
     pr.add_argument("--hold", type=float, default=None,
-                    help="PRBS bit / shortest step length s (0.02 / 0.2)")
-    pr.add_argument("--settle", type=float, default=1.0, help="loop-only lead-in s (1)")
-    pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (0)")
-    pr.add_argument("--params", default=None, help="virtual rig parameter JSON")
+                    help="PRBS bit / shortest step length in s (default: 0.02 for prbs, 0.2 "
+                         "otherwise)")
+    pr.add_argument("--settle", type=float, default=1.0, help="loop-only lead-in in s (default: 1)")
+    pr.add_argument("--seed", type=int, default=0, help="excitation and noise seed (default: 0)")
+    pr.add_argument("--params", default=None,
+                    help="virtual rig parameter JSON (default: the built-in rig)")
     pr.add_argument("--no-reset", action="store_true", help="do not reset the rig first")
-    pr.add_argument("--plot", default=None, help="also save a figure (PNG/PDF)")
+    pr.add_argument("--plot", default=None, help="also save a figure, PNG/PDF (default: no figure)")
     pr.add_argument("--out", required=True, help="CSV file to write")
     pr.set_defaults(func=_record)
 
     pi = rs.add_parser("info", help="parameters and linearization of the virtual rig")
-    pi.add_argument("--params", default=None, help="rig parameter JSON")
-    pi.add_argument("--position", type=float, default=5.0, help="rest position cm (5)")
-    pi.add_argument("--write-params", default=None, help="write the parameters as JSON")
-    pi.add_argument("--plot", default=None, help="save the Bode comparison figure")
+    pi.add_argument("--params", default=None,
+                    help="rig parameter JSON (default: the built-in rig)")
+    pi.add_argument("--position", type=float, default=5.0, help="rest position in cm (default: 5)")
+    pi.add_argument("--write-params", default=None, help="write the parameters as JSON "
+                    "(default: not written)")
+    pi.add_argument("--plot", default=None, help="save the Bode comparison figure (default: no "
+                    "figure)")
     pi.set_defaults(func=_info)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from servotune.hil.rig_server import serve
+    from servotune.hil.rig.server import serve_args
 
-    serve(host=args.host, port=args.port, params=args.params, seed=args.seed, rate=args.rate,
-          watchdog=args.watchdog, duration=args.duration, quiet=args.quiet,
-          realtime=args.realtime, cpu=args.cpu)
+    serve_args(args)
     return 0
 
 
