@@ -282,8 +282,8 @@ def _run_tfest_frf(args) -> int:
         path = save_plant(model.model_, args.out, **_tfest_extra(model, data="frf",
                                                                  frf_cost=model.cost_))
         print(f"wrote {path}")
-    _save_figure(args.plot, lambda: frf.plot(model.model_ if not frf.dt
-                                             else model.sampled_model_))
+    _save_figure(args.plot, lambda: frf.plot(model=model.model_ if not frf.dt
+                                                   else model.sampled_model_))
     return 0
 
 

@@ -34,8 +34,12 @@ import scipy.signal as sig
 from numpy.typing import ArrayLike
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
+from servotune._plotting import axes_for
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["FRF", "frf_welch", "frf_periodic", "read_frf", "check_frequencies"]
@@ -115,12 +119,21 @@ class FRF:
                 w.writerow([f"{v:.12g}" for v in row])
         return p
 
-    def plot(self, model: object | None = None) -> Figure:
-        """Bode magnitude and phase with coherence; ``model`` (python-control) overlaid."""
-        # matplotlib loads only when a figure is drawn
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Sequence[Axes] | None = None, *, model: object | None = None) -> Figure:
+        """Bode magnitude and phase with coherence; ``model`` (python-control) overlaid.
 
-        fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+        Parameters
+        ----------
+        ax : sequence of three Axes, optional
+            Magnitude, phase and coherence axes to draw on; a new figure by default.
+        model : control.LTI, optional
+            A model whose frequency response is drawn over the estimate.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        fig, ax = axes_for(ax, 3, figsize=(7, 8), sharex=True)
         f = np.where(self.f > 0, self.f, np.nan)
         ax[0].semilogx(f, self.mag_db, "C0", lw=1, label="estimate")
         ax[1].semilogx(f, self.phase_deg, "C0", lw=1)
