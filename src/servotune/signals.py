@@ -252,6 +252,7 @@ def chirp(t: np.ndarray, *, f0: float, f1: float, amplitude: float = 1.0,
     ``"linear"`` equal time per Hz. Crest factor ``sqrt(2)``. For an FRF from a chirp use
     :func:`servotune.ident.frf.frf_welch` (the sweep is not periodic).
     """
+    # scipy.signal loads only for this signal (start-up time)
     import scipy.signal as sig
 
     t = np.asarray(t, dtype=float)

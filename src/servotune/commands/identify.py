@@ -94,6 +94,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _estimator(method: str, na: int, nb: int, nk: int, args, dt: float):
+    # loaded on use: the CLI starts without it
     from servotune.ident import ARMAX, ARX, RLS, OutputErrorPSO
 
     if method == "arx":
@@ -107,6 +108,7 @@ def _estimator(method: str, na: int, nb: int, nk: int, args, dt: float):
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.ident import load_data, order_scan, validate
     from servotune.models.io import save_plant
 
@@ -185,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
 def _save_figure(path, make) -> None:
     if not path:
         return
+    # loaded on use: the CLI starts without it
     import matplotlib
 
     matplotlib.use("Agg")
@@ -195,6 +198,7 @@ def _save_figure(path, make) -> None:
 
 def _is_frf_file(path: str) -> bool:
     """True when the CSV's header (after '#' comment lines) has an ``f_hz`` column."""
+    # loaded on use: the CLI starts without it
     from pathlib import Path
 
     p = Path(path)
@@ -211,6 +215,7 @@ def _is_frf_file(path: str) -> bool:
 
 
 def _check_tfest_orders(args) -> None:
+    # loaded on use: the CLI starts without it
     from servotune._checks import check_positive_int
 
     n = check_positive_int("--np", args.n_poles)
@@ -227,6 +232,7 @@ def _tfest_extra(model, **more) -> dict:
 
 
 def _run_tfest(args, data, est, val, f) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.ident import TFEst, tf_order_scan, validate
 
     n, m = args.n_poles, args.n_zeros
@@ -242,6 +248,7 @@ def _run_tfest(args, data, est, val, f) -> int:
     print(f"tfest np={n} nz={m} on validation data:")
     print(report.summary())
     if args.out:
+        # loaded on use: the CLI starts without it
         from servotune.models.io import save_plant
 
         path = save_plant(model.model_, args.out, **_tfest_extra(
@@ -253,6 +260,7 @@ def _run_tfest(args, data, est, val, f) -> int:
 
 
 def _run_tfest_frf(args) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.ident import TFEst, read_frf
 
     _check_tfest_orders(args)
@@ -263,21 +271,24 @@ def _run_tfest_frf(args) -> int:
     model = TFEst(args.n_poles, args.n_zeros, delay=args.delay, proper=args.proper,
                   cutoff=args.cutoff).fit_frf(frf)
     print(model.summary())
+    # loaded on use: the CLI starts without it
     from servotune.models.convert import model_info
 
     print(model_info(model.model_).summary())
     if args.out:
+        # loaded on use: the CLI starts without it
         from servotune.models.io import save_plant
 
         path = save_plant(model.model_, args.out, **_tfest_extra(model, data="frf",
                                                                  frf_cost=model.cost_))
         print(f"wrote {path}")
-    _save_figure(args.plot, lambda: frf.plot(model.model_ if not frf.dt
-                                             else model.sampled_model_))
+    _save_figure(args.plot, lambda: frf.plot(model=model.model_ if not frf.dt
+                                                   else model.sampled_model_))
     return 0
 
 
 def _run_frf(args, data) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.ident import frf_periodic, frf_welch
 
     if args.period is not None:

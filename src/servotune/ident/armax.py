@@ -25,8 +25,7 @@ Samples before the record are taken as zero.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
+import control as ct
 import numpy as np
 import scipy.signal as sig
 from numpy.typing import ArrayLike
@@ -34,9 +33,6 @@ from scipy.optimize import least_squares
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
 from servotune.ident.arx import ARX, arx_tf, check_excitation, n_start, regressors
-
-if TYPE_CHECKING:
-    import control as ct
 
 __all__ = ["ARMAX"]
 
@@ -234,8 +230,6 @@ class ARMAX:
 
     @property
     def noise_model_(self) -> ct.TransferFunction:
-        import control as ct
-
         self._fitted()
         n = max(self.na, self.nc)
         num = np.r_[self.c_, np.zeros(n - self.nc)]

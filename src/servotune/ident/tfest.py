@@ -43,6 +43,7 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import control as ct
 import numpy as np
 import scipy.signal as sig
 from numpy.typing import ArrayLike
@@ -57,8 +58,6 @@ from servotune._checks import (
 from servotune.ident.metrics import fit_percent
 
 if TYPE_CHECKING:
-    import control as ct
-
     from servotune.ident.frf import FRF
 
 __all__ = ["TFEst", "TFStage", "cutoff_from_data", "zoh_tf", "delay_samples"]
@@ -431,8 +430,6 @@ class TFEst:
         return jac
 
     def _set(self, num, den, wc, stages, cost):
-        import control as ct
-
         self.num_ = np.asarray(num, float)
         self.den_ = np.asarray(den, float)
         self.cutoff_ = float(wc)
@@ -449,8 +446,6 @@ class TFEst:
 
     @property
     def sampled_model_(self) -> ct.TransferFunction:
-        import control as ct
-
         self._fitted()
         b, a = zoh_tf(self.num_, self.den_, self.dt)
         k = delay_samples(self.delay, self.dt)
