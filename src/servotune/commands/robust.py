@@ -25,7 +25,8 @@ def _plant(arg: str, flag: str = "--plant"):
     G = load_plant(arg)
     if G.dt not in (None, 0):  # loop shaping here is continuous-time (seed 000)
         raise ValueError(f"{flag}: {arg} is discrete (dt = {G.dt:g}); robust needs a "
-                         f"continuous model (\"dt\": 0)")
+                         f"continuous model (\"dt\": 0): convert it with 'servotune model "
+                         f"convert {arg} --to continuous --out MODEL_CT.json'")
     return G
 
 
@@ -189,8 +190,8 @@ def run_structured(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(_controller_file(
-        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.params],
-        structure=args.structure, evaluations=r.evaluations), indent=2) + "\n")
+        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.x],
+        structure=args.structure, evaluations=r.nfev), indent=2) + "\n")
     print(r.summary())
     print(f"wrote {out}")
     return 0
