@@ -107,7 +107,7 @@ class FRF:
             header.append("var_h")
         with p.open("w", newline="") as fh:
             if self.dt:
-                fh.write(f"# dt = {self.dt!r}\n")
+                fh.write(f"# dt = {self.dt:.12g}\n")
             w = csv.writer(fh)
             w.writerow(header)
             for row in np.column_stack(cols):
