@@ -87,6 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "written)")
     p.add_argument("--plot", metavar="FILE.png", help="write the validation figure; frf: the "
                    "Bode plot (default: no figure)")
+    p.add_argument("--y-unit", default="cm",
+                   help="unit of the output column on the --plot axes (default: cm, the rig's "
+                        "position)")
     p.set_defaults(func=run)
 
 
@@ -175,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
                          noise_variance=model.noise_variance_)
         path = save_plant(model.model_, args.out, **extra)
         print(f"wrote {path}")
-    _save_figure(args.plot, report.plot)
+    _save_figure(args.plot, lambda: report.plot(y_unit=args.y_unit))
     return 0
 
 

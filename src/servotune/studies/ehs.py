@@ -137,8 +137,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     log(f"    full order: eps {full.eps:.4f}, order {full.order}")
     design = st.run("structured", lambda: loopsyn_structured(G, W1, W2, structure, seed=seed,
                                                              **swarm))
-    log(f"    structured PI: eps {design.eps:.4f} ({design.evaluations} evaluations, "
-        f"{design.seconds:.1f} s)")
+    log(f"    structured PI: eps {design.eps:.4f} ({design.nfev} evaluations, "
+        f"{design.elapsed:.1f} s)")
 
     def seeds():
         rows = []
@@ -146,7 +146,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
             r = design if s == seed else loopsyn_structured(G, W1, W2, structure, seed=s,
                                                             **swarm)
             rows.append(r)
-            log(f"    seed {s}: eps {r.eps:.4f} ({r.seconds:.1f} s)")
+            log(f"    seed {s}: eps {r.eps:.4f} ({r.elapsed:.1f} s)")
         return rows
 
     runs = st.run("seeds", seeds, optional=True) or [design]
@@ -180,10 +180,10 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "eps_max": float(e_max),
         "full_order": {"K": _ssdict(full.K), "Kinf": _ssdict(full.Kinf),
                        "eps": float(full.eps), "order": int(full.order)},
-        "structured": {"params": [float(v) for v in design.params], "eps": float(design.eps),
-                       "iterations": int(design.iterations),
-                       "evaluations": int(design.evaluations),
-                       "seconds": float(design.seconds)},
+        "structured": {"params": [float(v) for v in design.x], "eps": float(design.eps),
+                       "iterations": int(design.nit),
+                       "evaluations": int(design.nfev),
+                       "seconds": float(design.elapsed)},
         "feedback": "negative",
     }
     write_json(results, root / "results.json")
@@ -212,9 +212,9 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                  "it"},
         {"quantity": "PSO iterations to the best", "published": PUBLISHED["iterations"],
          "this_run": last_gain,
-         "note": f"of {design.iterations} swarm iterations, then local refinement; "
-                 f"{design.evaluations} evaluations in all"},
-        {"quantity": "seed's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
+         "note": f"of {design.nit} swarm iterations, then local refinement; "
+                 f"{design.nfev} evaluations in all"},
+        {"quantity": "the paper's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
          "this_run": round(max(seed_pi.values()), 4),
          "note": "exact margin on the stand-in, read with either feedback sign "
                  "(0 = unstable loop): the paper's gains belong to its own plant"},
@@ -234,7 +234,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                f"{eps_runs.min():.4f}).")
     out = dict(results)
     out.update({
-        "title": "Seed 000: robust PI for the MIMO electro-hydraulic servo",
+        "title": "The EHS paper: robust PI for the MIMO electro-hydraulic servo",
         "summary": summary,
         "notes": [stand_in, "all controllers and PI parameters are for negative feedback "
                   "u = K (r - y); the paper writes positive feedback",
@@ -260,22 +260,22 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
 
 def _table1(swarm, design) -> dict[str, Any]:
     rows = [["population size", 500, swarm["n_particles"]],
-            ["maximum iteration", 100, design.iterations],
+            ["maximum iteration", 100, design.nit],
             ["acceleration coefficients", 2.1, 2.1],
             ["inertia weight", "0.9 -> 0.6", "0.9 -> 0.6"],
             ["velocity (fraction of range)", "0 .. 0.2", "0 .. 0.2"],
             ["p1..p8 range", "[-60, 60]", "[-60, 60]"],
-            ["evaluations", "50,000", f"{design.evaluations:,} (swarm + local search "
+            ["evaluations", "50,000", f"{design.nfev:,} (swarm + local search "
                                        f"+ {design.exact_checks} exact checks)"]]
     return {"title": "Table 1: PSO parameters and controller parameter ranges",
-            "columns": ["parameter", "seed 000", "this run"], "rows": rows,
+            "columns": ["parameter", "the EHS paper", "this run"], "rows": rows,
             "note": "iterations are cut so that swarm + local refinement stay within the "
                     "evaluation budget"}
 
 
 def _seed_table(runs, eps_runs) -> dict[str, Any]:
-    rows = [[r.seed, round(r.stages.get("swarm", 0.0), 4), round(r.eps, 4), r.evaluations,
-             round(r.seconds, 2)] for r in runs]
+    rows = [[r.seed, round(r.stages.get("swarm", 0.0), 4), round(r.eps, 4), r.nfev,
+             round(r.elapsed, 2)] for r in runs]
     return {"title": f"eps of the eq. (14) PI over {len(runs)} seeds: best "
                      f"{eps_runs.max():.4f}, median {np.median(eps_runs):.4f}, worst "
                      f"{eps_runs.min():.4f}",
@@ -286,7 +286,7 @@ def _seed_table(runs, eps_runs) -> dict[str, Any]:
 
 def _params_table(design) -> dict[str, Any]:
     rows = [[f"p{i + 1}", float(SEED_PI[i]), round(float(v), 5)]
-            for i, v in enumerate(design.params)]
+            for i, v in enumerate(design.x)]
     return {"title": "PI parameters of eq. (14)", "columns": ["parameter",
                                                               "seed eq. (15) (its plant)",
                                                               "this run (negative feedback)"],
@@ -337,7 +337,8 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     specs = [("fig7_step_position", G, 1, None, 0.4,
               "Fig. 7: unit step on the position command, nominal plant"),
              ("fig8_step_force", G, 0, None, 0.4,
-              "Fig. 8: unit step on the force command, nominal plant"),
+              "Fig. 8: unit step on the force command, nominal plant (time on a log axis "
+              "from 0.1 ms: the force transient is over within about 10 ms)"),
              ("fig9_perturbed_position", Gp, 1, dist, 0.8,
               f"Fig. 9: perturbed plant ({FIG9_CASE}), unit step on the position command "
               f"and input disturbance {dist} u(t)"),
@@ -345,7 +346,11 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
               f"Fig. 10: perturbed plant ({FIG9_CASE}), unit step on the force command "
               f"and input disturbance {dist} u(t)")]
     for fname, plant, ch, d, tend, cap in specs:
-        t = np.linspace(0, tend, 1601)
+        # the force loop is about 40x faster than the position loop: its step on a linear
+        # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
+        log_time = fname == "fig8_step_force"
+        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
+             else np.linspace(0, tend, 1601))
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
@@ -356,6 +361,9 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
                 axes[i].plot(t, s.y[k], sty, lw=1.2, label=lab)
                 axes[i].set_ylabel(names[k])
         for a in axes:
+            if log_time:
+                a.set_xscale("log")
+                a.set_xlim(1e-4, tend)
             a.set_xlabel("time (s)")
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)
