@@ -115,7 +115,17 @@ def multisine(t: np.ndarray, *, amplitude: float = 1.0, f_min: float = 0.1,
 
 
 def crest_factor(x: np.ndarray) -> float:
-    """Peak over rms of ``x`` (``sqrt(2)`` for a single sine; 1 for a square wave)."""
+    """Peak over rms of ``x`` (``sqrt(2)`` for a single sine; 1 for a square wave).
+
+    Parameters
+    ----------
+    x : array_like
+        Signal samples (not all zero).
+
+    Returns
+    -------
+    float
+    """
     x = np.asarray(x, dtype=float)
     rms = float(np.sqrt(np.mean(x * x))) if x.size else 0.0
     if rms == 0:
@@ -250,6 +260,22 @@ def chirp(t: np.ndarray, *, f0: float, f1: float, amplitude: float = 1.0,
     ``"logarithmic"`` spends equal time per decade (what a Bode plot wants);
     ``"linear"`` equal time per Hz. Crest factor ``sqrt(2)``. For an FRF from a chirp use
     :func:`servotune.ident.frf.frf_welch` (the sweep is not periodic).
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times (s).
+    f0, f1 : float
+        Start and end frequencies (Hz), different and > 0.
+    amplitude : float, default 1.0
+        Peak value.
+    method : {"logarithmic", "linear"}, default "logarithmic"
+    t1 : float, optional
+        Time at which ``f1`` is reached; default ``t[-1]``.
+
+    Returns
+    -------
+    ndarray
     """
     import scipy.signal as sig
 

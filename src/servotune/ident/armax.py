@@ -154,7 +154,19 @@ class ARMAX:
         return np.r_[th[:na + nb], _reflect(c)[1:]]
 
     def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> ARMAX:
-        """Estimate ``A, B, C`` from input ``u`` and output ``y`` (1-D, same length)."""
+        """Estimate ``A, B, C`` from input ``u`` and output ``y``.
+
+        Parameters
+        ----------
+        u, y : array_like
+            Input and output samples (1-D, same length).
+        dt : float, optional
+            Sampling period (s); replaces the one given to the constructor.
+
+        Returns
+        -------
+        self
+        """
         if dt is not None:
             self.dt = check_positive_float("dt", dt)
         u = check_1d_finite("u", u)
@@ -243,7 +255,17 @@ class ARMAX:
         return ct.tf(num, den, self.dt)
 
     def predict(self, u: ArrayLike, y: ArrayLike) -> np.ndarray:
-        """One-step-ahead prediction :math:`\\hat y(t|t-1) = y(t) - \\varepsilon(t)`."""
+        """One-step-ahead prediction :math:`\\hat y(t|t-1) = y(t) - \\varepsilon(t)`.
+
+        Parameters
+        ----------
+        u, y : array_like
+            Input and measured output (1-D, same length).
+
+        Returns
+        -------
+        ndarray
+        """
         self._fitted()
         u = check_1d_finite("u", u)
         y = check_1d_finite("y", y)
@@ -252,7 +274,17 @@ class ARMAX:
         return y - self._eps(self.params_, u, y)
 
     def simulate(self, u: ArrayLike) -> np.ndarray:
-        """Noise-free output ``q^-nk B/A u`` from rest."""
+        """Noise-free output ``q^-nk B/A u`` from rest.
+
+        Parameters
+        ----------
+        u : array_like
+            Input samples.
+
+        Returns
+        -------
+        ndarray
+        """
         self._fitted()
         u = check_1d_finite("u", u)
         return sig.lfilter(np.r_[np.zeros(self.nk), self.b_], self.a_, u)

@@ -97,7 +97,17 @@ class FRF:
         return "\n".join(lines)
 
     def to_csv(self, path: str | Path) -> Path:
-        """Write the FRF file (module docstring)."""
+        """Write the FRF file (module docstring).
+
+        Parameters
+        ----------
+        path : str or Path
+            CSV file to write (directories are created).
+
+        Returns
+        -------
+        Path
+        """
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         cols = [self.f, self.h.real, self.h.imag, self.mag_db, self.phase_deg, self.coherence]
@@ -115,7 +125,17 @@ class FRF:
         return p
 
     def plot(self, model: object | None = None) -> Figure:
-        """Bode magnitude and phase with coherence; ``model`` (python-control) overlaid."""
+        """Bode magnitude and phase with coherence.
+
+        Parameters
+        ----------
+        model : control.LTI, optional
+            A model whose response is overlaid (continuous, or discrete at ``dt``).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
@@ -239,6 +259,8 @@ def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
     lines : array_like of int, optional
         Excited DFT lines (``PeriodicMultisine.lines``); default: the lines whose input
         power exceeds ``min_relative_power`` times the largest.
+    min_relative_power : float, default 1e-6
+        Threshold of the automatic line detection.
 
     Returns
     -------
@@ -286,7 +308,19 @@ def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
 
 
 def check_frequencies(f: np.ndarray, name: str = "f_hz") -> np.ndarray:
-    """ValueError unless ``f`` is finite, non-negative and strictly increasing."""
+    """ValueError unless ``f`` is finite, non-negative and strictly increasing.
+
+    Parameters
+    ----------
+    f : array_like
+        Frequencies (Hz).
+    name : str, default "f_hz"
+        Name used in the message (the file's column).
+
+    Returns
+    -------
+    ndarray
+    """
     f = check_1d_finite(name, f, min_len=1)
     neg = np.flatnonzero(f < 0)
     if neg.size:
@@ -301,7 +335,18 @@ def check_frequencies(f: np.ndarray, name: str = "f_hz") -> np.ndarray:
 
 
 def read_frf(path: str | Path) -> FRF:
-    """Read an FRF file (module docstring): ``f_hz`` and ``re, im`` or ``mag_db, phase_deg``."""
+    """Read an FRF file (module docstring): ``f_hz`` and ``re, im`` or ``mag_db, phase_deg``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+
+    Returns
+    -------
+    FRF
+        ``method = "file"``; ``dt`` from a ``# dt = ...`` first line, else 0.
+    """
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"FRF file: {p} is a directory, expected a CSV file")

@@ -27,9 +27,15 @@ __all__ = ["TFOrderScan", "tf_order_scan"]
 class TFOrderScan:
     """Candidates ranked by validation fit (simulation).
 
-    ``rows``: one dict per candidate with ``np``, ``nz``, ``n_params``, ``fit_val``,
-    ``fit_est``, ``loss``, ``aic``, ``stable``. ``best``: ``(np, nz)`` of the stable
-    candidate with the highest validation fit; ``best_aic``: lowest AIC among stable ones.
+    Attributes
+    ----------
+    rows : tuple of dict
+        One per candidate: ``np``, ``nz``, ``n_params``, ``fit_val``, ``fit_est``, ``loss``,
+        ``aic``, ``stable``.
+    best : tuple of int
+        ``(np, nz)`` of the stable candidate with the highest validation fit.
+    best_aic : tuple of int
+        ``(np, nz)`` with the lowest AIC among the stable ones.
     """
 
     rows: tuple[dict, ...]

@@ -94,6 +94,18 @@ def zoh_tf(num: np.ndarray, den: np.ndarray, dt: float) -> tuple[np.ndarray, np.
     :math:`h_k = C \\Phi^{k-1} \\Gamma`: with the characteristic polynomial
     :math:`d(z) = \\det(zI - \\Phi)` the numerator is the first terms of :math:`d * h`.
     Proper ``num`` (degree <= degree of ``den``) allowed.
+
+    Parameters
+    ----------
+    num, den : ndarray
+        Coefficients in descending powers of s.
+    dt : float
+        Sampling period.
+
+    Returns
+    -------
+    b, a : ndarray
+        Numerator and denominator in powers of ``z^-1`` (``a[0] = 1``).
     """
     den = np.asarray(den, float)
     num = np.asarray(num, float)
@@ -160,6 +172,20 @@ def cutoff_from_data(u: ArrayLike, y: ArrayLike, dt: float, fraction: float = 0.
     plant's passband rather than the noise floor; CONTSID recommends a cut-off a little
     above the bandwidth, and the 90 % point of ``|S_uy|`` lands there for broadband
     excitation.
+
+    Parameters
+    ----------
+    u, y : array_like
+        Input and output records.
+    dt : float
+        Sampling period (s).
+    fraction : float, default 0.9
+        Share of the cross-spectrum below the cut-off.
+
+    Returns
+    -------
+    float
+        Cut-off in rad/s.
     """
     u = np.asarray(u, float)
     y = np.asarray(y, float)
@@ -176,7 +202,19 @@ def cutoff_from_data(u: ArrayLike, y: ArrayLike, dt: float, fraction: float = 0.
 
 
 def delay_samples(delay: float, dt: float) -> int:
-    """``delay`` (s) as a whole number of samples; ValueError naming ``delay`` if it is not."""
+    """``delay`` (s) as a whole number of samples; ValueError naming ``delay`` if it is not.
+
+    Parameters
+    ----------
+    delay : float
+        Delay (s), >= 0.
+    dt : float
+        Sampling period (s).
+
+    Returns
+    -------
+    int
+    """
     delay = check_nonneg_float("delay", delay)
     k = delay / dt
     if abs(k - round(k)) > 1e-6 * max(1.0, k):
@@ -190,7 +228,23 @@ def delay_samples(delay: float, dt: float) -> int:
 
 @dataclass(frozen=True)
 class TFStage:
-    """One stage of :class:`TFEst`: its cost (root of the squared simulation error), fit, time."""
+    """One stage of :class:`TFEst`: its cost (root of the squared simulation error), fit, time.
+
+    Attributes
+    ----------
+    name : str
+        ``"svf"``, ``"srivc"``, ``"refine"`` (time domain) or ``"sk"``, ``"refine"`` (FRF).
+    cost : float
+        Square root of the summed squared error (weighted, for an FRF fit).
+    fit_percent : float
+        Simulation fit on the estimation data (NaN for an FRF fit).
+    elapsed : float
+        Seconds spent in the stage.
+    num, den : ndarray
+        The stage's estimate, descending powers of s.
+    n_iter : int
+        Iterations (SRIVC, SK) or evaluations (refine).
+    """
 
     name: str
     cost: float
@@ -337,7 +391,19 @@ class TFEst:
         return TFStage(name, cost, fit, time.perf_counter() - t0, num, den, n_iter)
 
     def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> TFEst:
-        """Estimate ``B/A`` from input ``u`` and output ``y`` sampled at ``dt``."""
+        """Estimate ``B/A`` from input ``u`` and output ``y`` sampled at ``dt``.
+
+        Parameters
+        ----------
+        u, y : array_like
+            Input and output samples (1-D, same length).
+        dt : float, optional
+            Sampling period (s); replaces the one given to the constructor.
+
+        Returns
+        -------
+        self
+        """
         if dt is not None:
             self.dt = check_positive_float("dt", dt)
         u, y, k = self._check_data(u, y)
@@ -459,7 +525,17 @@ class TFEst:
         return ct.tf(num, np.r_[a, np.zeros(k)], self.dt)
 
     def simulate(self, u: ArrayLike) -> np.ndarray:
-        """Output of the ZOH-sampled model (with the delay) from rest."""
+        """Output of the ZOH-sampled model (with the delay) from rest.
+
+        Parameters
+        ----------
+        u : array_like
+            Input samples at ``dt``.
+
+        Returns
+        -------
+        ndarray
+        """
         self._fitted()
         u = check_1d_finite("u", u)
         k = delay_samples(self.delay, self.dt)
@@ -468,7 +544,19 @@ class TFEst:
         return sig.lfilter(b, a, ud)
 
     def predict(self, u: ArrayLike, y: ArrayLike | None = None) -> np.ndarray:
-        """For an output-error model the one-step prediction is the simulation."""
+        """For an output-error model the one-step prediction is the simulation.
+
+        Parameters
+        ----------
+        u : array_like
+            Input samples.
+        y : array_like, optional
+            Ignored (an output-error predictor does not use past outputs).
+
+        Returns
+        -------
+        ndarray
+        """
         return self.simulate(u)
 
     # -- frequency domain
@@ -481,6 +569,19 @@ class TFEst:
         ignored. A Levy linearized start, Sanathanan-Koerner re-weighting, then
         ``least_squares``.
 
+        Parameters
+        ----------
+        frf : FRF
+            Measured response (:mod:`servotune.ident.frf`, or :func:`read_frf`).
+        dt : float, optional
+            Sampling period of the records behind the FRF (below).
+
+        Returns
+        -------
+        self
+
+        Notes
+        -----
         ``dt`` (default: ``frf.dt``; 0 or None: none): the FRF was measured on data
         sampled at ``dt`` behind a zero-order hold, so the model's response is taken as
         that of its ZOH-sampled version, :math:`G_{zoh}(e^{j\\omega T})` (the hold adds

@@ -43,7 +43,16 @@ _AXIS_TOL = 1e-9
 
 
 def is_discrete(sys: ct.LTI) -> bool:
-    """True for a sampled system (``dt`` > 0 or True)."""
+    """True for a sampled system (``dt`` > 0 or True).
+
+    Parameters
+    ----------
+    sys : control.LTI
+
+    Returns
+    -------
+    bool
+    """
     return sys.dt not in (None, 0)
 
 
