@@ -19,10 +19,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import (
+    MAX_SAMPLES,
+    check_alloc,
     check_finite_float,
     check_nonneg_float,
     check_positive_float,
     check_positive_int,
+    check_samples,
 )
 
 if TYPE_CHECKING:
@@ -39,9 +42,7 @@ STROKE_CM = 10.0
 
 def time_vector(duration: float, dt: float) -> np.ndarray:
     """Sample times ``0, dt, ..., < duration + dt/2`` (``round(duration/dt) + 1`` samples)."""
-    duration = check_positive_float("duration", duration)
-    dt = check_positive_float("dt", dt)
-    n = int(round(duration / dt)) + 1
+    n = check_samples(duration, dt) + 1
     return np.arange(n) * dt
 
 
@@ -67,7 +68,7 @@ def prbs(n: int, *, amplitude: float = 1.0, hold: int = 1, order: int = 10,
     is held for ``hold`` samples, so the spectrum is flat up to about ``fs / (2 hold)``.
     ``seed`` picks the (non-zero) initial register state, i.e. a shift of the sequence.
     """
-    n = check_positive_int("n", n)
+    n = check_alloc("n", check_positive_int("n", n), MAX_SAMPLES)
     hold = check_positive_int("hold", hold)
     taps = _LFSR_TAPS.get(order)
     if taps is None:
@@ -115,7 +116,17 @@ def multisine(t: np.ndarray, *, amplitude: float = 1.0, f_min: float = 0.1,
 
 
 def crest_factor(x: np.ndarray) -> float:
-    """Peak over rms of ``x`` (``sqrt(2)`` for a single sine; 1 for a square wave)."""
+    """Peak over rms of ``x`` (``sqrt(2)`` for a single sine; 1 for a square wave).
+
+    Parameters
+    ----------
+    x : array_like
+        Signal samples (not all zero).
+
+    Returns
+    -------
+    float
+    """
     x = np.asarray(x, dtype=float)
     rms = float(np.sqrt(np.mean(x * x))) if x.size else 0.0
     if rms == 0:
@@ -250,7 +261,24 @@ def chirp(t: np.ndarray, *, f0: float, f1: float, amplitude: float = 1.0,
     ``"logarithmic"`` spends equal time per decade (what a Bode plot wants);
     ``"linear"`` equal time per Hz. Crest factor ``sqrt(2)``. For an FRF from a chirp use
     :func:`servotune.ident.frf.frf_welch` (the sweep is not periodic).
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times (s).
+    f0, f1 : float
+        Start and end frequencies (Hz), different and > 0.
+    amplitude : float, default 1.0
+        Peak value.
+    method : {"logarithmic", "linear"}, default "logarithmic"
+    t1 : float, optional
+        Time at which ``f1`` is reached; default ``t[-1]``.
+
+    Returns
+    -------
+    ndarray
     """
+    # scipy.signal loads only for this signal (start-up time)
     import scipy.signal as sig
 
     t = np.asarray(t, dtype=float)
@@ -279,7 +307,7 @@ def _rng(seed):
 def random_steps(n: int, *, amplitude: float = 1.0, min_hold: int = 50, max_hold: int = 500,
                  seed: int | None = None) -> np.ndarray:
     """Piecewise-constant levels uniform in ``[-amplitude, amplitude]``, random hold lengths."""
-    n = check_positive_int("n", n)
+    n = check_alloc("n", check_positive_int("n", n), MAX_SAMPLES)
     min_hold = check_positive_int("min_hold", min_hold)
     max_hold = check_positive_int("max_hold", max_hold, minimum=min_hold)
     rng = _rng(seed)

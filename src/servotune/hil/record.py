@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import (
+    MAX_SAMPLES,
     check_finite_float,
     check_nonneg_float,
     check_positive_float,
@@ -48,8 +49,6 @@ __all__ = ["record", "RecordResult", "SIGNALS"]
 
 #: excitation names of :func:`record` (``servotune rig record --signal``)
 SIGNALS = EXCITATIONS
-#: most samples in one record (seven float arrays of this length are kept)
-MAX_SAMPLES = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -183,7 +182,7 @@ def _calibration_for(params: Any):
 
 
 def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
-             reference: float) -> tuple[Any, Any, str]:
+             reference: float, link_timeout: float) -> tuple[Any, Any, str]:
     """(backend, calibration, name) for ``rig``."""
     from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig, RigParams
 
@@ -207,7 +206,8 @@ def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
 
         # the UDP client's own timeouts, not the loop period's: a record tolerates a late
         # sample (the P loop holds), as it always has
-        return UDPRig(rig, calibration=RIG_CALIBRATION), RIG_CALIBRATION, rig
+        return (UDPRig(rig, calibration=RIG_CALIBRATION, link_timeout=link_timeout),
+                RIG_CALIBRATION, rig)
     raise ValueError(f"rig: expected 'virtual' or udp://HOST:PORT, got {rig!r}")
 
 
@@ -232,7 +232,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
            kp: float = 0.5, reference: float = 5.0, hold: float | None = None,
            settle: float = 1.0, guard: float = 4.0, seed: int | None = 0,
            params: RigParams | str | Path | None = None, reset: bool = True,
-           log: str | Path | None = None, observers: tuple = ()) -> RecordResult:
+           log: str | Path | None = None, observers: tuple = (),
+           link_timeout: float = 0.05) -> RecordResult:
     """Excite the rig around ``reference`` and record valve deviation and position.
 
     Parameters
@@ -270,6 +271,9 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         Also write the engine's run log (the columns of ``hil run``).
     observers : tuple
         More engine observers.
+    link_timeout : float
+        A UDP rig silent for longer than this (s) ends the record (link_lost); shorter gaps
+        repeat the last sample and are counted in the link figures.
 
     Returns
     -------
@@ -284,6 +288,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         Ctrl-C during the record (after the safe state).
     """
     dt = check_positive_float("dt", dt)
+    if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
+        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     kp = check_finite_float("kp", kp)
     if kp < 0:
         raise ValueError(f"kp: expected >= 0 (negative feedback), got {kp}")
@@ -327,7 +333,7 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         ctl = ProportionalExcitation.from_signal(kp, name, n, dt=dt, amplitude=amplitude,
                                                  hold=hold, seed=seed, settle=n_settle,
                                                  guard=guard)
-    io, cal, rig_name = _backend(rig, dt, seed, params, reference)
+    io, cal, rig_name = _backend(rig, dt, seed, params, reference, link_timeout)
     total = n_settle + n
     recorder = ArrayRecorder(total)
     obs: list[Any] = [recorder]
@@ -341,7 +347,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
     # that late ticks do not stop a record: every sample is kept, the excitation goes on
     # sample by sample, and the skipped deadlines are counted (RecordResult.missed)
     engine = Engine(ctl, io, reference, rate_hz=1.0 / dt,
-                    safety=SafetyConfig(y_min=None, y_max=None, max_missed=2**62),
+                    safety=SafetyConfig(y_min=None, y_max=None, max_missed=2**62,
+                                        link_timeout=link_timeout),
                     observers=obs, commands=channel,
                     name=rig_name if isinstance(rig, str) else None)
     engine.configure()  # opens the backend: no rig server -> a user error, nothing run

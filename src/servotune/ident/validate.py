@@ -16,11 +16,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import control as ct
 import numpy as np
+import scipy.signal as sig
 from numpy.typing import ArrayLike
 from scipy import stats
 
 from servotune._checks import check_1d_finite, check_positive_int
+from servotune._plotting import axes_for
 from servotune.ident.arx import n_start
 from servotune.ident.metrics import fit_percent, mse
 from servotune.lti import margins
@@ -28,7 +31,6 @@ from servotune.lti import margins
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    import control as ct
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
@@ -83,12 +85,9 @@ class ResidualTest:
                 f"({out_c} of {self.ccf.size} cross-correlation lags outside), "
                 f"{100 * self.confidence:g} % bounds")
 
-    def plot(self, axes: Sequence[Axes] | None = None) -> Figure:
-        import matplotlib.pyplot as plt
-
-        if axes is None:
-            fig, axes = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
-        fig = axes[0].figure
+    def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
+        """Residual autocorrelation and input cross-correlation with their bounds (two axes)."""
+        fig, axes = axes_for(ax, 2, figsize=(6, 5), sharex=True)
         for ax, r, title in ((axes[0], self.acf, "residual autocorrelation"),
                              (axes[1], self.ccf, "input-residual cross-correlation")):
             ax.stem(self.lags, r, basefmt=" ")
@@ -147,8 +146,6 @@ def simulate_ic(sys: ct.TransferFunction, u: ArrayLike,
     initial state would charge the model for the cut (the "high error at the beginning"
     of seed 001 Fig. 5.7).
     """
-    import scipy.signal as sig
-
     num = np.asarray(sys.num[0][0], float)
     den = np.asarray(sys.den[0][0], float)
     # python-control drops leading zeros of num; lfilter reads both in powers of z^-1
@@ -202,11 +199,13 @@ class ValidationReport:
             self.residuals.summary(),
         ])
 
-    def plot(self, y_unit: str = "") -> Figure:
+    def plot(self, ax: Sequence[Axes] | None = None, *, y_unit: str = "") -> Figure:
         """Measured vs simulated and predicted, error, residual tests, Bode, pole-zero map.
 
         Parameters
         ----------
+        ax : sequence of six Axes, optional
+            Axes to draw on (three rows of two, row-major); a new figure by default.
         y_unit : str, optional
             Unit of the output ``y`` for the axis labels (e.g. ``"cm"``); none by default.
 
@@ -216,10 +215,8 @@ class ValidationReport:
             Six panels: validation data, simulation error, Bode with margins, pole-zero
             map, residual autocorrelation and input cross-correlation.
         """
-        import control as ct
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(3, 2, figsize=(11, 9))
+        fig, flat = axes_for(ax, 6, nrows=3, ncols=2, figsize=(11, 9))
+        ax = np.array(flat, dtype=object).reshape(3, 2)
         ax[0, 0].plot(self.t, self.y, "k", lw=1, label="measured")
         ax[0, 0].plot(self.t, self.y_sim, "C0", lw=1, label=f"simulated ({self.fit_sim:.1f} %)")
         ax[0, 0].plot(self.t, self.y_pred, "C1--", lw=0.8,
@@ -232,7 +229,7 @@ class ValidationReport:
         ax[1, 0].set_title("simulation error")
         ax[1, 0].set_ylabel(f"y - simulated{unit}")
         ax[1, 0].set_xlabel("t (s)")
-        self.residuals.plot(axes=[ax[2, 0], ax[2, 1]])
+        self.residuals.plot(ax=[ax[2, 0], ax[2, 1]])
         dt = self.model.dt or float(self.t[1] - self.t[0])  # continuous: the data's rate
         w = np.logspace(np.log10(2 * np.pi * 0.01), np.log10(np.pi / dt), 400)
         mag, ph, w = ct.frequency_response(self.model, w)
@@ -358,12 +355,9 @@ def plot_model_fits(models: dict, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | 
     -------
     matplotlib.figure.Figure
     """
-    import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
-
     u, y = _check_uy(u, y)
     systems = _systems(models)
-    if ax is None:
-        _, ax = plt.subplots(figsize=(7, 4))
+    _, (ax,) = axes_for(ax, figsize=(7, 4))
     first = next(iter(systems.values()))
     dt = float(first.dt) if first.dt not in (None, True) else 1.0
     tt = np.arange(u.size) * dt if t is None else np.asarray(t, float)

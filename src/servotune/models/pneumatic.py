@@ -46,9 +46,13 @@ from servotune._checks import (
     check_positive_int,
     read_json_file,
 )
+from servotune._plotting import axes_for
 from servotune.models.interface import SAFE_VOLTS, Calibration
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = [
@@ -56,6 +60,10 @@ __all__ = [
     "SimParams", "RigParams", "RigState", "RigLinearization", "PneumaticRig",
     "sensor_calibration", "RIG_CALIBRATION", "SAFE_VOLTS", "sensor_volts_to_cm",
 ]
+
+#: longest single step of the rig model (s): 10 s is 100 000 substeps at the default 100 us
+MAX_STEP = 10.0
+
 
 def _p(default, unit: str, source: str):
     """Dataclass field carrying its unit and where the value comes from."""
@@ -561,6 +569,7 @@ class RigLinearization:
 
     def summary(self) -> str:
         """Rest point, poles and modes, and the seed 001 sec. 5.5 RLS model's poles."""
+        # the catalog needs python-control, which the rig server starts without
         from servotune.models.catalog import TS_RIG, seed001_rls_model
 
         lines = [f"linearization at x = {100 * self.position:.2f} cm: u_eq = {self.u_eq:.4f} V, "
@@ -582,14 +591,14 @@ class RigLinearization:
                          f"{s.real:.1f} {s.imag:+.1f}j 1/s")
         return "\n".join(lines)
 
-    def plot(self, dt: float = 0.001) -> Figure:
-        """Bode magnitude/phase of this model (with delay) and seed 001's G1 and G2."""
-        import control as ct
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Sequence[Axes] | None = None, *, dt: float = 0.001) -> Figure:
+        """Bode magnitude/phase of this model (with delay) and the pneumatic thesis' G1 and
+        G2 (two axes)."""
+        import control as ct  # on use: the rig server starts without python-control
 
-        from servotune.models.catalog import seed001_pso_model, seed001_rls_model
+        from servotune.models.catalog import seed001_pso_model, seed001_rls_model  # (the same)
 
-        fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+        fig, (ax1, ax2) = axes_for(ax, 2, sharex=True, figsize=(7, 6))
         w = np.logspace(-1, math.log10(math.pi / dt), 400)
         disc = self.discrete if self.discrete is not None else _discretize(self, dt)
         for sys, label in ((disc, "virtual rig (linearized)"),
@@ -611,7 +620,7 @@ class RigLinearization:
 
 
 def _discretize(lin: RigLinearization, dt: float):
-    import control as ct
+    import control as ct  # on use: the rig server starts without python-control
 
     d = ct.c2d(lin.sys, dt, method="zoh")
     nd = int(round(lin.delay / dt))
@@ -742,7 +751,13 @@ class PneumaticRig:
             raise ValueError(f"u_volts: expected a finite number, got {u_volts!r}")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt: expected a positive number, got {dt!r}")
-        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range
+        if dt > MAX_STEP:  # the substeps below would run for hours
+            raise ValueError(f"dt: {dt:g} s in one step of the rig model, more than "
+                             f"{MAX_STEP:g} s (a sampling period, not a run length)")
+        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range;
+        # clamped to the converter's range first, so that a huge finite command (1e305 V)
+        # cannot overflow the quantization (the same result for every in-range command)
+        u = min(max(u, -self._dac_max - self._dac_lsb), self._dac_max)
         u = round(u / self._dac_lsb) * self._dac_lsb
         u = min(max(u, 0.0), min(10.0, self._dac_max))
         q = self._queue
@@ -794,6 +809,7 @@ class PneumaticRig:
         the spool offset. Because the annulus is smaller than the cap area, the closed
         centre (5 V, equal pressures) pushes the rod out; holding needs a small offset.
         """
+        # scipy.optimize loads only for the equilibrium solve (start-up time)
         from scipy.optimize import fsolve
 
         P = self._P
@@ -827,7 +843,7 @@ class PneumaticRig:
         With ``dt`` the ZOH discretization including the transport delay is attached, ready
         to hold next to seed 001 sec. 5.5's G1/G2 (``summary()``, ``plot()``).
         """
-        import control as ct
+        import control as ct  # on use: the rig server starts without python-control
 
         P = self._P
         x = 0.5 * P[_L] if position is None else check_finite_float("position", position)

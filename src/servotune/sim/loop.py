@@ -14,12 +14,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_float
+from servotune._plotting import axes_for
 from servotune.lti import discrete_ss, is_lti
 from servotune.metrics import performance
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterator, Sequence
 
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from numpy.typing import ArrayLike
 
@@ -72,14 +74,9 @@ class SimResult:
             head += " (DIVERGED)"
         return head + "\n" + perf.summary()
 
-    def plot(self, fig: Figure | None = None, *, title: str | None = None) -> Figure:
+    def plot(self, ax: Sequence[Axes] | None = None, *, title: str | None = None) -> Figure:
         """Output and reference, command, error: three stacked axes; returns the Figure."""
-        import matplotlib.pyplot as plt
-
-        if fig is None:
-            fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
-        else:
-            axes = fig.subplots(3, 1, sharex=True)
+        fig, axes = axes_for(ax, 3, figsize=(7, 6.5), sharex=True)
         y = self.y if self.y.ndim == 1 else self.y[:, : (1 if self.r.ndim == 1 else
                                                          self.r.shape[1])]
         axes[0].plot(self.t, self.r, "k--", lw=1, label="reference")
@@ -195,6 +192,21 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
             return u_new
         u = u_new
     raise RuntimeError("algebraic loop (plant feedthrough) did not converge")
+
+
+def _initial_state(x0: Any, nx: int) -> np.ndarray:
+    """``x0`` as a finite state vector of the plant's ``nx`` states (any 1-D-like shape)."""
+    try:
+        x = np.asarray(x0, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("x0: expected an array of numbers") from None
+    if x.size != nx or (x.ndim > 1 and max(x.shape) != x.size):
+        raise ValueError(f"x0: expected {nx} initial state value{'s' * (nx != 1)} (the "
+                         f"plant's state dimension), got shape {x.shape}")
+    x = x.reshape(nx)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("x0: non-finite initial state")
+    return x
 
 
 def simulate(controller: Controller, plant: Any,
@@ -321,7 +333,7 @@ def simulate(controller: Controller, plant: Any,
         return u
 
     if is_lti(plant):
-        x = np.zeros(nx) if x0 is None else np.asarray(x0, dtype=float).reshape(nx)
+        x = np.zeros(nx) if x0 is None else _initial_state(x0, nx)
         feedthrough = bool(np.any(D != 0))
         peek = _peek_fn(controller) if feedthrough else None
         u_prev = np.zeros(nu)
