@@ -118,6 +118,13 @@ def check_excitation(phi: np.ndarray, na: int, nb: int) -> None:
     exciting of order ``nb`` (e.g. a constant), or output lags that are linearly dependent
     (model order higher than the data support).
     """
+    with np.errstate(over="ignore"):
+        norms = np.linalg.norm(phi, axis=0)
+    if not np.all(np.isfinite(norms)):
+        # the norms overflow: the rank test would read "rank 0" and blame the excitation
+        big = float(np.max(np.abs(phi)))
+        raise ValueError(f"u, y: values up to {big:.3g} overflow the regressor (sums of "
+                         f"squares); scale the data (e.g. to volts and cm)")
     ucols = phi[:, na:]
     r = _rank(ucols)
     if r < nb:
@@ -306,6 +313,42 @@ def _rls_update(theta, P, phi, kgain, pphi, ubuf, u_k, y_k, lam, na, nb, nk):
     return e
 
 
+#: largest |u_k|, |y_k| RLS.update accepts: squares and products with P stay finite
+MAX_SAMPLE = 1e100
+
+
+@numba.njit(cache=True)
+def _rls_update_checked(theta, P, phi, kgain, pphi, ubuf, bak, u_k, y_k, lam, na, nb, nk):
+    # pragma: no cover - jitted
+    # one update, undone when it leaves anything non-finite (an overflow: a huge sample,
+    # or P grown without bound under forgetting); returns nan then, the state as before
+    d = theta.size
+    nu = ubuf.size
+    for i in range(d):
+        bak[i] = theta[i]
+        bak[d + i] = phi[i]
+        for j in range(d):
+            bak[2 * d + i * d + j] = P[i, j]
+    for i in range(nu):
+        bak[2 * d + d * d + i] = ubuf[i]
+    e = _rls_update(theta, P, phi, kgain, pphi, ubuf, u_k, y_k, lam, na, nb, nk)
+    ok = math.isfinite(e)
+    for i in range(d):
+        ok = ok and math.isfinite(theta[i])
+        for j in range(d):
+            ok = ok and math.isfinite(P[i, j])
+    if ok:
+        return e
+    for i in range(d):
+        theta[i] = bak[i]
+        phi[i] = bak[d + i]
+        for j in range(d):
+            P[i, j] = bak[2 * d + i * d + j]
+    for i in range(nu):
+        ubuf[i] = bak[2 * d + d * d + i]
+    return math.nan
+
+
 @numba.njit(cache=True)
 def _rls_run(theta, P, phi, kgain, pphi, ubuf, u, y, start, lam, na, nb, nk, err):
     # pragma: no cover - jitted
@@ -385,6 +428,7 @@ class RLS(ARX):
         self._k = np.zeros(d)
         self._pphi = np.zeros(d)
         self._ubuf = np.zeros(self.nk + self.nb)
+        self._bak = np.zeros(d + d * d + d + self._ubuf.size)
         self.n_updates_ = 0
         self._set(self._theta)
 
@@ -403,6 +447,10 @@ class RLS(ARX):
         err = np.zeros(u.size)
         _rls_run(self._theta, self.P_, self._phi, self._k, self._pphi, self._ubuf, u, y, s,
                  self.forgetting, self.na, self.nb, self.nk, err)
+        if not (np.all(np.isfinite(self._theta)) and np.all(np.isfinite(self.P_))):
+            self.reset()
+            raise ValueError("u, y: the recursion overflowed on these data (samples too "
+                             "large; scale u and y)")
         self.errors_ = err
         self.n_updates_ = u.size - s
         self._set(self._theta)
@@ -423,8 +471,20 @@ class RLS(ARX):
             # one NaN would poison theta and P for good: refuse it, keep the estimate
             bad = "u_k" if not math.isfinite(u_k) else "y_k"
             raise ValueError(f"{bad}: expected a finite sample, got {u_k if bad == 'u_k' else y_k}")
-        e = _rls_update(self._theta, self.P_, self._phi, self._k, self._pphi, self._ubuf,
-                        u_k, y_k, self.forgetting, self.na, self.nb, self.nk)
+        if abs(u_k) > MAX_SAMPLE or abs(y_k) > MAX_SAMPLE:
+            # its square overflows phi' P phi, and it would stay in the regressor for the
+            # next nb / na updates: refuse it before it enters
+            bad = "u_k" if abs(u_k) > MAX_SAMPLE else "y_k"
+            raise ValueError(f"{bad}: {u_k if bad == 'u_k' else y_k:g} is too large for the "
+                             f"recursion (|sample| <= {MAX_SAMPLE:g}); refused, the estimate "
+                             f"is unchanged")
+        e = _rls_update_checked(self._theta, self.P_, self._phi, self._k, self._pphi,
+                                self._ubuf, self._bak, u_k, y_k, self.forgetting, self.na,
+                                self.nb, self.nk)
+        if e != e:  # nan: the update overflowed and was undone
+            raise ValueError(f"u_k, y_k: the update with u_k = {u_k:g}, y_k = {y_k:g} "
+                             f"overflows the recursion (samples too large, or P unbounded "
+                             f"under forgetting); refused, the estimate is unchanged")
         self.n_updates_ += 1
         return e
 

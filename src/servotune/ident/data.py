@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -133,6 +133,29 @@ def as_data(u: ArrayLike, y: ArrayLike, *, ts: float | None = None,
     return IdentData(t=t, u=u, y=y, ts=float(ts))
 
 
+def _csv_rows(p: Path, text: str, dialect: Any) -> list[tuple[int, list[str]]]:
+    """Non-blank rows with the file's own line numbers (header = row 1) for the messages.
+
+    A stray double quote opens a quoted field that swallows the rest of the file (the csv
+    module then fails with "field larger than field limit", or returns one huge cell): both
+    are refused naming the row where the quote opened.
+    """
+    reader = csv.reader(text.splitlines(), dialect)
+    rows = []
+    last = 0
+    try:
+        for r in reader:
+            if reader.line_num - last > 1:  # one record over several lines
+                raise csv.Error("quoted field over several lines")
+            if any(c.strip() for c in r):
+                rows.append((reader.line_num, r))
+            last = reader.line_num
+    except csv.Error:
+        raise ValueError(f"{p}: row {last + 1}: a double quote opens a field that is never "
+                         f"closed (a stray '\"' in the file?)") from None
+    return rows
+
+
 def load_data(path: str | Path, u: str = "u", y: str = "y", t: str | None = None,
               ts: float | None = None) -> IdentData:
     """Read an identification record from a CSV file with a header row.
@@ -175,9 +198,7 @@ def load_data(path: str | Path, u: str = "u", y: str = "y", t: str | None = None
         dialect = csv.Sniffer().sniff(text[:4096], delimiters=",;\t")
     except csv.Error:
         dialect = csv.excel
-    # keep the file's own row numbers (header = row 1) for the messages; skip blank lines
-    rows = [(i + 1, r) for i, r in enumerate(csv.reader(text.splitlines(), dialect))
-            if any(c.strip() for c in r)]
+    rows = _csv_rows(p, text, dialect)
     if not rows:
         raise ValueError(f"{p}: empty file")
     header = [h.strip() for h in rows[0][1]]

@@ -264,6 +264,12 @@ def shaped_margin(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, W1: ct.LTI | Arr
     """
     K = _ss(K, "K")
     Gs = shape_plant(G, W1, W2)
+    if (K.noutputs, K.ninputs) != (Gs.ninputs, Gs.noutputs):
+        # python-control would broadcast a SISO K to K * I and report the margin of a
+        # controller nobody designed
+        raise ValueError(f"K: a {K.noutputs}x{K.ninputs} controller (outputs x inputs) for "
+                         f"a plant with {Gs.noutputs} outputs and {Gs.ninputs} inputs; "
+                         f"expected {Gs.ninputs}x{Gs.noutputs}")
     W2 = ct.ss([], [], [], np.eye(Gs.noutputs)) if W2 is None else _ss(W2, "W2")
     Kinf = _minreal(ct.series(_inverse(W2, "W2"), K, _inverse(_ss(W1, "W1"), "W1")))
     return ncf_margin(Gs, Kinf)

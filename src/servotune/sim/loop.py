@@ -222,6 +222,29 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
     raise RuntimeError("algebraic loop (plant feedthrough) did not converge")
 
 
+def _check_sizes(controller: Any, nu: int, ny: int) -> None:
+    """The plant's inputs must be the controller's outputs; a PID measures one output.
+
+    Found here, before the loop, with the sizes in the message (otherwise the first
+    ``step`` fails deep inside with numpy's "only 0-dimensional arrays ...").
+    """
+    from servotune.controllers.pid import PID
+
+    n_out = int(getattr(controller, "n_outputs", 1))
+    if nu != n_out:
+        raise ValueError(f"plant: {nu} inputs, but the controller "
+                         f"({type(controller).__name__}) has {n_out} output"
+                         f"{'s' * (n_out != 1)}; expected a plant with {n_out} input"
+                         f"{'s' * (n_out != 1)}")
+    if isinstance(controller, PID) and ny != 1:
+        raise ValueError(f"plant: {ny} outputs, but a PID measures one; expected a "
+                         f"single-output plant")
+    n_in = getattr(controller, "n_inputs", None)
+    if n_in is not None and ny not in (1, int(n_in)):
+        raise ValueError(f"plant: {ny} outputs, but the controller "
+                         f"({type(controller).__name__}) takes {int(n_in)} measurements")
+
+
 def _initial_state(x0: Any, nx: int) -> np.ndarray:
     """``x0`` as a finite state vector of the plant's ``nx`` states (any 1-D-like shape)."""
     try:
@@ -340,6 +363,7 @@ def simulate(controller: Controller, plant: Any,
                         "reset() and step(u, dt)")
     if nr > ny:
         raise ValueError(f"reference: {nr} channels for a plant with {ny} outputs")
+    _check_sizes(controller, nu, ny)
     dload = _signal("load_disturbance", load_disturbance, n, nu)
     dout = _signal("output_disturbance", output_disturbance, n, ny)
     noise = rng.normal(0.0, noise_std, (n, ny)) if noise_std > 0 else np.zeros((n, ny))
