@@ -234,37 +234,36 @@ def test_file_size_limit_in_a_real_process(tmp_path):
             assert path.stat().st_size <= limit and path.read_bytes().endswith(b"\n")
             back = read_log(path)
             assert back["t"].size == out["rows_written"] and back.notes == []
-        else:  # the spool keeps the complete chunks and the error names it
+        else:  # the spool keeps the complete chunks, cut back to the last, and is named
             spool = tmp_path / (name + ".arrows")
             assert str(spool) in out["error"] and spool.is_file() and not path.exists()
+            assert spool.stat().st_size <= limit
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # the chunk cut at the limit
+                warnings.simplefilter("error")  # no cut chunk to drop
                 back = read_log(spool)
             assert back["t"].size == out["rows_written"]
         np.testing.assert_array_equal(back["t"], np.arange(back["t"].size) * 1e-3)
 
 
-class _SlowIPC:
-    """The spool's IPC writer behind a gate: a disk that stalls until ``gate`` is set."""
+def _stall_disk(w, gate, fail=None):
+    """The spool's writes wait for ``gate`` (a disk that stalls), then write or ``fail``."""
+    real = w._write_spool
 
-    def __init__(self, real, gate, fail=None):
-        self.real, self.gate, self.fail = real, gate, fail
+    def slow(data):
+        gate.wait(10)
+        if fail is not None:
+            raise fail
+        real(data)
 
-    def write_batch(self, b):
-        self.gate.wait(10)
-        if self.fail:
-            raise self.fail
-        self.real.write_batch(b)
-
-    def close(self):
-        self.real.close()
+    w._write_spool = slow
 
 
 def test_parquet_append_never_waits_for_the_disk(tmp_path):
     pytest.importorskip("pyarrow")
     w = LogWriter(tmp_path / "p.parquet", ["t", "y"], rate_hz=1000, queue_chunks=8)
+    w.flush()  # the schema is on disk
     gate = threading.Event()
-    w._ipc = _SlowIPC(w._ipc, gate)
+    _stall_disk(w, gate)
     t0 = time.perf_counter()
     for k in range(700):  # 7 chunks handed over while the disk is stalled
         w.append((k * 1e-3, float(k)))
@@ -279,13 +278,15 @@ def test_parquet_append_never_waits_for_the_disk(tmp_path):
 
 def test_parquet_writer_too_far_behind_is_a_log_write_error(tmp_path):
     pytest.importorskip("pyarrow")
-    w = LogWriter(tmp_path / "p.parquet", ["t", "y"], rate_hz=1000, queue_chunks=2)
+    w = LogWriter(tmp_path / "p.parquet", ["t", "y"], rate_hz=1000, queue_chunks=3)
+    w.flush()
     gate = threading.Event()
-    w._ipc = _SlowIPC(w._ipc, gate)
-    with pytest.raises(LogWriteError, match="2 chunks behind"):
+    _stall_disk(w, gate)
+    with pytest.raises(LogWriteError, match="3 chunks behind"):
         for k in range(1000):
             w.append((k * 1e-3, float(k)))
-    assert k == 299  # the third chunk found no free buffer
+    # the first chunk is taken by the (stalled) thread, three more wait: the fifth is refused
+    assert k in (399, 499)
     gate.set()
     w.close()  # quiet: the error was raised once
 
@@ -299,15 +300,18 @@ def test_parquet_write_error_in_the_thread_reaches_the_loop(tmp_path):
     w.flush()  # 250 rows in the spool
     gate = threading.Event()
     gate.set()
-    w._ipc = _SlowIPC(w._ipc, gate, fail=OSError(errno.ENOSPC, "No space left on device"))
+    _stall_disk(w, gate, fail=OSError(errno.ENOSPC, "No space left on device"))
     with pytest.raises(LogWriteError) as ei:
         for k in range(250, 2000):
             w.append((k * 1e-3, float(k)))
-            time.sleep(0) if k % 100 else time.sleep(0.02)
+            if k % 100 == 99:
+                time.sleep(0.02)
     assert ei.value.errno == errno.ENOSPC and str(w.spool_path) in str(ei.value)
     w.close()
     assert not path.exists()  # no Parquet file claims rows it has not got
-    back = read_log(w.spool_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # whole chunks only: nothing to drop
+        back = read_log(w.spool_path)
     np.testing.assert_array_equal(back["y"], np.arange(250.0))
 
 

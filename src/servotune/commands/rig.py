@@ -188,13 +188,13 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
     check_samples(duration, dt)  # the size limits, before anything is allocated
     check_alloc("settle", settle / dt, MAX_SAMPLES, what="samples (settle / dt)")
     n = int(round(duration / dt))
-    if dt > 1.0:  # a sampling period; the UDP loop would sleep for it
-        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     if n < 2:
         raise ValueError(f"duration: {duration:g} s at dt = {dt:g} s gives {n} samples; "
                          "need at least 2")
     n_settle = max(0, int(round(settle / dt)))
     e = np.concatenate([np.zeros(n_settle), _excitation(signal, n, dt, amplitude, hold, seed)])
+    if dt > 1.0:  # a sampling period; the loop would sleep (UDP) or integrate (virtual) it
+        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     cal = RIG_CALIBRATION
     u_log = np.empty(n)
     yv_log = np.empty(n)

@@ -10,13 +10,17 @@ Guarantees (docs/reference/safety.md, "Logs"):
   calls; when one fails (a full disk, ``ENOSPC``; a file-size limit) the file is cut back
   to the end of the last complete row, so no log ever ends in half a row, and the writer
   raises :class:`LogWriteError` (an ``OSError``) naming the file and the rows kept. The
-  loop turns that into the ``log`` safety fault.
-- **Off the loop's path (Parquet).** Converting a chunk to Arrow and writing it costs about
-  0.1 ms (several ms the first time), so a background thread does it: ``append`` only
-  copies the row into a preallocated chunk buffer and, once per chunk, hands the buffer to
-  the thread through a bounded pool (``queue_chunks`` buffers). It never waits for I/O: a
-  writer that falls that far behind, or fails, is reported by the next ``append`` as a
-  :class:`LogWriteError`.
+  loop turns that into the ``log`` safety fault. The Parquet spool is cut back to its last
+  whole chunk the same way.
+- **No I/O on the loop's path (Parquet).** Once per chunk ``append`` serializes the rows
+  into an Arrow IPC message in memory (about 20 us for 100 rows: the columns are
+  contiguous, so no conversion copies them; pyarrow's lazy start-up, tens of ms, is done
+  in the constructor) and hands the bytes to a background thread, which writes them. The
+  thread holds the interpreter only around its ``write`` calls, so the loop never waits
+  for it (a thread doing the conversion too would hold it for ~0.1 ms per chunk, and for
+  a whole scheduler time slice when the machine preempts it meanwhile). At most
+  ``queue_chunks`` chunks may wait; a writer that falls that far behind, or fails, is
+  reported by the next ``append`` as a :class:`LogWriteError`.
 - **Readable after a crash.** Parquet files only become readable once their footer is
   written, which a crash prevents; the chunks are therefore streamed as Arrow IPC record
   batches to a spool file ``<log>.arrows`` (self-delimiting, readable up to its last
@@ -192,7 +196,7 @@ class LogWriter:
         self._size += done
         self.rows_written += nrows
 
-    # -- Parquet: a background thread streams Arrow IPC batches to the spool ------------
+    # -- Parquet: Arrow IPC messages built in the loop, written by a background thread --
 
     def _open_parquet(self, queue_chunks: int) -> None:
         try:
@@ -205,89 +209,130 @@ class LogWriter:
         ncol = len(self.columns)
         self._schema = pa.schema([(c, pa.float64()) for c in self.columns])
         self.spool_path = self.path.with_name(self.path.name + ".arrows")
-        # the first conversion and the first IPC write initialise pyarrow lazily (several
-        # ms each, holding the interpreter): do both now, into memory, not in the loop
-        warm = pa.BufferOutputStream()
-        with pa.ipc.new_stream(warm, self._schema) as w:
-            w.write_batch(self._batch(np.zeros((2, ncol)), 2))
+        # column-major, so each column is contiguous and becomes an Arrow array without a
+        # copy; the chunk is serialized (copied) before the buffer is reused
+        self._buf = np.empty((ncol, self.chunk_rows))
+        self._n = 0
+        # the first conversion and serialization initialise pyarrow lazily (tens of ms,
+        # holding the interpreter): do it now, not in the loop
+        self._message(np.zeros((ncol, 2)), 2)
         try:
-            self._sink = pa.OSFile(str(self.spool_path), "wb")
-            self._ipc = pa.ipc.new_stream(self._sink, self._schema)
-            self._sink.flush()
+            self._fd = os.open(self.spool_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         except OSError as e:
             raise LogWriteError(f"log {self.spool_path}: cannot create the spool file "
                                 f"({_reason(e)})", errno=e.errno, path=self.spool_path) from e
-        # the pool bounds the queue: only queue_chunks + 1 buffers exist, allocated now
-        self._free: queue.SimpleQueue = queue.SimpleQueue()
-        for _ in range(queue_chunks):
-            self._free.put(np.empty((self.chunk_rows, ncol)))
+        self._spool_size = 0  # bytes of whole IPC messages in the spool
         self._queue_chunks = queue_chunks
         self._todo: queue.SimpleQueue = queue.SimpleQueue()
-        self._buf = np.empty((self.chunk_rows, ncol))
-        self._n = 0
-        self._thread_error: BaseException | None = None
+        self._pending_chunks = 0  # handed over, not yet written: bounded by queue_chunks
+        self._lock = threading.Lock()
         self._idle = threading.Event()
         self._idle.set()
-        self._pending_chunks = 0
-        self._lock = threading.Lock()
+        self._thread_error: BaseException | None = None
         self._thread = threading.Thread(target=self._spool_loop, name="servotune-log",
                                         daemon=True)
         self._thread.start()
+        self._hand_over(self._schema.serialize().to_pybytes(), 0)
 
-    def _batch(self, buf: np.ndarray, n: int):
+    def _message(self, buf: np.ndarray, n: int) -> bytes:
+        """One chunk as an encapsulated Arrow IPC record-batch message (what a stream
+        writer writes for it), built in the caller's thread: about 20 us for 100 rows."""
         pa = self._pa
-        return pa.RecordBatch.from_arrays([pa.array(buf[:n, j]) for j in
-                                           range(buf.shape[1])], schema=self._schema)
+        batch = pa.RecordBatch.from_arrays([pa.array(buf[j, :n]) for j in
+                                            range(buf.shape[0])], schema=self._schema)
+        return batch.serialize().to_pybytes()
 
     def _spool_loop(self) -> None:
-        """Background thread: write each handed-over chunk, return its buffer to the pool.
+        """Background thread: write each handed-over message to the spool, whole.
 
-        The thread owns the spool file: it closes it on the stop sentinel, so the loop
-        never waits for a stalled disk, not even when it gives up on the log.
+        It holds the interpreter only around the ``write`` calls (the system call itself
+        releases it), so the loop never waits for it; it owns the spool file and closes it
+        on the stop sentinel.
         """
         while True:
             item = self._todo.get()
             if item is None:
                 break
-            buf, n, pooled = item
+            data, n = item
             try:
                 if self._thread_error is None:
-                    self._ipc.write_batch(self._batch(buf, n))
-                    self._sink.flush()
+                    self._write_spool(data)
                     self.rows_written += n
             except BaseException as e:  # reported to the loop by its next append
                 self._thread_error = e
             finally:
-                if pooled:
-                    self._free.put(buf)
                 with self._lock:
                     self._pending_chunks -= 1
                     if not self._pending_chunks:
                         self._idle.set()
-        for f in (self._ipc.close, self._sink.close):
-            try:
-                f()
-            except BaseException as e:  # the spool keeps its complete chunks regardless
-                if self._thread_error is None:
-                    self._thread_error = e
+        try:
+            os.close(self._fd)
+        except OSError as e:
+            if self._thread_error is None:
+                self._thread_error = e
 
-    def _hand_over(self, buf: np.ndarray, n: int, pooled: bool) -> None:
+    def _write_spool(self, data: bytes) -> None:
+        view = memoryview(data)
+        done = 0
+        try:
+            while done < len(data):
+                n = os.write(self._fd, view[done:])
+                if n <= 0:
+                    raise OSError(_errno.ENOSPC, os.strerror(_errno.ENOSPC))
+                done += n
+        except OSError:
+            try:  # whole messages only: the spool stays readable to its end
+                os.ftruncate(self._fd, self._spool_size)
+            except OSError:  # a cut message; read_log drops it with a warning
+                pass
+            raise
+        self._spool_size += done
+
+    def _hand_over(self, data: bytes, n: int) -> None:
+        """Queue ``data`` (``n`` rows) for the writer thread; never waits."""
         with self._lock:
-            self._pending_chunks += 1
-            self._idle.clear()
-        self._todo.put((buf, n, pooled))
+            if self._pending_chunks >= self._queue_chunks:
+                behind = True
+            else:
+                behind = False
+                self._pending_chunks += 1
+                self._idle.clear()
+        if behind:
+            self._fail(wait=False)
+            raise LogWriteError(f"log {self.spool_path}: the writer is "
+                                f"{self._queue_chunks} chunks behind (the disk is too slow "
+                                f"for {self.chunk_rows} rows per chunk); {self.rows_written} "
+                                f"rows written", path=self.spool_path)
+        self._todo.put((data, n))
+
+    def _chunk_out(self) -> None:
+        """Serialize the rows in the buffer and hand them to the writer thread."""
+        if self._thread_error is not None:
+            self._fail(wait=False)
+            raise self._spool_error()
+        n = self._n
+        data = self._message(self._buf, n)
+        self._n = 0
+        self._hand_over(data, n)
 
     def _spool_error(self) -> LogWriteError:
         e = self._thread_error
-        return LogWriteError(f"log {self.spool_path}: write failed ({_reason(e)}); the rows "
-                             f"up to the last complete chunk ({self.rows_written}) stay "
-                             f"readable there", errno=getattr(e, "errno", None),
-                             path=self.spool_path)
+        return LogWriteError(f"log {self.spool_path}: write failed ({_reason(e)}); the "
+                             f"{self.rows_written} rows of the complete chunks stay readable "
+                             f"there", errno=getattr(e, "errno", None), path=self.spool_path)
+
+    def _wait_written(self) -> None:
+        if not self._idle.wait(timeout=_FLUSH_TIMEOUT):
+            self._thread_error = TimeoutError(f"the disk took more than {_FLUSH_TIMEOUT:g} "
+                                              f"s to take {self._pending_chunks} chunks")
+        if self._thread_error is not None:
+            self._fail(wait=False)
+            raise self._spool_error()
 
     # -- the public API --------------------------------------------------------------
 
     def append(self, row: Sequence[float]) -> None:
-        """One tick's values, in ``columns`` order. Never waits for the disk.
+        """One tick's values, in ``columns`` order. Never waits for the disk (Parquet).
 
         Raises :class:`LogWriteError` when the log can no longer be written.
         """
@@ -299,31 +344,18 @@ class LogWriter:
             if len(self._pending) >= self.chunk_rows:
                 self.flush()
             return
-        self._buf[self._n] = row
+        self._buf[:, self._n] = row
         self._n += 1
         self.rows += 1
         if self._n >= self.chunk_rows:
-            if self._thread_error is not None:
-                self._fail(wait=False)
-                raise self._spool_error()
-            try:
-                fresh = self._free.get_nowait()
-            except queue.Empty:
-                self._fail(wait=False)
-                raise LogWriteError(f"log {self.spool_path}: the writer is "
-                                    f"{self._queue_chunks} chunks behind (the disk is too "
-                                    f"slow for {self.chunk_rows} rows per chunk); "
-                                    f"{self.rows_written} rows written",
-                                    path=self.spool_path) from None
-            self._hand_over(self._buf, self._n, True)
-            self._buf, self._n = fresh, 0
+            self._chunk_out()
 
     def flush(self) -> None:
         """Write the pending rows and hand them to the operating system.
 
-        CSV: one unbuffered write. Parquet: hands the partial chunk to the background
-        writer and waits until it is written (call it from outside the loop; ``append``
-        does not wait).
+        CSV: one unbuffered write. Parquet: hands the partial chunk to the writer thread
+        and waits until it is written (call it from outside the loop; ``append`` does not
+        wait).
         """
         if self._closed:
             return
@@ -335,14 +367,8 @@ class LogWriter:
                 self._write_csv(data, n)
             return
         if self._n:
-            self._hand_over(self._buf[:self._n].copy(), self._n, False)
-            self._n = 0
-        if not self._idle.wait(timeout=_FLUSH_TIMEOUT):
-            self._thread_error = TimeoutError(f"the disk took more than {_FLUSH_TIMEOUT:g} "
-                                              f"s to take {self._pending_chunks} chunks")
-        if self._thread_error is not None:
-            self._fail(wait=False)
-            raise self._spool_error()
+            self._chunk_out()
+        self._wait_written()
 
     def close(self) -> Path:
         """Flush, close, and for Parquet convert the spool into the final file.
@@ -355,6 +381,9 @@ class LogWriter:
             return self.path
         try:
             self.flush()
+            if self.fmt == "parquet":  # the end-of-stream marker
+                self._hand_over(b"\xff\xff\xff\xff\x00\x00\x00\x00", 0)
+                self._wait_written()
         finally:
             self._fail(wait=True)  # release the file and the thread whatever happened
         if self.fmt == "parquet":

@@ -97,9 +97,9 @@ class SafetyConfig:
         (for ``saturation`` and ``chatter``); below half the command range.
     rail_time : float
         Seconds the command may stay on one rail before ``saturation`` trips; 0 disables.
-        2 s: a step of the whole stroke saturates the valve for a few hundred ms; a valve
-        held open for seconds means the loop lost control (piston on an end stop, sign error,
-        broken actuator).
+        2 s: an 8 cm step of the tuned PID saturates the virtual rig's valve for 50 ms (a
+        slower real valve for longer); a valve held open for seconds means the loop lost
+        control (piston on an end stop, sign error, broken actuator).
     max_reversals : int
         Rail-to-rail reversals allowed within any one second before ``chatter`` trips; 0
         disables. 10: tuned loops reverse a few times while braking a large step; an
