@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from servotune.cli import main
-from servotune.commands.rig import record
+from servotune.hil.record import record
 from servotune.models.pneumatic import RIG_CALIBRATION
 
 
@@ -98,8 +98,9 @@ def test_cli_record_missing_directory(tmp_path, capsys):
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.realtime
 def test_record_over_udp_server(tmp_path):
-    from test_rig_server import start_server, stop
+    from rig_helpers import start_server, stop
 
     proc, port = start_server("--seed", "4")
     try:
@@ -117,7 +118,7 @@ def test_cli_info_prints_parameters_and_linearization(tmp_path, capsys):
     rc = main(["rig", "info", "--write-params", str(pj)])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "cylinder.bore" in out and "seed 001 G1 pole" in out and "mode" in out
+    assert "cylinder.bore" in out and "the pneumatic thesis G1 pole" in out and "mode" in out
     assert json.loads(pj.read_text())["cylinder"]["bore"] == 0.027
     rc = main(["rig", "info", "--params", str(pj), "--position", "3"])
     assert rc == 0 and "x = 3.00 cm" in capsys.readouterr().out
@@ -136,7 +137,7 @@ def test_cli_serve_user_errors(tmp_path, capsys):
     finally:
         busy.close()
     err = capsys.readouterr().err
-    assert rc == 2 and "cannot bind" in err and len(err.strip().splitlines()) == 1
+    assert rc == 2 and "is in use" in err and len(err.strip().splitlines()) == 1
     rc = main(["rig", "serve", "--params", str(tmp_path / "none.json"), "--port", "0"])
     assert rc == 2 and "none.json" in capsys.readouterr().err
 
@@ -146,7 +147,7 @@ def test_cli_serve_user_errors(tmp_path, capsys):
     (["--seed", "-1"], "seed: expected an integer >= 0"),
     (["--dt", "10"], "duration: 2 s at dt = 10 s gives 0 samples"),
     (["--reference", "50"], "reference: expected a position inside the stroke (0, 10) cm"),
-    (["--rig", "udp://127.0.0.1:1"], "--rig: rig server 127.0.0.1:1: connection refused"),
+    (["--rig", "udp://127.0.0.1:1"], "no rig server at udp://127.0.0.1:1"),
     (["--plot", "fig.txt"], "--plot: expected a figure file"),
 ])
 def test_cli_record_more_user_errors(tmp_path, capsys, argv, needle):

@@ -5,7 +5,7 @@ period ``dt``; ``u`` is the valve command as a deviation from the valve's closed
 volts, ``y`` the measured position (cm on the rig; the seed's identified models map volts to
 sensor units directly).
 
-Discretization (one rule everywhere, also in the batched kernels of ``sim.batch``)
+Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)
 --------------------------------------------------------------------------------
 Parallel form, seed 001 eq. (2.6), with set-point weights ``b`` (proportional) and ``c``
 (derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
@@ -40,6 +40,13 @@ import control as ct
 import numpy as np
 
 from servotune._checks import check_finite_float, check_nonneg_float, check_positive_float
+from servotune.controllers.discretization import (
+    derivative_coeffs,
+    derived_velocity,
+    filter_code,
+    integral_coeff,
+    velocity_coeffs,
+)
 
 __all__ = ["PID", "CascadePID"]
 
@@ -150,9 +157,7 @@ class PID:
 
     def _coeffs(self) -> tuple[float, float]:
         """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``."""
-        if self.n is None:
-            return 0.0, self.kd / self.dt
-        return 1.0 / (1.0 + self.n * self.dt), self.kd * self.n / (1.0 + self.n * self.dt)
+        return derivative_coeffs(self.kd, filter_code(self.n), self.dt)
 
     def _compute(self, r: float, y: float) -> tuple[float, float, float, float, float, float]:
         """(u, v, I_new, D_new, ep, P) for measurement ``y``, without touching the state."""
@@ -163,7 +168,7 @@ class PID:
         alpha, beta = self._coeffs()
         d = alpha * self.d_state + beta * (ed - ed_prev)
         p = self.kp * ep
-        inc = self.ki * self.dt * e
+        inc = integral_coeff(self.ki, self.dt) * e
         rest = p + d + self.bias
         i_new = self.i_state + inc
         if self.antiwindup == "clamping":
@@ -224,6 +229,34 @@ class PID:
         self.kp, self.ki, self.kd = kp, ki, kd
         self._last = (ep, p_new, d_new)
 
+    def bumpless_init(self, r: float, y: float, u: float) -> None:
+        """Take over a running loop: the next ``step`` continues the command ``u``.
+
+        The integrator is set to ``u - P - bias`` at ``(r, y)``, the derivative filter to
+        rest with no kick (its previous input is this one), so a first step at the same
+        ``(r, y)`` returns ``u`` (within the output limits) and a new sample changes it by
+        the proportional, integral and derivative action on the change only.
+
+        Parameters
+        ----------
+        r, y : float
+            Reference and measurement of the tick before the takeover.
+        u : float
+            The command that was applied (volts of deviation).
+        """
+        r, y, u = float(r), float(y), float(u)
+        if self.umax is not None:
+            u = min(u, self.umax)
+        if self.umin is not None:
+            u = max(u, self.umin)
+        ep = self.b * r - y
+        p = self.kp * ep
+        self.d_state = 0.0
+        self._ed_prev = self.c * r - y
+        # the integral of the next step adds ki dt e: take it out so u continues exactly
+        self.i_state = u - p - self.bias - self.ki * self.dt * (r - y)
+        self._last = (ep, p, 0.0)
+
     # -- forms -------------------------------------------------------------------------
     @classmethod
     def from_standard(cls, kc: float, ti: float | None, td: float = 0.0, **kw: Any) -> PID:
@@ -279,7 +312,10 @@ class PID:
         dt = self.dt
         z = ct.tf([1.0, 0.0], [1.0], dt)
         alpha, beta = self._coeffs()
-        c = self.kp + self.ki * dt * z / (z - 1) if self.ki != 0 else ct.tf([self.kp], [1], dt)
+        if self.ki != 0:
+            c = self.kp + integral_coeff(self.ki, dt) * z / (z - 1)
+        else:
+            c = ct.tf([self.kp], [1], dt)
         if self.kd != 0:
             c = c + beta * (z - 1) / (z - alpha)
         return ct.minreal(c, verbose=False) if self.ki != 0 and self.kd != 0 else c
@@ -384,9 +420,7 @@ class CascadePID:
 
     def _velocity(self, pos: float) -> float:
         prev = pos if self._y_prev is None else self._y_prev
-        if self.nv is None:
-            return (pos - prev) / self.dt
-        return (self.v_state + self.nv * (pos - prev)) / (1.0 + self.nv * self.dt)
+        return derived_velocity(self.v_state, pos, prev, filter_code(self.nv), self.dt)
 
     def peek(self, r: float, y: Any) -> float:
         """The command ``step(r, y)`` would return, state untouched."""
@@ -406,13 +440,45 @@ class CascadePID:
         vref = self.outer.step(float(r), pos)
         return self.inner.step(vref, vel)
 
+    def bumpless_init(self, r: float, y: Any, u: float) -> None:
+        """Take over a running loop: the next ``step`` continues the command ``u``.
+
+        The derived velocity starts at rest at position ``y`` (or the measured velocity),
+        the outer PID is initialised to ask for that velocity, the inner one to continue
+        ``u`` (:meth:`PID.bumpless_init`).
+        """
+        pos, vel = self._split(y)
+        if vel is None:
+            vel = 0.0
+            self.v_state = 0.0
+            self._y_prev = pos
+        self.outer.bumpless_init(r, pos, vel)
+        self.inner.bumpless_init(vel, vel, u)
+
+    def set_gains(self, **gains: float) -> None:
+        """Change gains without a bump: ``outer_kp=...``, ``inner_ki=...`` and so on.
+
+        Raises
+        ------
+        TypeError
+            A name that is not ``outer_`` or ``inner_`` followed by ``kp``, ``ki``, ``kd``.
+        """
+        parts: dict[str, dict[str, float]] = {"outer": {}, "inner": {}}
+        for key, val in gains.items():
+            loop, _, name = key.partition("_")
+            if loop not in parts or name not in ("kp", "ki", "kd"):
+                raise TypeError(f"set_gains: unknown gain {key!r} (expected outer_kp, "
+                                "outer_ki, outer_kd, inner_kp, inner_ki, inner_kd)")
+            parts[loop][name] = check_finite_float(key, val)
+        for loop, kw in parts.items():
+            if kw:
+                getattr(self, loop).set_gains(**kw)
+
     def velocity_tf(self) -> ct.TransferFunction:
         """Discrete ``Dv(z)`` from position to the derived velocity."""
         z = ct.tf([1.0, 0.0], [1.0], self.dt)
-        if self.nv is None:
-            return (z - 1) / (self.dt * z)
-        a = 1.0 / (1.0 + self.nv * self.dt)
-        return self.nv * a * (z - 1) / (z - a)
+        a, g = velocity_coeffs(filter_code(self.nv), self.dt)
+        return g * (z - 1) / (z - a)
 
     def to_dict(self) -> dict[str, Any]:
         """``{"type": "cascade", "outer": {...}, "inner": {...}, "velocity", "nv", "dt"}``."""

@@ -46,9 +46,13 @@ from servotune._checks import (
     check_positive_int,
     read_json_file,
 )
-from servotune.hil.io.base import Calibration
+from servotune._plotting import axes_for
+from servotune.models.interface import SAFE_VOLTS, Calibration
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = [
@@ -57,8 +61,6 @@ __all__ = [
     "sensor_calibration", "RIG_CALIBRATION", "SAFE_VOLTS", "sensor_volts_to_cm",
 ]
 
-#: valve command of the closed centre (V): the rig's safe state (seed 001 sec. 5.2)
-SAFE_VOLTS = 5.0
 #: longest single step of the rig model (s): 10 s is 100 000 substeps at the default 100 us
 MAX_STEP = 10.0
 
@@ -72,9 +74,9 @@ def _p(default, unit: str, source: str):
 class CylinderParams:
     """Double-acting cylinder and load. Chamber A is the cap side (x = 0: fully retracted)."""
 
-    bore: float = _p(0.027, "m", "seed 001 sec. 5.2")
-    rod: float = _p(0.008, "m", "seed 001 sec. 5.2")
-    stroke: float = _p(0.100, "m", "seed 001 sec. 5.2")
+    bore: float = _p(0.027, "m", "the pneumatic thesis sec. 5.2")
+    rod: float = _p(0.008, "m", "the pneumatic thesis sec. 5.2")
+    stroke: float = _p(0.100, "m", "the pneumatic thesis sec. 5.2")
     dead_volume_a: float = _p(7e-6, "m^3", "assumed: port + 0.5 m of 4 mm ID tube (6.3e-6)")
     dead_volume_b: float = _p(7e-6, "m^3", "assumed: port + 0.5 m of 4 mm ID tube (6.3e-6)")
     piston_mass: float = _p(0.15, "kg", "assumed: piston and rod of a 25-32 mm ISO 6432 "
@@ -109,7 +111,7 @@ class GasParams:
                                        "Richer & Hurmuzlu 2000 sec. 2")
     p_atm: float = _p(101325.0, "Pa", "standard atmosphere")
     p_supply_gauge: float = _p(6e5, "Pa", "assumed 6 bar gauge: the usual shop-air regulator "
-                                          "setting (seed 001 gives none)")
+                                          "setting (the pneumatic thesis gives none)")
     rho0: float = _p(1.185, "kg/m^3", "ISO 8778 reference density (ANR)")
 
     @property
@@ -133,8 +135,8 @@ class ValveParams:
     bandwidth_hz: float = _p(90.0, "Hz", "MPYE-class datasheet -3 dB frequency, order of")
     damping: float = _p(0.7, "-", "assumed spool damping ratio")
     transport_delay: float = _p(0.002, "s", "assumed: valve electronics + tube propagation")
-    v_centre: float = _p(SAFE_VOLTS, "V", "seed 001 sec. 5.2 (5 V = closed centre)")
-    v_span: float = _p(5.0, "V", "seed 001 sec. 5.2 (0-10 V input)")
+    v_centre: float = _p(SAFE_VOLTS, "V", "the pneumatic thesis sec. 5.2 (5 V = closed centre)")
+    v_span: float = _p(5.0, "V", "the pneumatic thesis sec. 5.2 (0-10 V input)")
 
 
 @dataclass(frozen=True)
@@ -142,7 +144,8 @@ class FrictionParams:
     """Seal friction: Stribeck curve with stiction (Armstrong-Helouvry 1994)."""
 
     static: float = _p(30.0, "N", "assumed: ~9 % of the 344 N full-pressure force; order "
-                                  "of magnitude of friction studies cited in seed 001 ch. 2")
+                                  "of magnitude of friction studies cited in the pneumatic "
+                                  "thesis ch. 2")
     coulomb: float = _p(20.0, "N", "assumed, same source class")
     viscous: float = _p(40.0, "N s/m", "assumed, same source class")
     stribeck_velocity: float = _p(0.02, "m/s", "assumed")
@@ -152,14 +155,14 @@ class FrictionParams:
 class SensorParams:
     """Rotary potentiometer on a 10 V supply, read by a 16-bit +/-10 V DAQ (seed 001 5.2)."""
 
-    supply_volts: float = _p(10.0, "V", "seed 001 sec. 5.2")
-    r_start: float = _p(2e3, "Ohm", "seed 001 sec. 5.2 (2 kOhm at x = 0)")
-    r_end: float = _p(12e3, "Ohm", "seed 001 sec. 5.2 (12 kOhm at full stroke)")
+    supply_volts: float = _p(10.0, "V", "the pneumatic thesis sec. 5.2")
+    r_start: float = _p(2e3, "Ohm", "the pneumatic thesis sec. 5.2 (2 kOhm at x = 0)")
+    r_end: float = _p(12e3, "Ohm", "the pneumatic thesis sec. 5.2 (12 kOhm at full stroke)")
     r_track: float = _p(12e3, "Ohm", "assumed: track = largest wiper resistance")
     noise_volts: float = _p(1e-3, "V rms", "assumed: wiper + cable noise, ~3 LSB")
-    adc_bits: int = _p(16, "bit", "issue #6; NI E-series card (seed 001 5.2: '1036E')")
-    adc_range: float = _p(10.0, "V", "seed 001 sec. 5.2 (+/-10 V)")
-    dac_bits: int = _p(16, "bit", "issue #6; NI E-series analog output")
+    adc_bits: int = _p(16, "bit", "assumed: NI E-series card (the pneumatic thesis 5.2: '1036E')")
+    adc_range: float = _p(10.0, "V", "the pneumatic thesis sec. 5.2 (+/-10 V)")
+    dac_bits: int = _p(16, "bit", "assumed: NI E-series analog output")
     dac_range: float = _p(10.0, "V", "NI E-series analog output (+/-10 V)")
 
     def volts(self, x: ArrayLike, stroke: float) -> np.ndarray | float:
@@ -566,6 +569,7 @@ class RigLinearization:
 
     def summary(self) -> str:
         """Rest point, poles and modes, and the seed 001 sec. 5.5 RLS model's poles."""
+        # the catalog needs python-control, which the rig server starts without
         from servotune.models.catalog import TS_RIG, seed001_rls_model
 
         lines = [f"linearization at x = {100 * self.position:.2f} cm: u_eq = {self.u_eq:.4f} V, "
@@ -583,23 +587,23 @@ class RigLinearization:
             if z.imag < -1e-12:
                 continue
             s = np.log(complex(z)) / TS_RIG
-            lines.append(f"  seed 001 G1 pole z = {z.real:.4f} {z.imag:+.4f}j -> s = "
+            lines.append(f"  the pneumatic thesis G1 pole z = {z.real:.4f} {z.imag:+.4f}j -> s = "
                          f"{s.real:.1f} {s.imag:+.1f}j 1/s")
         return "\n".join(lines)
 
-    def plot(self, dt: float = 0.001) -> Figure:
-        """Bode magnitude/phase of this model (with delay) and seed 001's G1 and G2."""
-        import control as ct
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Sequence[Axes] | None = None, *, dt: float = 0.001) -> Figure:
+        """Bode magnitude/phase of this model (with delay) and the pneumatic thesis' G1 and
+        G2 (two axes)."""
+        import control as ct  # on use: the rig server starts without python-control
 
-        from servotune.models.catalog import seed001_pso_model, seed001_rls_model
+        from servotune.models.catalog import seed001_pso_model, seed001_rls_model  # (the same)
 
-        fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+        fig, (ax1, ax2) = axes_for(ax, 2, sharex=True, figsize=(7, 6))
         w = np.logspace(-1, math.log10(math.pi / dt), 400)
         disc = self.discrete if self.discrete is not None else _discretize(self, dt)
         for sys, label in ((disc, "virtual rig (linearized)"),
-                           (seed001_rls_model(), "seed 001 G1 (RLS)"),
-                           (seed001_pso_model(), "seed 001 G2 (PSO)")):
+                           (seed001_rls_model(), "the pneumatic thesis G1 (RLS)"),
+                           (seed001_pso_model(), "the pneumatic thesis G2 (PSO)")):
             resp = ct.frequency_response(sys, w)
             mag = np.abs(np.squeeze(resp.complex))
             ph = np.unwrap(np.angle(np.squeeze(resp.complex)))
@@ -616,7 +620,7 @@ class RigLinearization:
 
 
 def _discretize(lin: RigLinearization, dt: float):
-    import control as ct
+    import control as ct  # on use: the rig server starts without python-control
 
     d = ct.c2d(lin.sys, dt, method="zoh")
     nd = int(round(lin.delay / dt))
@@ -750,7 +754,10 @@ class PneumaticRig:
         if dt > MAX_STEP:  # the substeps below would run for hours
             raise ValueError(f"dt: {dt:g} s in one step of the rig model, more than "
                              f"{MAX_STEP:g} s (a sampling period, not a run length)")
-        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range
+        # D/A converter: 16-bit over +/-10 V, then the valve's own 0-10 V input range;
+        # clamped to the converter's range first, so that a huge finite command (1e305 V)
+        # cannot overflow the quantization (the same result for every in-range command)
+        u = min(max(u, -self._dac_max - self._dac_lsb), self._dac_max)
         u = round(u / self._dac_lsb) * self._dac_lsb
         u = min(max(u, 0.0), min(10.0, self._dac_max))
         q = self._queue
@@ -802,6 +809,7 @@ class PneumaticRig:
         the spool offset. Because the annulus is smaller than the cap area, the closed
         centre (5 V, equal pressures) pushes the rod out; holding needs a small offset.
         """
+        # scipy.optimize loads only for the equilibrium solve (start-up time)
         from scipy.optimize import fsolve
 
         P = self._P
@@ -835,7 +843,7 @@ class PneumaticRig:
         With ``dt`` the ZOH discretization including the transport delay is attached, ready
         to hold next to seed 001 sec. 5.5's G1/G2 (``summary()``, ``plot()``).
         """
-        import control as ct
+        import control as ct  # on use: the rig server starts without python-control
 
         P = self._P
         x = 0.5 * P[_L] if position is None else check_finite_float("position", position)
