@@ -172,14 +172,19 @@ class FakeServer:
         self.sock.sendto(body + TRAILER.pack(self.sid, self.ctr, bytes(16)), self.peer)
 
 
+LAST_LOG: list[str] = []
+
+
 def stop_and_stats(proc: subprocess.Popen) -> dict[str, int]:
-    """Stop a server started with ``quiet=False``; the counters of its last log line."""
+    """Stop a server started with ``quiet=False``; the counters of its last log line (the
+    whole log is kept in ``LAST_LOG``)."""
     import re
 
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
     err = proc.stderr.read()
+    LAST_LOG[:] = err.splitlines()
     stop(proc)
     line = [x for x in err.splitlines() if "stopped:" in x]
     assert line, err

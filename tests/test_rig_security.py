@@ -450,7 +450,7 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
     log = tmp_path / "run.csv"
     run = subprocess.Popen(
         [sys.executable, "-m", "servotune.cli", "hil", "run", "--rig", f"udp://127.0.0.1:{port}",
-         "--controller", str(pid), "--profile", "step", "--duration", "8", "--log", str(log),
+         "--controller", str(pid), "--profile", "step", "--duration", "12", "--log", str(log),
          "--safety", str(safety)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     socks = [_v1_socket(port) for _ in range(3)] + [obs.sock]
     sent = 0
@@ -459,8 +459,13 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
         # the lease is free, and anybody on loopback may take it (the threat model)
         with RigClient("127.0.0.1", port, timeout=0.5, role="observe") as probe:
             t_wait = time.perf_counter() + 60.0
-            while probe.read().watchdog:
+            while True:
                 assert time.perf_counter() < t_wait and run.poll() is None
+                try:
+                    if not probe.read().watchdog:
+                        break
+                except LinkLost:  # a busy machine: ask again
+                    pass
                 time.sleep(0.005)
         rng = random.Random(20261217)
         t0 = time.perf_counter()
@@ -482,7 +487,10 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
                 ahead = (i + 1) / 20_000 - (time.perf_counter() - t0)
                 if ahead > 0:
                     time.sleep(ahead)
-        fuzz_ended_first = run.poll() is None  # the fuzz happened during the run
+        # the fuzz happened while the run held the lease (after its end anybody may
+        # take the free lease, and a CMD still queued would)
+        with RigClient("127.0.0.1", port, timeout=1.0, role="observe") as probe:
+            fuzz_ended_first = run.poll() is None and not probe.read().watchdog
         out, err = run.communicate(timeout=120)
     finally:
         if run.poll() is None:
@@ -498,5 +506,8 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
     assert summary["exit_reason"] == "completed" and summary.get("fault") is None
     # every command the server applied came from the run (one lease, nothing unowned)
     link = summary["link"]
-    assert stats["leases"] == 1 and stats["commands"] <= link["sent"]
+    import rig_helpers
+
+    leases = [x for x in rig_helpers.LAST_LOG if "lease" in x or "watchdog" in x]
+    assert stats["leases"] == 1 and stats["commands"] <= link["sent"], leases
     assert stats["refused commands"] > 1000 and stats["malformed"] > 10_000

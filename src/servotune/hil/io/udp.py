@@ -241,7 +241,7 @@ class UDPRig:
         self._link_stats = client.stats
         timeout = max(self.link_timeout, self.OPEN_TIMEOUT)
         try:
-            client.hello(timeout=timeout)
+            self._hello(client, timeout)
             if self.mode == "push":
                 reply = client.subscribe(timeout=timeout)
             else:
@@ -257,6 +257,22 @@ class UDPRig:
         self._authenticated = client.authenticated
         self._accept(reply)
         self._t_fresh = None  # the gap figures start with the first read
+
+    #: how long :meth:`open` keeps asking while another client holds the owner lease (s):
+    #: a previous run whose goodbye was lost holds it until the server forgets its
+    #: session (SESSION_TIMEOUT)
+    BUSY_WAIT = 2.5
+
+    def _hello(self, client, timeout: float) -> None:
+        t_end = time.perf_counter() + self.BUSY_WAIT
+        while True:
+            try:
+                client.hello(timeout=timeout)
+                return
+            except RigBusy:
+                if time.perf_counter() > t_end:
+                    raise
+                time.sleep(0.05)
 
     def _accept(self, reply) -> None:
         self.last_reply = reply
