@@ -1,7 +1,7 @@
 """``servotune robust eps-max | ncfsyn | structured | margin | nugap``: H-infinity loop shaping.
 
 Plants and weights are plant JSON files (``{"type": "ss" | "tf", ...}``, continuous);
-``--plant ehs`` is the EHS stand-in of seed 000 and ``--w1 ehs`` its weight, eq. (13).
+``--plant ehs`` is the EHS stand-in of the EHS paper and ``--w1 ehs`` its weight, eq. (13).
 Controllers are written as ``{"type": "lti", "domain": "continuous", ...}`` files, which the
 HIL runner discretizes (Tustin) at ``dt``; all negative feedback, ``u = K (r - y)``.
 """
@@ -17,15 +17,18 @@ import numpy as np
 
 def _plant(arg: str, flag: str = "--plant"):
     if arg == "ehs":
+        # loaded on use: the CLI starts without it
         from servotune.models.hydraulic import ehs_plant
 
         return ehs_plant()
+    # loaded on use: the CLI starts without it
     from servotune.models.io import load_plant
 
     G = load_plant(arg)
     if G.dt not in (None, 0):  # loop shaping here is continuous-time (seed 000)
         raise ValueError(f"{flag}: {arg} is discrete (dt = {G.dt:g}); robust needs a "
-                         f"continuous model (\"dt\": 0)")
+                         f"continuous model (\"dt\": 0): convert it with 'servotune model "
+                         f"convert {arg} --to continuous --out MODEL_CT.json'")
     return G
 
 
@@ -33,6 +36,7 @@ def _weight(arg: str | None, which: int):
     if arg is None:
         return None
     if arg == "ehs":
+        # loaded on use: the CLI starts without it
         from servotune.models.hydraulic import ehs_weights
 
         return ehs_weights()[which - 1]
@@ -48,8 +52,10 @@ def _controller_file(K, dt: float, **extra) -> dict:
 
 
 def _load_continuous_controller(path: str):
+    # loaded on use: the CLI starts without it
     import control as ct
 
+    # loaded on use: the CLI starts without it
     from servotune._checks import read_json_file
 
     p = Path(path)
@@ -70,6 +76,7 @@ def _load_continuous_controller(path: str):
     if d.get("type") not in ("tf", "ss"):
         raise ValueError(f"{p}: --controller: expected a continuous controller (type 'lti', "
                          f"or a 'tf'/'ss' plant-format file), got type {d.get('type')!r}")
+    # loaded on use: the CLI starts without it
     from servotune.models.io import plant_from_dict
 
     return plant_from_dict(d)
@@ -77,14 +84,17 @@ def _load_continuous_controller(path: str):
 
 def _common(p, *, plant=True):
     if plant:
-        p.add_argument("--plant", required=True, help="plant JSON file, or 'ehs'")
-    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (eq. (13))")
-    p.add_argument("--w2", default=None, help="post-compensator JSON (default identity)")
+        p.add_argument("--plant", required=True, help="continuous plant JSON file, or 'ehs' "
+                       "(the EHS paper's plant)")
+    p.add_argument("--w1", default=None, help="pre-compensator JSON, or 'ehs' (the EHS paper's "
+                   "eq. (13)) (default: "
+                        "identity)")
+    p.add_argument("--w2", default=None, help="post-compensator JSON (default: identity)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("robust", help="H-infinity loop shaping: eps_max, ncfsyn, PSO PI, "
-                                      "margins (seed 000)")
+                                      "margins (the EHS paper)")
     rs = p.add_subparsers(dest="robust_command", metavar="{eps-max,ncfsyn,structured,"
                           "margin,nugap}", parser_class=type(p))
     pe = rs.add_parser("eps-max", help="optimal stability margin of W2 G W1")
@@ -93,22 +103,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pn = rs.add_parser("ncfsyn", help="full-order McFarlane-Glover controller")
     _common(pn)
-    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min (> 1)")
-    pn.add_argument("--dt", type=float, default=0.001, help="controller period in the file")
+    pn.add_argument("--factor", type=float, default=1.1, help="gamma / gamma_min, > 1 (default: "
+                    "1.1)")
+    pn.add_argument("--dt", type=float, default=0.001,
+                    help="controller period in s written to the file (default: 0.001)")
     pn.add_argument("--out", required=True, help="controller JSON to write")
     pn.set_defaults(func=run_ncfsyn)
 
     ps = rs.add_parser("structured", help="fixed-structure controller by PSO (eq. (14))")
     _common(ps)
     ps.add_argument("--structure", default="mimo-pi",
-                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure")
-    ps.add_argument("--pole", type=float, default=0.001, help="PI pole (eq. (14): 0.001)")
-    ps.add_argument("--bound", type=float, default=60.0, help="|p_i| <= bound (default 60)")
-    ps.add_argument("--particles", type=int, default=500)
-    ps.add_argument("--iterations", type=int, default=100)
-    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget")
-    ps.add_argument("--seed", type=int, default=None)
-    ps.add_argument("--dt", type=float, default=0.001, help="controller period in the file")
+                    choices=["mimo-pi", "diag-pi", "pidf"], help="controller structure "
+                             "(default: mimo-pi)")
+    ps.add_argument("--pole", type=float, default=0.001, help="PI pole in rad/s, eq. (14) of "
+                    "the EHS paper (default: 0.001)")
+    ps.add_argument("--bound", type=float, default=60.0, help="search box: every parameter "
+                    "within +/- bound (default: 60)")
+    ps.add_argument("--particles", type=int, default=500, help="swarm size (default: 500)")
+    ps.add_argument("--iterations", type=int, default=100,
+                    help="maximum swarm iterations (default: 100)")
+    ps.add_argument("--evaluations", type=int, default=50_000, help="total budget of cost "
+                    "evaluations (default: 50000)")
+    ps.add_argument("--seed", type=int, default=None,
+                    help="random seed (default: none, fresh entropy)")
+    ps.add_argument("--dt", type=float, default=0.001,
+                    help="controller period in s written to the file (default: 0.001)")
     ps.add_argument("--out", required=True, help="controller JSON to write")
     ps.set_defaults(func=run_structured)
 
@@ -118,13 +137,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     pm.set_defaults(func=run_margin)
 
     pg = rs.add_parser("nugap", help="Vinnicombe nu-gap between two plants")
-    pg.add_argument("--plant", required=True)
-    pg.add_argument("--plant2", required=True)
+    pg.add_argument("--plant", required=True, help="first continuous plant JSON, or 'ehs'")
+    pg.add_argument("--plant2", required=True, help="second continuous plant JSON, or 'ehs'")
     pg.set_defaults(func=run_nugap)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
 def run_eps_max(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import eps_max, shape_plant
 
     G = _plant(args.plant)
@@ -135,6 +155,7 @@ def run_eps_max(args: argparse.Namespace) -> int:
 
 
 def _check_out(args) -> None:
+    # loaded on use: the CLI starts without it
     from servotune._checks import check_output_path, check_positive_float
 
     check_positive_float("--dt", args.dt)
@@ -142,6 +163,7 @@ def _check_out(args) -> None:
 
 
 def run_ncfsyn(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import ncfsyn
 
     _check_out(args)
@@ -158,6 +180,7 @@ def run_ncfsyn(args: argparse.Namespace) -> int:
 
 
 def run_structured(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import MIMOPI, PIDF, DecentralizedPI, loopsyn_structured
 
     _check_out(args)
@@ -177,14 +200,15 @@ def run_structured(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(_controller_file(
-        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.params],
-        structure=args.structure, evaluations=r.evaluations), indent=2) + "\n")
+        r.K, args.dt, eps=r.eps, params=[float(v) for v in r.x],
+        structure=args.structure, evaluations=r.nfev), indent=2) + "\n")
     print(r.summary())
     print(f"wrote {out}")
     return 0
 
 
 def run_margin(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import shaped_margin
 
     G = _plant(args.plant)
@@ -196,6 +220,7 @@ def run_margin(args: argparse.Namespace) -> int:
 
 
 def run_nugap(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.robust import nugap
 
     print(f"nu-gap = {nugap(_plant(args.plant), _plant(args.plant2, '--plant2')):.6g}")

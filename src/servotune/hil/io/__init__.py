@@ -45,6 +45,7 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
             port = None
         if not parts.hostname or port is None or parts.path not in ("", "/"):
             raise ValueError(f"rig: {_SPEC_HELP}, got {spec!r} (bad host or port)")
+        # each backend loads on use (start-up time; nidaqmx is an optional extra)
         from servotune.hil.io.udp import udp_url_options
 
         args: dict[str, Any] = {"host": parts.hostname, "port": port}
@@ -86,13 +87,16 @@ def open_backend(spec: str, *, rate_hz: float | None = None, **kw: Any) -> IOBac
         }[kind]
         kw = {**defaults, **kw}
     if kind == "virtual":
+        # each backend loads on use (start-up time; nidaqmx is an optional extra)
         from servotune.hil.io.virtual import VirtualRig
 
         return VirtualRig(**kw)
     if kind == "udp":
+        # each backend loads on use (start-up time; nidaqmx is an optional extra)
         from servotune.hil.io.udp import UDPRig
 
         return UDPRig(**{**kw, **args})  # the spec's ?mode= wins, as in UDPRig
+    # each backend loads on use (start-up time; nidaqmx is an optional extra)
     from servotune.hil.io.nidaqmx import NIDAQmxBackend
 
     return NIDAQmxBackend(args["ai"], args["ao"], **kw)
