@@ -29,7 +29,12 @@ def is_lti(plant: Any) -> bool:
 
 
 def is_continuous(plant: ct.LTI) -> bool:
-    """True for a continuous-time system (``dt`` 0 or None)."""
+    """True for a continuous-time system (``dt`` 0 or None).
+
+    Parameters
+    ----------
+    plant : control.LTI
+    """
     return bool(plant.isctime(strict=True) or plant.dt == 0)
 
 
@@ -107,6 +112,11 @@ def polys_from_ss(A: ArrayLike, B: np.ndarray, C: np.ndarray,
 
 def loop_margins(L: ct.LTI) -> tuple[float, float, float, float]:
     """python-control's ``margin`` of the loop gain ``L`` under unity negative feedback.
+
+    Parameters
+    ----------
+    L : control.LTI
+        The loop gain (SISO).
 
     Returns
     -------

@@ -216,5 +216,11 @@ def parse_criterion(criterion: Any) -> dict[str, float]:
 
 
 def is_monotone(weights: Mapping[str, float]) -> bool:
-    """True when the criterion only sums non-negative per-sample terms (pruning allowed)."""
+    """True when the criterion only sums non-negative per-sample terms (pruning allowed).
+
+    Parameters
+    ----------
+    weights : mapping
+        Criterion weights, as :func:`parse_criterion` returns them.
+    """
     return all(k in MONOTONE for k in weights)

@@ -38,7 +38,13 @@ NO_FILTER = -1.0
 
 
 def filter_code(n: float | None) -> float:
-    """``n`` as the float code of the functions below (``None`` -> :data:`NO_FILTER`)."""
+    """``n`` as the float code of the functions below (``None`` -> :data:`NO_FILTER`).
+
+    Parameters
+    ----------
+    n : float or None
+        A filter coefficient (rad/s), or None for no filter.
+    """
     return NO_FILTER if n is None else float(n)
 
 
@@ -65,7 +71,15 @@ def derivative_coeffs(kd, n, dt):
 
 
 def integral_coeff(ki, dt):
-    """``ki dt``: the integrator's increment per unit error (backward Euler)."""
+    """``ki dt``: the integrator's increment per unit error (backward Euler).
+
+    Parameters
+    ----------
+    ki : float or ndarray
+        Integral gain(s).
+    dt : float
+        Sample period (s).
+    """
     return ki * dt
 
 

@@ -47,7 +47,24 @@ _CENTRE = SAFE_VOLTS
 
 @dataclass(frozen=True)
 class RecordResult:
-    """One excitation run: samples at ``t`` and the settings that produced them."""
+    """One excitation run: samples at ``t`` and the settings that produced them.
+
+    Attributes
+    ----------
+    t, u, u_volts, y, y_volts, e : ndarray
+        Time (s), valve deviation and command (V), position (cm) and sensor volts, the
+        excitation added to the command (V).
+    rig, signal : str
+        Where it was recorded and the excitation signal.
+    dt, kp, amplitude, reference : float
+        Period (s), stabilizing gain (V/cm), excitation amplitude (V), held position (cm).
+    seed : int or None
+        Seed of the excitation (and of the virtual rig's noise).
+    elapsed, settle : float
+        Wall time of the run and the loop-only settling before it (s).
+    link : str
+        The UDP link's statistics (empty for the in-process rig).
+    """
 
     t: np.ndarray
     u: np.ndarray
@@ -75,7 +92,13 @@ class RecordResult:
         return s + (f"\n{self.link}" if self.link else "")
 
     def to_csv(self, path: str | Path) -> None:
-        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample)."""
+        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample).
+
+        Parameters
+        ----------
+        path : str or Path
+            The CSV file to write.
+        """
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(["t", "u", "u_volts", "y", "y_volts", "e"])
@@ -85,7 +108,12 @@ class RecordResult:
                             f"{row[3]:.6f}", f"{row[4]:.6f}", f"{row[5]:.6f}"])
 
     def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
-        """Valve deviation and position versus time, on two axes (``ax``: a pair to use).
+        """Valve deviation and position versus time, on two axes.
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
 
         Returns
         -------

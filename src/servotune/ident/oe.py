@@ -730,7 +730,17 @@ class OutputErrorPSO:
         return "\n".join(lines)
 
     def plot(self, ax: Axes | None = None) -> Figure:
-        """Swarm best cost per iteration, with the cost after each stage marked."""
+        """Swarm best cost per iteration, with the cost after each stage marked.
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         self._fitted()
         fig = self.result_.plot(ax, label="swarm best")
         ax = fig.axes[0] if ax is None else ax

@@ -75,7 +75,17 @@ class OrderScan:
         return "\n".join(lines)
 
     def plot(self, ax: Axes | None = None) -> Figure:
-        """Validation fit and AIC versus order."""
+        """Validation fit and AIC versus order.
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         n = [r["n"] for r in self.rows]
         fig, (ax,) = axes_for(ax, figsize=(6, 3.5))
         ax.plot(n, [r["fit_val"] for r in self.rows], "o-", label="validation fit %")

@@ -86,7 +86,17 @@ class ResidualTest:
                 f"{100 * self.confidence:g} % bounds")
 
     def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
-        """Residual autocorrelation and input cross-correlation with their bounds (two axes)."""
+        """Residual autocorrelation and input cross-correlation with their bounds (two axes).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         fig, axes = axes_for(ax, 2, figsize=(6, 5), sharex=True)
         for ax, r, title in ((axes[0], self.acf, "residual autocorrelation"),
                              (axes[1], self.ccf, "input-residual cross-correlation")):
@@ -348,8 +358,18 @@ def plot_model_fits(models: dict, u: ArrayLike, y: ArrayLike, *, t: ArrayLike | 
                     initial: str = "estimate", ax: Axes | None = None) -> Figure:
     """Measured output and each model's simulated output with its fit % (MATLAB ``compare``).
 
-    Parameters are those of :func:`model_fits`, plus the time axis ``t`` (default
-    ``k dt`` of the first model) and the axes ``ax`` to draw on.
+    Parameters
+    ----------
+    models : dict
+        Label -> ident estimator or discrete python-control system.
+    u, y : array_like
+        Input and measured output.
+    t : array_like, optional
+        Time axis (default ``k dt`` of the first model).
+    initial : {"estimate", "zero"}
+        Initial state of each simulation (:func:`simulate_ic`).
+    ax : Axes, optional
+        Axes to draw on; a new figure by default.
 
     Returns
     -------

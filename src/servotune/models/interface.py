@@ -24,7 +24,13 @@ VALVE_MAX_VOLTS = 10.0
 
 
 def clip_valve(volts: float) -> float:
-    """A valve command clipped to ``[VALVE_MIN_VOLTS, VALVE_MAX_VOLTS]``."""
+    """A valve command clipped to ``[VALVE_MIN_VOLTS, VALVE_MAX_VOLTS]``.
+
+    Parameters
+    ----------
+    volts : float
+        The command (V).
+    """
     return min(max(volts, VALVE_MIN_VOLTS), VALVE_MAX_VOLTS)
 
 

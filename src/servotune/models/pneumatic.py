@@ -589,7 +589,17 @@ class RigLinearization:
 
     def plot(self, ax: Sequence[Axes] | None = None, *, dt: float = 0.001) -> Figure:
         """Bode magnitude/phase of this model (with delay) and the pneumatic thesis' G1 and
-        G2 (two axes)."""
+        G2 (two axes).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import control as ct  # on use: the rig server starts without python-control
 
         from servotune.models.catalog import seed001_pso_model, seed001_rls_model  # (the same)

@@ -27,7 +27,9 @@ def nelder_mead_steps(x0: np.ndarray, f0: float, lo: np.ndarray, hi: np.ndarray,
     Parameters
     ----------
     x0 : ndarray (d,)
-        Start, inside ``[lo, hi]``; ``f0`` its cost.
+        Start, inside ``[lo, hi]``.
+    f0 : float
+        Its cost.
     lo, hi : ndarray (d,)
         The box.
     step : float
@@ -93,7 +95,9 @@ def lockstep_nelder_mead(cost: Callable[[np.ndarray], np.ndarray], starts: np.nd
     cost : callable
         Batched cost: ``(k, d)`` points to ``(k,)`` values.
     starts : ndarray (k, d)
-        Starting points, with their costs ``fstarts`` (k,).
+        Starting points.
+    fstarts : ndarray (k,)
+        Their costs.
     bounds : ndarray (d, 2)
         Lower and upper bound per parameter.
     budget : int

@@ -75,7 +75,21 @@ class StepResponse:
 
     def plot(self, ax: Axes | Sequence[Axes] | None = None,
              names: Sequence[str] | None = None, **kw: Any) -> Figure:
-        """One axis per output, side by side (``ax``: that many axes to draw on)."""
+        """One axis per output, side by side (``ax``: that many axes to draw on).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+        names : sequence of str, optional
+            Output names for the axis labels.
+        **kw
+            Passed to ``Axes.plot``.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         p = self.y.shape[0]
         _, axes = axes_for(ax, p, nrows=1, ncols=p, figsize=(4 * p, 3.2))
         for i in range(p):
@@ -153,7 +167,17 @@ class RobustnessTable:
         return "\n".join(lines)
 
     def plot(self, ax: Axes | None = None) -> Figure:
-        """Margins and nu-gap of every plant of the table."""
+        """Margins and nu-gap of every plant of the table.
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         fig, (ax,) = axes_for(ax, figsize=(7, 3.5))
         x = np.arange(len(self.plants))
         ax.plot(x, self.nu_gap, "ks-", label="nu-gap to nominal")

@@ -318,7 +318,21 @@ class NCFSynResult:
 
     def plot(self, ax: Axes | None = None, *, G: ct.LTI | None = None,
              w: ArrayLike | None = None) -> Figure:
-        """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given)."""
+        """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+        G : control.LTI, optional
+            The unshaped plant, drawn dashed.
+        w : array_like, optional
+            Frequencies (rad/s).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         w = default_grid(self.Gs, 500) if w is None else w
         fig, (ax,) = axes_for(ax, figsize=(6, 4))
         if G is not None:

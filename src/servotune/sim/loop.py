@@ -75,7 +75,19 @@ class SimResult:
         return head + "\n" + perf.summary()
 
     def plot(self, ax: Sequence[Axes] | None = None, *, title: str | None = None) -> Figure:
-        """Output and reference, command, error: three stacked axes; returns the Figure."""
+        """Output and reference, command, error: three stacked axes; returns the Figure.
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+        title : str, optional
+            Title of the first axes (default: the result's label).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         fig, axes = axes_for(ax, 3, figsize=(7, 6.5), sharex=True)
         y = self.y if self.y.ndim == 1 else self.y[:, : (1 if self.r.ndim == 1 else
                                                          self.r.shape[1])]

@@ -174,7 +174,17 @@ class TuningResult:
         return "\n".join(lines)
 
     def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
-        """Response (output, command) and the swarm's best cost per iteration (three axes)."""
+        """Response (output, command) and the swarm's best cost per iteration (three axes).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         fig, axes = axes_for(ax, 3, figsize=(7, 7.5))
         s = self.simulation
         axes[0].plot(s.t, s.r, "k--", lw=1, label="reference")

@@ -118,7 +118,17 @@ class RelayResult:
                 f"-> Ku {self.ku:.4g}")
 
     def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
-        """Output and command of the relay experiment (``ax``: two axes to draw on)."""
+        """Output and command of the relay experiment (``ax``: two axes to draw on).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         fig, (a0, a1) = axes_for(ax, 2, sharex=True, figsize=(7, 4.5))
         a0.plot(self.t, self.y)
         a0.set_ylabel("y")
@@ -327,7 +337,17 @@ class Comparison:
                           for k, v in r.__dict__.items()} for r in self.rows]}
 
     def plot(self, ax: Axes | None = None) -> Figure:
-        """Step responses of the stable rows."""
+        """Step responses of the stable rows.
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         fig, (ax,) = axes_for(ax, figsize=(7, 4))
         for r in self.rows:
             sim = self.simulations.get(r.method)

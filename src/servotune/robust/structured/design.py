@@ -121,7 +121,19 @@ class StructuredResult:
         return "\n".join(lines)
 
     def plot(self, ax: Axes | None = None, label: str | None = None) -> Figure:
-        """Best eps versus iteration (seed 000 Fig. 6)."""
+        """Best eps versus iteration (seed 000 Fig. 6).
+
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+        label : str, optional
+            Legend label of the curve.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
 
         if ax is None:

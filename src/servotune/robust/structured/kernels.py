@@ -8,8 +8,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-#: the entry point of the cost; the rest are its inlined helpers
-__all__ = ["estimate_kernel"]
+#: nothing public: estimate_kernel is the cost's entry point, the rest its helpers
+__all__: list[str] = []
 
 
 # One fused pass per particle (grid, pole frequencies, golden-section refinement) instead of
