@@ -359,8 +359,9 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
         # the force loop is about 40x faster than the position loop: its step on a linear
         # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
         log_time = fname == "fig8_step_force"
-        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
-             else np.linspace(0, tend, 1601))
+        # the simulation needs equally spaced samples: a fine linear grid (1e-5 s) for the
+        # log axis, the first sample (t = 0) left off the log scale by the x limits
+        t = np.linspace(0, tend, 80_001) if log_time else np.linspace(0, tend, 1601)
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)

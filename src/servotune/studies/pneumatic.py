@@ -855,8 +855,8 @@ def _stage_tune_cascade(s: _Study) -> None:
             if np.any(np.isfinite(np.asarray(v, float)))}
     if hist:
         finals = []
-        if "pid_result" in s.data:
-            finals.append(("single PID", s.data["pid_result"]))
+        if s.out.pid is not None and s.out.pid.result is not None:
+            finals.append(("single PID", s.out.pid.result))
         finals += [("sequential cascade", results["sequential"]),
                    ("simultaneous cascade", results["simultaneous"])]
         explain = "; ".join(
