@@ -69,8 +69,14 @@ def test_rule_formulas():
     assert kd == 0.0
 
 
-def test_comparison_table_keeps_unstable_seed_zn_row():
-    table = rules.compare_rules(G, extra=rules.SEED001_GAINS)
+@pytest.fixture(scope="module")
+def seed_table():
+    """One comparison on the RLS model with the thesis' gains, shared by the tests below."""
+    return rules.compare_rules(G, extra=rules.SEED001_GAINS)
+
+
+def test_comparison_table_keeps_unstable_seed_zn_row(seed_table):
+    table = seed_table
     names = [r.method for r in table.rows]
     for m in ("ZN closed loop (Ku, Pu)", "ZN closed loop (relay)", "ZN open loop",
               "Cohen-Coon", "AMIGO", "SIMC (PI)", "seed PSO (Table 5.4)", "seed ZN (Table 5.8)"):
@@ -90,11 +96,11 @@ def test_comparison_table_keeps_unstable_seed_zn_row():
     assert d["rows"][-1]["ms"] is None     # inf -> null for JSON
 
 
-def test_comparison_plot():
+def test_comparison_plot(seed_table):
     import matplotlib
 
     matplotlib.use("Agg")
-    table = rules.compare_rules(G)
+    table = seed_table
     fig = table.plot()
     # one curve per stable row (its simulated step response), then the reference
     stable = [r.method for r in table.rows if r.stable and r.method in table.simulations]
