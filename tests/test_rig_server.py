@@ -33,6 +33,7 @@ def server():
         stop(proc)
 
 
+@pytest.mark.realtime
 def test_round_trip_and_plant_runs_on_its_own_clock(server):
     proc, port = server
     with RigClient("127.0.0.1", port, timeout=0.5) as c:
