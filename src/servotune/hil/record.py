@@ -118,6 +118,7 @@ class RecordResult:
         Parameters
         ----------
         path : str or Path
+            The CSV file to write.
         """
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
