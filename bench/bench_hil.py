@@ -38,6 +38,7 @@ import time
 
 import numpy as np
 
+from _results import write_results  # noqa: E402  (bench/ is the script's directory)
 from servotune.controllers.pid import PID
 from servotune.hil.io import open_backend
 from servotune.hil.io.base import LinkLost
@@ -208,6 +209,13 @@ def main() -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)
+    # the manual's table: the flat figures of each loop
+    flat = [{k: v for k, v in r.items() if not isinstance(v, dict | list)} for r in rows]
+    write_results("bench_hil", "HIL loop at 1 kHz against the UDP rig server",
+                  f"Loops of {args.duration:g} s each, the same controller and UDP rig server "
+                  f"on loopback ({args.mode} mode): a plain sleep loop, servotune's hybrid "
+                  "sleep-and-spin scheduler, and the hybrid with real-time scheduling. "
+                  "Lateness and work per tick in microseconds.", flat)
     return 0
 
 

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.signal as sig
 from scipy.optimize import linear_sum_assignment
 
+from _results import write_results  # noqa: E402  (bench/ is the script's directory)
 from servotune.ident import ARX, OutputErrorPSO, fit_percent
 from servotune.ident.arx import arx_tf
 from servotune.ident.validate import simulate_ic
@@ -188,6 +189,16 @@ def rls_timing() -> None:
     print(f"RLS ARX(4, 4, 0) update: servotune {1e6 * t_st:.2f} us/call, plain numpy "
           f"{1e6 * t_np:.2f} us/call ({t_np / t_st:.1f}x); budget at 1 kHz: 1000 us; "
           f"max |theta difference| {np.max(np.abs(theta - r.params_)):.1e}")
+    write_results(
+        "bench_ident", "Identification: the on-line RLS update",
+        "Cost of one RLS.update call (the HIL runner's per-tick path at 1 kHz), ARX(4, 4, 0) "
+        "on 20,000 samples of the thesis' RLS model, against the same recursion in plain "
+        "numpy, in the same run.",
+        [{"implementation": "servotune RLS.update", "us_per_call": 1e6 * t_st,
+          "ratio": t_np / t_st},
+         {"implementation": "plain numpy recursion", "us_per_call": 1e6 * t_np, "ratio": 1.0}],
+        notes=[f"Estimates equal to {np.max(np.abs(theta - r.params_)):.1e}; the budget of a "
+               "1 kHz tick is 1000 us."])
 
 
 def main() -> None:

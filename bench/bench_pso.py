@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from _results import write_results  # noqa: E402  (bench/ is the script's directory)
 from servotune.optim.pso import minimize
 
 
@@ -68,6 +69,7 @@ def main() -> None:
     print(f"{a.dims}-D, {a.particles} particles x {a.iters} iterations, {a.seeds} seeds")
     print(f"{'problem':<11} {'tool':<10} {'time med (s)':>12} {'best med':>11} "
           f"{'speed ratio':>11}")
+    table = []
     for name, (f, half) in PROBLEMS.items():
         rows = {}
         for tool, fn in (("servotune", run_servotune), ("pyswarms", run_pyswarms)):
@@ -77,6 +79,14 @@ def main() -> None:
         for tool, (t, best) in rows.items():
             r = f"{ratio:11.1f}" if tool == "servotune" else f"{'1.0':>11}"
             print(f"{name:<11} {tool:<10} {t:12.4f} {best:11.4g} {r}")
+            table.append({"problem": name, "tool": tool, "time_median_s": float(t),
+                          "best_median": float(best),
+                          "speed_ratio": float(ratio) if tool == "servotune" else 1.0})
+    write_results("bench_pso", "Particle swarm: servotune vs pyswarms",
+                  f"{a.dims}-D problems, {a.particles} particles x {a.iters} iterations, "
+                  f"{a.seeds} seeds, medians; same update law (inertia 0.9 -> 0.4, c1 = c2 = "
+                  "2, speed clamp 0.2 of the range). Speed ratio: pyswarms' time / servotune's.",
+                  table)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Benchmark: fixed-structure H-infinity loop shaping of the EHS (seed 000) at the seed's budget.
+"""Benchmark: fixed-structure H-infinity loop shaping of the EHS (the EHS paper) at its budget.
 
 Prints, measured in the same run on the same machine:
 
@@ -11,7 +11,7 @@ Prints, measured in the same run on the same machine:
 
 with evaluations per second and the ratio to the baseline (goal >= 30x).
 
-Run: ``/work/venv/bin/python bench/bench_robust.py [--quick]``
+Run: ``python bench/bench_robust.py [--quick]``
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import time
 import control as ct
 import numpy as np
 
+from _results import write_results  # noqa: E402  (bench/ is the script's directory)
 from servotune.models.hydraulic import ehs_plant, ehs_weights
 from servotune.optim.pso import minimize
 from servotune.robust import MIMOPI, ShapedLoopCost, loopsyn_structured
@@ -126,6 +127,20 @@ def main(argv=None) -> None:
     for label, n_st, agree, dmax, dex in checks:
         print(f"{label}: {n_st} stable, stability verdicts agree {agree}, max |eps - baseline| "
               f"{dmax:.1e}, max |estimate - AB13DD| {dex:.1e}")
+    table = [{"method": name, "evaluations": n, "seconds": t, "evaluations_per_s": n / t,
+              "ratio_to_baseline": (n / t) / base_rates["stable" if k >= 5 else "visited"],
+              "eps": eps} for k, (name, n, t, eps) in enumerate(rows)]
+    write_results(
+        "bench_robust", "Fixed-structure H-infinity loop shaping of the EHS stand-in",
+        "Margin evaluations per second of servotune's batched swarm cost against a baseline "
+        "a user would write (each particle's closed loop built with python-control and its "
+        "norm by control.linfnorm), at the EHS paper's budget of 500 particles x 100 "
+        "iterations. Ratio: against the baseline on the visited sample (the last three rows "
+        "on the stable sample).", table,
+        notes=[f"{label}: {n_st} stable, stability verdicts agree: {agree}; max |eps - "
+               f"baseline| {dmax:.1e}, max |estimate - AB13DD| {dex:.1e}."
+               for label, n_st, agree, dmax, dex in checks],
+        argv=["--quick"] if args.quick else [])
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import time
 import control as ct
 import numpy as np
 
+from _results import write_results  # noqa: E402  (bench/ is the script's directory)
 from servotune.controllers import PID
 from servotune.models.catalog import seed001_rls_model
 from servotune.signals import reference
@@ -157,8 +158,8 @@ def main() -> None:
         obj_cost(x)
     evs_obj = n_obj / (time.perf_counter() - t0)
 
-    print("PID tuning, seed 001 RLS model, unit step 2 s, |u| <= 5 V, ITAE, Ms <= 1.6")
-    print(f"  seed 001 Table 5.4 gains: ITAE {seed_itae:.4g}")
+    print("PID tuning, the pneumatic thesis' RLS model, unit step 2 s, |u| <= 5 V, ITAE, Ms <= 1.6")
+    print(f"  the thesis' Table 5.4 gains: ITAE {seed_itae:.4g}")
     print(f"servotune tune_pid {args.particles} x {args.iterations} (early stop off):")
     print(f"  wall {wall:.2f} s, swarm {res.swarm.elapsed:.2f} s, {res.swarm.nfev} evaluations,"
           f" {evs:,.0f} evaluations/s; CPU {cpu:.1f} s over {os.cpu_count()} cores"
@@ -178,6 +179,29 @@ def main() -> None:
     print(f"goals: full budget <= 30 s: {'met' if res.swarm.elapsed <= 30 else 'NOT met'};"
           f" 1 % in <= 2 s: {'met' if t_1pct <= 2 else 'NOT met'};"
           f" ratio >= 100x: {'met' if evs / evs_peer >= 100 else 'NOT met'}")
+    write_results(
+        "bench_tune", "PID tuning: servotune vs pyswarms with a per-particle simulation",
+        "The thesis' RLS model, unit step over 2 s, |u| <= 5 V, ITAE with Ms <= 1.6. "
+        "Evaluations per second of each way to run the same search; the peer is pyswarms' "
+        "GlobalBestPSO with a cost that simulates each particle in a Python loop.",
+        [{"method": f"servotune tune_pid, {args.particles} x {args.iterations}",
+          "evaluations": int(res.swarm.nfev), "seconds": res.swarm.elapsed,
+          "evaluations_per_s": evs, "best_ITAE": res.value, "ratio_to_peer": evs / evs_peer},
+         {"method": "servotune tune_pid without pruning (500 iterations)",
+          "evaluations": int(raw.swarm.nfev), "seconds": raw.swarm.elapsed,
+          "evaluations_per_s": evs_raw, "best_ITAE": raw.value,
+          "ratio_to_peer": evs_raw / evs_peer},
+         {"method": f"pyswarms + Python loop, {args.peer_particles} x {args.peer_iterations}",
+          "evaluations": int(peer_n), "seconds": peer_t, "evaluations_per_s": evs_peer,
+          "best_ITAE": peer_best, "ratio_to_peer": 1.0},
+         {"method": "servotune object path per particle (sim.simulate)",
+          "evaluations": n_obj, "seconds": n_obj / evs_obj, "evaluations_per_s": evs_obj,
+          "best_ITAE": None, "ratio_to_peer": evs_obj / evs_peer}],
+        notes=[f"The thesis' Table 5.4 gains give ITAE {seed_itae:.4g} on the same model.",
+               f"servotune's best was within 1 % of its final value after {t_1pct:.2f} s "
+               f"(iteration {it_1pct}).",
+               f"Gains found: Kp {res.gains['kp']:.5g}, Ki {res.gains['ki']:.5g}, "
+               f"Kd {res.gains['kd']:.5g}; Ms {res.ms:.4f}."])
 
 
 if __name__ == "__main__":

@@ -101,6 +101,33 @@ def collect() -> dict[str, Entry]:
     return entries
 
 
+def summary_line(obj) -> str:
+    """The first sentence of ``obj``'s docstring, safe to drop into a table cell.
+
+    Sphinx's autosummary cuts sentences inside inline literals (``a .. b``) and breaks the
+    build with -W; this keeps whole literals and falls back to plain text when the markup is
+    unbalanced.
+    """
+    doc = inspect.getdoc(obj) or ""
+    para = " ".join(doc.split("\n\n", 1)[0].split())
+    out, i, in_lit = [], 0, False
+    while i < len(para):
+        if para.startswith("``", i):
+            in_lit = not in_lit
+            out.append("``")
+            i += 2
+            continue
+        ch = para[i]
+        out.append(ch)
+        i += 1
+        if ch == "." and not in_lit and (i == len(para) or para[i] == " "):
+            break
+    text = "".join(out).strip()
+    if text.count("``") % 2 or text.replace("``", "").count("`") % 2 or text.endswith(":"):
+        text = text.replace("`", "").rstrip(":")
+    return text
+
+
 def _page_of(module: str) -> str:
     parts = module.split(".")
     return ".".join(parts[:2]) if len(parts) > 1 else PACKAGE
@@ -134,8 +161,13 @@ def pages() -> dict[str, str]:
             lines += [sub, "-" * len(sub), "", f".. automodule:: {m}", "   :no-members:", ""]
             if not own:
                 continue
-            lines += [f".. currentmodule:: {m}", "", ".. autosummary::", ""]
-            lines += [f"   {e.name}" for e in own] + [""]
+            lines += [f".. currentmodule:: {m}", "", ".. list-table::", "   :widths: 30 70",
+                      "   :class: api-summary", ""]
+            for e in own:
+                obj = getattr(importlib.import_module(m), e.name, None)
+                lines += [f"   * - :py:obj:`{e.name}`",
+                          f"     - {summary_line(obj) if e.kind != 'data' else ''}".rstrip()]
+            lines += [""]
             for e in own:
                 if e.kind == "class":
                     lines += [f".. autoclass:: {e.name}", "   :members:", "   "
@@ -178,13 +210,22 @@ def aliases() -> dict[str, str]:
     for e in entries.values():
         if e.kind != "data":
             by_id[id(getattr(importlib.import_module(e.module), e.name))] = e.target
+    data = {e.target: e for e in entries.values() if e.kind == "data"}
     out = {}
     for modname in public_modules():
         mod = importlib.import_module(modname)
         for name in getattr(mod, "__all__", []):
             obj = getattr(mod, name, None)
-            if id(obj) in by_id:
+            if id(obj) in by_id and not isinstance(obj, int | float | str | bool | tuple):
                 out[f"{modname}.{name}"] = by_id[id(obj)]
+            elif f"{modname}.{name}" in data:
+                out[f"{modname}.{name}"] = f"{modname}.{name}"
+            else:  # a constant re-exported by its package: documented where it is defined
+                home = [t for t, e in data.items() if e.name == name
+                        and e.module.startswith(modname + ".")
+                        and getattr(importlib.import_module(e.module), name, None) is obj]
+                if home:
+                    out[f"{modname}.{name}"] = home[0]
     return out
 
 

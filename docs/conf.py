@@ -32,7 +32,6 @@ release = version = servotune.__version__
 
 extensions = [
     "sphinx.ext.autodoc",
-    "sphinx.ext.autosummary",
     "sphinx.ext.mathjax",
     "numpydoc",
     "myst_parser",
@@ -47,7 +46,14 @@ templates_path = []
 
 # MyST: `(label)=` targets, $math$, definition lists, and anchors for every heading down to
 # level 3 so pages can link to `page.md#a-heading` (other pages join the glob toctrees)
-myst_enable_extensions = ["colon_fence", "dollarmath", "deflist", "attrs_inline"]
+myst_enable_extensions = ["colon_fence", "dollarmath", "deflist", "attrs_inline",
+                          "substitution"]
+# the UDP protocol page is written by the rig-protocol work; link to it once it is there
+myst_substitutions = {
+    "rig_protocol": ("{doc}`the UDP rig protocol </reference/rig-protocol>`"
+                     if (HERE / "reference" / "rig-protocol.md").exists()
+                     else "the UDP rig protocol (``docs/reference/rig-protocol.md``)"),
+}
 myst_heading_anchors = 3
 
 # numpydoc renders Parameters / Returns; the class member tables would duplicate :members:
@@ -59,7 +65,6 @@ numpydoc_validation_checks: set[str] = set()
 autodoc_default_options = {"member-order": "bysource"}
 autodoc_typehints = "none"          # the numpydoc sections carry the types
 autodoc_preserve_defaults = True    # show `dt=0.001`, not an evaluated repr
-autosummary_generate = False
 
 
 html_theme = "pydata_sphinx_theme"
@@ -80,6 +85,8 @@ nitpick_ignore_regex = [
     (r"py:.*", r"(array_like|ArrayLike|optional|callable|Callable|Any|Path|Figure|Axes"
                r"|ndarray|TransferFunction|StateSpace|LTI|Iterable|Sequence|Mapping)"),
     (r"py:.*", r"(int|float|str|bool|dict|list|tuple|bytes|None|object|type|complex)"),
+    # private helpers, and fitted attributes (``stages_``) that are documented in prose
+    (r"py:.*", r"servotune\._.*|.*\._\w+|.*\.\w+_"),
 ]
 
 # In the manual the two source documents are named by what they are

@@ -62,7 +62,7 @@ def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
                "--json", str(js)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "Cohen-Coon" in text and "UNSTABLE" in text and "seed ZN (Table 5.8)" in text
+    assert "Cohen-Coon" in text and "UNSTABLE" in text and "thesis ZN (Table 5.8)" in text
     assert len(json.loads(js.read_text())["rows"]) == 8
 
 

@@ -73,11 +73,11 @@ def test_comparison_table_keeps_unstable_seed_zn_row():
     table = rules.compare_rules(G, extra=rules.SEED001_GAINS)
     names = [r.method for r in table.rows]
     for m in ("ZN closed loop (Ku, Pu)", "ZN closed loop (relay)", "ZN open loop",
-              "Cohen-Coon", "AMIGO", "SIMC (PI)", "seed PSO (Table 5.4)", "seed ZN (Table 5.8)"):
+              "Cohen-Coon", "AMIGO", "SIMC (PI)", "thesis PSO (Table 5.4)", "thesis ZN (Table 5.8)"):
         assert m in names
-    zn = table.row("seed ZN (Table 5.8)")
+    zn = table.row("thesis ZN (Table 5.8)")
     assert not zn.stable and zn.ms == math.inf
-    seed = table.row("seed PSO (Table 5.4)")
+    seed = table.row("thesis PSO (Table 5.4)")
     assert seed.stable and seed.ms == pytest.approx(1.23, abs=0.01)
     assert seed.settling_time == pytest.approx(1.1, abs=0.05)
     text = table.summary()

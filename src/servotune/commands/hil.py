@@ -52,8 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="virtual rig only: lockstep, simulated clock, as fast as possible")
     r.add_argument("--calibration", metavar="GAIN,OFFSET[,VMIN,VMAX]", default=None,
                    help="sensor volts -> cm of a udp/nidaqmx rig, cm = GAIN V + OFFSET, "
-                   "readings outside [VMIN, VMAX] V are a sensor fault (default: the seed "
-                   "001 rig's potentiometer, RIG_CALIBRATION)")
+                   "readings outside [VMIN, VMAX] V are a sensor fault (default: the "
+                   "pneumatic thesis rig's potentiometer, RIG_CALIBRATION)")
     r.add_argument("--seed", type=int, default=0,
                    help="virtual rig sensor-noise seed (default 0)")
     r.add_argument("--log", default="run.csv", help="log file, .csv or .parquet (default "

@@ -6,7 +6,7 @@ volts, ``y`` the measured position (cm on the rig; the seed's identified models 
 sensor units directly).
 
 Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)
---------------------------------------------------------------------------------
+---------------------------------------------------------------------------------
 Parallel form, seed 001 eq. (2.6), with set-point weights ``b`` (proportional) and ``c``
 (derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
 ``N`` of Simulink's PID block, ``D(s) = kd n s / (s + n)``)::

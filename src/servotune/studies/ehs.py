@@ -338,7 +338,8 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
               "Fig. 7: unit step on the position command, nominal plant"),
              ("fig8_step_force", G, 0, None, 0.4,
               "Fig. 8: unit step on the force command, nominal plant (time on a log axis "
-              "from 0.1 ms: the force transient is over within about 10 ms)"),
+              "from 1 us: the force responds within microseconds and settles within a few "
+              "ms; the coupling into position lasts about 0.1 s)"),
              ("fig9_perturbed_position", Gp, 1, dist, 0.8,
               f"Fig. 9: perturbed plant ({FIG9_CASE}), unit step on the position command "
               f"and input disturbance {dist} u(t)"),
@@ -349,21 +350,29 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
         # the force loop is about 40x faster than the position loop: its step on a linear
         # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
         log_time = fname == "fig8_step_force"
-        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
-             else np.linspace(0, tend, 1601))
+        t = np.linspace(0, tend, 1601)
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
         for K, lab, sty in ((full.K, "H-inf loop shaping", "b-"), (design.K, "PSO PI", "r--")):
             s = step_response(plant, K, t, reference=r, disturbance=dv, label=lab)
+            tt, yy = t, s.y
+            if log_time:
+                # the responses need equally spaced samples: a 1 us grid over the first 2 ms
+                # joined to the 0.25 ms grid after it (both from rest, the same response)
+                tf = np.linspace(0, 2e-3, 2001)
+                sf = step_response(plant, K, tf, reference=r, disturbance=dv, label=lab)
+                late = t > tf[-1]
+                tt = np.concatenate([tf, t[late]])
+                yy = np.concatenate([sf.y, s.y[:, late]], axis=1)
             for i, k in enumerate((1, 0)):
-                axes[i].plot(t, s.y[k], sty, lw=1.2, label=lab)
+                axes[i].plot(tt, yy[k], sty, lw=1.2, label=lab)
                 axes[i].set_ylabel(names[k])
         for a in axes:
             if log_time:
                 a.set_xscale("log")
-                a.set_xlim(1e-4, tend)
+                a.set_xlim(1e-6, tend)
             a.set_xlabel("time (s)")
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)

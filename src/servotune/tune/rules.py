@@ -41,8 +41,8 @@ __all__ = ["ultimate_gain", "RelayResult", "relay_experiment", "FOPDT", "fit_fop
            "ComparisonRow", "compare_rules", "SEED001_GAINS"]
 
 #: gains printed in seed 001: Table 5.4 (PSO, single PID) and Table 5.8 (ZN, Saleem 2009)
-SEED001_GAINS = {"seed PSO (Table 5.4)": (1.5, 4.7568, 0.00062219),
-                 "seed ZN (Table 5.8)": (14.0, 6.0, 0.2)}
+SEED001_GAINS = {"thesis PSO (Table 5.4)": (1.5, 4.7568, 0.00062219),
+                 "thesis ZN (Table 5.8)": (14.0, 6.0, 0.2)}
 
 
 def _discrete(plant: ct.LTI, dt: float | None) -> ct.LTI:
