@@ -68,31 +68,82 @@ __all__ = ["TFEst", "TFStage", "cutoff_from_data", "zoh_tf", "delay_samples"]
 
 
 def _expm_small(M: np.ndarray) -> np.ndarray:
-    """Matrix exponential of a small matrix: scaling and squaring with an 18-term Taylor sum.
+    """Matrix exponential of a small matrix: scaling and squaring with a 16-term Taylor sum.
 
     Why not ``scipy.linalg.expm``: its Pade kernel calls threaded BLAS, which on a loaded
     machine costs milliseconds per 3 x 3 call, and the estimator needs hundreds of them.
-    With the norm scaled below 1/2 the truncation error is below 1e-22 relative.
+    With the norm scaled below 1/2 the truncation error is below 1e-19 relative.
     """
     nrm = float(np.max(np.sum(np.abs(M), axis=1))) if M.size else 0.0
     j = max(0, int(np.ceil(np.log2(nrm / 0.5)))) if nrm > 0.5 else 0
     A = M / 2.0 ** j
-    n = M.shape[0]
-    E = np.eye(n)
-    for k in range(18, 0, -1):
-        E = np.eye(n) + (A @ E) / k
+    eye = np.eye(M.shape[0])
+    E = eye
+    for k in range(16, 0, -1):
+        E = eye + (A @ E) / k
     for _ in range(j):
         E = E @ E
     return E
 
 
+class _ZOHBasis:
+    r"""ZOH sampling of every ``c(s) / den(s)`` with one denominator, from one exponential.
+
+    Controllable canonical realization of ``1/den``; :math:`\Phi, \Gamma` from
+    :math:`\exp([[A, B], [0, 0]] T)`; the discrete denominator
+    :math:`d(z) = \det(zI - \Phi)`; for a numerator the Markov parameters
+    :math:`h_k = c\,\Phi^k \Gamma` give the discrete numerator as the leading terms of
+    :math:`d * h`.
+    """
+
+    def __init__(self, den: np.ndarray, dt: float) -> None:
+        den = np.asarray(den, float)
+        self.a = den / den[0]
+        n = self.n = den.size - 1
+        if n == 0:
+            self.dz, self.V = np.array([1.0]), np.zeros((0, 0))
+            return
+        M = np.zeros((n + 1, n + 1))
+        M[0, :n] = -self.a[1:] * dt
+        if n > 1:
+            M[np.arange(1, n), np.arange(n - 1)] = dt
+        M[0, n] = dt
+        E = _expm_small(M)
+        Phi, Gam = E[:n, :n], E[:n, n]
+        self.dz = np.real(np.poly(np.linalg.eigvals(Phi)))
+        V = np.empty((n, n))
+        v = Gam
+        for k in range(n):
+            V[:, k] = v
+            v = Phi @ v
+        self.V = V
+
+    def numerator(self, num: np.ndarray) -> np.ndarray:
+        """Discrete numerator (powers of ``z^-1``) of the sampled ``num(s)/den(s)``."""
+        n = self.n
+        num = np.asarray(num, float)
+        d = num[0] if num.size == n + 1 else 0.0
+        full = np.r_[np.zeros(n + 1 - num.size), num]
+        if n == 0:
+            return np.array([d])
+        c = full[1:] - d * self.a[1:]
+        h = c @ self.V
+        out = d * self.dz
+        out[1:] += np.convolve(self.dz[:n], h)[:n]
+        return out
+
+    def filter(self, num: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``x`` through the sampled ``num(s)/den(s)``."""
+        return sig.lfilter(self.numerator(num), self.dz, x)
+
+
 def zoh_tf(num: np.ndarray, den: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """ZOH-sampled ``num(s)/den(s)`` as ``(b, a)`` in powers of ``z^-1`` for ``lfilter``.
+    r"""ZOH-sampled ``num(s)/den(s)`` as ``(b, a)`` in powers of ``z^-1`` for ``lfilter``.
 
     One matrix exponential of the augmented controllable-canonical realization
-    (:math:`\\exp([[A, B], [0, 0]] T)`), then the numerator from the Markov parameters
-    :math:`h_k = C \\Phi^{k-1} \\Gamma`: with the characteristic polynomial
-    :math:`d(z) = \\det(zI - \\Phi)` the numerator is the first terms of :math:`d * h`.
+    (:math:`\exp([[A, B], [0, 0]] T)`), then the numerator from the Markov parameters
+    :math:`h_k = C \Phi^{k} \Gamma`: with the characteristic polynomial
+    :math:`d(z) = \det(zI - \Phi)` the numerator is the first terms of :math:`d * h`.
     Proper ``num`` (degree <= degree of ``den``) allowed.
 
     Parameters
@@ -108,49 +159,22 @@ def zoh_tf(num: np.ndarray, den: np.ndarray, dt: float) -> tuple[np.ndarray, np.
         Numerator and denominator in powers of ``z^-1`` (``a[0] = 1``).
     """
     den = np.asarray(den, float)
-    num = np.asarray(num, float)
-    n = den.size - 1
-    d = num[0] / den[0] if num.size == den.size else 0.0
-    a = den / den[0]
-    # strictly proper part of num/den
-    full = np.r_[np.zeros(den.size - num.size), num] / den[0]
-    c = full[1:] - d * a[1:] if n else np.zeros(0)
-    if n == 0:
-        return np.array([d]), np.array([1.0])
-    A = np.zeros((n, n))
-    A[0, :] = -a[1:]
-    if n > 1:
-        A[np.arange(1, n), np.arange(n - 1)] = 1.0
-    B = np.zeros(n)
-    B[0] = 1.0
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = A * dt
-    M[:n, n] = B * dt
-    E = _expm_small(M)
-    Phi, Gam = E[:n, :n], E[:n, n]
-    dz = np.real(np.poly(np.linalg.eigvals(Phi)))
-    h = np.empty(n)
-    v = Gam.copy()
-    for k in range(n):
-        h[k] = c @ v
-        v = Phi @ v
-    numz = np.zeros(n + 1)
-    for j in range(1, n + 1):
-        numz[j] = np.dot(dz[:j], h[j - 1::-1][:j])
-    numz = numz + d * dz
-    return numz, dz
+    basis = _ZOHBasis(den, dt)
+    return basis.numerator(np.asarray(num, float) / den[0]), basis.dz
 
 
-def _filter_bank(x: np.ndarray, den: np.ndarray, orders: int, dt: float) -> np.ndarray:
+def _monomial(i: int) -> np.ndarray:
+    """Coefficients of ``s^i`` in descending powers."""
+    c = np.zeros(i + 1)
+    c[0] = 1.0
+    return c
+
+
+def _filter_bank(x: np.ndarray, basis: _ZOHBasis, orders: int) -> np.ndarray:
     """Columns ``p^i / den(p) x`` for ``i = 0 .. orders`` (ZOH between samples)."""
     out = np.empty((x.size, orders + 1))
     for i in range(orders + 1):
-        num = np.zeros(i + 1)
-        num[0] = 1.0
-        if i > den.size - 1:
-            raise ValueError("internal: derivative order above the filter order")
-        b, a = zoh_tf(num, den, dt)
-        out[:, i] = sig.lfilter(b, a, x)
+        out[:, i] = basis.filter(_monomial(i), x)
     return out
 
 
@@ -414,9 +438,9 @@ class TFEst:
         stages = []
         t0 = time.perf_counter()
         # 1. SVF least squares, filter (sigma + 1)^n
-        svf = np.real(np.poly(-np.ones(n)))
-        uf = _filter_bank(ud, svf, m, h)
-        yf = _filter_bank(y, svf, n, h)
+        svf = _ZOHBasis(np.real(np.poly(-np.ones(n))), h)
+        uf = _filter_bank(ud, svf, m)
+        yf = _filter_bank(y, svf, n)
         phi, _, rhs = self._regression(uf, yf)
         theta = _scaled_lstsq(phi, rhs)
         self._check_rank(phi)
@@ -426,14 +450,14 @@ class TFEst:
         it = 0
         for it in range(1, self.max_iter + 1):  # noqa: B007 - the count is reported
             den, num = self._split(theta)
-            den_f = _stable_poly(den)
+            basis = _ZOHBasis(_stable_poly(den), h)
             with np.errstate(all="ignore"):
-                x = self._simulate_scaled(np.r_[den_f[1:], num], ud, h)
+                x = basis.filter(num, ud)
             if not np.all(np.isfinite(x)):
                 break
-            uf = _filter_bank(ud, den_f, m, h)
-            yf = _filter_bank(y, den_f, n, h)
-            xf = _filter_bank(x, den_f, n, h)
+            uf = _filter_bank(ud, basis, m)
+            yf = _filter_bank(y, basis, n)
+            xf = _filter_bank(x, basis, n)
             phi, zeta, rhs = self._regression(uf, yf, xf)
             new = _scaled_lstsq(phi, rhs, zeta)
             if not np.all(np.isfinite(new)):
@@ -484,15 +508,15 @@ class TFEst:
 
         def jac(theta):
             den, num = self._split(theta)
-            den2 = np.polymul(den, den)
+            b2 = _ZOHBasis(np.polymul(den, den), h)
+            b1 = _ZOHBasis(den, h)
             J = np.empty((u.size, n + m + 1))
             # d yhat / d a_i = -s^(n-i) B / A^2 u ;  d yhat / d b_j = s^(m-j) / A u
             for i in range(1, n + 1):
-                b, a = zoh_tf(np.polymul(num, np.r_[1.0, np.zeros(n - i)]), den2, h)
-                J[:, i - 1] = sig.lfilter(b, a, u)  # residual = y - yhat: sign flips twice
+                # residual = y - yhat: the two signs cancel
+                J[:, i - 1] = b2.filter(np.polymul(num, _monomial(n - i)), u)
             for j in range(m + 1):
-                b, a = zoh_tf(np.r_[1.0, np.zeros(m - j)], den, h)
-                J[:, n + j] = -sig.lfilter(b, a, u)
+                J[:, n + j] = -b1.filter(_monomial(m - j), u)
             return J
         return jac
 
