@@ -16,7 +16,7 @@ import warnings
 from servotune import __version__
 
 #: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("identify", "tune", "robust", "rig", "hil", "reproduce")
+COMMANDS = ("identify", "tune", "robust", "rig", "hil", "study", "reproduce")
 
 #: exceptions that mean "the user asked for something wrong", not a bug
 USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, PermissionError,

@@ -438,7 +438,8 @@ def simulate_batch(template: PID | CascadePID, params: ArrayLike, plant: ct.LTI,
                    band: float = 0.02, initial: float = 0.0, skip: ArrayLike | None = None,
                    weights: ArrayLike | None = None, limit: ArrayLike | None = None,
                    realization: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-                   | None = None) -> BatchResult:
+                   | None = None,
+                   polys: tuple[np.ndarray, np.ndarray] | None = None) -> BatchResult:
     """Simulate ``template`` with each row of ``params`` as its gains, all at once.
 
     Parameters
@@ -466,6 +467,11 @@ def simulate_batch(template: PID | CascadePID, params: ArrayLike, plant: ct.LTI,
         grow, so the pruned value is a lower bound already above the limit.
     realization : (A, B, C, D), optional
         ``discrete_ss(plant, dt)`` computed once by a caller that runs many batches.
+    polys : (nums (ny, n+1), den (n+1,)), optional
+        The plant as common-denominator polynomials in ``z`` at ``dt`` (``den`` monic,
+        as :func:`servotune.tune.criteria.polys_from_ss` gives them), instead of ``plant``
+        or ``realization``: a caller that runs one controller on many plants (a
+        robustness study) builds them directly.
     """
     if isinstance(reference, tuple) and len(reference) == 2:
         reference = reference[1]
@@ -474,12 +480,19 @@ def simulate_batch(template: PID | CascadePID, params: ArrayLike, plant: ct.LTI,
         raise ValueError(f"reference: expected a 1-D array of >= 2 samples, got {r.shape}")
     n = r.size
     dt = template.dt
-    A, B, C, D = discrete_ss(plant, dt) if realization is None else realization
-    from servotune.tune.criteria import polys_from_ss
+    if polys is not None:
+        nums = np.ascontiguousarray(np.atleast_2d(polys[0]), dtype=float)
+        den = np.ascontiguousarray(polys[1], dtype=float)
+        if nums.shape[1] != den.size or den[0] != 1.0:
+            raise ValueError("polys: expected nums (ny, n+1) and a monic den (n+1,)")
+        C = nums  # only its row count is used below
+    else:
+        A, B, C, D = discrete_ss(plant, dt) if realization is None else realization
+        from servotune.tune.criteria import polys_from_ss
 
-    nums, den = polys_from_ss(A, B, C, D)
-    if B.shape[1] != 1:
-        raise ValueError(f"plant: the batched kernels need one input, got {B.shape[1]}")
+        nums, den = polys_from_ss(A, B, C, D)
+        if B.shape[1] != 1:
+            raise ValueError(f"plant: the batched kernels need one input, got {B.shape[1]}")
     P = np.ascontiguousarray(np.atleast_2d(np.asarray(params, dtype=float)))
     if load_disturbance is None:
         dl = np.zeros(n)

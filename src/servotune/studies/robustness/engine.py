@@ -108,7 +108,8 @@ class Engine:
         futs = [self.client.submit(fn, *args, key=key, pure=False) for key, args in tasks]
         self._futures = futs
         keys = {f.key: key for f, (key, _) in zip(futs, tasks, strict=True)}
-        for fut, result in as_completed(futs, with_results=True):
+        for fut in as_completed(futs, loop=self.client.loop):
+            result = fut.result()
             yield keys[fut.key], result
             fut.release()
 

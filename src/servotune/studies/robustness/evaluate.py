@@ -49,7 +49,6 @@ LOWER_IS_WORSE = ("gm_db", "pm_deg", "ncf_margin")
 #: the index that stands for the nominal plant (its own random stream, never a sample's)
 NOMINAL_INDEX = 2**32 - 2
 
-_GRID = 2000
 
 
 @dataclass(frozen=True)
@@ -110,10 +109,15 @@ def evaluate_chunk(setup: StudySetup, indices: np.ndarray,
     """
     idx = np.asarray(indices, dtype=np.int64)
     vals = np.asarray(values, dtype=float).reshape(idx.size, len(setup.names))
-    rows = [evaluate_sample(setup, int(i), v)[0] for i, v in zip(idx, vals, strict=True)]
     cols: dict[str, Any] = {"index": idx}
     for j, name in enumerate(setup.names):
         cols[name] = vals[:, j].copy()
+    if setup.kind == "lti":
+        met, _ = lti_chunk(setup, idx, vals)
+        for m in METRICS["lti"]:
+            cols[m] = np.asarray(met[m], dtype=bool if m == "stable" else float)
+        return cols
+    rows = [evaluate_sample(setup, int(i), v)[0] for i, v in zip(idx, vals, strict=True)]
     for m in METRICS[setup.kind]:
         if m == "stable":
             cols[m] = np.array([r[m] for r in rows], dtype=bool)
@@ -143,30 +147,9 @@ def evaluate_sample(setup: StudySetup, index: int, values: Any, *,
 
 # -- shared metrics ------------------------------------------------------------------------
 
-def _move_start(r: np.ndarray) -> int:
-    ch = np.flatnonzero(r != r[0])
-    return int(ch[0]) if ch.size else 0
-
-
 def _performance(t: np.ndarray, r: np.ndarray, y: np.ndarray) -> dict[str, float]:
-    """ITAE, IAE, overshoot %, 2 % settling, max |e| of one channel (see module doc)."""
-    from servotune.tune import criteria as cr
-
-    k0 = _move_start(r)
-    tt = t[k0:] - t[k0]
-    e = r - y
-    ee = e[k0:]
-    r_f, r_0 = float(r[-1]), float(r[0])
-    if not np.all(np.isfinite(y)):
-        return {"itae": math.inf, "iae": math.inf, "overshoot": math.inf,
-                "settling": math.inf, "max_abs_e": math.inf}
-    if tt.size < 2:
-        tt = np.array([0.0, t[1] - t[0]])
-        ee = np.concatenate([ee, ee])[:2]
-    return {"itae": cr.itae(tt, ee), "iae": cr.iae(tt, ee),
-            "overshoot": cr.overshoot(y[k0:], r_f, r_0),
-            "settling": cr.settling_time(tt, y[k0:], r_f, 0.02, r_0) if r_f != r_0 else 0.0,
-            "max_abs_e": float(np.max(np.abs(e)))}
+    """:func:`performance_rows` of one response, as floats."""
+    return {k: float(v[0]) for k, v in performance_rows(t, r, y).items()}
 
 
 # -- virtual rig ---------------------------------------------------------------------------
@@ -211,43 +194,29 @@ def _virtual(setup: StudySetup, index: int, pvals: dict[str, float], record: boo
 
 # -- linear plant --------------------------------------------------------------------------
 
-def lti_base(plant: Any, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(nums, den, dt)`` of ``plant`` at the controller period (zero-order hold)."""
+#: frequency points of the linear margins and nu-gap (log grid up to Nyquist)
+_GRID_LTI = 600
+
+
+def lti_base(plant: Any, dt: float) -> dict[str, Any]:
+    """The nominal linear plant at the controller period (zero-order hold), with its roots.
+
+    ``nums`` (outputs, n+1) over a monic ``den`` (n+1,), the poles, each output's zeros and
+    leading coefficient, and the static gain of each output with integrators divided out.
+    """
     from servotune.tune.criteria import plant_polys
 
     nums, den = plant_polys(plant, dt)
     lead = den[0]
-    return nums / lead, den / lead, float(dt)
-
-
-def _scale_roots(roots: np.ndarray, k: float) -> np.ndarray:
-    """Roots ``z = exp(s dt)`` with their continuous frequencies ``s`` scaled by ``k``.
-
-    ``z -> z**k`` on the principal branch; a negative real root keeps its sign (``-|z|**k``),
-    so real roots stay real and conjugate pairs stay pairs; a root at z = 1 (an
-    integrator) stays, a root at 0 stays.
-    """
-    out = np.array(roots, dtype=complex)
-    nz = np.abs(out) > 0
-    neg = nz & (np.abs(out.imag) <= 1e-12 * np.abs(out)) & (out.real < 0)
-    pos = nz & ~neg
-    out[pos] = np.exp(k * np.log(out[pos]))
-    out[neg] = -np.abs(out[neg]) ** k
-    return out
-
-
-def _unit_roots(den: np.ndarray) -> int:
-    r = np.roots(den) if den.size > 1 else np.array([])
-    return int(np.count_nonzero(np.abs(r - 1.0) < 1e-7))
-
-
-def _ratio_at_one(nums: np.ndarray, den: np.ndarray) -> np.ndarray:
-    """Static gain of each output with the unit roots (integrators) of ``den`` divided out:
-    ``lim_{z->1} (z - 1)^m G(z) = num(1) / d_rest(1)``."""
-    m = _unit_roots(den)
-    d_rest = np.polydiv(den, np.poly(np.ones(m)))[0] if m else den
-    d1 = float(np.polyval(d_rest, 1.0))
-    return np.array([np.polyval(n, 1.0) / d1 if d1 != 0 else math.nan for n in nums])
+    nums, den = nums / lead, den / lead
+    poles = _snap(np.roots(den)) if den.size > 1 else np.zeros(0, complex)
+    zeros, leads = [], []
+    for n in nums:
+        nt = np.trim_zeros(n, "f")
+        zeros.append(_snap(np.roots(nt)) if nt.size > 1 else np.zeros(0, complex))
+        leads.append(float(nt[0]) if nt.size else 0.0)
+    return {"nums": nums, "den": den, "dt": float(dt), "poles": poles, "zeros": zeros,
+            "leads": leads, "g0": _static_gain(poles, zeros, leads)}
 
 
 def _snap(roots: np.ndarray) -> np.ndarray:
@@ -256,39 +225,87 @@ def _snap(roots: np.ndarray) -> np.ndarray:
     return out
 
 
-def perturb_polys(nums: np.ndarray, den: np.ndarray, p: dict[str, float],
-                  dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """A linear plant's common-denominator polynomials with the perturbations ``p``.
+def _static_gain(poles, zeros, leads) -> np.ndarray:
+    """``lim_{z->1} (z - 1)^m G_i(z)`` for the ``m`` poles at 1 (integrators); nan if 0."""
+    rest = poles[poles != 1.0]
+    d1 = np.prod(1.0 - rest) if rest.size else 1.0
+    out = []
+    for zi, li in zip(zeros, leads, strict=True):
+        n1 = li * (np.prod(1.0 - zi) if zi.size else 1.0)
+        out.append(float(np.real(n1 / d1)) if d1 != 0 else math.nan)
+    return np.array(out)
 
-    ``poles`` / ``zeros`` scale the continuous frequencies of the roots (:func:`_scale_roots`)
-    at a fixed static gain (integrators excepted); ``gain`` multiplies every output;
-    ``delay`` adds ``round(delay / dt)`` periods of delay.
+
+def _scale_roots(roots: np.ndarray, k: float) -> np.ndarray:
+    """Roots ``z = exp(s dt)`` with their continuous frequencies ``s`` scaled by ``k``.
+
+    ``z -> z**k`` on the principal branch; a negative real root keeps its sign (``-|z|**k``),
+    so real roots stay real and conjugate pairs stay pairs; a root at z = 1 (an
+    integrator) stays, a root at 0 stays, and ``|z| > 1`` stays ``> 1``.
     """
-    nums = np.atleast_2d(np.asarray(nums, dtype=float))
-    den = np.asarray(den, dtype=float)
+    out = np.array(roots, dtype=complex)
+    if k == 1.0 or out.size == 0:
+        return out
+    nz = np.abs(out) > 0
+    neg = nz & (np.abs(out.imag) <= 1e-12 * np.abs(out)) & (out.real < 0)
+    pos = nz & ~neg
+    out[pos] = np.exp(k * np.log(out[pos]))
+    out[neg] = -np.abs(out[neg]) ** k
+    return out
+
+
+def perturb_polys(base: dict[str, Any], p: dict[str, float]) -> tuple[np.ndarray, np.ndarray,
+                                                                     int]:
+    """A perturbed linear plant: ``(nums, den, delay periods)`` without the delay applied.
+
+    ``poles`` / ``zeros`` scale the continuous frequencies of the roots
+    (:func:`_scale_roots`) at a fixed static gain (integrators divided out); ``gain``
+    multiplies every output; ``delay`` is ``round(delay / dt)`` whole periods (returned, not
+    applied: ``G(z) z^-d``).
+    """
     kp, kz = float(p.get("poles", 1.0)), float(p.get("zeros", 1.0))
-    new_den, new_nums = den, nums
-    if kp != 1.0 or kz != 1.0:
-        g0 = _ratio_at_one(nums, den)
-        if kp != 1.0 and den.size > 1:
-            new_den = np.real(np.poly(_scale_roots(_snap(np.roots(den)), kp))) * den[0]
+    den0, nums0 = base["den"], base["nums"]
+    n1 = den0.size
+    if kp == 1.0 and kz == 1.0:
+        den, nums = den0, nums0.copy()
+    else:
+        poles = _scale_roots(base["poles"], kp)
+        den = np.real(np.poly(poles)) if poles.size else np.array([1.0])
+        zs = [_scale_roots(z, kz) for z in base["zeros"]]
+        g1 = _static_gain(poles, zs, base["leads"])
         rows = []
-        for n in nums:
-            nt = np.trim_zeros(n, "f")
-            if kz != 1.0 and nt.size > 1:
-                nt = np.real(np.poly(_scale_roots(_snap(np.roots(nt)), kz))) * nt[0]
-            rows.append(np.pad(nt, (den.size - nt.size, 0)) if nt.size <= den.size else nt)
-        new_nums = np.array(rows, dtype=float)
-        g1 = _ratio_at_one(new_nums, new_den)
-        fix = np.where(np.isfinite(g0) & np.isfinite(g1) & (np.abs(g1) > 1e-300),
-                       g0 / np.where(g1 == 0, 1.0, g1), 1.0)
-        new_nums = new_nums * fix[:, None]
-    new_nums = new_nums * float(p.get("gain", 1.0))
-    d = int(round(float(p.get("delay", 0.0)) / dt))
-    if d > 0:
-        new_den = np.concatenate([new_den, np.zeros(d)])
-        new_nums = np.pad(new_nums, ((0, 0), (d, 0)))
-    return np.ascontiguousarray(new_nums), np.ascontiguousarray(new_den)
+        for zi, li, a, b in zip(zs, base["leads"], base["g0"], g1, strict=True):
+            fix = a / b if math.isfinite(a) and math.isfinite(b) and b != 0 else 1.0
+            row = li * fix * (np.real(np.poly(zi)) if zi.size else np.array([1.0]))
+            rows.append(_lpad(row, n1))
+        nums = np.array(rows, dtype=float)
+    nums = nums * float(p.get("gain", 1.0))
+    d = int(round(float(p.get("delay", 0.0)) / base["dt"]))
+    return np.ascontiguousarray(nums), np.ascontiguousarray(den), d
+
+
+def _lpad(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` (1-D) with leading zeros up to length ``n`` (np.pad costs ~20x more)."""
+    out = np.zeros(n)
+    out[n - a.size:] = a
+    return out
+
+
+def _delayed(nums: np.ndarray, den: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """``G(z) z^-d`` as polynomials (``d`` roots at the origin added to ``den``)."""
+    if d <= 0:
+        return nums, den
+    nd = np.zeros((nums.shape[0], nums.shape[1] + d))
+    nd[:, d:] = nums
+    dd = np.zeros(den.size + d)
+    dd[:den.size] = den
+    return nd, dd
+
+
+def _padd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Sum of two polynomials (highest power first)."""
+    n = max(a.size, b.size)
+    return _lpad(a, n) + _lpad(b, n)
 
 
 def _loop_polys(ctrl: Any, nums: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -297,142 +314,182 @@ def _loop_polys(ctrl: Any, nums: np.ndarray, den: np.ndarray) -> tuple[np.ndarra
     from servotune.tune import criteria as cr
 
     dt = ctrl.dt
+    conv = np.convolve
     if isinstance(ctrl, PID):
         cn, cd = cr.pid_polys(np.array([ctrl.gains]), dt, ctrl.n)
-        return cr._mul(cn, nums[0])[0], cr._mul(cd, den)[0]
-    on, od = cr.pid_polys(np.array([ctrl.outer.gains]), dt, ctrl.outer.n)
-    inn, ind = cr.pid_polys(np.array([ctrl.inner.gains]), dt, ctrl.inner.n)
+        return conv(cn[0], nums[0]), conv(cd[0], den)
+    on, od = (a[0] for a in cr.pid_polys(np.array([ctrl.outer.gains]), dt, ctrl.outer.n))
+    inn, ind = (a[0] for a in cr.pid_polys(np.array([ctrl.inner.gains]), dt, ctrl.inner.n))
     if ctrl.velocity == "measured":
-        num = cr._mul(inn, cr._add(cr._mul(on, nums[0]), cr._mul(od, nums[1])))
-        return num[0], cr._mul(cr._mul(ind, od), den)[0]
+        num = conv(inn, _padd(conv(on, nums[0]), conv(od, nums[1])))
+        return num, conv(conv(ind, od), den)
     vtf = ctrl.velocity_tf()
     vn, vd = np.ravel(vtf.num[0][0]), np.ravel(vtf.den[0][0])
-    num = cr._mul(cr._mul(inn, cr._add(cr._mul(on, vd), cr._mul(od, vn))), nums[0])
-    return num[0], cr._mul(cr._mul(cr._mul(ind, od), vd), den)[0]
+    num = conv(conv(inn, _padd(conv(on, vd), conv(od, vn))), nums[0])
+    return num, conv(conv(conv(ind, od), vd), den)
 
 
-def freq_grid(dt: float, n: int = _GRID) -> np.ndarray:
+def freq_grid(dt: float, n: int = _GRID_LTI) -> np.ndarray:
     """Log grid from ``1e-3 / dt`` to just below Nyquist (rad/s)."""
     return np.geomspace(1e-3 / dt, 0.999 * math.pi / dt, n)
 
 
-def margins(Lz: np.ndarray) -> tuple[float, float, float]:
-    """``(Ms, GM dB, PM deg)`` from a loop's frequency response on an increasing grid.
+def margins(Lz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Ms, GM dB, PM deg)`` of each row of loop frequency responses on a rising grid.
 
-    Ms = max |1 / (1 + L)|; crossings located by linear interpolation between grid points;
-    inf where a crossing does not occur. Only meaningful for a stable closed loop.
+    Ms = max |1 / (1 + L)|; the crossings are located by linear interpolation between grid
+    points, the smallest margin over all crossings is kept, inf where there is none. Only
+    meaningful for a stable closed loop.
     """
-    ms = float(np.max(1.0 / np.abs(1.0 + Lz)))
-    mag = np.abs(Lz)
-    # phase crossover: Im L changes sign with Re L < 0
-    im = Lz.imag
-    gm = math.inf
-    k = np.flatnonzero(np.sign(im[:-1]) * np.sign(im[1:]) < 0)
-    for j in k:
-        a = im[j] / (im[j] - im[j + 1])
-        re = Lz.real[j] + a * (Lz.real[j + 1] - Lz.real[j])
-        if re < 0:
-            gm = min(gm, -20.0 * math.log10(-re))
-    pm = math.inf
-    lm = np.log(np.maximum(mag, 1e-300))
-    k = np.flatnonzero(np.sign(lm[:-1]) * np.sign(lm[1:]) < 0)
-    for j in k:
-        a = lm[j] / (lm[j] - lm[j + 1])
-        ph = np.angle(Lz[j]) + a * np.angle(Lz[j + 1] / Lz[j])
-        pm = min(pm, float(np.degrees(np.mod(ph, 2 * math.pi) - math.pi)))
-    return ms, gm, abs(pm) if math.isfinite(pm) else pm
+    L = np.atleast_2d(Lz)
+    ms = np.max(1.0 / np.abs(1.0 + L), axis=1)
+    im, re = L.imag, L.real
+    cross = np.sign(im[:, :-1]) * np.sign(im[:, 1:]) < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = im[:, :-1] / (im[:, :-1] - im[:, 1:])
+        rex = re[:, :-1] + a * (re[:, 1:] - re[:, :-1])
+        gmc = np.where(cross & (rex < 0), -20.0 * np.log10(np.abs(rex)), np.inf)
+        lm = np.log(np.maximum(np.abs(L), 1e-300))
+        cross = np.sign(lm[:, :-1]) * np.sign(lm[:, 1:]) < 0
+        b = lm[:, :-1] / (lm[:, :-1] - lm[:, 1:])
+        ph = np.angle(L[:, :-1]) + b * np.angle(L[:, 1:] / L[:, :-1])
+        pmc = np.where(cross, np.abs(np.degrees(np.mod(ph, 2 * math.pi) - math.pi)), np.inf)
+    return ms, np.min(gmc, axis=1), np.min(pmc, axis=1)
 
 
-def nugap_siso_discrete(num1, den1, num2, den2, dt: float, n: int = _GRID) -> float:
-    """Vinnicombe nu-gap of two SISO discrete plants on a frequency grid.
+def nugap_grid(g1: np.ndarray, g2: np.ndarray) -> np.ndarray:
+    """Vinnicombe nu-gap of SISO frequency responses ``g1`` (n,) and rows of ``g2`` (k, n).
 
-    ``max_w |G1 - G2| / sqrt((1 + |G1|^2)(1 + |G2|^2))`` when the winding condition holds:
-    the winding number of ``1 + conj(G2) G1`` around the unit circle plus the difference of
-    the plants' unstable pole counts is 0; otherwise 1. Poles on the unit circle (z = 1
-    integrators) shared by both are taken as stable, as the indentation of the contour
-    does for equal integrators.
+    ``max_w |G1 - G2| / sqrt((1 + |G1|^2)(1 + |G2|^2))`` where the winding number of
+    ``1 + conj(G2) G1`` over the half circle ``0 < w < pi / dt`` (doubled: conjugate
+    symmetry) is 0, else 1. Valid for plants with the same number of unstable poles and
+    the same poles on the unit circle, which the perturbations here keep (pole scaling
+    keeps ``|z| > 1``, ``z = 1``; a delay adds poles at 0).
     """
-    w = freq_grid(dt, n)
-    z = np.exp(1j * w * dt)
-    g1 = np.polyval(num1, z) / np.polyval(den1, z)
-    g2 = np.polyval(num2, z) / np.polyval(den2, z)
+    g2 = np.atleast_2d(g2)
     k = np.abs(g1 - g2) / np.sqrt((1 + np.abs(g1) ** 2) * (1 + np.abs(g2) ** 2))
     f = 1.0 + np.conj(g2) * g1
-    if np.min(np.abs(f)) < 1e-12:
-        return 1.0
-    # conjugate symmetry: the full circle winds twice the half circle's phase change
-    wno = 2.0 * (np.unwrap(np.angle(f))[-1] - np.angle(f[0])) / (2 * math.pi)
-
-    def unstable(den):
-        r = np.roots(den) if np.size(den) > 1 else np.array([])
-        return int(np.count_nonzero(np.abs(r) > 1.0 + 1e-9))
-
-    if abs(wno + unstable(den1) - unstable(den2)) > 0.5:
-        return 1.0
-    return float(min(np.max(k), 1.0))
+    ph = np.unwrap(np.angle(f), axis=1)
+    wno = 2.0 * (ph[:, -1] - ph[:, 0]) / (2 * math.pi)
+    bad = (np.abs(wno) > 0.5) | (np.min(np.abs(f), axis=1) < 1e-12)
+    return np.where(bad, 1.0, np.minimum(np.max(k, axis=1), 1.0))
 
 
-def _lti(setup: StudySetup, index: int, pvals: dict[str, float], record: bool):
+def performance_rows(t: np.ndarray, r: np.ndarray, Y: np.ndarray,
+                     initial: float | None = None) -> dict[str, np.ndarray]:
+    """ITAE, IAE, overshoot %, 2 % settling and max |e| of each row of ``Y``.
+
+    The same definitions as :mod:`servotune.tune.criteria` (rectangle rule, time counted
+    from the first sample where the reference leaves ``initial``; default ``r[0]``); a row
+    with a non-finite sample gets inf everywhere.
+    """
+    Y = np.atleast_2d(np.asarray(Y, dtype=float))
+    r = np.asarray(r, dtype=float)
+    r0 = float(r[0]) if initial is None else float(initial)
+    moved = np.flatnonzero(r != r0)
+    k0 = int(moved[0]) if moved.size else 0
+    tt = t[k0:] - t[k0]
+    dt = float(t[1] - t[0])
+    E = r[None, :] - Y
+    Ek = np.abs(E[:, k0:])
+    r_f = float(r[-1])
+    amp = r_f - r0
+    out = {"itae": np.sum(tt * Ek, axis=1) * dt, "iae": np.sum(Ek, axis=1) * dt}
+    if amp != 0:
+        peak = np.max((Y[:, k0:] - r_f) * np.sign(amp), axis=1)
+        out["overshoot"] = np.maximum(0.0, peak / abs(amp) * 100.0)
+        outside = ~(np.abs(Y[:, k0:] - r_f) <= 0.02 * abs(amp))
+        last = outside.shape[1] - 1 - np.argmax(outside[:, ::-1], axis=1)
+        any_out = outside.any(axis=1)
+        ts = np.where(last + 1 >= tt.size, np.inf, tt[np.minimum(last + 1, tt.size - 1)])
+        out["settling"] = np.where(any_out, ts, 0.0)
+    else:
+        out["overshoot"] = np.zeros(Y.shape[0])
+        out["settling"] = np.zeros(Y.shape[0])
+    out["max_abs_e"] = np.max(np.abs(E), axis=1)
+    bad = ~np.all(np.isfinite(Y), axis=1)
+    for k in out:
+        out[k] = np.where(bad, np.inf, out[k])
+    return out
+
+
+def lti_chunk(setup: StudySetup, indices: np.ndarray, values: np.ndarray, *,
+              record: bool = False) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """Metrics of a chunk of linear-plant samples, vectorized where the work allows.
+
+    One batched-kernel run per sample (:func:`servotune.sim.batch.simulate_batch` with the
+    sample's polynomials); stability by the Schur-Cohn-Jury test of all characteristic
+    polynomials at once; margins and nu-gap on one frequency grid for the whole chunk.
+    """
     from servotune.controllers.base import controller_from_dict
     from servotune.controllers.pid import PID
-    from servotune.sim.batch import simulate_batch
+    from servotune.sim.batch import FEATURES, simulate_batch
     from servotune.tune import criteria as cr
 
     ctrl = controller_from_dict(setup.controller)
-    nums0, den0, dt = setup.base
-    p = build_params("lti", pvals)
-    nums, den = perturb_polys(nums0, den0, p, dt)
+    base = setup.base
+    dt = base["dt"]
     r = lti_reference(setup.profile, setup.duration, dt)
     gains = np.array([ctrl.gains] if isinstance(ctrl, PID)
                      else [list(ctrl.outer.gains) + list(ctrl.inner.gains)])
-    res = simulate_batch(ctrl, gains, None, r, record=True, initial=float(r[0]),
-                         realization=_realization(nums, den))
-    y, u = res.y[0], res.u[0]
-    t = res.t
-    out = _performance(t, r, y)
     lim = ctrl if isinstance(ctrl, PID) else ctrl.inner
-    rail = np.zeros(u.size, dtype=bool)
-    if lim.umax is not None:
-        rail |= u >= lim.umax - 1e-9
-    if lim.umin is not None:
-        rail |= u <= lim.umin + 1e-9
-    out["rail_time"] = float(np.count_nonzero(rail) * dt)
-    ln, ld = _loop_polys(ctrl, nums, den)
-    char = cr._add(ld, ln)[0]
-    char = np.trim_zeros(char, "f")
-    roots = np.roots(char) if char.size > 1 else np.array([])
-    stable = bool(roots.size == 0 or np.max(np.abs(roots)) < 1.0) and \
-        bool(res.features[0, list(_features()).index("diverged")] == 0)
-    out["stable"] = stable
+    k = len(indices)
     z = np.exp(1j * freq_grid(dt) * dt)
-    Lz = np.polyval(ln, z) / np.polyval(ld, z)
-    if stable:
-        out["ms"], out["gm_db"], out["pm_deg"] = margins(Lz)
-    else:
-        out["ms"], out["gm_db"], out["pm_deg"] = math.inf, -math.inf, -math.inf
-    out["nugap"] = nugap_siso_discrete(nums0[0], den0, nums[0], den, dt)
-    trace = Trace(t, r, y) if record else None
+    g0 = np.polyval(base["nums"][0], z) / np.polyval(base["den"], z)
+    Y = np.empty((k, r.size))
+    rail = np.zeros(k)
+    diverged = np.zeros(k, dtype=bool)
+    chars, Lz, Gz = [], np.empty((k, z.size), complex), np.empty((k, z.size), complex)
+    div = FEATURES.index("diverged")
+    for j in range(k):
+        p = build_params("lti", dict(zip(setup.names, values[j], strict=True)))
+        nums, den, d = perturb_polys(base, p)
+        nd, dd = _delayed(nums, den, d)
+        res = simulate_batch(ctrl, gains, None, r, record=True, initial=0.0, polys=(nd, dd))
+        Y[j] = res.y[0]
+        u = res.u[0]
+        on_rail = np.zeros(u.size, dtype=bool)
+        if lim.umax is not None:
+            on_rail |= u >= lim.umax - 1e-9
+        if lim.umin is not None:
+            on_rail |= u <= lim.umin + 1e-9
+        rail[j] = np.count_nonzero(on_rail) * dt
+        diverged[j] = res.features[0, div] > 0
+        ln, ld = _loop_polys(ctrl, nd, dd)
+        chars.append(_padd(ld, ln))
+        zd = z ** (-d) if d else 1.0
+        Gz[j] = np.polyval(nums[0], z) / np.polyval(den, z) * zd
+        Lz[j] = np.polyval(ln, z) / np.polyval(ld, z)
+    width = max(c.size for c in chars)
+    # trailing zeros multiply by z^m: roots at the origin, stability unchanged
+    P = np.zeros((k, width))
+    for j, c in enumerate(chars):
+        P[j, :c.size] = c
+    stable = cr.schur_stable(P) & ~diverged
+    out = performance_rows(np.arange(r.size) * dt, r, Y, initial=0.0)
+    out["rail_time"] = rail
+    ms, gm, pm = margins(Lz)
+    out["ms"] = np.where(stable, ms, np.inf)
+    out["gm_db"] = np.where(stable, gm, -np.inf)
+    out["pm_deg"] = np.where(stable, pm, -np.inf)
+    out["nugap"] = nugap_grid(g0, Gz)
+    out["stable"] = stable
+    return out, (Y if record else None)
+
+
+def _lti(setup: StudySetup, index: int, pvals: dict[str, float], record: bool):
+    vals = np.array([[pvals.get(n, _LTI_NOMINAL[n]) for n in setup.names]])
+    cols, Y = lti_chunk(setup, np.array([index]), vals, record=record)
+    out = {k: (bool(v[0]) if k == "stable" else float(v[0])) for k, v in cols.items()}
+    trace = None
+    if record:
+        dt = setup.base["dt"]
+        r = lti_reference(setup.profile, setup.duration, dt)
+        trace = Trace(np.arange(r.size) * dt, r, Y[0])
     return out, trace
 
 
-def _features():
-    from servotune.sim.batch import FEATURES
-
-    return FEATURES
-
-
-def _realization(nums: np.ndarray, den: np.ndarray):
-    """A state-space realization of common-denominator polynomials (one input)."""
-    from scipy.signal import tf2ss
-
-    n = den.size
-    nn = np.zeros((nums.shape[0], n))
-    nn[:, n - nums.shape[1]:] = nums[:, -n:] if nums.shape[1] > n else nums
-    A, B, C, D = tf2ss(nn, den)
-    if A.size == 0:
-        A, B, C = np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((nums.shape[0], 0))
-    return (np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(B, dtype=float),
-            np.ascontiguousarray(C, dtype=float), np.ascontiguousarray(D, dtype=float))
+_LTI_NOMINAL = {"gain": 1.0, "poles": 1.0, "zeros": 1.0, "delay": 0.0}
 
 
 def lti_reference(profile: str, duration: float, dt: float) -> np.ndarray:
@@ -475,7 +532,9 @@ def _ehs(setup: StudySetup, index: int, pvals: dict[str, float], record: bool):
         U[:2] = 1.0
         resp = ct.forced_response(cl, T=t, U=U)
         y = np.asarray(resp.outputs)[:2]
-        per = [_performance(t, np.ones(n), y[i]) for i in range(2)]
+        per = [{k: float(v[0]) for k, v in performance_rows(t, np.ones(n), y[i],
+                                                             initial=0.0).items()}
+               for i in range(2)]
         for k in ("itae", "iae"):
             out[k] = float(per[0][k] + per[1][k])
         for k in ("overshoot", "settling", "max_abs_e"):

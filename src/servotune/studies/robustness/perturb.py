@@ -44,6 +44,7 @@ RIG_ALIASES: dict[str, tuple[str, ...]] = {
     "supply_pressure": ("gas.p_supply_gauge",),
     "load_mass": ("cylinder.payload",),
     "piston_mass": ("cylinder.piston_mass",),
+    "friction": ("friction.static", "friction.coulomb"),
     "coulomb_friction": ("friction.coulomb",),
     "static_friction": ("friction.static",),
     "viscous_friction": ("friction.viscous",),
@@ -84,10 +85,10 @@ DEFAULTS: dict[str, list[tuple[str, str]]] = {
     "virtual": [
         ("supply_pressure=±15%", "assumed: shop-air regulator drift and line drop at a "
          "6 bar gauge set point (the pneumatic thesis gives no supply figure)"),
-        ("coulomb_friction=±30%", "assumed: seal friction changes with lubrication, "
-         "temperature and wear; same source class as the rig's friction values"),
-        ("static_friction=±30%", "assumed, as coulomb_friction (static stays >= Coulomb "
-         "for every sample: checked before the run)"),
+        ("friction=±30%", "assumed: seal friction (static and Coulomb levels together, "
+         "so static stays above Coulomb) changes with lubrication, temperature and wear; "
+         "same source class as the rig's friction values"),
+        ("viscous_friction=±30%", "assumed, as friction"),
         ("load_mass=0.25:1.0", "assumed: the rig's 0.5 kg carriage halved to doubled "
          "(payload changes between jobs)"),
         ("valve_conductance=±10%", "assumed: unit-to-unit spread of a proportional valve's "

@@ -277,8 +277,10 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     out = check_out_dir(out_dir, config, resume)
     # the nominal run before anything is written: it checks that the controller fits the
     # plant, and its time sets the engine and the chunk size
-    t0 = time.perf_counter()
     nominal, nominal_trace = evaluate_sample(setup, NOMINAL_INDEX, None, record=True)
+    # timed a second time: the first run pays for imports and compiled-kernel loading
+    t0 = time.perf_counter()
+    evaluate_sample(setup, NOMINAL_INDEX, None)
     t_one = time.perf_counter() - t0
     part_dir = out / PARTITIONS
     done = done_indices(part_dir) if resume else np.zeros(0, dtype=np.int64)
