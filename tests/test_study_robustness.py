@@ -339,6 +339,7 @@ def test_cluster_study_survives_a_killed_worker_bit_for_bit(tmp_path):
             if parts.is_dir() and len(list(parts.glob("part-*.parquet"))) >= 2:
                 break
             time.sleep(0.05)
+        assert th.is_alive(), "the study finished before a worker could be killed"
         procs[1].kill()                      # worker w1, by its PID, mid-study
         procs[1].wait(timeout=10)
         th.join(timeout=180)

@@ -63,6 +63,18 @@ def _swarm_opts(p: argparse.ArgumentParser, particles: int, iterations: int) -> 
     p.add_argument("--out", required=True, help="controller JSON file to write")
     p.add_argument("--plot", default=None, help="write a response figure (PNG)")
     p.add_argument("--quiet", action="store_true", help="no summary on stdout")
+    g = p.add_argument_group("robust tuning (servotune.studies.robustness)")
+    g.add_argument("--robust", type=int, default=None, metavar="N",
+                   help="cost each particle on N perturbed plants (fixed set per run)")
+    g.add_argument("--perturb", default=None,
+                   help="perturbations of the plant, e.g. 'gain=±20%%,poles=±20%%,"
+                        "delay=0:2ms' (the default)")
+    g.add_argument("--robust-cost", default="mean",
+                   help="mean (default), worst, or cvar:A (mean of the worst 1-A share)")
+    g.add_argument("--robust-seed", type=int, default=0,
+                   help="seed of the plant set (default 0)")
+    g.add_argument("--scheduler", default=None,
+                   help="spread the plants over a Dask cluster: processes or tcp://HOST:PORT")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -131,13 +143,17 @@ def _save_plot(fig, path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
-def _finish(args, res, *, show: bool = True) -> int:
+def _finish(args, res, *, show: bool = True, extra: dict | None = None) -> int:
     from servotune.controllers.base import save_controller
 
-    save_controller(res.controller, args.out, **res.report())
+    save_controller(res.controller, args.out, **res.report(), **(extra or {}))
     if not args.quiet:
         if show:
             print(res.summary())
+        if extra and "robust" in extra:
+            r = extra["robust"]
+            print(f"  robust: swarm cost = {r['cost']} over {r['samples']} perturbed plants "
+                  f"({r['perturb']}); figures above are for the nominal plant")
         print(f"wrote {args.out}")
     if args.plot:
         import matplotlib
@@ -147,35 +163,82 @@ def _finish(args, res, *, show: bool = True) -> int:
     return 0 if res.stable else 1
 
 
+class _Robust:
+    """The ``--robust`` plant set and the engine behind it, closed after the tuning."""
+
+    def __init__(self, args, plant, dt: float) -> None:
+        self.set = None
+        self.engine = None
+        if args.robust is None:
+            for flag in ("perturb", "scheduler"):
+                if getattr(args, flag) is not None:
+                    raise ValueError(f"--{flag}: only with --robust N")
+            return
+        if args.robust < 1:
+            raise ValueError(f"--robust: expected an integer >= 1, got {args.robust}")
+        from servotune.studies.robustness.tuning import parse_robust_cost, robust_set
+
+        cost = parse_robust_cost(args.robust_cost)
+        if args.scheduler is not None:
+            from servotune.studies.robustness.engine import open_engine
+
+            self.engine = open_engine(args.scheduler)
+        try:
+            self.set = robust_set(plant, dt, args.robust, perturb=args.perturb, cost=cost,
+                                  seed=args.robust_seed, engine=self.engine)
+        except BaseException:
+            self.close()
+            raise
+
+    def extra(self) -> dict:
+        return {} if self.set is None else {"robust": self.set.describe()}
+
+    def close(self) -> None:
+        if self.engine is not None:
+            self.engine.close()
+            self.engine = None
+
+
 def run_pid(args: argparse.Namespace) -> int:
     from servotune.tune.pid import tune_pid
 
     plant = _load(args)
-    dl = _load_disturbance(args, _period(plant, args))
-    res = tune_pid(plant, args.reference, criterion=args.criterion, t_end=args.t_end,
-                   dt=args.dt, bounds=args.bounds, umin=args.umin, umax=args.umax,
-                   ms_max=args.ms_max, n=args.n, n_particles=args.particles,
-                   max_iter=args.iterations, patience=args.patience or None, seed=args.seed,
-                   load_disturbance=dl)
-    return _finish(args, res)
+    dt = _period(plant, args)
+    dl = _load_disturbance(args, dt)
+    rob = _Robust(args, plant, dt)
+    try:
+        res = tune_pid(plant, args.reference, criterion=args.criterion, t_end=args.t_end,
+                       dt=args.dt, bounds=args.bounds, umin=args.umin, umax=args.umax,
+                       ms_max=args.ms_max, n=args.n, n_particles=args.particles,
+                       max_iter=args.iterations, patience=args.patience or None,
+                       seed=args.seed, load_disturbance=dl, robust=rob.set)
+    finally:
+        rob.close()
+    return _finish(args, res, extra=rob.extra())
 
 
 def run_cascade(args: argparse.Namespace) -> int:
     from servotune.tune.pid import tune_cascade
 
     plant = _load(args)
-    dl = _load_disturbance(args, _period(plant, args))
+    dt = _period(plant, args)
+    dl = _load_disturbance(args, dt)
     modes = ["sequential", "simultaneous"] if args.mode == "both" else [args.mode]
     results = {}
-    for mode in modes:
-        results[mode] = tune_cascade(
-            plant, args.reference, mode=mode, criterion=args.criterion, t_end=args.t_end,
-            dt=args.dt, bounds_outer=args.bounds_outer, bounds_inner=args.bounds_inner,
-            umin=args.umin, umax=args.umax, vmax=args.vmax, velocity=args.velocity, nv=args.nv,
-            ms_max=args.ms_max, n_particles=args.particles, max_iter=args.iterations,
-            patience=args.patience or None, seed=args.seed, load_disturbance=dl)
+    rob = _Robust(args, plant, dt)
+    try:
+        for mode in modes:
+            results[mode] = tune_cascade(
+                plant, args.reference, mode=mode, criterion=args.criterion, t_end=args.t_end,
+                dt=args.dt, bounds_outer=args.bounds_outer, bounds_inner=args.bounds_inner,
+                umin=args.umin, umax=args.umax, vmax=args.vmax, velocity=args.velocity,
+                nv=args.nv, ms_max=args.ms_max, n_particles=args.particles,
+                max_iter=args.iterations, patience=args.patience or None, seed=args.seed,
+                load_disturbance=dl, robust=rob.set)
+    finally:
+        rob.close()
     if len(results) == 1:
-        return _finish(args, results[modes[0]])
+        return _finish(args, results[modes[0]], extra=rob.extra())
     # the winner: stable and feasible first, then the lower criterion value
     def rank(mode):
         r = results[mode]
@@ -188,7 +251,7 @@ def run_cascade(args: argparse.Namespace) -> int:
         other = [m for m in modes if m != best][0]
         print(f"winner: {best} ({results[best].criterion} {results[best].value:.4g} vs "
               f"{results[other].value:.4g})")
-    return _finish(args, results[best], show=False)
+    return _finish(args, results[best], show=False, extra=rob.extra())
 
 
 def run_rules(args: argparse.Namespace) -> int:

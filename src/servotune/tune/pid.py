@@ -356,6 +356,50 @@ class _Cost:
         return f
 
 
+class _RobustCost:
+    """One particle's cost over a fixed set of plants, aggregated (robust tuning).
+
+    Each plant gets its own :class:`_Cost` (its stability screen and Ms penalty, no
+    pruning: a bound on one plant says nothing about the aggregate); ``aggregate`` maps the
+    ``(n_particles, n_plants)`` costs to ``(n_particles,)``. ``map`` (e.g. a Dask engine's)
+    spreads the plants over workers in ``chunks`` groups; results in plant order, so the
+    swarm sees the same deterministic cost wherever it runs.
+    """
+
+    def __init__(self, costs, aggregate, map=None, chunks: int = 1):
+        self.costs = list(costs)
+        self.aggregate = aggregate
+        self.map = map
+        n = len(self.costs)
+        k = max(1, min(int(chunks), n))
+        self.groups = [self.costs[i * n // k:(i + 1) * n // k] for i in range(k)]
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        if self.map is None:
+            F = np.column_stack([c(X) for c in self.costs])
+        else:
+            parts = self.map(_group_costs, [(g, X) for g in self.groups])
+            F = np.hstack(list(parts))
+        return self.aggregate(F)
+
+
+def _group_costs(task) -> np.ndarray:
+    group, X = task
+    return np.column_stack([c(X) for c in group])
+
+
+def _cost_for(robust, template, full, plant, r, weights, ms_max, penalty, n_grid, load,
+              prune, n, stage="pid"):
+    """The swarm's cost: on ``plant``, or with ``robust`` over its fixed plant set."""
+    if robust is None:
+        return _Cost(template, full, plant, r, weights, ms_max, penalty, n_grid, load, prune,
+                     n, stage=stage)
+    return _RobustCost([_Cost(template, full, P, r, weights, ms_max, penalty, n_grid, load,
+                              False, n, stage=stage) for P in robust.plants],
+                       robust.aggregate, getattr(robust, "map", None),
+                       getattr(robust, "chunks", 1))
+
+
 def _deflate_unit_root(polys: np.ndarray) -> np.ndarray:
     """Divide out a root at z = 1 where the polynomial vanishes there.
 
@@ -433,7 +477,8 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
              patience: int | None = 200, tol: float = 1e-6, c1: float = 2.0,
              c2: float = 2.0, inertia: Any = (0.9, 0.4), seed: int | None = None,
              init: Any = None, prune: bool = True, n_grid: int = 400,
-             progress: bool | int = False, callback: Any = None) -> TuningResult:
+             progress: bool | int = False, callback: Any = None,
+             robust: Any = None) -> TuningResult:
     """Tune a PID on a linear plant model by particle swarm, seed 001 section 5.6.1.
 
     Parameters
@@ -477,6 +522,13 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
         Frequencies of the swarm's Ms grid (log-spaced to Nyquist; the final Ms is refined).
     progress, callback
         Passed to the swarm (``callback(state)`` after every iteration; True stops).
+    robust : object, optional
+        Robust tuning: each particle is costed on every plant of ``robust.plants`` (each
+        with its own stability screen and Ms penalty) and ``robust.aggregate`` maps the
+        ``(n_particles, n_plants)`` costs to one per particle; ``robust.map`` (optional)
+        spreads the plants over workers in ``robust.chunks`` groups. ``plant`` stays the
+        nominal model of the reported figures. Built by
+        :func:`servotune.studies.robustness.tuning.robust_set`.
 
     Returns
     -------
@@ -493,8 +545,8 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
     template = PID(1.0, 0.0, 0.0, dt=dt, n=n, derivative=derivative, umin=umin, umax=umax,
                    antiwindup=antiwindup)
     t0 = time.perf_counter()
-    cost = _Cost(template, lambda X: X, plant, r, weights, ms_max, penalty, n_grid,
-                 load_disturbance, prune, n_particles)
+    cost = _cost_for(robust, template, lambda X: X, plant, r, weights, ms_max, penalty,
+                     n_grid, load_disturbance, prune, n_particles)
     sw = _swarm(cost, b, list(_NAMES), n_particles=n_particles, max_iter=max_iter,
                 patience=patience, tol=tol, seed=seed, init=init, c1=c1, c2=c2,
                 inertia=inertia, progress=progress, callback=callback)
@@ -516,7 +568,7 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
                  patience: int | None = 200, tol: float = 1e-6, c1: float = 2.0,
                  c2: float = 2.0, inertia: Any = (0.9, 0.4), seed: int | None = None,
                  prune: bool = True, n_grid: int = 400,
-                 progress: bool | int = False) -> TuningResult:
+                 progress: bool | int = False, robust: Any = None) -> TuningResult:
     """Tune a cascade (outer position PID -> inner velocity PID), seed 001 section 5.6.2.
 
     ``mode="sequential"`` is the seed's procedure (and the usual practice, 2.5.2): the inner
@@ -531,7 +583,9 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
     ``vmax`` limits the velocity reference (the outer PID's output, with anti-windup).
     ``nv`` is the velocity filter (rad/s, default 100: a pure difference at 1 kHz multiplies
     sensor noise and the model's feedthrough by up to 2/dt, which leaves almost no stable
-    inner gains). Other parameters as in :func:`tune_pid`.
+    inner gains). ``robust`` as in :func:`tune_pid`; in sequential mode the inner loop is
+    tuned on the nominal plant and the outer loop over the plant set. Other parameters as
+    in :func:`tune_pid`.
     """
     if mode not in ("sequential", "simultaneous"):
         raise ValueError(f"mode: expected 'sequential' or 'simultaneous', got {mode!r}")
@@ -572,13 +626,13 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
         def full(X):
             return np.hstack([X, np.tile(gi, (X.shape[0], 1))])
 
-        cost = _Cost(template, full, plant, r, weights, ms_max, penalty, n_grid,
-                     load_disturbance, prune, n_particles, stage="cascade")
+        cost = _cost_for(robust, template, full, plant, r, weights, ms_max, penalty, n_grid,
+                         load_disturbance, prune, n_particles, stage="cascade")
         sw = _swarm(cost, bo, [f"outer_{k}" for k in _NAMES], init=None, **opts)
         g = np.concatenate([sw.x, gi])
     else:
-        cost = _Cost(template, lambda X: X, plant, r, weights, ms_max, penalty, n_grid,
-                     load_disturbance, prune, n_particles, stage="cascade")
+        cost = _cost_for(robust, template, lambda X: X, plant, r, weights, ms_max, penalty,
+                         n_grid, load_disturbance, prune, n_particles, stage="cascade")
         names = [f"outer_{k}" for k in _NAMES] + [f"inner_{k}" for k in _NAMES]
         sw = _swarm(cost, np.vstack([bo, bi]), names, init=None, **opts)
         g = sw.x
