@@ -203,7 +203,7 @@ def test_linear_study_independent_of_chunking_and_resume(tmp_path, files):
 
 
 def test_virtual_rig_study_rows_and_faults(tmp_path):
-    res = robustness_study(PID, "virtual", tmp_path / "v", samples=3, seed=2, duration=0.6,
+    res = robustness_study(PID, "virtual", tmp_path / "v", samples=3, seed=2, duration=0.7,
                            perturb="load_mass=0.3:0.9,supply_pressure=±10%",
                            scheduler="synchronous", progress=False, spec="overshoot<=50")
     rows = res.samples
@@ -212,7 +212,7 @@ def test_virtual_rig_study_rows_and_faults(tmp_path):
     assert all(f == "" for f in rows["fault"]) and rows["stable"].all()
     assert (tmp_path / "v" / "figures" / "worst.png").stat().st_size > 1000
     # a sample is a pure function of (seed, index, parameters)
-    setup, plan, _ = prepare(PID, "virtual", samples=3, seed=2, duration=0.6,
+    setup, plan, _ = prepare(PID, "virtual", samples=3, seed=2, duration=0.7,
                              perturb="load_mass=0.3:0.9,supply_pressure=±10%")
     again = evaluate_chunk(setup, np.array([1]), plan.values[1:2])
     assert again["itae"][0] == rows["itae"][1]
@@ -350,3 +350,62 @@ def test_cluster_study_survives_a_killed_worker_bit_for_bit(tmp_path):
         assert local.summary["metrics"] == box["res"].summary["metrics"]
     finally:
         _stop(procs)
+
+
+def test_swarm_workers_takes_a_dask_client_map():
+    from servotune.optim.pso import minimize
+
+    class _Future:
+        def __init__(self, v):
+            self.v = v
+
+    class _Client:  # the shape of distributed.Client: map -> futures, gather -> values
+        calls = 0
+
+        def submit(self, fn, *a, **kw):
+            return _Future(fn(*a))
+
+        def map(self, fn, xs, pure=True):
+            _Client.calls += 1
+            assert pure is False
+            return [_Future(fn(x)) for x in xs]
+
+        def gather(self, futs):
+            return [f.v for f in futs]
+
+    def cost(x):
+        return float(np.sum((x - 0.3) ** 2))
+
+    kw = dict(n_particles=8, max_iter=15, seed=4, vectorized=False)
+    a = minimize(cost, [(-1, 1), (-1, 1)], workers=_Client().map, **kw)
+    b = minimize(cost, [(-1, 1), (-1, 1)], **kw)
+    assert _Client.calls == 16 and a.fun == b.fun and np.array_equal(a.x, b.x)
+
+
+def test_robust_aggregates_and_robust_tuning_cli(tmp_path, files):
+    from servotune.studies.robustness.tuning import parse_robust_cost
+
+    F = np.array([[1.0, 2.0, 3.0, 10.0], [1.0, np.inf, 1.0, 1.0]])
+    assert np.allclose(parse_robust_cost("mean")(F)[0], 4.0)
+    assert parse_robust_cost("worst")(F).tolist() == [10.0, np.inf]
+    assert parse_robust_cost("cvar:0.5")(F)[0] == pytest.approx(6.5)
+    with pytest.raises(ValueError, match="--robust-cost"):
+        parse_robust_cost("median")
+    ctrl, plant = files
+    out = tmp_path / "rob.json"
+    assert main(["tune", "pid", "--plant", plant, "--particles", "10", "--iterations", "8",
+                 "--seed", "1", "--robust", "4", "--robust-cost", "worst", "--quiet",
+                 "--out", str(out)]) in (0, 1)
+    d = json.loads(out.read_text())
+    assert d["robust"]["samples"] == 4 and d["robust"]["cost"] == "worst"
+    assert main(["tune", "pid", "--plant", plant, "--perturb", "gain=±5%", "--quiet",
+                 "--out", str(tmp_path / "x.json")]) == 2
+
+
+def test_missing_dask_names_the_extra(tmp_path, files, monkeypatch, capsys):
+    ctrl, plant = files
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    assert main(["study", "robustness", "--controller", ctrl, "--plant", plant, "--samples",
+                 "3", "--scheduler", "processes", "--out", str(tmp_path / "o")]) == 2
+    assert "servotune[dask]" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

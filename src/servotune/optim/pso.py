@@ -146,6 +146,15 @@ def _inertia_schedule(inertia: Any, max_iter: int) -> np.ndarray:
     return w0 - (w0 - w1) * i / max_iter
 
 
+def _gathering(map_fn):
+    """A Dask client's ``map`` returns futures: gather them, in order, as one map call."""
+    client = getattr(map_fn, "__self__", None)
+    gather = getattr(client, "gather", None)
+    if callable(gather) and callable(getattr(client, "submit", None)):
+        return lambda fn, xs: gather(map_fn(fn, list(xs), pure=False))
+    return map_fn
+
+
 class _Evaluator:
     """Maps an (n, d) population to n finite-or-inf costs."""
 
@@ -168,7 +177,7 @@ class _Evaluator:
             self._pool = multiprocessing.Pool(int(workers))
             self.map = self._pool.map
         elif callable(workers):
-            self.map = workers
+            self.map = _gathering(workers)
         else:
             raise ValueError("workers: expected an int or a map-like callable")
 
@@ -350,8 +359,9 @@ def minimize(
         See ``cost``.
     workers : int or map-like callable, optional
         Only with ``vectorized=False``: an int runs a process pool of that size (-1: all
-        cores; ``cost`` must be picklable), a callable such as ``Pool.map`` or a cluster
-        client's ``map`` is used as is.
+        cores; ``cost`` must be picklable), a callable such as ``Pool.map`` is used as is,
+        and a Dask ``Client.map`` (``workers=client.map``) has its futures gathered in
+        particle order.
     seed : int or numpy Generator, optional
         Same seed, same inputs: bit-identical result, whatever ``workers`` is.
     tol, patience : float, int

@@ -182,11 +182,16 @@ def _virtual(setup: StudySetup, index: int, pvals: dict[str, float], record: boo
         out.update(itae=math.inf, iae=math.inf, settling=math.inf)
     rail = (res.v <= cfg.v_min + 1e-9) | (res.v >= cfg.v_max - 1e-9)
     out["rail_time"] = float(np.count_nonzero(rail) * dt)
+    # "stable" for the nonlinear loop: no safety fault, and over the last quarter of the
+    # run after the move the error stays within half the move (no divergence, no limit
+    # cycle of that size)
     amp = max(abs(float(r[-1]) - float(r[0])), 1.0)
-    tail = res.y[int(0.8 * res.samples):] if res.samples else res.y
-    out["stable"] = bool(not fault and res.samples == r.size and tail.size > 0
-                         and float(np.ptp(tail)) < 0.1 * amp
-                         and abs(float(res.r[-1] - res.y[-1])) < 0.5 * amp)
+    moved = np.flatnonzero(r != r[0])
+    k0 = int(moved[0]) if moved.size else 0
+    tail = slice(k0 + int(0.75 * (r.size - k0)), None)
+    e_tail = np.abs(res.r[tail] - res.y[tail])
+    out["stable"] = bool(not fault and res.samples == r.size and e_tail.size > 0
+                         and np.all(np.isfinite(e_tail)) and float(e_tail.max()) <= 0.5 * amp)
     out["fault"] = fault
     trace = Trace(res.t.copy(), res.r.copy(), res.y.copy()) if record else None
     return out, trace
