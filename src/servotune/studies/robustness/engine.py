@@ -113,6 +113,11 @@ class Engine:
             yield keys[fut.key], result
             fut.release()
 
+    def warm(self, fn: Callable, *args: Any) -> None:
+        """Run ``fn(*args)`` once on every worker (imports, compiled kernels); no-op here."""
+        if self.client is not None:
+            self.client.run(fn, *args)
+
     def map(self, fn: Callable, items: Iterable) -> list:
         """``[fn(x) for x in items]`` on the engine, results in order (for the swarm)."""
         items = list(items)

@@ -313,6 +313,9 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
                                            else ""))
         elif eng.dashboard:
             bar.note(f"Dask dashboard: {eng.dashboard}")
+        # each worker imports servotune and loads the compiled kernels once, before the
+        # clock starts: that is start-up, not per-sample cost
+        eng.warm(_warm, setup)
         t1 = time.perf_counter()
         try:
             for _, cols in eng.run(evaluate_chunk, tasks):
@@ -355,6 +358,11 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     name = eng.name if eng is not None else "none (all samples were on disk)"
     return StudyResult(out, rows, summ, name, eng.workers if eng is not None else 0, size,
                        elapsed, computed, figs)
+
+
+def _warm(setup: StudySetup) -> bool:
+    evaluate_sample(setup, NOMINAL_INDEX, None)
+    return True
 
 
 def _jsonable(x: Any) -> Any:

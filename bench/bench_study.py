@@ -1,0 +1,240 @@
+"""Benchmark of robustness studies on the Dask engine (not a test).
+
+Side by side in one run, each figure printed with the load average when it was taken
+(the build machine is shared):
+
+1. ``virtual``: N samples (default 1000) of 2 s nonlinear virtual-rig step runs, on a local
+   cluster of 1 and of 2 worker processes: wall time, speed-up (goal >= 1.7x) and the
+   per-sample scheduling overhead against the same samples run in this process (goal
+   <= 5 % of the per-sample work).
+2. ``lti``: samples per second for a plant JSON (the pneumatic thesis' RLS model), in this
+   process and on 2 workers (goal >= 1000/s on two cores).
+3. ``ehs``: samples per second for the EHS stand-in (closed loop, NCF margin, nu-gap).
+4. ``tcp``: the virtual study through ``tcp://127.0.0.1:PORT`` with a ``dask scheduler``
+   and two ``dask worker`` processes started here, against the local 2-worker cluster.
+5. ``tuning``: a nominal-tuned and a robust-tuned PID (``--robust 16 --robust-cost
+   cvar:0.8``) in the same study: p5 / p50 / p95 / worst, not only the mean.
+
+    python bench/bench_study.py                  # everything, N = 1000
+    python bench/bench_study.py --samples 200 --only virtual,tcp
+
+Writes bench/results/bench_study.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from servotune.models.catalog import seed001_rls_model
+from servotune.models.io import save_plant
+from servotune.studies.robustness import prepare, robustness_study
+from servotune.studies.robustness.evaluate import evaluate_chunk
+
+ROOT = Path(__file__).resolve().parents[1]
+PID = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.001, "umin": -5.0,
+       "umax": 5.0}
+
+
+def load() -> list[float]:
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+def study(tmp: Path, name: str, controller, plant, n: int, **kw):
+    out = tmp / name
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    res = robustness_study(controller, plant, out, samples=n, progress=False, figures=False,
+                           **kw)
+    wall = time.perf_counter() - t0
+    return res, wall
+
+
+def in_process_time(controller, plant, n: int, **kw) -> float:
+    """Seconds per sample, the samples evaluated here one chunk at a time (no engine)."""
+    setup, plan, _ = prepare(controller, plant, samples=n, **kw)
+    evaluate_chunk(setup, np.arange(1), plan.values[:1])   # warm: imports, kernels
+    t0 = time.perf_counter()
+    evaluate_chunk(setup, np.arange(n), plan.values)
+    return (time.perf_counter() - t0) / n
+
+
+def bench_virtual(tmp: Path, n: int, duration: float) -> dict:
+    m = min(n, 100)
+    per = in_process_time(PID, "virtual", m, duration=duration)
+    la0 = load()
+    print(f"virtual: {per * 1e3:.1f} ms per {duration:g} s run in this process "
+          f"(mean of {m}; load {la0})")
+    out = {"samples": n, "duration_s": duration, "per_sample_s": per, "load_per_sample": la0}
+    for w in (1, 2):
+        res, wall = study(tmp, f"virtual{w}", PID, "virtual", n, duration=duration,
+                          scheduler="processes", workers=w)
+        la = load()
+        out[f"workers{w}"] = {"wall_s": wall, "loop_s": res.elapsed, "chunk": res.chunk,
+                              "load": la}
+        print(f"  {w} worker(s): {res.elapsed:.1f} s for {n} samples ({wall:.1f} s with "
+              f"start-up, {res.chunk} per task; load {la})")
+    s = out["workers1"]["loop_s"] / out["workers2"]["loop_s"]
+    overhead = out["workers1"]["loop_s"] / (n * per) - 1.0
+    out["speedup_2_vs_1"] = s
+    out["overhead_per_sample"] = overhead
+    print(f"  speed-up 2 vs 1 workers: {s:.2f}x (goal >= 1.7x); scheduling overhead per "
+          f"sample: {100 * overhead:.1f} % of the work (goal <= 5 %)")
+    return out
+
+
+def bench_rate(tmp: Path, kind: str, controller, plant, n: int) -> dict:
+    out: dict = {"samples": n}
+    for label, kw in (("in process", {"scheduler": "synchronous"}),
+                      ("2 workers", {"scheduler": "processes", "workers": 2})):
+        res, wall = study(tmp, f"{kind}-{label.replace(' ', '')}", controller, plant, n, **kw)
+        la = load()
+        rate = n / res.elapsed
+        out[label] = {"samples_per_s": rate, "loop_s": res.elapsed, "wall_s": wall,
+                      "chunk": res.chunk, "load": la}
+        print(f"{kind}: {label}: {rate:.0f} samples/s ({n} in {res.elapsed:.2f} s, "
+              f"{res.chunk} per task; load {la})")
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_tcp(tmp: Path, n: int, duration: float, local: dict | None) -> dict:
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src") + os.pathsep
+           + os.environ.get("PYTHONPATH", "")}
+    dask = [sys.executable, "-m"]
+    procs = [subprocess.Popen(dask + ["distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                      "--port", str(port), "--no-dashboard"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        from distributed import Client
+
+        with Client(addr, timeout="30s", set_as_default=False):
+            pass
+        for i in range(2):
+            procs.append(subprocess.Popen(
+                dask + ["distributed.cli.dask_worker", addr, "--nthreads", "1",
+                        "--host", "127.0.0.1", "--no-dashboard", "--name", f"w{i}"],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        with Client(addr, timeout="30s", set_as_default=False) as c:
+            c.wait_for_workers(2, timeout=60)
+        res, wall = study(tmp, "tcp", PID, "virtual", n, duration=duration, scheduler=addr)
+        la = load()
+        out = {"samples": n, "loop_s": res.elapsed, "wall_s": wall, "chunk": res.chunk,
+               "load": la}
+        ref = (local or {}).get("workers2", {}).get("loop_s")
+        if ref:
+            out["overhead_vs_local"] = res.elapsed / ref - 1.0
+        print(f"tcp: {res.elapsed:.1f} s for {n} samples through {addr} with 2 workers"
+              + (f" ({100 * out['overhead_vs_local']:+.1f} % against the local cluster)"
+                 if ref else "") + f"; load {la}")
+        return out
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def bench_tuning(tmp: Path, plant: str) -> dict:
+    from servotune.tune.pid import tune_pid
+    from servotune.studies.robustness.tuning import robust_set
+
+    G = seed001_rls_model()
+    spec = "gain=±40%,poles=±30%,delay=0:4ms"
+    opts = dict(n_particles=40, max_iter=80, patience=None, seed=1)
+    nominal = tune_pid(G, **opts)
+    rset = robust_set(G, 0.001, 16, perturb=spec, cost="cvar:0.8", seed=0)
+    robust = tune_pid(G, robust=rset, **opts)
+    out: dict = {"perturb": spec, "robust": rset.describe(), "study_samples": 1000,
+                 "study_seed": 7}
+    print(f"tuning: nominal vs robust-tuned PID (cvar:0.8 over 16 plants), study of 1000 "
+          f"other plants ({spec})")
+    print(f"  {'':8} {'metric':<10} {'p5':>10} {'p50':>10} {'p95':>10} {'worst':>10}  spec")
+    for name, res in (("nominal", nominal), ("robust", robust)):
+        st, _ = study(tmp, f"tune-{name}", res.controller, plant, 1000, seed=7, perturb=spec,
+                      scheduler="synchronous", spec="overshoot<=10,settling<=0.1")
+        s = st.summary
+        entry = {"gains": res.gains, "nominal_itae": res.value,
+                 "stable_fraction": s["stable_fraction"], "spec": s["spec"]}
+        for m in ("itae", "overshoot", "ms"):
+            e = s["metrics"][m]
+            entry[m] = {k: e[k] for k in ("p5", "p50", "p95")} | {"worst": e["worst"]["value"]}
+            print(f"  {name:8} {m:<10} {e['p5']:10.4g} {e['p50']:10.4g} {e['p95']:10.4g} "
+                  f"{e['worst']['value']:10.4g}" + (f"  {100 * s['spec']['fraction']:.1f} % "
+                                                     f"meet {s['spec']['spec']}, "
+                                                     f"{100 * s['stable_fraction']:.1f} % "
+                                                     "stable" if m == "itae" else ""))
+        out[name] = entry
+    out["load"] = load()
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1000, help="virtual-rig samples")
+    ap.add_argument("--duration", type=float, default=2.0, help="seconds per rig run")
+    ap.add_argument("--lti-samples", type=int, default=10000)
+    ap.add_argument("--ehs-samples", type=int, default=40)
+    ap.add_argument("--only", default="virtual,lti,ehs,tcp,tuning")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_study.json"))
+    args = ap.parse_args()
+    only = set(args.only.split(","))
+    tmp = Path(tempfile.mkdtemp(prefix="bench_study_"))
+    results: dict = {"machine": {"cpus": os.cpu_count(), "load_at_start": load()},
+                     "goals": {"speedup_2_vs_1": 1.7, "overhead_per_sample": 0.05,
+                               "lti_samples_per_s_two_cores": 1000}}
+    try:
+        plant = str(save_plant(seed001_rls_model(), tmp / "model.json"))
+        if "virtual" in only:
+            results["virtual"] = bench_virtual(tmp, args.samples, args.duration)
+        if "lti" in only:
+            results["lti"] = bench_rate(tmp, "lti", PID, plant, args.lti_samples)
+        if "ehs" in only:
+            from servotune.models.hydraulic import ehs_plant, ehs_weights
+            from servotune.robust import MIMOPI, loopsyn_structured
+
+            W1, W2 = ehs_weights()
+            d = loopsyn_structured(ehs_plant(), W1, W2, MIMOPI(), seed=0, n_particles=60,
+                                   max_evaluations=2000)
+            K = d.K
+            k = {"type": "lti", "domain": "continuous", "feedback": "negative", "dt": 1e-3,
+                 "A": np.asarray(K.A).tolist(), "B": np.asarray(K.B).tolist(),
+                 "C": np.asarray(K.C).tolist(), "D": np.asarray(K.D).tolist()}
+            results["ehs"] = bench_rate(tmp, "ehs", k, "ehs", args.ehs_samples)
+        if "tcp" in only:
+            results["tcp"] = bench_tcp(tmp, args.samples, args.duration,
+                                       results.get("virtual"))
+        if "tuning" in only:
+            results["tuning"] = bench_tuning(tmp, plant)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    results["machine"]["load_at_end"] = load()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=2, default=float) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
