@@ -168,6 +168,11 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     fastest = {name: float(np.max(np.abs(np.linalg.eigvals(np.asarray(
         closed_loop(G, K).A))))) for name, K in controllers.items()}
 
+    from servotune.studies.robustness.reproduce import ehs_stage
+
+    rstudy = st.run("robustness_study", lambda: ehs_stage(out_dir, design.K, quick=quick,
+                                                          seed=seed), optional=True)
+
     figures: list[dict[str, str]] = []
     st.run("figures", lambda: figures.extend(_figures(out_dir, G, res["Gs"], full, design,
                                                       runs, plants, table,
@@ -225,6 +230,9 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                        "columns": table.columns(), "rows": table.rows(),
                        "note": "robust stability is guaranteed where nu-gap < b of the "
                                "design on the nominal plant (Vinnicombe); b = 0: unstable"})
+    if rstudy is not None:
+        tables.append(rstudy["table"])
+        figures.append(rstudy["figure"])
     summary = (f"Stand-in EHS plant, weights of eq. (13): eps_max {e_max:.4f}; full-order "
                f"McFarlane-Glover controller eps {full.eps:.4f} (order {full.order}); MIMO "
                f"PI by PSO eps {design.eps:.4f} (best of {len(runs)} seeds "
@@ -252,6 +260,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "seed_pi_on_stand_in": seed_pi,
         "fastest_closed_loop_pole": fastest,
         "stages_eps": design.stages,
+        "robustness_study": rstudy["numbers"] if rstudy is not None else None,
     })
     return out
 

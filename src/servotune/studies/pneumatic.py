@@ -1014,6 +1014,13 @@ def _stage_table57(s: _Study) -> None:
 # --------------------------------------------------------------------------------------
 
 
+def _stage_robustness(s: _Study) -> None:
+    # nominal vs robust-tuned PID over perturbed models, the PID on perturbed rigs
+    from servotune.studies.robustness.reproduce import pneumatic_stage
+
+    pneumatic_stage(s)
+
+
 def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run the seed 001 case study on the virtual rig and return its result dict.
@@ -1051,6 +1058,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     s.stage("zn", _stage_zn, needs=("rec",))
     s.stage("loop", _stage_loop, needs=("rec",))
     s.stage("table57", _stage_table57, needs=("loop",))
+    s.stage("robustness", _stage_robustness, needs=("pid",))
     from servotune.report.results import to_jsonable
 
     failed = [st["name"] for st in s.stages if st["status"] != "ok"]
