@@ -125,7 +125,7 @@ def test_out_is_a_file(tmp_path, capsys):
     assert "not a directory" in capsys.readouterr().err
 
 
-# -- the real quick run -----------------------------------------------------------------
+# -- the real quick run (slow: about two minutes on two cores; CI runs it with -m slow) ---
 
 
 @pytest.fixture(scope="module")
@@ -144,6 +144,7 @@ def _closed_loop_rho(loop_tf) -> float:
     return float(np.max(np.abs(np.roots(char))))
 
 
+@pytest.mark.slow
 def test_quick_run_succeeds_and_writes_files(quick_run):
     from servotune.controllers.base import load_controller
     from servotune.models.io import load_plant
@@ -162,6 +163,7 @@ def test_quick_run_succeeds_and_writes_files(quick_run):
         load_controller(out / "pneumatic" / f"{name}.json")
 
 
+@pytest.mark.slow
 def test_quick_run_numbers_finite(quick_run):
     from servotune.report.results import iter_numbers, non_finite
 
@@ -181,6 +183,7 @@ def test_quick_run_numbers_finite(quick_run):
         assert row["this_run"] is not None or row["published"] is None, row["quantity"]
 
 
+@pytest.mark.slow
 def test_quick_run_identified_models_stable(quick_run):
     from servotune.models.io import load_plant
 
@@ -192,6 +195,7 @@ def test_quick_run_identified_models_stable(quick_run):
         assert np.max(np.abs(np.roots(den))) < 1.0, name
 
 
+@pytest.mark.slow
 def test_quick_run_controllers_stable_on_identified_model(quick_run):
     from servotune.controllers.base import load_controller
     from servotune.models.io import load_plant
@@ -215,6 +219,7 @@ def test_quick_run_controllers_stable_on_identified_model(quick_run):
     assert _closed_loop_rho(C * G) < 1.0
 
 
+@pytest.mark.slow
 def test_quick_run_loop_without_safety_fault(quick_run):
     _, out, res = quick_run
     loop = res["studies"]["pneumatic"]["loop"]
@@ -225,6 +230,7 @@ def test_quick_run_loop_without_safety_fault(quick_run):
         assert summary["fault"] is None and summary["exit_code"] == 0
 
 
+@pytest.mark.slow
 def test_quick_run_has_the_seed_figures(quick_run):
     _, out, res = quick_run
     files = [f["file"] for f in res["studies"]["pneumatic"]["figures"]]
@@ -239,7 +245,9 @@ def test_quick_run_has_the_seed_figures(quick_run):
 
 
 def test_stage_failures_are_isolated(tmp_path):
-    from servotune.studies.pneumatic import _Study
+    import logging
+
+    from servotune.studies.pneumatic import LoopOutput, _Study
 
     lines = []
     s = _Study(tmp_path, True, 0, lines.append)
@@ -251,8 +259,8 @@ def test_stage_failures_are_isolated(tmp_path):
         raise RuntimeError("bad data")
 
     def good(st):
-        print("swarm progress line")
-        st.data["x"] = 1
+        logging.getLogger("servotune.optim.pso").info("  swarm progress line")
+        st.out.loop = LoopOutput({"x": 1})
 
     s.stage("a", missing)
     s.stage("b", broken)
@@ -263,10 +271,12 @@ def test_stage_failures_are_isolated(tmp_path):
     assert "needs servotune._no_such_piece, not available" in st["a"]["message"]
     assert st["b"]["status"] == "failed" and st["b"]["message"] == "RuntimeError: bad data"
     assert "bad data" in (tmp_path / "pneumatic" / "errors.txt").read_text()
-    assert st["c"]["status"] == "ok" and s.data["x"] == 1
+    assert st["c"]["status"] == "ok" and s.out.loop.runs == {"x": 1}
     assert st["d"]["status"] == "skipped" and "needs y" in st["d"]["message"]
-    # stdout of a stage (the swarms' progress) reaches the study's log, not the terminal
+    # the swarms' progress (logging) reaches the study's log while a stage runs, and only then
     assert "    swarm progress line" in lines
+    logging.getLogger("servotune.optim.pso").info("after the stage")
+    assert not any("after the stage" in ln for ln in lines)
 
 
 def test_loop_run_stopped_by_overruns_falls_back_to_simulated_clock(tmp_path, monkeypatch):
@@ -297,11 +307,11 @@ def test_loop_run_stopped_by_overruns_falls_back_to_simulated_clock(tmp_path, mo
     monkeypatch.setattr(P, "LOOP_RETRY_PAUSE", 0.0)
     s = P._Study(tmp_path, True, 0, lambda m: None)
     s.budget["loop_step_s"] = 0.6
-    s.data["pid"] = PID(1.7, 1.1, 0.0228, dt=0.001, umin=-5, umax=5)
-    s.data["oe"] = seed001_rls_model()
+    s.out.pid = P.PIDOutput(PID(1.7, 1.1, 0.0228, dt=0.001, umin=-5, umax=5))
+    s.out.oe = P.ModelOutput(seed001_rls_model(), {})
     s.numbers["oe"] = {"fit_percent_sim": 50.0, "spectral_radius": 0.97}
     P._stage_loop(s)
-    run = s.data["loop"]["pid/step"]
+    run = s.out.loop.runs["pid/step"]
     assert calls == [True] * (1 + P.LOOP_RETRIES) + [False]
     assert run["clock"].startswith("simulated") and run["fault"] is None
     assert [f["name"] for f in run["overrun_retries"]] == ["overrun"] * (1 + P.LOOP_RETRIES)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import platform
 import sys
 import time
@@ -34,10 +33,12 @@ _FAILED_STAGE = {"failed", "error"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("reproduce", help="run the seeds' case studies and write a report")
+    p = sub.add_parser("reproduce", help="run the case studies of the EHS paper and the pneumatic "
+                        "thesis and write a report")
     p.add_argument("study", nargs="?", default="all", choices=[*STUDIES, "all"],
                    help="which study (default: all)")
-    p.add_argument("--out", default="reproduce-out", help="output directory")
+    p.add_argument("--out", default="reproduce-out", help="output directory (default: "
+                   "reproduce-out)")
     p.add_argument("--quick", action="store_true", help="reduced budgets, shorter runs")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -53,15 +54,18 @@ def study_status(result: dict[str, Any]) -> str:
 
 
 def _previous(path: Path) -> dict[str, Any]:
+    from servotune._checks import read_json_file
+
     try:
-        old = json.loads(path.read_text())
-    except (OSError, ValueError):
+        old = read_json_file(path, "results")
+    except (OSError, ValueError):  # missing, malformed, too deep, too large: start afresh
         return {}
     studies = old.get("studies") if isinstance(old, dict) else None
     return studies if isinstance(studies, dict) else {}
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.report.html import build_report
     from servotune.report.results import to_jsonable, write_json
 
@@ -70,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} exists and is not a directory")
+    if (out / "results.json").is_dir():  # found now, not after the studies have run
+        raise ValueError(f"--out: {out / 'results.json'} is a directory; the results file "
+                         f"goes there")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

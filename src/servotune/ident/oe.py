@@ -11,7 +11,7 @@ and the swarm minimizes seed 001 eq. (3.1), :math:`f = \sqrt{\sum (Y_m - Y_a)^2}
 :math:`Y_m` is the *simulated* model output (free run from rest), not a one-step
 prediction.
 
-Stages (each reported in :attr:`OutputErrorPSO.stages_`):
+Stages (each reported in ``OutputErrorPSO.stages_``):
 
 1. ``init``: an ARX estimate refined by simplified refined instrumental variables
    (SRIV, Young 1976; Steiglitz-McBride iterations with instruments from the simulated
@@ -28,7 +28,7 @@ Stages (each reported in :attr:`OutputErrorPSO.stages_`):
      (variable projection, Golub-Pereyra 1973) in the difference basis
      :math:`(1 - q^{-1})^j`, which stays well conditioned at fast sampling.
    - ``"sos"``: the denominator as stable second-order sections in the stability
-     triangle (:func:`_sos_to_den`), numerator by variable projection as for ``"ct"``;
+     triangle (``_sos_to_den``), numerator by variable projection as for ``"ct"``;
      stable by construction and able to hold negative real poles, which ``"ct"`` cannot
      (the seed's PSO model has one at -0.6041).
 3. ``polish``: ``scipy.optimize.least_squares`` on the same criterion from the best point.
@@ -54,10 +54,12 @@ from scipy.optimize import least_squares
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
 from servotune.ident.arx import ARX, arx_tf, n_start, regressors
+from servotune.ident.metrics import fit_percent
 from servotune.optim.pso import SwarmResult, as_bounds, minimize
 
 if TYPE_CHECKING:
     import control as ct
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["OutputErrorPSO", "OEStage", "sriv", "oe_cost"]
@@ -547,8 +549,6 @@ class OutputErrorPSO:
 
     # -- helpers
     def _fit_pct(self, f, b, u, y) -> float:
-        from servotune.ident.validate import fit_percent
-
         with np.errstate(over="ignore", invalid="ignore"):
             yhat = _simulate(f, b, self.nk, u)
         # an unstable start (ARX can be) diverges: report it, do not fail on it
@@ -729,11 +729,11 @@ class OutputErrorPSO:
         lines += ["  " + s.line() for s in self.stages_]
         return "\n".join(lines)
 
-    def plot(self) -> Figure:
+    def plot(self, ax: Axes | None = None) -> Figure:
         """Swarm best cost per iteration, with the cost after each stage marked."""
         self._fitted()
-        fig = self.result_.plot(label="swarm best")
-        ax = fig.axes[0]
+        fig = self.result_.plot(ax, label="swarm best")
+        ax = fig.axes[0] if ax is None else ax
         for i, st in enumerate(self.stages_):
             ax.axhline(st.cost, color=f"C{i + 1}", ls="--", lw=1,
                        label=f"{st.name}: {st.cost:.4g} ({st.fit_percent:.1f} %)")

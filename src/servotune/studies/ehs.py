@@ -28,6 +28,27 @@ from typing import Any
 
 import numpy as np
 
+from servotune.models.hydraulic import (
+    SEED_DISTURBANCE,
+    ehs_plant,
+    ehs_weights,
+    perturbed_plants,
+)
+from servotune.report.figures import agg_figure, save_figure
+from servotune.report.results import write_json
+from servotune.robust import (
+    MIMOPI,
+    closed_loop,
+    eps_max,
+    loopsyn_structured,
+    ncfsyn,
+    robustness_table,
+    shape_plant,
+    shaped_margin,
+    sigma,
+    step_response,
+)
+
 __all__ = ["run", "PUBLISHED", "SEED_PI"]
 
 #: numbers printed in seed 000 (its own plant)
@@ -46,6 +67,10 @@ QUICK = {"swarm": {"n_particles": 200, "max_evaluations": 20_000}, "seeds": 3}
 def _ssdict(sys) -> dict[str, Any]:
     return {"A": np.asarray(sys.A, float).tolist(), "B": np.asarray(sys.B, float).tolist(),
             "C": np.asarray(sys.C, float).tolist(), "D": np.asarray(sys.D, float).tolist()}
+
+
+#: stage statuses of a stage that ran to the end ("warning": with a caveat)
+_DONE = ("ok", "warning")
 
 
 class _Stages:
@@ -71,6 +96,14 @@ class _Stages:
         self.log(f"  {name}: {dt:.1f} s")
         return out
 
+    def warn(self, name: str, message: str) -> None:
+        """Stage ``name`` completed, but its result needs a caveat (status "warning")."""
+        for item in self.items:
+            if item["name"] == name:
+                item["status"] = "warning"
+                item["message"] = "; ".join(m for m in (item["message"], message) if m)
+        self.log(f"  {name}: WARNING {message}")
+
 
 def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         log: Callable[[str], None] = print) -> dict:
@@ -93,26 +126,6 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         Everything in results.json, plus ``figures``, ``tables``, ``published_vs_run``,
         ``stages``, ``title``, ``summary``, ``notes``, ``status``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-
-    from servotune.models.hydraulic import (
-        SEED_DISTURBANCE,
-        ehs_plant,
-        ehs_weights,
-        perturbed_plants,
-    )
-    from servotune.report.results import write_json
-    from servotune.robust import (
-        MIMOPI,
-        eps_max,
-        loopsyn_structured,
-        ncfsyn,
-        robustness_table,
-        shape_plant,
-        shaped_margin,
-    )
 
     out_dir = Path(out_dir)
     root = out_dir / "ehs"
@@ -137,8 +150,11 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     log(f"    full order: eps {full.eps:.4f}, order {full.order}")
     design = st.run("structured", lambda: loopsyn_structured(G, W1, W2, structure, seed=seed,
                                                              **swarm))
-    log(f"    structured PI: eps {design.eps:.4f} ({design.evaluations} evaluations, "
-        f"{design.seconds:.1f} s)")
+    log(f"    structured PI: eps {design.eps:.4f} ({design.nfev} evaluations, "
+        f"{design.elapsed:.1f} s)")
+    if design.at_bounds:
+        st.warn("structured", f"{', '.join(design.at_bounds)} ended on a bound of the search "
+                "box; the optimum may lie outside it")
 
     def seeds():
         rows = []
@@ -146,7 +162,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
             r = design if s == seed else loopsyn_structured(G, W1, W2, structure, seed=s,
                                                             **swarm)
             rows.append(r)
-            log(f"    seed {s}: eps {r.eps:.4f} ({r.seconds:.1f} s)")
+            log(f"    seed {s}: eps {r.eps:.4f} ({r.elapsed:.1f} s)")
         return rows
 
     runs = st.run("seeds", seeds, optional=True) or [design]
@@ -163,7 +179,6 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                "sign flipped (negative feedback)": shaped_margin(G, Kseed, W1, W2)}
 
     # the fastest closed-loop pole of each design says how fast it must be sampled
-    from servotune.robust import closed_loop
 
     fastest = {name: float(np.max(np.abs(np.linalg.eigvals(np.asarray(
         closed_loop(G, K).A))))) for name, K in controllers.items()}
@@ -185,21 +200,23 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "eps_max": float(e_max),
         "full_order": {"K": _ssdict(full.K), "Kinf": _ssdict(full.Kinf),
                        "eps": float(full.eps), "order": int(full.order)},
-        "structured": {"params": [float(v) for v in design.params], "eps": float(design.eps),
-                       "iterations": int(design.iterations),
-                       "evaluations": int(design.evaluations),
-                       "seconds": float(design.seconds)},
+        "structured": {"params": [float(v) for v in design.x], "eps": float(design.eps),
+                       "iterations": int(design.nit),
+                       "evaluations": int(design.nfev),
+                       "seconds": float(design.elapsed)},
         "feedback": "negative",
     }
     write_json(results, root / "results.json")
 
     h = design.history
     last_gain = int(np.flatnonzero(h >= h[-1] - 1e-12)[0]) if h.size else 0
-    stand_in = ("this run uses the documented stand-in plant (seed 000 omits the EHS "
-                "numbers; models/hydraulic.py), so values differ from the paper's")
+    stand_in = ("this run uses the documented stand-in plant (the EHS paper omits the "
+                "plant's numbers; see the modelling page of the manual), so values differ from "
+                "the paper's")
     pvr = [
         {"quantity": "eps_max of the shaped plant", "published": PUBLISHED["eps_max"],
-         "this_run": round(e_max, 4), "note": stand_in + "; issue reference ~0.484"},
+         "this_run": round(e_max, 4), "note": stand_in + "; the stand-in's expected value is "
+         "~0.484"},
         {"quantity": "full-order design margin", "published": PUBLISHED["eps_full"],
          "this_run": round(full.eps, 4),
          "note": f"designed at gamma = {factor:.4f} gamma_min as in the paper "
@@ -212,12 +229,12 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
          "note": f"exact (AB13DD), seed {seed}; best of {len(runs)} seeds "
                  f"{eps_runs.max():.4f} (median {np.median(eps_runs):.4f}); stand-in "
                  "plant; a 480,000-evaluation differential evolution reaches 0.3155 on "
-                 "it (issue #5)"},
+                 "it"},
         {"quantity": "PSO iterations to the best", "published": PUBLISHED["iterations"],
          "this_run": last_gain,
-         "note": f"of {design.iterations} swarm iterations, then local refinement; "
-                 f"{design.evaluations} evaluations in all"},
-        {"quantity": "seed's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
+         "note": f"of {design.nit} swarm iterations, then local refinement; "
+                 f"{design.nfev} evaluations in all"},
+        {"quantity": "the paper's eq. (15) PI on this plant", "published": PUBLISHED["eps_pi"],
          "this_run": round(max(seed_pi.values()), 4),
          "note": "exact margin on the stand-in, read with either feedback sign "
                  "(0 = unstable loop): the paper's gains belong to its own plant"},
@@ -240,7 +257,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                f"{eps_runs.min():.4f}).")
     out = dict(results)
     out.update({
-        "title": "Seed 000: robust PI for the MIMO electro-hydraulic servo",
+        "title": "The EHS paper: robust PI for the MIMO electro-hydraulic servo",
         "summary": summary,
         "notes": [stand_in, "all controllers and PI parameters are for negative feedback "
                   "u = K (r - y); the paper writes positive feedback",
@@ -250,7 +267,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                       f"{k} {v:.3g} rad/s" for k, v in fastest.items())
                   + " (the stand-in's force loop is very fast: a discrete implementation "
                     "needs a period of a few microseconds, far below the HIL's 1 ms)"],
-        "status": "ok" if all(s["status"] == "ok" for s in st.items) else "partial",
+        "status": "ok" if all(s["status"] in _DONE for s in st.items) else "partial",
         "stages": st.items,
         "figures": figures,
         "tables": tables,
@@ -267,22 +284,22 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
 
 def _table1(swarm, design) -> dict[str, Any]:
     rows = [["population size", 500, swarm["n_particles"]],
-            ["maximum iteration", 100, design.iterations],
+            ["maximum iteration", 100, design.nit],
             ["acceleration coefficients", 2.1, 2.1],
             ["inertia weight", "0.9 -> 0.6", "0.9 -> 0.6"],
             ["velocity (fraction of range)", "0 .. 0.2", "0 .. 0.2"],
             ["p1..p8 range", "[-60, 60]", "[-60, 60]"],
-            ["evaluations", "50,000", f"{design.evaluations:,} (swarm + local search "
+            ["evaluations", "50,000", f"{design.nfev:,} (swarm + local search "
                                        f"+ {design.exact_checks} exact checks)"]]
     return {"title": "Table 1: PSO parameters and controller parameter ranges",
-            "columns": ["parameter", "seed 000", "this run"], "rows": rows,
+            "columns": ["parameter", "the EHS paper", "this run"], "rows": rows,
             "note": "iterations are cut so that swarm + local refinement stay within the "
                     "evaluation budget"}
 
 
 def _seed_table(runs, eps_runs) -> dict[str, Any]:
-    rows = [[r.seed, round(r.stages.get("swarm", 0.0), 4), round(r.eps, 4), r.evaluations,
-             round(r.seconds, 2)] for r in runs]
+    rows = [[r.seed, round(r.stages.get("swarm", 0.0), 4), round(r.eps, 4), r.nfev,
+             round(r.elapsed, 2)] for r in runs]
     return {"title": f"eps of the eq. (14) PI over {len(runs)} seeds: best "
                      f"{eps_runs.max():.4f}, median {np.median(eps_runs):.4f}, worst "
                      f"{eps_runs.min():.4f}",
@@ -293,7 +310,7 @@ def _seed_table(runs, eps_runs) -> dict[str, Any]:
 
 def _params_table(design) -> dict[str, Any]:
     rows = [[f"p{i + 1}", float(SEED_PI[i]), round(float(v), 5)]
-            for i, v in enumerate(design.params)]
+            for i, v in enumerate(design.x)]
     return {"title": "PI parameters of eq. (14)", "columns": ["parameter",
                                                               "seed eq. (15) (its plant)",
                                                               "this run (negative feedback)"],
@@ -301,14 +318,10 @@ def _params_table(design) -> dict[str, Any]:
 
 
 def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[dict[str, str]]:
-    import matplotlib.pyplot as plt
-
-    from servotune.report.figures import save_figure
-    from servotune.robust import sigma, step_response
-
     figs = []
     w = np.logspace(-2, 4, 600)
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig = agg_figure((6.5, 4))
+    ax = fig.subplots()
     ax.semilogx(w, 20 * np.log10(sigma(G, w)), "k--", lw=1)
     ax.semilogx(w, 20 * np.log10(sigma(Gs, w)), "b-", lw=1.2)
     ax.plot([], [], "k--", label="plant G")
@@ -321,9 +334,9 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     figs.append(save_figure(fig, out_dir, "ehs/fig5_singular_values.png",
                             "Fig. 5: singular values of the plant (dashed) and the shaped "
                             "plant (solid)"))
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    fig = agg_figure((6.5, 3.6))
+    ax = fig.subplots()
     for r in runs:
         if r is not design:
             ax.plot(r.history, color="0.75", lw=0.8)
@@ -337,14 +350,14 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
     figs.append(save_figure(fig, out_dir, "ehs/fig6_eps_vs_iteration.png",
                             "Fig. 6: exact eps of the swarm's best per iteration (grey: "
                             "other seeds), and after the local refinement"))
-    plt.close(fig)
 
     names = ["force F2 (kN)", "position y1 (cm)"]
     Gp = plants.get(FIG9_CASE, G)
     specs = [("fig7_step_position", G, 1, None, 0.4,
               "Fig. 7: unit step on the position command, nominal plant"),
              ("fig8_step_force", G, 0, None, 0.4,
-              "Fig. 8: unit step on the force command, nominal plant"),
+              "Fig. 8: unit step on the force command, nominal plant (time on a log axis "
+              "from 0.1 ms: the force transient is over within about 10 ms)"),
              ("fig9_perturbed_position", Gp, 1, dist, 0.8,
               f"Fig. 9: perturbed plant ({FIG9_CASE}), unit step on the position command "
               f"and input disturbance {dist} u(t)"),
@@ -352,28 +365,34 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
               f"Fig. 10: perturbed plant ({FIG9_CASE}), unit step on the force command "
               f"and input disturbance {dist} u(t)")]
     for fname, plant, ch, d, tend, cap in specs:
-        t = np.linspace(0, tend, 1601)
+        # the force loop is about 40x faster than the position loop: its step on a linear
+        # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
+        log_time = fname == "fig8_step_force"
+        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
+             else np.linspace(0, tend, 1601))
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        fig = agg_figure((10, 3.6))
+        axes = fig.subplots(1, 2)
         for K, lab, sty in ((full.K, "H-inf loop shaping", "b-"), (design.K, "PSO PI", "r--")):
             s = step_response(plant, K, t, reference=r, disturbance=dv, label=lab)
             for i, k in enumerate((1, 0)):
                 axes[i].plot(t, s.y[k], sty, lw=1.2, label=lab)
                 axes[i].set_ylabel(names[k])
         for a in axes:
+            if log_time:
+                a.set_xscale("log")
+                a.set_xlim(1e-4, tend)
             a.set_xlabel("time (s)")
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)
         fig.tight_layout()
         figs.append(save_figure(fig, out_dir, f"ehs/{fname}.png", cap))
-        plt.close(fig)
 
     if table is not None:
         fig = table.plot()
         figs.append(save_figure(fig, out_dir, "ehs/fig_margins_nugap.png",
                                 "Margins b of both designs on perturbed plants, and the "
                                 "nu-gap of each plant from the nominal"))
-        plt.close(fig)
     return figs

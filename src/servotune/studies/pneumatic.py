@@ -31,17 +31,46 @@ choices where the thesis is vague are in the module-level constants below and in
 from __future__ import annotations
 
 import contextlib
-import io
+import logging
 import math
-import sys
 import time
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import control as ct
 import numpy as np
+
+from servotune.controllers.base import save_controller
+from servotune.controllers.pid import PID, CascadePID
+from servotune.hil import runner
+from servotune.hil.io import open_backend
+from servotune.hil.io.virtual import VirtualRig
+from servotune.hil.record import RecordResult, record
+from servotune.hil.runner import profile_reference
+from servotune.ident import RLS, OutputErrorPSO, validate
+from servotune.ident.metrics import fit_percent
+from servotune.lti import margins
+from servotune.models.catalog import seed001_pso_model, seed001_rls_model
+from servotune.models.io import save_plant
+from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
+from servotune.report.figures import (
+    mark_event,
+    plot_bode,
+    plot_convergence,
+    plot_pzmap,
+    plot_time_series,
+    save_figure,
+)
+from servotune.report.results import to_jsonable
+from servotune.signals import reference
+from servotune.sim.loop import simulate
+from servotune.tune import rules
+from servotune.tune.criteria import performance, robustness
+from servotune.tune.pid import TuningResult, tune_cascade, tune_pid
 
 __all__ = ["run", "PUBLISHED"]
 
@@ -90,7 +119,13 @@ PUBLISHED: dict[str, Any] = {
     "table_5_8": {"kp": 14.0, "ki": 6.0, "kd": 0.2},
 }
 
-_VIRTUAL = "virtual rig (servotune's nonlinear model), not the seed's hardware"
+_VIRTUAL = "virtual rig (servotune's nonlinear model), not the thesis' hardware"
+#: PID gain columns with their units: the error is in cm, the command in valve volts
+_PID_GAIN_COLUMNS = ("Kp (V/cm)", "Ki (V/(cm s))", "Kd (V s/cm)")
+#: what a negative gain margin of a stable loop means, for the tables that print one
+_NEGATIVE_GM = ("A negative GM (dB) of a stable loop is a gain-reduction margin: the phase "
+                "crosses -180 deg where the loop gain is above 1, so lowering the gain by that "
+                "many dB would make the loop unstable (raising it is what the PM and Ms cover).")
 _GM_NOTE = ("; GM < 0 dB: the loop is conditionally stable (integrating plant with PI "
             "action, phase -180 deg at low frequency) and would go unstable if its gain "
             "dropped by that factor")
@@ -115,22 +150,102 @@ def _budgets(quick: bool) -> dict[str, Any]:
 # stage machinery
 
 
-class _ToLog(io.TextIOBase):
-    """stdout replacement that forwards complete lines (the swarms' progress) to ``log``."""
+class _ToLog(logging.Handler):
+    """Forwards the swarms' progress records (``servotune.optim.pso`` at INFO) to ``log``."""
+    def __init__(self, log: Callable[[str], None]) -> None:
+        super().__init__(logging.INFO)
+        self._log = log
 
-    def __init__(self, log: Callable[[str], None], real: Any) -> None:
-        self._log, self._real, self._buf = log, real, ""
+    def emit(self, record: logging.LogRecord) -> None:
+        self._log("    " + record.getMessage().strip())
 
-    def write(self, s: str) -> int:
-        self._buf += s
-        while "\n" in self._buf:
-            line, self._buf = self._buf.split("\n", 1)
-            saved, sys.stdout = sys.stdout, self._real  # log may print: no recursion
-            try:
-                self._log("    " + line.strip())
-            finally:
-                sys.stdout = saved
-        return len(s)
+
+@contextlib.contextmanager
+def _progress_to(log: Callable[[str], None]) -> Iterator[None]:
+    """The swarms' progress lines go to ``log`` while the block runs."""
+    logger = logging.getLogger("servotune.optim.pso")
+    handler, level = _ToLog(log), logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+
+
+# --------------------------------------------------------------------------------------
+# what each stage hands on (typed: a stage reads the fields it needs, never string keys)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A validation experiment in the record's stabilizing loop: excitation ``e`` added to
+    the valve command ``u`` (deviation from the centre), position ``y`` (cm) at ``t``."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    e: np.ndarray
+
+
+@dataclass(frozen=True)
+class RecordOutput:
+    """Stage ``record``: the identification record and the step/ramp experiments."""
+    rec: RecordResult
+    validation: dict[str, Experiment]
+
+
+@dataclass(frozen=True)
+class ModelOutput:
+    """Stages ``ident_rls`` / ``ident_oe``: the identified model and its simulated outputs
+    on the validation experiments (by experiment kind)."""
+
+    model: ct.TransferFunction
+    simulated: dict[str, np.ndarray]
+    history: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PIDOutput:
+    """Stage ``tune_pid``: the tuned single PID and the tuning that produced it."""
+
+    controller: PID
+    result: TuningResult | None = None
+
+
+@dataclass(frozen=True)
+class CascadeOutput:
+    """Stage ``tune_cascade``: both modes' results and the better one's controller."""
+    results: dict[str, TuningResult]
+    best_mode: str
+
+    @property
+    def controller(self) -> CascadePID:
+        return self.results[self.best_mode].controller
+
+
+@dataclass(frozen=True)
+class LoopOutput:
+    """Stage ``loop``: the real-time runs by ``"<controller>/<case>"``, filled as they
+    complete (a stage that fails half-way leaves the runs done so far)."""
+
+    runs: dict[str, Any]
+
+
+@dataclass
+class _Outputs:
+    """The stages' outputs so far; a field is None until its stage has succeeded."""
+    rec: RecordOutput | None = None
+    rls: ModelOutput | None = None
+    oe: ModelOutput | None = None
+    pid: PIDOutput | None = None
+    cascade: CascadeOutput | None = None
+    loop: LoopOutput | None = None
+
+    def models(self) -> dict[str, ModelOutput]:
+        """The identified models so far, RLS first."""
+        return {k: m for k, m in (("rls", self.rls), ("oe", self.oe)) if m is not None}
 
 
 class _Study:
@@ -140,7 +255,7 @@ class _Study:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.quick, self.seed, self.log = quick, seed, log
         self.budget = _budgets(quick)
-        self.data: dict[str, Any] = {}
+        self.out = _Outputs()
         self.stages: list[dict[str, Any]] = []
         self.figures: list[dict[str, str]] = []
         self.tables: list[dict[str, Any]] = []
@@ -151,14 +266,18 @@ class _Study:
 
     # -- helpers used by the stages
     def fig(self, fig, name: str, caption: str) -> None:
-        from servotune.report.figures import save_figure
-
         self.figures.append(save_figure(fig, self.root, f"pneumatic/{name}.png", caption))
 
     def table(self, title: str, columns: list[str], rows: list[list[Any]], note: str = ""):
         self.tables.append({"title": title, "columns": columns, "rows": rows, "note": note})
 
-    def compare(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
+    def warn(self, message: str) -> None:
+        """The running stage completes with a caveat (status "warning", ``message``)."""
+        self._warnings.append(message)
+        self.log(f"    WARNING: {message}")
+
+    def versus(self, quantity: str, published: Any, this_run: Any, note: str = "") -> None:
+        """One row of the published-versus-this-run table."""
         self.pvr.append({"quantity": quantity, "published": published, "this_run": this_run,
                          "note": note})
 
@@ -166,7 +285,7 @@ class _Study:
         self.files[key] = path.relative_to(self.root).as_posix()
 
     def stage(self, name: str, fn: Callable[[_Study], None], needs: tuple[str, ...] = ()):
-        missing = [k for k in needs if k not in self.data]
+        missing = [k for k in needs if getattr(self.out, k, None) is None]
         if missing:
             msg = f"skipped: needs {', '.join(missing)} from an earlier stage that failed"
             self.log(f"[pneumatic] {name}: {msg}")
@@ -176,9 +295,9 @@ class _Study:
         self.log(f"[pneumatic] {name} ...")
         t0 = time.perf_counter()
         status, msg = "ok", ""
+        self._warnings: list[str] = []
         try:
-            with contextlib.redirect_stdout(_ToLog(self.log, sys.stdout)), \
-                    warnings.catch_warnings():
+            with _progress_to(self.log), warnings.catch_warnings():
                 # python-control's margin falls back to a frequency grid near z = 1 and says
                 # so on every call; the numbers are checked against the printed ones
                 warnings.simplefilter("ignore", UserWarning)
@@ -195,6 +314,8 @@ class _Study:
             with open(self.dir / "errors.txt", "a", encoding="utf-8") as fh:
                 fh.write(f"--- stage {name}\n{traceback.format_exc()}\n")
         dt = time.perf_counter() - t0
+        if status == "ok" and self._warnings:
+            status, msg = "warning", "; ".join(self._warnings)
         self.stages.append({"name": name, "status": status, "seconds": round(dt, 2),
                             "message": msg})
         self.log(f"[pneumatic] {name}: {status} in {dt:.1f} s" + (f" -- {msg}" if msg else ""))
@@ -226,8 +347,6 @@ def _cstr(v) -> str:
 
 
 def _margins(sys_) -> tuple[float, float]:
-    from servotune.ident.validate import margins
-
     gm, pm, _, _ = margins(sys_)
     return gm, pm
 
@@ -267,61 +386,47 @@ def _root_locus(sys_, gains: np.ndarray) -> np.ndarray:
 
 
 def _stage_record(s: _Study) -> None:
-    from servotune.commands.rig import record
-    from servotune.models.pneumatic import PneumaticRig
-
     rec = record("virtual", "prbs", s.budget["record_s"], dt=DT, seed=s.seed)
     s.log(f"    {rec.summary().splitlines()[0]}")
     csv = s.dir / "ident_data.csv"
     rec.to_csv(csv)
     s.file("ident_data", csv)
-    s.data["rec"] = rec
     # validation experiments: the same stabilizing loop, a step and then a ramp in the valve
     # excitation (seed 001 Figs. 5.4 and 5.6 use a step and a ramp input)
     rig = PneumaticRig(seed=s.seed + 1)
-    for kind in ("step", "ramp"):
-        s.data[f"val_{kind}"] = _excite(rig, kind, rec.kp, rec.reference)
+    s.out.rec = RecordOutput(rec, {kind: _excite(rig, kind, rec.kp, rec.reference)
+                                   for kind in ("step", "ramp")})
     s.numbers["record"] = {"samples": int(rec.t.size), "duration_s": float(rec.t[-1] + DT),
                            "signal": rec.signal, "amplitude_v": rec.amplitude,
                            "kp_v_per_cm": rec.kp, "reference_cm": rec.reference,
                            "y_min_cm": float(rec.y.min()), "y_max_cm": float(rec.y.max()),
                            "u_rms_v": float(np.sqrt(np.mean(rec.u**2)))}
-    from servotune.report.figures import plot_time_series
 
     fig = plot_time_series(rec.t, {"position y (cm)": rec.y}, ylabel="position (cm)",
                            lower={"valve deviation u (V)": rec.u}, lower_ylabel="u (V)",
                            title="Identification record (PRBS around mid-stroke)")
     s.fig(fig, "ident_record", "Identification data recorded from the virtual rig: PRBS "
-          "valve excitation under a low-gain stabilizing P loop (seed 001 sec. 5.3 ran the rig "
-          "open loop; an open-loop cylinder drifts into its stops).")
+          "valve excitation under a low-gain stabilizing P loop (the pneumatic thesis, sec. "
+          "5.3, ran the rig open loop; an open-loop cylinder drifts into its stops).")
 
 
-def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> dict:
-    """Step or ramp valve excitation added to the stabilizing loop of ``rig record``."""
-    from servotune.models.pneumatic import RIG_CALIBRATION
-
+def _excite(rig, kind: str, kp: float, reference: float, duration: float = 3.0) -> Experiment:
+    """Step or ramp valve excitation added to the stabilizing loop of ``rig record``
+    (the same loop, :func:`servotune.hil.record.record`, with the excitation as an array)."""
     n = int(round(duration / DT))
     t = np.arange(n) * DT
     if kind == "step":
         e = np.where(t >= 0.5, 0.3, 0.0)
     else:
         e = np.clip((t - 0.5) / 2.0, 0.0, 1.0) * 0.4
-    cal = RIG_CALIBRATION
-    y = rig.reset()
-    for _ in range(1000):  # 1 s of loop-only running: pull-in to the reference
-        y = rig.step(min(max(5.0 + kp * (reference - (cal.gain * y + cal.offset)), 0), 10), DT)
-    u = np.empty(n)
-    yy = np.empty(n)
-    for k in range(n):
-        yc = cal.gain * y + cal.offset
-        u[k] = min(max(5.0 + kp * (reference - yc) + e[k], 0.0), 10.0)
-        yy[k] = yc
-        y = rig.step(u[k], DT)
-    return {"t": t, "u": u - 5.0, "y": yy, "e": e}
+    # 1 s of loop-only running first: pull-in to the reference
+    rec = record(VirtualRig(rig, RIG_CALIBRATION, dt=DT, mode="lockstep"), e, None, dt=DT,
+                 kp=kp, reference=reference, settle=1.0)
+    return Experiment(t=t, u=rec.u, y=rec.y, e=e)
 
 
 def _split(s: _Study):
-    rec = s.data["rec"]
+    rec = s.out.rec.rec
     n = rec.u.size
     ntr = int(round((1 - VALIDATE_FRACTION) * n))
     u0, y0 = float(rec.u[:ntr].mean()), float(rec.y[:ntr].mean())
@@ -329,7 +434,7 @@ def _split(s: _Study):
             rec.t[ntr:], u0, y0)
 
 
-def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
+def _validation_rows(s: _Study, est, vrep) -> tuple[dict, dict[str, np.ndarray]]:
     """Numbers of one identified model: fit, poles/zeros, margins, step/ramp fits.
 
     The step and ramp experiments ran inside the stabilizing P loop of the record (an
@@ -338,9 +443,7 @@ def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
     integrating model from the measured ``u`` would grow any small bias into a drift and
     measure that instead of the dynamics.
     """
-    import control as ct
 
-    from servotune.ident.validate import fit_percent
 
     sys_ = est.model_
     p, z = _pz(sys_)
@@ -349,27 +452,24 @@ def _validation_rows(s: _Study, name: str, est, vrep) -> dict:
            "mse_sim": float(vrep.mse_sim), "poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm,
            "spectral_radius": _rho(sys_), "num": np.asarray(sys_.num[0][0], float),
            "den": np.asarray(sys_.den[0][0], float)}
-    loop = ct.feedback(sys_, s.data["rec"].kp)
+    loop = ct.feedback(sys_, s.out.rec.rec.kp)
+    simulated = {}
     for kind in ("step", "ramp"):
-        v = s.data[f"val_{kind}"]
-        y0 = v["y"][0]
-        ysim = y0 + np.asarray(ct.forced_response(loop, T=v["t"], U=v["e"]).outputs).ravel()
-        out[f"fit_percent_{kind}"] = float(fit_percent(v["y"], ysim))
-        s.data[f"{name}_{kind}_sim"] = ysim
-    return out
+        v = s.out.rec.validation[kind]
+        y0 = v.y[0]
+        ysim = y0 + np.asarray(ct.forced_response(loop, T=v.t, U=v.e).outputs).ravel()
+        out[f"fit_percent_{kind}"] = float(fit_percent(v.y, ysim))
+        simulated[kind] = ysim
+    return out, simulated
 
 
 def _stage_ident_rls(s: _Study) -> None:
-    from servotune.ident import RLS, validate
-    from servotune.models.io import save_plant
-    from servotune.report.figures import plot_time_series
-
     ut, yt, uv, yv, tv, _, _ = _split(s)
     est = RLS(NA, NB, NK, dt=DT).fit(ut, yt)
     vrep = validate(est, uv, yv, t=tv)
-    num = _validation_rows(s, "rls", est, vrep)
+    num, simulated = _validation_rows(s, est, vrep)
     s.numbers["rls"] = num
-    s.data["rls"] = est.model_
+    s.out.rls = ModelOutput(est.model_, simulated)
     path = save_plant(est.model_, s.dir / "model_rls.json", method="rls", na=NA, nb=NB, nk=NK,
                       fit_percent=num["fit_percent_sim"], mse=num["mse_sim"],
                       source="servotune reproduce pneumatic: " + _VIRTUAL)
@@ -377,19 +477,23 @@ def _stage_ident_rls(s: _Study) -> None:
     s.log(f"    RLS ARX({NA},{NB},{NK}): validation fit {num['fit_percent_sim']:.1f} % "
           f"(simulation), {num['fit_percent_pred']:.2f} % (one-step); max |pole| "
           f"{num['spectral_radius']:.5f}")
-    fig = plot_time_series(tv, {"actual (rig)": yv, "one-step prediction (RLS)": vrep.y_pred},
+    fit_p, fit_s = num["fit_percent_pred"], num["fit_percent_sim"]
+    fig = plot_time_series(tv, {f"simulation ({fit_s:.1f} % fit)": vrep.y_sim,
+                                "actual (rig)": yv,
+                                f"--one-step prediction ({fit_p:.1f} % fit)": vrep.y_pred},
                            ylabel="position deviation (cm)",
-                           lower={"error": yv - vrep.y_pred}, lower_ylabel="error (cm)",
-                           title="RLS ARX(4,4): one-step prediction on validation data")
-    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: on-line actual output, 4th-order RLS "
-          "model with one-step prediction, and the error (held-out 30 % of the record).")
+                           lower={"one-step error": yv - vrep.y_pred,
+                                  "simulation error": yv - vrep.y_sim},
+                           lower_ylabel="error (cm)",
+                           title="RLS ARX(4,4) on validation data")
+    s.fig(fig, "fig_5_2_rls_prediction", "Fig. 5.2: actual output of the rig, the 4th-order "
+          f"RLS model's one-step prediction (dashed, {fit_p:.1f} % fit) and its free-run "
+          f"simulation ({fit_s:.1f} % fit), and both errors (held-out 30 % of the record). "
+          "At 1 ms sampling the one-step prediction follows the measurement closely whatever "
+          "the model; the simulation fit is the one a controller design relies on.")
 
 
 def _stage_ident_oe(s: _Study) -> None:
-    from servotune.ident import OutputErrorPSO, validate
-    from servotune.models.io import save_plant
-    from servotune.report.figures import plot_time_series
-
     ut, yt, uv, yv, tv, _, _ = _split(s)
     npart, nit = s.budget["oe"]
     est = OutputErrorPSO(NA, NB, NK, n_particles=npart, max_iter=nit, seed=s.seed,
@@ -397,7 +501,7 @@ def _stage_ident_oe(s: _Study) -> None:
     for line in est.summary().splitlines():
         s.log(f"    {line}")
     vrep = validate(est, uv, yv, t=tv)
-    num = _validation_rows(s, "oe", est, vrep)
+    num, simulated = _validation_rows(s, est, vrep)
     num["swarm"] = {"n_particles": npart, "max_iter": nit, "nit": int(est.result_.nit),
                     "nfev": int(est.result_.nfev), "elapsed_s": float(est.result_.elapsed),
                     "parametrization": est.parametrization_,
@@ -405,8 +509,7 @@ def _stage_ident_oe(s: _Study) -> None:
                                 "elapsed_s": st.elapsed} for st in est.stages_]}
     num["cost_eq_3_1"] = float(est.cost_)
     s.numbers["oe"] = num
-    s.data["oe"] = est.model_
-    s.data["oe_history"] = np.asarray(est.result_.history, float)
+    s.out.oe = ModelOutput(est.model_, simulated, np.asarray(est.result_.history, float))
     path = save_plant(est.model_, s.dir / "model_oe.json", method="oe", na=NA, nb=NB, nk=NK,
                       fit_percent=num["fit_percent_sim"], mse=num["mse_sim"],
                       source="servotune reproduce pneumatic: " + _VIRTUAL)
@@ -415,7 +518,7 @@ def _stage_ident_oe(s: _Study) -> None:
           f"{num['fit_percent_step']:.1f} %, ramp {num['fit_percent_ramp']:.1f} %")
     pub = PUBLISHED["table_5_1"]
     s.table("Table 5.1: PSO selection parameters (identification)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", pub["population"], npart],
              ["number of iterations", pub["iterations"], nit],
              ["c1, c2", "2, 2", "2, 2"],
@@ -425,13 +528,13 @@ def _stage_ident_oe(s: _Study) -> None:
              ["eq. (3.1) cost on the estimation data", None, float(est.cost_)]],
             note="The swarm starts from a simplified refined instrumental-variable (SRIV) "
                  "estimate and searches continuous-time pole coordinates where they exist; "
-                 "the raw-coefficient swarm of the seed lands in wrong minima at 1 kHz "
+                 "the raw-coefficient swarm of the thesis lands in wrong minima at 1 kHz "
                  "(servotune.ident.oe).")
     for kind, fig_no, err_no in (("step", "5.4", "5.5"), ("ramp", "5.6", "5.7")):
-        v = s.data[f"val_{kind}"]
-        ysim = s.data[f"oe_{kind}_sim"]
-        fig = plot_time_series(v["t"], {"actual (rig)": v["y"], "PSO OE model": ysim},
-                               ylabel="position (cm)", lower={"error": v["y"] - ysim},
+        v = s.out.rec.validation[kind]
+        ysim = s.out.oe.simulated[kind]
+        fig = plot_time_series(v.t, {"actual (rig)": v.y, "PSO OE model": ysim},
+                               ylabel="position (cm)", lower={"error": v.y - ysim},
                                lower_ylabel="error (cm)",
                                title=f"{kind} input: PSO output-error model vs rig "
                                      f"(fit {num[f'fit_percent_{kind}']:.1f} %)")
@@ -442,11 +545,6 @@ def _stage_ident_oe(s: _Study) -> None:
 
 
 def _stage_models(s: _Study) -> None:
-    import control as ct
-
-    from servotune.models.catalog import seed001_pso_model, seed001_rls_model
-    from servotune.report.figures import plot_bode, plot_pzmap, plot_time_series
-
     printed = {"rls": seed001_rls_model(), "pso": seed001_pso_model()}
     pub2, pubm = PUBLISHED["table_5_2"], PUBLISHED["margins"]
     rows = []
@@ -456,19 +554,19 @@ def _stage_models(s: _Study) -> None:
         p, z = _pz(G)
         gm, pm = _margins(G)
         recomputed[key] = {"poles": p, "zeros": z, "gm_db": gm, "pm_deg": pm}
-        rows.append([f"seed 001 {label} (published)", _cstr(pub2[key]["poles"]),
+        rows.append([f"the pneumatic thesis {label} (published)", _cstr(pub2[key]["poles"]),
                      _cstr(pub2[key]["zeros"]), pubm[key]["gm_db"], pubm[key]["pm_deg"]])
-        rows.append([f"seed 001 {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
-        s.compare(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
+        rows.append([f"the pneumatic thesis {label} model, recomputed", _cstr(p), _cstr(z), gm, pm])
+        s.versus(f"Table 5.2 {label} poles (printed model)", _cstr(pub2[key]["poles"]),
                   _cstr(p), "recomputed from the coefficients printed in sec. 5.5")
-        s.compare(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
+        s.versus(f"Table 5.2 {label} zeros (printed model)", _cstr(pub2[key]["zeros"]),
                   _cstr(z), "recomputed from the coefficients printed in sec. 5.5")
-        s.compare(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
+        s.versus(f"GM (dB), {label} model", pubm[key]["gm_db"], gm,
                   "printed model, recomputed (sec. 5.5 prints 23.9 and 20.2 without unit)")
-        s.compare(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
+        s.versus(f"PM (deg), {label} model", pubm[key]["pm_deg"], pm,
                   "printed model, recomputed")
     s.numbers["printed_models"] = recomputed
-    ours = {k: s.data[k] for k in ("rls", "oe") if k in s.data}
+    ours = {k: m.model for k, m in s.out.models().items()}
     for key, label in (("rls", "RLS"), ("oe", "PSO output-error")):
         if key not in ours:
             continue
@@ -476,16 +574,16 @@ def _stage_models(s: _Study) -> None:
         rows.append([f"this run {label} (virtual rig)", _cstr(n["poles"]), _cstr(n["zeros"]),
                      n["gm_db"], n["pm_deg"]])
         pk = "rls" if key == "rls" else "pso"
-        s.compare(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
+        s.versus(f"{label} poles, identified", _cstr(pub2[pk]["poles"]), _cstr(n["poles"]),
                   f"identified on the {_VIRTUAL}: a different plant (an integrating cylinder "
                   "with a 2 ms delay), so the poles differ")
-        s.compare(f"GM (dB) / PM (deg), {label} identified",
+        s.versus(f"GM (dB) / PM (deg), {label} identified",
                   [pubm[pk]["gm_db"], pubm[pk]["pm_deg"]], [n["gm_db"], n["pm_deg"]],
                   _VIRTUAL)
-        s.compare(f"validation fit (%), {label}", None, n["fit_percent_sim"],
-                  "simulation fit on held-out data; the seed prints no fit")
+        s.versus(f"validation fit (%), {label}", None, n["fit_percent_sim"],
+                  "simulation fit on held-out data; the thesis prints no fit")
     if "oe" in s.numbers:
-        s.compare("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
+        s.versus("PSO iterations, identification", PUBLISHED["table_5_1"]["iterations"],
                   s.numbers["oe"]["swarm"]["nit"], "swarm started from the SRIV estimate; "
                   "early stop when the best cost stalls")
     s.table("Table 5.2: poles and zeros, gain and phase margins",
@@ -517,18 +615,18 @@ def _stage_models(s: _Study) -> None:
             mags.append(np.abs(c))
             phs.append(np.degrees(np.unwrap(np.angle(c))))
         fig = plot_bode(w, np.vstack(mags), np.vstack(phs), gm_db=gm, pm_deg=pm,
-                        labels=[f"{label}, this run", f"{label}, seed 001 (printed)"],
+                        labels=[f"{label}, this run", f"{label}, the pneumatic thesis (printed)"],
                         title=f"Bode, {label} model")
         s.fig(fig, f"fig_{fno[1].replace('.', '_')}_bode_{key}",
               f"Fig. {fno[1]}: Bode plot of the 4th-order {label} model (this run, margins in "
-              "the title) next to the seed's printed model.")
-    v = s.data.get("val_step")
+              "the title) next to the thesis' printed model.")
+    v = s.out.rec.validation.get("step") if s.out.rec is not None else None
     if v is not None and ours:
-        series = {"actual (rig)": v["y"]}
+        series = {"actual (rig)": v.y}
         for key, label in (("rls", "RLS model"), ("oe", "PSO model")):
-            if f"{key}_step_sim" in s.data:
-                series[label] = s.data[f"{key}_step_sim"]
-        fig = plot_time_series(v["t"], series, ylabel="position (cm)",
+            if key in s.out.models():
+                series[label] = s.out.models()[key].simulated["step"]
+        fig = plot_time_series(v.t, series, ylabel="position (cm)",
                                title="Step input: rig and identified models")
         s.fig(fig, "fig_5_12_step_models", "Fig. 5.12: step responses of the rig (actual) and "
               "the models identified by RLS and PSO, same valve input.")
@@ -539,13 +637,14 @@ def _stage_models(s: _Study) -> None:
 
 def _design_model(s: _Study):
     """The identified model with the better validation fit: the plant for tuning."""
-    cands = [(s.numbers[k]["fit_percent_sim"], k) for k in ("oe", "rls") if k in s.data
+    models = s.out.models()
+    cands = [(s.numbers[k]["fit_percent_sim"], k) for k in ("oe", "rls") if k in models
              and s.numbers[k]["spectral_radius"] < 1.0]
     if not cands:
         raise RuntimeError("no stable identified model to tune on")
     fit, key = max(cands)
     s.numbers["design_model"] = {"model": key, "fit_percent_sim": fit}
-    return key, s.data[key]
+    return key, models[key].model
 
 
 def _progress(nit: int) -> int:
@@ -553,13 +652,6 @@ def _progress(nit: int) -> int:
 
 
 def _stage_tune_pid(s: _Study) -> None:
-    from servotune.controllers.base import save_controller
-    from servotune.controllers.pid import PID
-    from servotune.signals import reference
-    from servotune.sim.loop import simulate
-    from servotune.tune.criteria import performance, robustness
-    from servotune.tune.pid import tune_pid
-
     key, G = _design_model(s)
     npart, nit, pat = s.budget["pid"]
     t_end = s.budget["t_end"]
@@ -570,18 +662,18 @@ def _stage_tune_pid(s: _Study) -> None:
                    progress=_progress(nit))
     for line in res.summary().splitlines():
         s.log("    " + line)
+    _warn_tuning(s, "single PID", res)
     path = save_controller(res.controller, s.dir / "pid.json", **res.report(),
                            plant=f"model_{key}.json",
                            source="servotune reproduce pneumatic")
     s.file("pid", path)
-    s.data["pid"] = res.controller
-    s.data["pid_result"] = res
+    s.out.pid = PIDOutput(res.controller, res)
     pub = PUBLISHED["table_5_4"]
     seed_pid = PID(pub["kp"], pub["ki"], pub["kd"], dt=DT, umin=-5, umax=5)
     _, r_step = reference("step", t_end, DT)
     rows = []
     evals = {}
-    for label, ctrl in (("seed 001 Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
+    for label, ctrl in (("thesis Table 5.4 gains", seed_pid), ("servotune PSO", res.controller)):
         rb = robustness(ctrl, G)
         sim = simulate(ctrl, G, r_step, umin=-5, umax=5)
         pf = performance(sim)
@@ -591,15 +683,15 @@ def _stage_tune_pid(s: _Study) -> None:
         g = ctrl.gains
         rows.append([label, g[0], g[1], g[2], "yes" if rb.stable else "NO", rb.ms, rb.gm_db,
                      rb.pm_deg, pf.itae, pf.overshoot, pf.settling_time])
-    cols = ["controller", "Kp", "Ki", "Kd", "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
+    cols = ["controller", *_PID_GAIN_COLUMNS, "stable", "Ms", "GM (dB)", "PM (deg)", "ITAE",
             "overshoot (%)", "settling 2 % (s)"]
     s.table(f"Table 5.4: single PID gains, evaluated on this run's {key.upper()} model "
             f"(unit step, {t_end:g} s, |u| <= 5 V)", cols, rows,
-            note="Gains in V per cm of position (this run's model maps valve volts to cm); the "
-                 "seed's gains were tuned for its own rig and model and are shown on ours for "
-                 "comparison only.")
+            note="Gains act on the position error in cm and give valve volts (this run's model "
+                 "maps valve volts to cm); the thesis' gains were tuned for its own rig and "
+                 "model and are shown on ours for comparison only. " + _NEGATIVE_GM)
     s.table("Table 5.3: PSO selection parameters (single PID)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_3"]["population"], npart],
              ["number of iterations", PUBLISHED["table_5_3"]["iterations"],
               f"{nit} (ran {res.swarm.nit}, early stop: {res.swarm.message})"],
@@ -612,24 +704,20 @@ def _stage_tune_pid(s: _Study) -> None:
                         "swarm": {"n_particles": npart, "max_iter": nit, "nit": res.swarm.nit,
                                   "nfev": res.swarm.nfev, "elapsed_s": res.swarm.elapsed},
                         "evaluation": evals}
-    s.compare("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+    s.versus("Table 5.4 PID gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [g["kp"], g["ki"], g["kd"]], f"tuned on this run's model of the {_VIRTUAL}")
-    s.compare("PID ITAE on this run's model: seed's Table 5.4 gains, servotune's", None,
-              [evals["seed 001 Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
-              "both evaluated on this run's identified model (the seed prints no ITAE)")
-    s.compare("PID Ms / GM (dB) / PM (deg)", None,
-              [res.ms, res.gm_db, res.pm_deg], "the seed prints no robustness figures"
+    s.versus("PID ITAE on this run's model: the thesis' Table 5.4 gains, servotune's", None,
+              [evals["thesis Table 5.4 gains"]["itae"], evals["servotune PSO"]["itae"]],
+              "both evaluated on this run's identified model (the thesis prints no ITAE)")
+    s.versus("PID Ms / GM (dB) / PM (deg)", None,
+              [res.ms, res.gm_db, res.pm_deg], "the thesis prints no robustness figures"
               + (_GM_NOTE if res.gm_db < 0 else ""))
-    s.compare("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
+    s.versus("PSO iterations, single PID", PUBLISHED["table_5_3"]["iterations"],
               int(res.swarm.nit), "early stop when the best cost stalls")
     _sim_figures(s, "pid", res.controller, G, "single PID", ("5.14", "5.15"))
 
 
 def _sim_figures(s: _Study, key: str, ctrl, G, label: str, fnos: tuple[str, str]) -> None:
-    from servotune.report.figures import plot_time_series
-    from servotune.signals import reference
-    from servotune.sim.loop import simulate
-
     t_end = s.budget["t_end"]
     t, r = reference("step", t_end, DT)
     sim = simulate(ctrl, G, r, umin=-5, umax=5)
@@ -651,12 +739,24 @@ def _sim_figures(s: _Study, key: str, ctrl, G, label: str, fnos: tuple[str, str]
           "on the identified model).")
 
 
-def _stage_tune_cascade(s: _Study) -> None:
-    from servotune.controllers.base import save_controller
-    from servotune.controllers.pid import PID, CascadePID
-    from servotune.tune.criteria import robustness
-    from servotune.tune.pid import tune_cascade
+def _warn_tuning(s: _Study, what: str, res: Any) -> None:
+    """A tuned loop that violates its Ms constraint or ends on the search box: a caveat."""
+    if res.stable and not res.feasible:
+        s.warn(f"{what}: Ms {res.ms:.3g} violates the constraint Ms <= {res.ms_max:g}")
+    if res.at_bounds:
+        s.warn(f"{what}: {', '.join(res.at_bounds)} ended on a bound of the search box")
 
+
+def _stable_cell(res: Any) -> str:
+    """The tables' "stable" cell: a stable loop above its Ms limit is a violation, not a yes."""
+    if not res.stable:
+        return "NO"
+    if not res.feasible:
+        return f"yes, but Ms {res.ms:.3g} > {res.ms_max:g} (constraint violated)"
+    return "yes"
+
+
+def _stage_tune_cascade(s: _Study) -> None:
     key, G = _design_model(s)
     npart, nit, pat = s.budget["cascade"]
     t_end = s.budget["t_end"]
@@ -680,6 +780,7 @@ def _stage_tune_cascade(s: _Study) -> None:
         results[mode] = res
         for line in res.summary().splitlines():
             s.log("    " + line)
+        _warn_tuning(s, f"{mode} cascade", res)
     if box_note:
         s.notes.append(box_note)
     ok = {m: r for m, r in results.items() if r.stable}
@@ -691,7 +792,7 @@ def _stage_tune_cascade(s: _Study) -> None:
                            plant=f"model_{key}.json",
                            source="servotune reproduce pneumatic")
     s.file("cascade", path)
-    s.data["cascade"] = best.controller
+    s.out.cascade = CascadeOutput(results, best_mode)
     pub = PUBLISHED["table_5_6"]
     seed_c = CascadePID(PID(**pub["outer"], dt=DT), PID(**pub["inner"], dt=DT, umin=-5, umax=5))
     rb_seed = robustness(seed_c, G)
@@ -700,19 +801,21 @@ def _stage_tune_cascade(s: _Study) -> None:
         for loop in ("inner", "outer"):
             g = r.gains[loop]
             rows.append([f"servotune PSO, {mode} ({loop} loop)", g["kp"], g["ki"], g["kd"],
-                         r.value, r.ms, "yes" if r.stable else "NO"])
+                         r.value, r.ms, _stable_cell(r)])
     for loop in ("inner", "outer"):
         g = pub[loop]
-        rows.append([f"seed 001 Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
+        rows.append([f"thesis Table 5.6 ({loop} loop)", g["kp"], g["ki"], g["kd"], None,
                      rb_seed.ms, "yes" if rb_seed.stable else "NO"])
     s.table(f"Table 5.6: cascaded PID gains (inner: velocity loop, outer: position loop), "
             f"on this run's {key.upper()} model",
             ["controller", "Kp", "Ki", "Kd", "ITAE", "Ms", "stable"], rows,
-            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). The seed's "
-                 "gains were tuned on its own rig; on this model they are shown for "
-                 "comparison only.")
+            note=f"Mode with the lower ITAE: {best_mode} (saved as cascade.json). Units: outer "
+                 "loop (position error in cm -> velocity reference in cm/s) Kp 1/s, Ki 1/s^2, "
+                 "Kd dimensionless; inner loop (velocity error in cm/s -> valve V) Kp V s/cm, "
+                 "Ki V/cm, Kd V s^2/cm. The thesis' gains were tuned on its own rig; on this "
+                 "model they are shown for comparison only.")
     s.table("Table 5.5: PSO selection parameters (cascaded PID)",
-            ["parameter", "seed 001", "this run"],
+            ["parameter", "the pneumatic thesis", "this run"],
             [["population size", PUBLISHED["table_5_5"]["population"], npart],
              ["number of iterations", PUBLISHED["table_5_5"]["iterations"],
               ", ".join(f"{m}: {r.swarm.nit}" + (f" (+ inner {r.inner_swarm.nit})"
@@ -726,29 +829,42 @@ def _stage_tune_cascade(s: _Study) -> None:
         "seed_gains_on_model": {"stable": rb_seed.stable, "ms": rb_seed.ms}}
     for loop in ("inner", "outer"):
         g, p = best.gains[loop], pub[loop]
-        s.compare(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
+        s.versus(f"Table 5.6 cascade {loop} gains (Kp, Ki, Kd)", [p["kp"], p["ki"], p["kd"]],
                   [g["kp"], g["ki"], g["kd"]], f"{best_mode} mode; {_VIRTUAL}")
-    s.compare("cascade ITAE, sequential vs simultaneous", None,
+    s.versus("cascade ITAE, sequential vs simultaneous", None,
               [results["sequential"].value, results["simultaneous"].value],
-              f"the seed tunes sequentially only; {best_mode} wins here")
-    s.compare("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
+              f"the thesis tunes sequentially only; {best_mode} wins here")
+    s.versus("PSO iterations, cascade (sequential: inner + outer; simultaneous)",
               PUBLISHED["table_5_5"]["iterations"],
               [results["sequential"].inner_swarm.nit + results["sequential"].swarm.nit,
                results["simultaneous"].swarm.nit], "early stop when the best cost stalls")
-    from servotune.report.figures import plot_convergence
 
     hist = {}
-    if "pid_result" in s.data:
-        hist["single PID"] = s.data["pid_result"].swarm.history
+    if s.out.pid is not None and s.out.pid.result is not None:
+        hist["single PID"] = s.out.pid.result.swarm.history
     hist["cascade, sequential (outer stage)"] = results["sequential"].swarm.history
     hist["cascade, simultaneous"] = results["simultaneous"].swarm.history
     hist = {k: np.asarray(v, float) for k, v in hist.items()
             if np.any(np.isfinite(np.asarray(v, float)))}
     if hist:
-        s.fig(plot_convergence(hist, title="PSO tuning: best ITAE (penalized) per iteration",
-                               ylabel="best cost"), "pso_convergence_tuning",
-              "Convergence of the tuning swarms (best penalized ITAE per iteration); the seed "
-              "prints its budgets (Tables 5.3, 5.5), not the convergence.")
+        finals = []
+        if "pid_result" in s.data:
+            finals.append(("single PID", s.data["pid_result"]))
+        finals += [("sequential cascade", results["sequential"]),
+                   ("simultaneous cascade", results["simultaneous"])]
+        explain = "; ".join(
+            f"{lab}: final cost {np.asarray(r.swarm.history, float)[-1]:.3g}, ITAE "
+            f"{r.value:.3g}, Ms {r.ms:.3g}" + ("" if r.feasible else " (Ms above 1.6, so "
+                                                "the cost carries the penalty)")
+            for lab, r in finals if np.size(r.swarm.history))
+        s.fig(plot_convergence(hist, title="PSO tuning: best penalized ITAE per iteration",
+                               ylabel="best cost = ITAE x Ms penalty factor"),
+              "pso_convergence_tuning",
+              "Convergence of the tuning swarms. The swarm minimizes ITAE x (1 + 100 max(0, "
+              "Ms/1.6 - 1)): a curve that stays above the ITAE of the tables means the best "
+              f"gains found still violate Ms <= 1.6 ({explain}). The sequential curve is the "
+              "outer stage only (the inner loop is tuned first). The thesis prints its "
+              "budgets (Tables 5.3, 5.5), not the convergence.")
     _sim_figures(s, "cascade", best.controller, G, f"cascaded PID ({best_mode})",
                  ("5.17", "5.18"))
 
@@ -762,17 +878,16 @@ def _box_around(gains: dict) -> tuple[dict, dict]:
 
 
 def _stage_zn(s: _Study) -> None:
-    from servotune.tune import rules
-
     key, G = _design_model(s)
     t_end = s.budget["t_end"]
     pub = PUBLISHED["table_5_8"]
-    tuned = s.data.get("pid_result")
-    cmp = rules.compare(G, reference="step", t_end=t_end, criterion="itae", umin=-5, umax=5,
-                        extra={"seed 001 Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
-                               "seed 001 Table 5.4 (PSO)": tuple(
-                                   PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
-                        tuned=tuned)
+    tuned = None if s.out.pid is None else s.out.pid.result
+    cmp = rules.compare_rules(G, reference="step", t_end=t_end, criterion="itae", umin=-5,
+                              umax=5,
+                              extra={"thesis Table 5.8 (ZN)": (pub["kp"], pub["ki"], pub["kd"]),
+                                     "thesis Table 5.4 (PSO)": tuple(
+                                         PUBLISHED["table_5_4"][k] for k in ("kp", "ki", "kd"))},
+                              tuned=tuned)
     for line in cmp.summary().splitlines():
         s.log("    " + line)
     rows = [[r.method, r.kp, r.ki, r.kd, "yes" if r.stable else "NO (unstable)",
@@ -781,12 +896,11 @@ def _stage_zn(s: _Study) -> None:
             for r in cmp.rows]
     s.table(f"Table 5.8 and the classic rules on this run's {key.upper()} model (unit step, "
             f"{t_end:g} s, |u| <= 5 V, ITAE)",
-            ["tuning", "Kp", "Ki", "Kd", "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
+            ["tuning", *_PID_GAIN_COLUMNS, "stable", "ITAE", "Ms", "GM (dB)", "PM (deg)",
              "overshoot (%)", "settling 2 % (s)", "note"], rows,
             note="Unstable rows are reported, not hidden: their saturated response is a limit "
-                 "cycle, not a controller.")
+                 "cycle, not a controller. " + _NEGATIVE_GM)
     s.numbers["rules"] = cmp.to_dict()
-    from servotune.report.figures import plot_time_series
 
     stable = {r.method: cmp.simulations[r.method] for r in cmp.rows
               if r.stable and r.method in cmp.simulations}
@@ -797,21 +911,21 @@ def _stage_zn(s: _Study) -> None:
                                ylabel="position (cm)",
                                title="Step responses on the identified model: rules vs PSO")
         s.fig(fig, "rules_step", "Classic rules (Ziegler-Nichols closed and open loop, "
-              "Cohen-Coon, AMIGO, SIMC), the seed's gains and servotune's PSO PID: step "
-              "responses of the stable rows on this run's model (the seed's Figs. 5.35-5.36 "
+              "Cohen-Coon, AMIGO, SIMC), the thesis' gains and servotune's PSO PID: step "
+              "responses of the stable rows on this run's model (the thesis' Figs. 5.35-5.36 "
               "show ZN on its real rig).")
     zn = cmp.row("ZN closed loop (Ku, Pu)")
-    seed_zn = cmp.row("seed 001 Table 5.8 (ZN)")
+    seed_zn = cmp.row("thesis Table 5.8 (ZN)")
     s.numbers["zn"] = {"gains": [zn.kp, zn.ki, zn.kd], "stable": zn.stable, "ms": zn.ms,
                        "seed_gains_stable_on_model": seed_zn.stable}
-    s.compare("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
+    s.versus("Table 5.8 ZN gains (Kp, Ki, Kd)", [pub["kp"], pub["ki"], pub["kd"]],
               [zn.kp, zn.ki, zn.kd], "ZN closed-loop rule (ultimate gain and period) on this "
               "run's identified model of the " + _VIRTUAL)
-    s.compare("seed's ZN gains stable on this run's model", None, seed_zn.stable,
+    s.versus("the thesis' ZN gains stable on this run's model", None, seed_zn.stable,
               "Table 5.8 gains (14, 6, 0.2) in closed loop with the identified model")
     if tuned is not None:
         pso = cmp.row(f"servotune PSO ({tuned.criterion})")
-        s.compare("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
+        s.versus("ITAE on this run's model: ZN-rule PID, servotune PSO PID", None,
                   [zn.value if zn.stable else None, pso.value],
                   "same model, reference, limits and criterion")
 
@@ -837,7 +951,6 @@ def _profile(s: _Study, case: str, profile: str) -> tuple[np.ndarray, float]:
     The profiles of ``servotune hil run --profile`` (:func:`servotune.hil.runner.
     profile_reference`), so a user can repeat any run from the command line.
     """
-    from servotune.hil.runner import profile_reference
 
     b = s.budget
     if profile == "step":
@@ -853,17 +966,15 @@ def _profile(s: _Study, case: str, profile: str) -> tuple[np.ndarray, float]:
 
 
 def _stage_loop(s: _Study) -> None:
-    from servotune.hil import runner
-    from servotune.hil.io import open_backend
-
-    ctrls = {k: s.data[k] for k in ("pid", "cascade") if k in s.data}
+    ctrls = {k: o.controller for k, o in (("pid", s.out.pid), ("cascade", s.out.cascade))
+             if o is not None}
     if not ctrls:
         raise RuntimeError("no tuned controller to run")
     _, G = _design_model(s)
     logdir = s.dir / "loop"
     logdir.mkdir(exist_ok=True)
     runs: dict[str, Any] = {}
-    s.data["loop"] = runs
+    s.out.loop = LoopOutput(runs)
     k = 0
     for ckey, ctrl in ctrls.items():
         for case, profile, dist in _CASES:
@@ -953,8 +1064,6 @@ def _stage_loop(s: _Study) -> None:
 
 
 def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
-    from servotune.report.figures import plot_time_series
-
     fnos = _LOOP_FIGS.get((ckey, case))
     label = "single PID" if ckey == "pid" else "cascaded PID"
     fig = plot_time_series(res.t, {"--demand": res.r, "real (loop)": res.y,
@@ -964,20 +1073,27 @@ def _loop_figure(s: _Study, ckey: str, case: str, res, y_sim) -> None:
                                   "real speed": _speed(res.y, DT)},
                            lower_ylabel="speed (cm/s)",
                            title=f"{label}, {case}: real-time loop on the virtual rig")
-    cap = (f"{label}, {case} profile, real-time loop against the virtual rig: demand and "
-           "real position (top; dashed the simulation on the identified model), demand and "
-           "real speed (bottom).")
+    cap = (f"{label}, {case} profile, real-time loop against the virtual rig. Top: demand "
+           "(dashed), real position and the simulation on the identified model (solid); "
+           "bottom: demand (dashed) and real speed.")
+    d = np.asarray(res.d, float) if res.d is not None else np.zeros(0)
+    hit = np.flatnonzero(np.abs(d) > 0)
+    if hit.size:
+        t_d = float(np.asarray(res.t, float)[hit[0]])
+        mark_event(fig, t_d, f"load step {d[hit[0]]:+g} V")
+        cap += (f" The dotted vertical line marks the start of the {d[hit[0]]:g} V load "
+                f"step at the valve, t = {t_d:g} s.")
     name = f"loop_{ckey}_{case.replace('+', '_').replace('-', '_')}"
     if fnos:
         cap = f"Figs. {fnos[0]}-{fnos[1]}: " + cap
         name = f"fig_{fnos[0].replace('.', '_')}_{name}"
     else:
-        cap += " (no seed figure; run for Table 5.7)"
+        cap += " (no figure in the thesis; run for Table 5.7)"
     s.fig(fig, name, cap)
 
 
 def _stage_table57(s: _Study) -> None:
-    runs = s.data["loop"]
+    runs = s.out.loop.runs
     pub = PUBLISHED["table_5_7"]
     rows = []
     out: dict[str, Any] = {}
@@ -994,18 +1110,22 @@ def _stage_table57(s: _Study) -> None:
             sst = [sim[c] for c in ("min", "max", "mean", "std")]
             out.setdefault(case, {})[ckey] = {"loop": lst, "sim": sst, "published": pub[case][pk]}
             row += [*sst, *lst]
-            s.compare(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
+            s.versus(f"Table 5.7 {case}, {'single' if ckey == 'pid' else 'cascaded'} PID "
                       "(min, max, mean, std of position, cm)", pub[case][pk], lst,
-                      f"real-time loop on the {_VIRTUAL}; the seed's rig and profile differ")
+                      f"real-time loop on the {_VIRTUAL}; the thesis' rig and profile differ")
         rows.append(row)
-    cols = ["profile"] + [f"{c} {w} {q}" for c in ("single", "cascade")
-                          for w in ("sim", "loop") for q in ("min", "max", "mean", "std")]
-    s.table("Table 5.7: position statistics (cm), simulation on the identified model vs "
-            "real-time loop", cols, rows,
-            note="Statistics of the position response over each run, as the seed's Table 5.7 "
-                 "(its sim column is MATLAB's simulation, its loop column the real rig).")
+    # one table per controller: 9 columns read at a glance, 17 do not fit a page
+    cols = ["profile"] + [f"{w} {q}" for w in ("sim", "loop")
+                          for q in ("min", "max", "mean", "std")]
+    for i, (label, what) in enumerate((("single PID", "single"), ("cascaded PID", "cascade"))):
+        part = [[row[0], *row[1 + 8 * i: 9 + 8 * i]] for row in rows]
+        s.table(f"Table 5.7 ({label}): position statistics (cm), simulation on the identified "
+                "model vs real-time loop", cols, part,
+                note="Statistics of the position response over each run, as the thesis' "
+                     "Table 5.7 (its sim columns are MATLAB's simulation, its loop columns the "
+                     f"real rig); the published {what} values are in the next table.")
     pub_rows = [[case, *pub[case]["single"], *pub[case]["cascade"]] for case in pub]
-    s.table("Table 5.7 as published (seed 001; position in cm, real rig)",
+    s.table("Table 5.7 as published (the pneumatic thesis; position in cm, real rig)",
             ["profile", "single min", "single max", "single mean", "single std",
              "cascade min", "cascade max", "cascade mean", "cascade std"], pub_rows)
     s.numbers["table_5_7"] = out
@@ -1059,12 +1179,11 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     s.stage("loop", _stage_loop, needs=("rec",))
     s.stage("table57", _stage_table57, needs=("loop",))
     s.stage("robustness", _stage_robustness, needs=("pid",))
-    from servotune.report.results import to_jsonable
 
-    failed = [st["name"] for st in s.stages if st["status"] != "ok"]
+    failed = [st["name"] for st in s.stages if st["status"] not in ("ok", "warning")]
     design = s.numbers.get("design_model", {}).get("model")
     summary = (
-        "Seed 001 (servo-pneumatic rig thesis, chapter 5) repeated end to end on servotune's "
+        "The pneumatic thesis (chapter 5) repeated end to end on servotune's "
         "virtual rig: identification data recorded from the rig, 4th-order models identified "
         "by RLS and by PSO output-error, single and cascaded PID tuned by PSO on the "
         f"identified model{f' ({design.upper()}, the better validation fit)' if design else ''}"
@@ -1072,7 +1191,8 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "1 kHz loop against the rig. The rig is a simulation, not the thesis' hardware: "
         "numbers identified or measured here describe that virtual plant.")
     return to_jsonable({
-        "title": "Seed 001: servo-pneumatic rig, identification, PID tuning, real-time loop",
+        "title": "The pneumatic thesis: servo-pneumatic rig, identification, PID tuning, "
+                 "real-time loop",
         "summary": summary,
         "notes": [
             "Plant: " + _VIRTUAL + " (27 mm bore, 100 mm stroke, 5/3 valve 0-10 V, 2 ms "
