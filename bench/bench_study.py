@@ -157,8 +157,8 @@ def bench_tcp(tmp: Path, n: int, duration: float, local: dict | None) -> dict:
 
 
 def bench_tuning(tmp: Path, plant: str) -> dict:
-    from servotune.tune.pid import tune_pid
     from servotune.studies.robustness.tuning import robust_set
+    from servotune.tune.pid import tune_pid
 
     G = seed001_rls_model()
     spec = "gain=±40%,poles=±30%,delay=0:4ms"

@@ -186,7 +186,7 @@ def test_linear_study_independent_of_chunking_and_resume(tmp_path, files):
     kw = dict(samples=60, seed=5, perturb="gain=±30%,poles=±30%,delay=0:3ms",
               scheduler="synchronous", progress=False, figures=False)
     a = robustness_study(ctrl, plant, tmp_path / "a", chunk=7, **kw)
-    b = robustness_study(ctrl, plant, tmp_path / "b", chunk=60, **kw)
+    robustness_study(ctrl, plant, tmp_path / "b", chunk=60, **kw)
     _equal(_table(tmp_path / "a"), _table(tmp_path / "b"))
     assert np.array_equal(a.samples["index"], np.arange(60))
     # lose some partitions (as after Ctrl-C): resume computes only those

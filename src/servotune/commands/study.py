@@ -45,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_robustness(args: argparse.Namespace) -> int:
-    from servotune.studies.robustness import StudyInterrupted, prepare, parse_spec
+    # loaded on use: the CLI starts without it
+    from servotune.studies.robustness import StudyInterrupted, parse_spec, prepare
     from servotune.studies.robustness.engine import check_scheduler, require_dask
     from servotune.studies.robustness.study import _pa, run_study
 

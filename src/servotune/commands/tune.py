@@ -196,10 +196,12 @@ class _Robust:
             return
         if args.robust < 1:
             raise ValueError(f"--robust: expected an integer >= 1, got {args.robust}")
+        # loaded on use: the CLI starts without it
         from servotune.studies.robustness.tuning import parse_robust_cost, robust_set
 
         cost = parse_robust_cost(args.robust_cost)
         if args.scheduler is not None:
+            # loaded on use: the CLI starts without it
             from servotune.studies.robustness.engine import open_engine
 
             self.engine = open_engine(args.scheduler)

@@ -183,6 +183,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     fastest = {name: float(np.max(np.abs(np.linalg.eigvals(np.asarray(
         closed_loop(G, K).A))))) for name, K in controllers.items()}
 
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.studies.robustness.reproduce import ehs_stage
 
     rstudy = st.run("robustness_study", lambda: ehs_stage(out_dir, design.K, quick=quick,

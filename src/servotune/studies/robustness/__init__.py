@@ -61,6 +61,7 @@ def _controller_dict(controller: Any) -> dict:
         return controller
     if hasattr(controller, "to_dict"):
         return controller.to_dict()
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune._checks import read_json_file
 
     d = read_json_file(controller, "controller")
@@ -70,6 +71,7 @@ def _controller_dict(controller: Any) -> dict:
 
 
 def _fit_virtual(cd: dict) -> dict:
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.controllers.base import controller_from_dict
     from servotune.controllers.lti import LTIController
 
@@ -82,6 +84,7 @@ def _fit_virtual(cd: dict) -> dict:
 
 
 def _fit_lti(cd: dict, plant: Any):
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.controllers.base import controller_from_dict
     from servotune.controllers.pid import PID, CascadePID
     from servotune.models.io import load_plant
@@ -151,6 +154,7 @@ def prepare(controller: Any, plant: Any, *, perturb: str | None = None, samples:
     config : dict
         The study's identity, as ``study.json`` records it.
     """
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune._checks import check_positive_float
     from servotune.signals import REFERENCES
 
@@ -163,21 +167,26 @@ def prepare(controller: Any, plant: Any, *, perturb: str | None = None, samples:
     pert = parse_perturb(perturb, kind)
     plant_desc: Any = plant if isinstance(plant, str) else "model"
     if kind == "virtual":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.models.pneumatic import RigParams
 
         cdict, base = _fit_virtual(cd), RigParams()
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.controllers.base import controller_from_dict
 
         if duration / controller_from_dict(cdict).dt > 2e6:
             raise ValueError(f"--duration: {duration:g} s is too many periods for one run")
     elif kind == "ehs":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.models.hydraulic import EHSParameters
 
         cdict, base = _fit_ehs(cd), EHSParameters()
     else:
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.studies.robustness.evaluate import lti_base
 
         cdict, G = _fit_lti(cd, plant)
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.controllers.base import controller_from_dict
 
         dt = controller_from_dict(cdict).dt
@@ -185,6 +194,7 @@ def prepare(controller: Any, plant: Any, *, perturb: str | None = None, samples:
             raise ValueError(f"--duration: {duration:g} s is too many periods for one run")
         base = lti_base(G, dt)
         if isinstance(plant, str | Path):
+            # loaded on use: a worker imports only what its plant kind needs (start-up)
             from servotune._checks import read_json_file
 
             plant_desc = read_json_file(plant, "plant")

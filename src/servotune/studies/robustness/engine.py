@@ -46,6 +46,7 @@ DASK_EXTRA = "pip install 'servotune[dask]'"
 def require_dask(what: str = "--scheduler") -> Any:
     """Import ``distributed`` or raise ValueError naming the optional extra."""
     try:
+        # optional dependency (servotune[dask]): loaded on use
         import distributed
     except ImportError:
         raise ValueError(f"{what}: the Dask engine needs the optional dependency "
@@ -102,6 +103,7 @@ class Engine:
             for key, args in tasks:
                 yield key, fn(*args)
             return
+        # optional dependency (servotune[dask]): loaded on use
         from distributed import as_completed
 
         tasks = list(tasks)
@@ -165,6 +167,7 @@ def check_scheduler(scheduler: str | None) -> str:
     if s in ("local", "synchronous", "processes"):
         return s
     if s.startswith("tcp://"):
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from urllib.parse import urlsplit
 
         parts = urlsplit(s)
@@ -181,6 +184,7 @@ def check_scheduler(scheduler: str | None) -> str:
 def connect(address: str, timeout: float = 3.0) -> Engine:
     """An Engine on the cluster at ``address``; ValueError naming it if unreachable."""
     require_dask()
+    # optional dependency (servotune[dask]): loaded on use
     from distributed import Client
 
     _quiet_dask()
@@ -204,6 +208,7 @@ def connect(address: str, timeout: float = 3.0) -> Engine:
 def local_cluster(workers: int | None = None) -> Engine:
     """An Engine on a new LocalCluster of ``workers`` single-threaded processes."""
     require_dask()
+    # optional dependency (servotune[dask]): loaded on use
     from distributed import Client, LocalCluster
 
     _quiet_dask()

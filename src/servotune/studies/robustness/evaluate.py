@@ -155,6 +155,7 @@ def _performance(t: np.ndarray, r: np.ndarray, y: np.ndarray) -> dict[str, float
 # -- virtual rig ---------------------------------------------------------------------------
 
 def _virtual(setup: StudySetup, index: int, pvals: dict[str, float], record: bool):
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.controllers.base import controller_from_dict
     from servotune.hil.io.virtual import VirtualRig
     from servotune.hil.runner import profile_reference, run
@@ -209,6 +210,7 @@ def lti_base(plant: Any, dt: float) -> dict[str, Any]:
     ``nums`` (outputs, n+1) over a monic ``den`` (n+1,), the poles, each output's zeros and
     leading coefficient, and the static gain of each output with integrators divided out.
     """
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.tune.criteria import plant_polys
 
     nums, den = plant_polys(plant, dt)
@@ -315,6 +317,7 @@ def _padd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _loop_polys(ctrl: Any, nums: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Loop gain at the plant input ``L = num / den`` (criteria.loop_tf, as polynomials)."""
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.controllers.pid import PID
     from servotune.tune import criteria as cr
 
@@ -426,6 +429,7 @@ def lti_chunk(setup: StudySetup, indices: np.ndarray, values: np.ndarray, *,
     sample's polynomials); stability by the Schur-Cohn-Jury test of all characteristic
     polynomials at once; margins and nu-gap on one frequency grid for the whole chunk.
     """
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.controllers.base import controller_from_dict
     from servotune.controllers.pid import PID
     from servotune.sim.batch import FEATURES, simulate_batch
@@ -499,6 +503,7 @@ _LTI_NOMINAL = {"gain": 1.0, "poles": 1.0, "zeros": 1.0, "delay": 0.0}
 
 def lti_reference(profile: str, duration: float, dt: float) -> np.ndarray:
     """The tuning reference of :func:`servotune.tune.pid.tune_pid`: a deviation profile."""
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.signals import reference
 
     r = reference(profile, duration, dt)[1]
@@ -509,6 +514,7 @@ def lti_reference(profile: str, duration: float, dt: float) -> np.ndarray:
 
 def ehs_controller(setup_controller: Any):
     """The continuous controller of an EHS setup as a python-control StateSpace."""
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     import control as ct
 
     A, B, C, D = (np.asarray(m, dtype=float) for m in setup_controller)
@@ -516,6 +522,7 @@ def ehs_controller(setup_controller: Any):
 
 
 def _ehs(setup: StudySetup, index: int, pvals: dict[str, float], record: bool):
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.models.hydraulic import ehs_plant
     from servotune.robust import closed_loop, ncf_margin, nugap
     from servotune.robust.hinf import is_stable
@@ -530,6 +537,7 @@ def _ehs(setup: StudySetup, index: int, pvals: dict[str, float], record: bool):
     t = np.linspace(0.0, setup.duration, n)
     traces = None
     if stable:
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         import control as ct
 
         # unit steps on both references at once; input disturbance channels at 0

@@ -186,8 +186,10 @@ def _parse_range(name: str, text: str) -> Range:
 
 def _known(kind: str) -> list[str]:
     if kind == "virtual":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from dataclasses import fields
 
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.models.pneumatic import RigParams
 
         groups = [f.name for f in fields(RigParams)]
@@ -195,8 +197,10 @@ def _known(kind: str) -> list[str]:
                 for f in fields(getattr(RigParams(), g)) if f.type != "int"]
         return [*RIG_ALIASES, *full]
     if kind == "ehs":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from dataclasses import fields
 
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.models.hydraulic import EHSParameters
 
         return [*EHS_ALIASES, *(f.name for f in fields(EHSParameters))]
@@ -291,12 +295,15 @@ def nominal_values(kind: str, plant: Any = None) -> dict[str, float]:
     if kind == "lti":
         return {"gain": 1.0, "poles": 1.0, "zeros": 1.0, "delay": 0.0}
     if kind == "ehs":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from dataclasses import asdict
 
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.models.hydraulic import EHSParameters
 
         d = asdict(plant if plant is not None else EHSParameters())
         return {n: d[targets(kind, n)[0]] for n in _known(kind)}
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.models.pneumatic import RigParams
 
     rp = plant if plant is not None else RigParams()
@@ -329,8 +336,10 @@ def build_params(kind: str, values: dict[str, float | None], *,
             raise ValueError(f"delay: expected >= 0 s, got {out['delay']:g}")
         return out
     if kind == "ehs":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         import dataclasses
 
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from servotune.models.hydraulic import EHSParameters
 
         p = base or EHSParameters()
@@ -345,8 +354,10 @@ def build_params(kind: str, values: dict[str, float | None], *,
             if fld not in ("Ctp", "Ctf", "Bf") and not v > 0:
                 raise ValueError(f"{fld}: expected a positive value, got {v:g}")
         return dataclasses.replace(p, **repl)
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     import dataclasses
 
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.models.pneumatic import RigParams
 
     rp = base or RigParams()
@@ -431,6 +442,7 @@ def sample_plan(perturbation: Perturbation, n: int, *, seed: int = 0, sampling: 
     d = len(perturbation.ranges)
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2**32 - 1,)))
     if sampling == "lhs":
+        # loaded on use: a worker imports only what its plant kind needs (start-up)
         from scipy.stats import qmc
 
         u = qmc.LatinHypercube(d=d, seed=rng).random(n)

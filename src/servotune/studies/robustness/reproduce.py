@@ -48,8 +48,10 @@ def pneumatic_stage(s: Any) -> None:
     ``s`` is the pneumatic study's stage context (``data``, ``dir``, ``root``, ``quick``,
     ``seed``, ``log``, ``table``, ``figures``, ``numbers``).
     """
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     import shutil
 
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.studies.robustness import robustness_study
     from servotune.studies.robustness.tuning import robust_set
     from servotune.tune.pid import tune_pid
@@ -95,10 +97,13 @@ def pneumatic_stage(s: Any) -> None:
 
 def ehs_stage(root: Path, K: Any, *, quick: bool, seed: int) -> dict[str, Any]:
     """The structured PI over perturbed EHS plants; returns a table and a figure entry."""
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     import shutil
 
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     import numpy as np
 
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.studies.robustness import robustness_study
 
     out = Path(root) / "ehs" / "robustness"

@@ -105,6 +105,7 @@ class StudyResult:
 
 def _pa():
     try:
+        # optional dependency (pyarrow, servotune[dask]): loaded on use
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
@@ -193,6 +194,7 @@ class _Progress:
         if not enabled:
             return
         try:
+            # optional dependency: loaded on use, a plain progress line without it
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, initial=initial, unit="sample", desc="samples",
@@ -271,6 +273,7 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     StudyInterrupted
         On Ctrl-C: the finished partitions stay; ``resume=True`` finishes the rest.
     """
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from servotune.studies.robustness.summary import figures, summarize
 
     config = dict(config or {})

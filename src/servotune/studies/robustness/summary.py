@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,6 +49,7 @@ def parse_spec(spec: str | None, kind: str) -> list[tuple[str, str, float]]:
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     """Exact (Clopper-Pearson) confidence interval of a binomial proportion ``k / n``."""
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     from scipy.stats import beta
 
     a = 1.0 - level
@@ -118,12 +120,12 @@ def figures(out_dir, cols: dict[str, np.ndarray], kind: str, names: tuple[str, .
     ``nominal`` is the nominal Trace; ``worst`` a list of ``(metric, index, Trace)``.
     Returns ``[{"file", "caption"}]`` with paths relative to ``out_dir``.
     """
+    # figures only: matplotlib loaded on use
     import matplotlib
 
     matplotlib.use("Agg")
+    # figures only: matplotlib loaded on use
     import matplotlib.pyplot as plt
-
-    from pathlib import Path
 
     out_dir = Path(out_dir)
     fdir = out_dir / "figures"

@@ -130,6 +130,7 @@ def robust_set(plant: Any, dt: float, n: int, *, perturb: str | None = None,
     -------
     RobustSet
     """
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
     import control as ct
 
     agg = cost if isinstance(cost, Aggregate) else parse_robust_cost(cost)
