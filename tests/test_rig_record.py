@@ -145,7 +145,7 @@ def test_cli_serve_user_errors(tmp_path, capsys):
 @pytest.mark.parametrize("argv, needle", [
     (["--settle", "-1"], "settle: expected a non-negative number"),
     (["--seed", "-1"], "seed: expected an integer >= 0"),
-    (["--dt", "10"], "duration: 2 s at dt = 10 s gives 0 samples"),
+    (["--dt", "10"], "dt: expected a sampling period <= 1 s"),
     (["--reference", "50"], "reference: expected a position inside the stroke (0, 10) cm"),
     (["--rig", "udp://127.0.0.1:1"], "no rig server at udp://127.0.0.1:1"),
     (["--plot", "fig.txt"], "--plot: expected a figure file"),
@@ -194,5 +194,10 @@ def test_cli_info_position_in_cm(capsys):
 
 
 def test_multisine_with_a_too_long_period_names_dt():
+    from servotune.signals import excitation
+
     with pytest.raises(ValueError, match=r"dt: the multisine excitation needs dt < 2 s"):
+        excitation("multisine", 10, 3.0)
+    # record() refuses such a period before (a sampling period is at most 1 s)
+    with pytest.raises(ValueError, match=r"dt: expected a sampling period <= 1 s"):
         record("virtual", "multisine", 30.0, dt=3.0)

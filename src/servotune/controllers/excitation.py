@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from servotune import signals
 from servotune._checks import check_finite_float, check_positive_float
 
 __all__ = ["ProportionalExcitation", "GuardExceeded"]
@@ -98,9 +99,7 @@ class ProportionalExcitation:
         **kw
             ``guard``, ``centre`` of the constructor.
         """
-        from servotune.signals import excitation
-
-        e = excitation(name, n, dt, amplitude=amplitude, hold=hold, seed=seed)
+        e = signals.excitation(name, n, dt, amplitude=amplitude, hold=hold, seed=seed)
         spec = {"name": name, "n": int(n), "amplitude": float(amplitude),
                 "hold": None if hold is None else float(hold), "seed": seed}
         return cls(kp, np.concatenate([np.zeros(int(settle)), e]), dt=dt, settle=settle,

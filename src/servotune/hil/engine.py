@@ -46,11 +46,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
+from servotune._checks import check_positive_float, check_positive_int
 from servotune.controllers.base import Controller
 from servotune.hil.clock import (
     DEFAULT_SPIN,
@@ -61,6 +63,7 @@ from servotune.hil.clock import (
     realtime,
 )
 from servotune.hil.io.base import IOBackend, LinkLost, capabilities, valve_command
+from servotune.hil.log import LogWriter
 from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
 
 __all__ = ["Engine", "TickSample", "RunInfo", "RunEnd", "Observer", "CommandChannel",
@@ -550,8 +553,6 @@ class Engine:
                  realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
                  spin_max: float | None = None, dodge: bool = False,
                  handle_signals: bool = True, name: str | None = None) -> None:
-        from servotune._checks import check_positive_float
-
         if rate_hz is None:
             cdt = getattr(controller, "dt", None)
             if cdt is None:
@@ -647,8 +648,6 @@ class Engine:
         ticks : int, optional
             The number of ticks instead of ``duration``.
         """
-        from servotune._checks import check_positive_float, check_positive_int
-
         if self._running:
             raise RuntimeError("Engine.run: already running")
         n: int | None = None
@@ -759,8 +758,6 @@ class Engine:
 
 
 def _end_with_fault(end: RunEnd, fault: Fault) -> RunEnd:
-    from dataclasses import replace
-
     return replace(end, fault=fault, exit_reason="fault")
 
 
@@ -1227,8 +1224,6 @@ class LogObserver:
     fault_name = "log"
 
     def __init__(self, path: Any, *, flush_every: float = 0.1) -> None:
-        from pathlib import Path
-
         self.path = Path(path)
         self.flush_every = flush_every
         if self.path.suffix.lower() in (".parquet", ".pq"):
@@ -1252,8 +1247,6 @@ class LogObserver:
         ----------
         info : RunInfo
         """
-        from servotune.hil.log import LogWriter
-
         cols = ["t", "r", "y", "u", "v", "d", "lateness_us", *info.channels[1:], "safe"]
         self.writer = LogWriter(self.path, cols, rate_hz=info.rate_hz,
                                 flush_every=self.flush_every)
