@@ -162,7 +162,7 @@ def test_absurd_run_lengths_are_refused_with_the_limit(tmp_path, pid_dict, capsy
     _exit2(["tune", "pid", "--plant", model, "--t-end", "1e9", "--out", tmp_path / "t.json"],
            capsys, "t_end, dt", "limit of 1,000,000")
     _exit2(["rig", "record", "--dt", "1e-9", "--out", tmp_path / "r.csv"], capsys,
-           "2e+10 samples", "limit of 20,000,000")
+           "2e+10 samples", "at most 2e+07")
     _exit2(["rig", "record", "--dt", "1e6", "--duration", "2e6", "--out", tmp_path / "r.csv"],
            capsys, "dt: expected a sampling period <= 1 s")
     assert list(tmp_path.iterdir()) and not any(
