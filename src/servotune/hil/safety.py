@@ -117,8 +117,9 @@ class SafetyConfig:
         control (piston on an end stop, sign error, broken actuator).
     max_reversals : int
         Rail-to-rail reversals allowed within any one second before ``chatter`` trips; 0
-        disables. 10: tuned loops reverse a few times while braking a large step; an
-        absurd gain (kp = 1e6 on the virtual rig) reverses about 33 times a second.
+        disables. 10: the tuned loops of the reproduce study never go from one rail to the
+        other; an absurd gain (kp = 1e6 on the virtual rig) does 33-40 times a second, and
+        any kp from the ultimate gain (about 4) up does more than 10.
     """
 
     v_min: float = 0.0
