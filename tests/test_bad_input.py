@@ -78,9 +78,9 @@ def test_deeply_nested_json_on_every_cli_reader(tmp_path, pid_dict, capsys):
 
 
 def test_json_with_a_utf8_bom_is_accepted(tmp_path, pid_dict):
+    from servotune._checks import read_json_file
     from servotune.controllers.base import load_controller
     from servotune.hil.safety import SafetyConfig
-    from servotune._checks import read_json_file
 
     p = tmp_path / "pid.json"
     p.write_bytes(b"\xef\xbb\xbf" + json.dumps(pid_dict).encode())

@@ -225,7 +225,7 @@ def test_file_size_limit_in_a_real_process(tmp_path):
                           [str(tmp_path / n) for n in names],
                           capture_output=True, text=True, timeout=60, env=env)
     assert proc.returncode == 0, proc.stderr
-    for name, out in zip(names, json.loads(proc.stdout)):
+    for name, out in zip(names, json.loads(proc.stdout), strict=True):
         path = tmp_path / name
         assert out["errno"] == errno.EFBIG and "File too large" in out["error"]
         assert 0 < out["rows_written"] < out["rows"]

@@ -1,7 +1,7 @@
 """Safety layer of the HIL loop: output limits and the faults that put the rig in its safe state.
 
-The pneumatic thesis (section 6.1) names safety as a reason for HIL: an aggressive gain set by mistake
-"may harm anyone in the scene or cause a potential damage to the components". The runner
+The pneumatic thesis (section 6.1) names safety as a reason for HIL: an aggressive gain set
+by mistake "may harm anyone in the scene or cause a potential damage to the components". The runner
 checks every tick, in this order, and on the first fault drives the backend to its safe
 state (valve centre, 5 V on the thesis' 5/3 valve), stops, flushes the log and records the
 :class:`Fault`:

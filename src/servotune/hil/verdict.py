@@ -191,7 +191,7 @@ def _constant_segments(r: np.ndarray) -> list[tuple[int, int]]:
     tol = 1e-9 * max(1.0, float(np.nanmax(np.abs(r))) if np.isfinite(r).any() else 1.0)
     change = np.flatnonzero(~(np.abs(np.diff(r)) <= tol)) + 1
     bounds = np.r_[0, change, r.size]
-    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
 
 def _segment_oscillation(t: np.ndarray, r0: float, e: np.ndarray, min_amplitude: float,
