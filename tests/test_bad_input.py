@@ -78,9 +78,9 @@ def test_deeply_nested_json_on_every_cli_reader(tmp_path, pid_dict, capsys):
 
 
 def test_json_with_a_utf8_bom_is_accepted(tmp_path, pid_dict):
+    from servotune._checks import read_json_file
     from servotune.controllers.base import load_controller
     from servotune.hil.safety import SafetyConfig
-    from servotune._checks import read_json_file
 
     p = tmp_path / "pid.json"
     p.write_bytes(b"\xef\xbb\xbf" + json.dumps(pid_dict).encode())
@@ -162,7 +162,7 @@ def test_absurd_run_lengths_are_refused_with_the_limit(tmp_path, pid_dict, capsy
     _exit2(["tune", "pid", "--plant", model, "--t-end", "1e9", "--out", tmp_path / "t.json"],
            capsys, "t_end, dt", "limit of 1,000,000")
     _exit2(["rig", "record", "--dt", "1e-9", "--out", tmp_path / "r.csv"], capsys,
-           "2e+10 samples", "limit of 20,000,000")
+           "2e+10 samples", "at most 2e+07")
     _exit2(["rig", "record", "--dt", "1e6", "--duration", "2e6", "--out", tmp_path / "r.csv"],
            capsys, "dt: expected a sampling period <= 1 s")
     assert list(tmp_path.iterdir()) and not any(
