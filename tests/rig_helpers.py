@@ -137,6 +137,13 @@ class RawSession:
         return self.send(CMD, V2_CMD.pack(volts))
 
     def close(self) -> None:
+        """End the session (BYE) and close the socket."""
+        from servotune.hil.rig.protocol import BYE
+
+        try:
+            self.sock.send(self.message(BYE))
+        except OSError:
+            pass
         self.sock.close()
 
 

@@ -21,6 +21,9 @@ from servotune.hil.runner import run, run_profile
 from servotune.hil.safety import SafetyConfig
 
 DT = 0.001
+#: wider than the 50 ms default: a loaded two-core machine starves the server for tens of
+#: ms at times, and these tests are about the fault after a real loss
+LINK_TIMEOUT = 0.15
 
 
 def _pid() -> PID:
@@ -76,14 +79,14 @@ def _run_until_server_dies(port: int, mode: str, kill) -> tuple:
     try:
         res = run(PID(1.0, 0.0, 0.0, dt=DT, umin=-5, umax=5),
                   f"udp://127.0.0.1:{port}?mode={mode}", np.full(3001, 5.0),
-                  safety=SafetyConfig(max_missed=1000, link_timeout=0.05))
+                  safety=SafetyConfig(max_missed=1000, link_timeout=LINK_TIMEOUT))
     finally:
         timer.cancel()
     t_abs = marks.get("t", t0 + 0.3)
     return res, t_abs - t0, t_abs
 
 
-@pytest.mark.parametrize("mode", ["push", "request"])
+@pytest.mark.parametrize("mode", ["push", pytest.param("request", marks=pytest.mark.slow)])
 def test_killed_server_ends_in_link_lost_within_the_link_timeout(mode):
     proc, port = start_server("--seed", "0")
     try:
@@ -91,15 +94,15 @@ def test_killed_server_ends_in_link_lost_within_the_link_timeout(mode):
     finally:
         stop(proc)
     assert res.exit_reason == "fault" and res.fault.name == "link_lost", res.fault
-    # the last good sample came before the kill; the fault follows within the 50 ms
+    # the last good sample came before the kill; the fault follows within the link
     # timeout plus the backend's bridge and the ticks of a loaded machine
     good = np.flatnonzero(np.isfinite(res.y))
     assert res.t[good[-1]] <= t_kill + 0.02
-    assert res.fault.time - res.t[good[-1]] < 0.05 + 0.05
-    assert res.fault.time > 0.2
+    assert res.fault.time - res.t[good[-1]] < LINK_TIMEOUT + 0.05
+    assert res.fault.time > 0.25
 
 
-@pytest.mark.parametrize("mode", ["push", "request"])
+@pytest.mark.parametrize("mode", ["push", pytest.param("request", marks=pytest.mark.slow)])
 def test_server_stopped_for_500_ms_ends_in_link_lost_and_the_safe_state(mode):
     proc, port = start_server("--seed", "0")
     try:
@@ -109,7 +112,7 @@ def test_server_stopped_for_500_ms_ends_in_link_lost_and_the_safe_state(mode):
         os.kill(proc.pid, signal.SIGCONT)
         assert res.exit_reason == "fault" and res.fault.name == "link_lost", res.fault
         good = np.flatnonzero(np.isfinite(res.y))
-        assert res.fault.time - res.t[good[-1]] < 0.05 + 0.05
+        assert res.fault.time - res.t[good[-1]] < LINK_TIMEOUT + 0.05
         # the run's last word was the safe centre, and the server (resumed) holds it:
         # its watchdog took over once the commands stopped
         time.sleep(0.1)

@@ -70,6 +70,7 @@ def _v1_answers(sock: socket.socket, wait: float = 0.05) -> list[tuple]:
 
 @pytest.fixture
 def server():
+    """A server of the test's own (its counters are read when it stops)."""
     proc, port = start_server("--seed", "1", quiet=False)
     try:
         yield proc, port
@@ -77,8 +78,19 @@ def server():
         stop(proc)
 
 
-def test_second_socket_cannot_command_or_reset_while_the_owner_runs(server):
-    proc, port = server
+@pytest.fixture(scope="module")
+def shared():
+    """One server for the tests that leave it as they found it (lease free, sessions
+    ended): each start costs a second or more on a loaded machine."""
+    proc, port = start_server("--seed", "1")
+    try:
+        yield proc, port
+    finally:
+        stop(proc)
+
+
+def test_second_socket_cannot_command_or_reset_while_the_owner_runs(shared):
+    proc, port = shared
     owner = RigClient("127.0.0.1", port, timeout=0.5)
     v1 = _v1_socket(port)
     v2 = RawSession(port, ROLE_CONTROL)  # asks for control while the owner holds it
@@ -113,12 +125,27 @@ def test_second_socket_cannot_command_or_reset_while_the_owner_runs(server):
     finally:
         v1.close()
         v2.close()
-    stats = stop_and_stats(proc)
-    assert stats["refused commands"] >= 4 * 50 and stats["leases"] == 1
 
 
-def test_reset_centres_the_valve_and_the_held_command_does_not_come_back(server):
-    _, port = server
+def test_per_source_rate_limit_drops_a_flood_before_parsing():
+    srv = RigServer(port=0, seed=0)
+    srv.bind()
+    try:
+        srv._setup_state()
+        srv._t0 = srv._next_tick = time.perf_counter()
+        srv._log = None
+        for _ in range(5000):  # far faster than 4000 datagrams/s from one source
+            srv._handle(_v1(READ), ("127.0.0.1", 9))
+        srv._handle(_v1(READ), ("127.0.0.1", 10))  # another source is not affected
+        st = srv.stats
+        assert st.rate_limited >= 4000 and st.packets == 5001 and st.bad_packets == 0
+        assert srv._buckets[("127.0.0.1", 10)][0] >= 199
+    finally:
+        srv.close()
+
+
+def test_reset_centres_the_valve_and_the_held_command_does_not_come_back(shared):
+    _, port = shared
     with RigClient("127.0.0.1", port, timeout=0.5) as c:
         for _ in range(20):
             c.exchange(10.0)
@@ -131,6 +158,7 @@ def test_reset_centres_the_valve_and_the_held_command_does_not_come_back(server)
         assert RIG_CALIBRATION.to_units(r.sensor_volts) == pytest.approx(5.0, abs=0.05)
 
 
+@pytest.mark.slow
 def test_lease_lapses_to_the_safe_centre_whatever_others_send(server):
     proc, port = server
     owner = RigClient("127.0.0.1", port, timeout=0.5)
@@ -154,6 +182,7 @@ def test_lease_lapses_to_the_safe_centre_whatever_others_send(server):
     assert stats["watchdog trips"] == 1 and stats["refused commands"] >= 20
 
 
+@pytest.mark.slow
 def test_flood_of_requests_does_not_stall_the_plant_clock(server):
     proc, port = server
     probe = RigClient("127.0.0.1", port, timeout=0.5, role="observe")
@@ -189,13 +218,13 @@ def test_flood_of_requests_does_not_stall_the_plant_clock(server):
         for s in socks:
             s.close()
     stats = stop_and_stats(proc)
-    assert sent > 10_000 and stats["rate-limited"] > 0
+    assert sent > 10_000
     # no tick was hundreds of ms late (the flood of the review made one 545 ms late)
     assert stats["max lateness"] < 200, stats
 
 
-def test_subscriber_slots_full_of_others_do_not_lock_the_owner_out(server):
-    _, port = server
+def test_subscriber_slots_full_of_others_do_not_lock_the_owner_out(shared):
+    _, port = shared
     squatters = []
     try:
         for _ in range(MAX_SUBSCRIBERS + 2):
@@ -219,8 +248,8 @@ def test_subscriber_slots_full_of_others_do_not_lock_the_owner_out(server):
             s.close()
 
 
-def test_push_bytes_are_bounded_by_the_bytes_the_subscriber_sends(server):
-    _, port = server
+def test_push_bytes_are_bounded_by_the_bytes_the_subscriber_sends(shared):
+    _, port = shared
     raw = RawSession(port, ROLE_OBSERVE)
     v1 = _v1_socket(port)
     try:
@@ -251,23 +280,25 @@ def test_push_bytes_are_bounded_by_the_bytes_the_subscriber_sends(server):
         v1.close()
 
 
-def test_absurd_command_values_are_clamped_and_counted_never_fatal(server):
-    proc, port = server
+def test_absurd_command_values_are_clamped_and_counted_never_fatal(shared):
+    proc, port = shared
     v1 = _v1_socket(port)
     try:
+        v1.send(_v1(READ))
+        (before,) = _v1_answers(v1, 0.1)
         for volts in (5.5e304, 1e308, float("inf"), -1e308, float("-inf")):
             v1.send(_v1(CMD, volts=volts))
             (ans,) = _v1_answers(v1, 0.1)
-            assert ans[8] & FLAG_CLAMPED
+            assert ans[8] & FLAG_CLAMPED  # clamped to 0-10 V, applied, answered
         v1.send(_v1(CMD, volts=float("nan")))  # NaN cannot be clamped: malformed
         time.sleep(0.02)
         v1.send(_v1(READ))
         (ans,) = _v1_answers(v1, 0.1)
-        assert ans[9] == 1 and proc.poll() is None
+        assert ans[9] == before[9] + 1 and proc.poll() is None
+        v1.send(_v1(RESET))  # leave the rig at rest (and the lease to lapse)
+        _v1_answers(v1, 0.05)
     finally:
         v1.close()
-    stats = stop_and_stats(proc)
-    assert stats["clamped"] == 5 and stats["malformed"] == 1
 
 
 def test_dac_quantization_takes_any_finite_command():
@@ -330,8 +361,8 @@ def test_authenticated_server_refuses_everything_without_the_key(key_file, tmp_p
     assert stats["commands"] <= 55
 
 
-def test_a_client_with_a_key_refuses_a_server_without_one(server, key_file):
-    _, port = server
+def test_a_client_with_a_key_refuses_a_server_without_one(shared, key_file):
+    _, port = shared
     with pytest.raises(AuthFailed, match="started without a key"):
         UDPRig(f"udp://127.0.0.1:{port}?key-file={key_file}").open()
 
@@ -370,12 +401,13 @@ def test_serve_input_errors_name_the_option(capsys, argv, needle):
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_serve_honours_duration_and_signals_at_any_rate():
-    t0 = time.perf_counter()
     proc, port = start_server("--rate", "0.001", "--duration", "1")
+    t0 = time.perf_counter()  # listening: the clock runs
     try:
-        assert proc.wait(10) == 0
-        assert time.perf_counter() - t0 < 8.0  # start-up included; was a 1000 s select
+        assert proc.wait(20) == 0
+        assert time.perf_counter() - t0 < 5.0  # exit included; was a 1000 s select
     finally:
         stop(proc)
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -537,8 +537,10 @@ class Engine:
         try:
             self.backend.open()
         except LinkLost as e:
-            raise RigUnavailable(f"rig: no rig server at {self.name} ({e})", str(e)) \
-                from None
+            # a server that answered but refused us (busy, wrong key) is no missing server
+            msg = f"rig: {e}" if getattr(e, "server_answered", False) else \
+                f"rig: no rig server at {self.name} ({e})"
+            raise RigUnavailable(msg, str(e)) from None
         self._configured = True
 
     def state(self) -> dict[str, Any]:

@@ -134,6 +134,8 @@ class RigReply:
 class SubscriptionRefused(LinkLost):
     """The server serves :data:`MAX_SUBSCRIBERS` subscribers already."""
 
+    server_answered = True  # (the server is there: the message needs no "no server")
+
 
 class ServerNotRunning(LinkLost):
     """Nothing listens on the server's port (ICMP port unreachable)."""
@@ -142,6 +144,8 @@ class ServerNotRunning(LinkLost):
 class RigBusy(LinkLost):
     """Another client holds the owner lease: this one may observe but not command."""
 
+    server_answered = True
+
 
 class NotOwner(LinkLost):
     """The server refused a CMD or RESET: this client does not hold the owner lease."""
@@ -149,6 +153,8 @@ class NotOwner(LinkLost):
 
 class AuthFailed(LinkLost):
     """The server and the client do not share the key (or one of them has none)."""
+
+    server_answered = True
 
 
 def session_key(key: bytes, client_nonce: bytes, server_nonce: bytes, session: int) -> bytes:
