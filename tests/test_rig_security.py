@@ -134,14 +134,30 @@ def test_per_source_rate_limit_drops_a_flood_before_parsing():
         srv._setup_state()
         srv._t0 = srv._next_tick = time.perf_counter()
         srv._log = None
+        t0 = time.perf_counter()
         for _ in range(5000):  # far faster than 4000 datagrams/s from one source
             srv._handle(_v1(READ), ("127.0.0.1", 9))
+        allowed = 200 + 4000 * (time.perf_counter() - t0)  # burst + refill meanwhile
         srv._handle(_v1(READ), ("127.0.0.1", 10))  # another source is not affected
         st = srv.stats
-        assert st.rate_limited >= 4000 and st.packets == 5001 and st.bad_packets == 0
+        assert st.rate_limited >= 5000 - allowed - 1 and st.rate_limited > 0
+        assert st.packets == 5001 and st.bad_packets == 0
         assert srv._buckets[("127.0.0.1", 10)][0] >= 199
     finally:
         srv.close()
+
+
+def test_a_stall_of_the_server_itself_does_not_free_the_lease():
+    srv = RigServer(port=0, seed=0)
+    srv._setup_state()
+    srv._log = None
+    owner, other = ("v1", ("127.0.0.1", 9)), ("v1", ("127.0.0.1", 10))
+    assert srv._may_command(owner, 100.0)
+    assert not srv._may_command(other, 101.0)
+    srv._resumed(105.0)  # the server did not run from 101 s to 105 s
+    assert not srv._may_command(other, 105.0)  # the owner's datagrams are still queued
+    assert srv._lease_held(106.9) and not srv._lease_held(107.1)
+    assert srv._may_command(other, 107.1)  # silent for 2 s after the server resumed
 
 
 def test_reset_centres_the_valve_and_the_held_command_does_not_come_back(shared):

@@ -298,6 +298,8 @@ class RigServer:
                 if now >= t_end:
                     break
                 if now >= self._next_tick:
+                    if now - self._next_tick > 0.1:
+                        self._resumed(now)
                     # the tick first: at most TICK_BATCH queued datagrams (this period's
                     # commands), then the plant steps whatever else is waiting
                     drain(TICK_BATCH, now)
@@ -344,6 +346,14 @@ class RigServer:
         self._src_rate = max(4.0 * self.rate, 4000.0)  # datagrams / s per source
         self._src_burst = max(self._src_rate * 0.05, 200.0)
         self._last_purge = 0.0
+        self._t_resumed = -math.inf  # end of the last stall of the server itself
+
+    def _resumed(self, now: float) -> None:
+        """The server itself did not run for a while (suspended, starved): nobody is
+        taken for silent, and no lease for free, because of that; their datagrams are
+        still queued. Silence counts again from now, purging waits half a second."""
+        self._t_resumed = now
+        self._last_purge = now + 0.5
 
     def _drain(self, max_n: int, deadline: float) -> None:
         """Handle queued datagrams: at most ``max_n``, and none after ``deadline``."""
@@ -391,7 +401,9 @@ class RigServer:
         self._next_tick += dt
         if now - self._next_tick > 0.1:
             # more than 100 ms behind (suspended process): drop the backlog instead of
-            # running the plant at full speed to catch up
+            # running the plant at full speed to catch up; and forget nobody for having
+            # been silent while the server itself was not running (their datagrams are
+            # still queued)
             self._next_tick = now + dt
         if self._subscribed:
             self._push(now)
@@ -449,7 +461,8 @@ class RigServer:
         """Somebody holds the owner lease, or it lapsed but is still reserved for its
         session (the owner's session is alive, at most SESSION_TIMEOUT since it spoke)."""
         owner = self._owner
-        return owner is not None and now - self._t_owner_seen <= SESSION_TIMEOUT and \
+        seen = max(self._t_owner_seen, self._t_resumed)
+        return owner is not None and now - seen <= SESSION_TIMEOUT and \
             (not isinstance(owner, int) or owner in self._sessions)
 
     def _may_command(self, who, now: float) -> bool:
@@ -714,7 +727,10 @@ class RigServer:
     def _purge(self, now: float) -> None:
         """Lapse silent subscriptions, forget silent sessions, free a stale lease."""
         st = self.stats
+        resumed = self._t_resumed
         for sess in list(self._sessions.values()):
+            if sess.seen < resumed:
+                sess.seen = resumed  # silent only since the server runs again
             if sess.subscribed and now - sess.seen > SUBSCRIPTION_TIMEOUT:
                 self._unsubscribe(sess)
                 st.lapsed += 1
@@ -723,7 +739,8 @@ class RigServer:
                               f"for {SUBSCRIPTION_TIMEOUT:g} s)")
             if now - sess.seen > SESSION_TIMEOUT:
                 self._end_session(sess)
-        if self._owner is not None and now - self._t_owner_seen > SESSION_TIMEOUT:
+        if self._owner is not None and now - max(self._t_owner_seen, resumed) > \
+                SESSION_TIMEOUT:
             self._release_owner()
 
     def _state_body(self, kind: int, seq: int, flags: int) -> bytes:
