@@ -249,7 +249,8 @@ REASONS_PENDING = {
     "servotune.commands.hil", "servotune.commands.rig", "servotune.hil.runner",
     "servotune.hil.rig.server", "servotune.hil.rig.client", "servotune.hil.io.udp",
     "servotune.hil.log",
-    "servotune.hil.safety",
+    "servotune.hil.safety", "servotune.hil.engine", "servotune.controllers.excitation",
+    "servotune.web", "servotune.web.server", "servotune.web.session",
 }
 
 

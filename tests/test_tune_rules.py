@@ -79,7 +79,8 @@ def test_comparison_table_keeps_unstable_seed_zn_row(seed_table):
     table = seed_table
     names = [r.method for r in table.rows]
     for m in ("ZN closed loop (Ku, Pu)", "ZN closed loop (relay)", "ZN open loop",
-              "Cohen-Coon", "AMIGO", "SIMC (PI)", "thesis PSO (Table 5.4)", "thesis ZN (Table 5.8)"):
+              "Cohen-Coon", "AMIGO", "SIMC (PI)", "thesis PSO (Table 5.4)",
+              "thesis ZN (Table 5.8)"):
         assert m in names
     zn = table.row("thesis ZN (Table 5.8)")
     assert not zn.stable and zn.ms == math.inf

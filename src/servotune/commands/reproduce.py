@@ -54,6 +54,7 @@ def study_status(result: dict[str, Any]) -> str:
 
 
 def _previous(path: Path) -> dict[str, Any]:
+    # loaded on use: the CLI starts without it
     from servotune._checks import read_json_file
 
     try:
@@ -67,6 +68,8 @@ def _previous(path: Path) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     # loaded on use: the CLI starts without it
     from servotune.report.html import build_report
+
+    # loaded on use: the CLI starts without it
     from servotune.report.results import to_jsonable, write_json
 
     if args.seed < 0:

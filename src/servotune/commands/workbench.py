@@ -48,9 +48,11 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def cmd_workbench(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it (aiohttp is an optional extra)
     from servotune.web import require_web
 
     require_web()  # before anything else: the message names the extra
+    # loaded on use: the CLI starts without it (aiohttp is an optional extra)
     from servotune._checks import check_finite_float, check_positive_float, check_positive_int
     from servotune.commands.hil import _check_gains, _check_one_output, _parse_calibration
     from servotune.hil.safety import SafetyConfig
@@ -64,6 +66,7 @@ def cmd_workbench(args: argparse.Namespace) -> int:
     check_positive_int("--seed", args.seed, minimum=0)
     safety = SafetyConfig()
     if args.safety:
+        # loaded on use: the CLI starts without it (aiohttp is an optional extra)
         from servotune._checks import read_json_file
 
         safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
@@ -72,6 +75,7 @@ def cmd_workbench(args: argparse.Namespace) -> int:
             (safety.y_max is not None and pos > safety.y_max):
         raise ValueError(f"--position: {pos:g} cm is outside the soft limits "
                          f"[{safety.y_min:g}, {safety.y_max:g}]")
+    # loaded on use: the CLI starts without it (aiohttp is an optional extra)
     from servotune.controllers.base import load_controller
     from servotune.hil.io import open_backend, parse_spec
     from servotune.hil.runner import EXIT_CODES
@@ -91,6 +95,7 @@ def cmd_workbench(args: argparse.Namespace) -> int:
         kw = {"seed": args.seed, "mode": "realtime", "position": pos / 100.0}
         reference = pos
     else:
+        # loaded on use: the CLI starts without it (aiohttp is an optional extra)
         from servotune.models.pneumatic import RIG_CALIBRATION
 
         kw["calibration"] = (_parse_calibration(args.calibration) if args.calibration

@@ -33,6 +33,7 @@ with direct feedthrough solvable exactly (``sim.loop``). ``"backcalc"`` adds
 
 from __future__ import annotations
 
+import difflib
 import math
 from typing import Any
 
@@ -72,8 +73,6 @@ def _refuse_misspelt_keys(d: dict, known: tuple[str, ...], where: str) -> None:
     error; one that differs from a parameter only by case, spaces or a typo is, because it
     would be ignored and the parameter would silently keep its default.
     """
-    import difflib
-
     for k in d:
         if not isinstance(k, str) or k in known:
             continue

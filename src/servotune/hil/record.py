@@ -36,8 +36,10 @@ from servotune._checks import (
 )
 from servotune.controllers.excitation import ProportionalExcitation
 from servotune.hil.engine import ArrayRecorder, CommandChannel, Engine, LogObserver, Stop
-from servotune.hil.io.base import IOBackend, link_stats
+from servotune.hil.io.base import IOBackend, LinkLost, link_stats
+from servotune.hil.io.virtual import VirtualRig
 from servotune.hil.safety import SafetyConfig
+from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig, RigParams, sensor_calibration
 from servotune.signals import EXCITATIONS
 
 if TYPE_CHECKING:
@@ -177,22 +179,16 @@ class _StopAfter:
 
 
 def _calibration_for(params: Any):
-    from servotune.models.pneumatic import RIG_CALIBRATION, sensor_calibration
-
     return RIG_CALIBRATION if params is None else sensor_calibration(params)
 
 
 def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
              reference: float, link_timeout: float) -> tuple[Any, Any, str]:
     """(backend, calibration, name) for ``rig``."""
-    from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig, RigParams
-
     if not isinstance(rig, str):
         cal = getattr(rig, "calibration", None) or RIG_CALIBRATION
         return rig, cal, type(rig).__name__
     if rig == "virtual":
-        from servotune.hil.io.virtual import VirtualRig
-
         if params is not None and not isinstance(params, RigParams):
             params = RigParams.load(params)
         plant = PneumaticRig(params, seed=seed)
@@ -214,8 +210,6 @@ def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
 
 def _reset_remote(io: Any) -> None:
     """Ask a rig server to put its rig back to rest; on failure leave the valve safe."""
-    from servotune.hil.io.base import LinkLost
-
     try:
         io.reset_rig()
     except BaseException as e:

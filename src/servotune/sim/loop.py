@@ -15,6 +15,7 @@ import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_float
 from servotune._plotting import axes_for
+from servotune.controllers.pid import PID
 from servotune.lti import discrete_ss, is_lti
 from servotune.metrics import performance
 
@@ -212,8 +213,6 @@ def _check_sizes(controller: Any, nu: int, ny: int) -> None:
     Found here, before the loop, with the sizes in the message (otherwise the first
     ``step`` fails deep inside with numpy's "only 0-dimensional arrays ...").
     """
-    from servotune.controllers.pid import PID
-
     n_out = int(getattr(controller, "n_outputs", 1))
     if nu != n_out:
         raise ValueError(f"plant: {nu} inputs, but the controller "

@@ -26,7 +26,7 @@ the off-line :class:`~servotune.hil.io.virtual.DeviationPlant` both use it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -124,8 +124,6 @@ def capabilities(io: Any) -> Capabilities:
 
 def link_stats(io: Any) -> dict | None:
     """A network backend's link figures (its ``stats`` capability) for the run summary."""
-    from dataclasses import asdict, is_dataclass
-
     try:
         stats = getattr(io, "stats", None)
         if stats is None or not is_dataclass(stats) or \
