@@ -1,7 +1,7 @@
 """Benchmark of the HIL loop at 1 kHz against the UDP rig server (not a test).
 
-Three loops in the same run, same controller (seed 001 Table 5.4 PID), same UDP rig server
-process on loopback, same logging, same duration:
+Three loops in the same run, same controller (the pneumatic thesis' Table 5.4 PID), same
+UDP rig server process on loopback, same logging, same duration:
 
 1. ``sleep``   -- the plain ``time.sleep`` loop a user would write (sleep to each deadline,
                   no spin), through the same runner (``spin=0``);
@@ -14,7 +14,7 @@ controller + write + log) median / p99, resident memory at the start and end of 
 (sampled once per second), and the link: samples lost on the way, reads that repeated the
 previous sample ("held"), and ticks without a measurement ("no y": the backend raised
 LinkLost, the runner held the command and logged y = nan).
-Goals (issue #7): lateness p99 <= 200 us without --realtime and <= 50 us with it, misses <=
+Goals: lateness p99 <= 200 us without --realtime and <= 50 us with it, misses <=
 0.5 %, work per tick <= 100 us median, memory flat. Safety thresholds are relaxed (overruns
 and link losses counted, not stopping) so a loaded machine is measured rather than stopped.
 

@@ -1,6 +1,6 @@
 """Output-error identification by PSO: batched kernel vs a per-particle loop, and vs SIPPY.
 
-Data: the seed 001 RLS model G1 (section 5.5) with one more sample of input delay
+Data: the pneumatic thesis' RLS model G1 (section 5.5) with one more sample of input delay
 (G1 / z, so that SIPPY, whose numerators have no direct term, fits the same structure:
 na = nf = 4, nb = 4, nk = 1), PRBS input, white output noise at SNR 20 dB; 20,000
 estimation samples and a separate 10,000-sample validation record.

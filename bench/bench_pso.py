@@ -1,6 +1,6 @@
 """servotune's swarm against pyswarms' GlobalBestPSO, side by side in one run.
 
-Same problem, same budget (seed 000: 500 particles x 100 iterations), same update law
+Same problem, same budget (the EHS paper: 500 particles x 100 iterations), same update law
 (inertia 0.9 -> 0.4 linearly, c1 = c2 = 2, speed clamped to 0.2 of the range, positions clipped
 to the box), several seeds. Prints median wall time, median final best and the ratios.
 

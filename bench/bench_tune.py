@@ -1,4 +1,5 @@
-"""PID tuning on the seed 001 reference case: servotune vs pyswarms + per-particle simulation.
+"""PID tuning on the pneumatic thesis' reference case: servotune vs pyswarms + per-particle
+simulation.
 
 The issue's case: the seed's RLS model (section 5.5), Ts = 1 ms, unit step, 2 s horizon,
 |u| <= 5 V, ITAE with Ms <= 1.6.

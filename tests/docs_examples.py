@@ -68,12 +68,23 @@ def examples(path: Path) -> list[Example]:
     return out
 
 
+class _Num(float):
+    """A number as printed: its value and the unit of its last printed digit."""
+
+    def __new__(cls, text: str):
+        self = super().__new__(cls, float(text))
+        mantissa, _, exp = text.lower().partition("e")
+        decimals = len(mantissa.split(".")[1]) if "." in mantissa else 0
+        self.ulp = 10.0 ** (int(exp or 0) - decimals)
+        return self
+
+
 def _tokens(line: str):
     parts = []
     pos = 0
     for m in _NUMBER.finditer(line):
         parts.append(line[pos:m.start()])
-        parts.append(float(m.group()))
+        parts.append(_Num(m.group()))
         pos = m.end()
     parts.append(line[pos:])
     return [p for p in parts if p != ""]
@@ -98,12 +109,13 @@ def same_line(expected: str, actual: str, rel: float = 1e-3) -> bool:
             a, b = a[:-1], b[:-1]
     if len(a) != len(b):
         return False
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         if isinstance(x, float) and isinstance(y, float):
-            if not math.isclose(x, y, rel_tol=rel, abs_tol=1e-9):
-                # a printed value with few digits: equal at its own precision
-                if not math.isclose(x, y, rel_tol=10 * rel, abs_tol=1e-6):
-                    return False
+            # equal to 1 part in 1/rel, or at the precision the page shows the number with
+            # (the page may show fewer digits than the command prints)
+            half_unit = 0.5 * getattr(x, "ulp", 0.0) * 1.0001
+            if not (math.isclose(x, y, rel_tol=rel, abs_tol=1e-12) or abs(x - y) <= half_unit):
+                return False
         elif x != y:
             return False
     return True

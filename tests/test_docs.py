@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "docs"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _apigen  # noqa: E402
-import docs_examples  # noqa: E402
 
+import docs_examples  # noqa: E402
 from servotune.cli import build_parser, main  # noqa: E402
 
 #: what no user-facing text may contain: machine paths, internal tickets, document codes

@@ -316,3 +316,23 @@ def test_out_under_a_file_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1
     assert f"--out: cannot create directory {f / 'sub'}" in err[0]
+
+
+def test_quick_run_report_reads_well_in_a_browser(quick_run, browser):
+    """At 1400 px every table of the real report fits its box (Table 5.7 is split), every
+    figure loads, and the report names no machine path, ticket or document code."""
+    import re
+
+    from report_checks import measure_report, report_problems
+
+    _, out, _ = quick_run
+    index = out / "index.html"
+    m = measure_report(browser, index)
+    assert report_problems(m, tables_fit=True) == []
+    assert len(m["images"]) >= 20
+    text = index.read_text()
+    # the figures are embedded: drop the base64 data before looking for words
+    words = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", text)
+    assert not re.search(r"/work/|/root/|\bissue #\d|\bseed 00[01]\b", words, re.I)
+    assert "Table 5.7 (single PID)" in words and "Table 5.7 (cascaded PID)" in words
+    assert "Kp (V/cm)" in words and "gain-reduction margin" in words
