@@ -10,6 +10,7 @@ one for the top-level modules. The pages are generated at every build (``conf.py
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 import pkgutil
@@ -40,7 +41,17 @@ def _public(name: str) -> bool:
             and not any(part.startswith("_") for part in name.split(".")[1:]))
 
 
+@functools.cache
+def _public_modules() -> tuple[str, ...]:
+    return tuple(_find_public_modules())
+
+
 def public_modules() -> list[str]:
+    """Names of the public modules with an ``__all__``, sorted (computed once)."""
+    return list(_public_modules())
+
+
+def _find_public_modules() -> list[str]:
     """Names of the public modules with an ``__all__``, sorted."""
     root = importlib.import_module(PACKAGE)
     names = [PACKAGE] + [m.name for m in pkgutil.walk_packages(root.__path__, PACKAGE + ".")]
@@ -66,7 +77,12 @@ def _kind(obj) -> str:
 
 
 def collect() -> dict[str, Entry]:
-    """Every public object, keyed by the dotted name it is documented under."""
+    """Every public object, keyed by the dotted name it is documented under (computed once)."""
+    return dict(_collect())
+
+
+@functools.cache
+def _collect() -> dict[str, Entry]:
     modules = public_modules()
     by_id: dict[int, Entry] = {}
     data: dict[str, Entry] = {}
