@@ -165,7 +165,7 @@ def main() -> None:
     print(f"  wall {wall:.2f} s, swarm {res.swarm.elapsed:.2f} s, {res.swarm.nfev} evaluations,"
           f" {evs:,.0f} evaluations/s; CPU {cpu:.1f} s over {os.cpu_count()} cores"
           f" (load average {os.getloadavg()[0]:.1f} at the end)")
-    print(f"  best ITAE {res.value:.4g} ({seed_itae / res.value:,.0f}x below the seed's),"
+    print(f"  best ITAE {res.value:.4g} ({seed_itae / res.value:,.0f}x below the thesis' gains),"
           f" Ms {res.ms:.4f}, GM {res.gm_db:.2f} dB, PM {res.pm_deg:.1f} deg,"
           f" settling {res.settling_time * 1e3:.0f} ms")
     print(f"  within 1 % of the final best after {t_1pct:.2f} s (iteration {it_1pct})")
