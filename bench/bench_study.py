@@ -190,6 +190,71 @@ def bench_tuning(tmp: Path, plant: str) -> dict:
     return out
 
 
+def _row(figure: str, value, goal: str = "", load=None, note: str = "") -> dict:
+    return {"figure": figure, "value": value, "goal": goal,
+            "load average (1 min)": None if load is None else load[0], "note": note}
+
+
+def to_results(d: dict, command: str) -> dict:
+    """The page format of ``docs/_benchpage.py``: provenance, one row per figure, notes."""
+    import platform
+
+    rows = []
+    v = d.get("virtual")
+    if v:
+        rows.append(_row(f"virtual rig, ms per {v['duration_s']:g} s run (in process)",
+                         1e3 * v["per_sample_s"], load=v["load_per_sample"]))
+        for w in (1, 2):
+            e = v[f"workers{w}"]
+            rows.append(_row(f"virtual rig, {v['samples']} samples, {w} local worker(s), s",
+                             e["loop_s"], load=e["load"], note=f"{e['chunk']} per task"))
+        rows.append(_row("virtual rig, speed-up 2 vs 1 workers", v["speedup_2_vs_1"],
+                         ">= 1.7", v["workers2"]["load"]))
+        rows.append(_row("virtual rig, scheduling overhead per sample, %",
+                         100 * v["overhead_per_sample"], "<= 5", v["workers1"]["load"]))
+    for kind, label in (("lti", "plant JSON"), ("ehs", "EHS")):
+        e = d.get(kind)
+        if e:
+            for where in ("in process", "2 workers"):
+                rows.append(_row(f"{label}, samples/s, {where}", e[where]["samples_per_s"],
+                                 ">= 1000 on two cores" if kind == "lti" and
+                                 where == "2 workers" else "", e[where]["load"]))
+    t = d.get("tcp")
+    if t:
+        rows.append(_row(f"virtual rig via tcp:// (2 workers), {t['samples']} samples, s",
+                         t["loop_s"], load=t["load"]))
+        if "overhead_vs_local" in t:
+            rows.append(_row("tcp:// vs local 2-worker cluster, %",
+                             100 * t["overhead_vs_local"], "", t["load"]))
+    tu = d.get("tuning")
+    if tu:
+        for name in ("nominal", "robust"):
+            e = tu[name]
+            rows.append(_row(f"{name}-tuned PID: ITAE p5 / p50 / p95 / worst",
+                             " / ".join(f"{e['itae'][k]:.3g}" for k in ("p5", "p50", "p95",
+                                                                        "worst")),
+                             load=tu["load"],
+                             note=f"{100 * e['stable_fraction']:.1f} % stable, "
+                                  f"{100 * e['spec']['fraction']:.1f} % meet "
+                                  f"{e['spec']['spec']}"))
+    return {"script": "bench_study.py", "title": "Robustness studies (Dask engine)",
+            "command": command, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "machine": {"cpus": os.cpu_count(), "load": d["machine"]["load_at_start"][0],
+                        "python": platform.python_version()},
+            "description": "servotune study robustness: wall times and rates of the "
+                           "per-sample closed loops on 1 and 2 local Dask workers, through a "
+                           "tcp:// cluster, and a nominal-tuned against a robust-tuned PID "
+                           "over 1000 perturbed models. The machine was shared with other "
+                           "jobs: each figure carries the load average when it was taken.",
+            "rows": rows,
+            "notes": ["goals: speed-up >= 1.7x with 2 workers, scheduling overhead <= 5 % "
+                      "of the per-sample work, >= 1000 linear samples/s on two cores",
+                      "a load average above the 2 cores means the workers shared the CPUs "
+                      "with other processes: the speed-up and the rates are then lower "
+                      "bounds"],
+            "details": d}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1000, help="virtual-rig samples")
@@ -231,7 +296,9 @@ def main() -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     results["machine"]["load_at_end"] = load()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2, default=float) + "\n")
+    command = "python bench/bench_study.py " + " ".join(sys.argv[1:])
+    Path(args.out).write_text(json.dumps(to_results(results, command.strip()), indent=2,
+                                         default=float) + "\n")
     print(f"wrote {args.out}")
     return 0
 
