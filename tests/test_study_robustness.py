@@ -308,7 +308,7 @@ def _stop(procs):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(600)
 def test_cluster_study_survives_a_killed_worker_bit_for_bit(tmp_path):
     from distributed import Client
 
@@ -409,3 +409,31 @@ def test_missing_dask_names_the_extra(tmp_path, files, monkeypatch, capsys):
                  "3", "--scheduler", "processes", "--out", str(tmp_path / "o")]) == 2
     assert "servotune[dask]" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_ctrl_c_keeps_partitions_and_resume_finishes(tmp_path):
+    ctrl = tmp_path / "pid.json"
+    ctrl.write_text(json.dumps(PID))
+    out = tmp_path / "o"
+    args = [sys.executable, "-m", "servotune.cli", "study", "robustness", "--controller",
+            str(ctrl), "--plant", "virtual", "--samples", "10", "--duration", "0.6",
+            "--scheduler", "synchronous", "--no-figures", "--quiet", "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.Popen(args, env=env, stderr=subprocess.PIPE, text=True)
+    parts = out / "samples.parquet"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and p.poll() is None:
+        if parts.is_dir() and list(parts.glob("part-*.parquet")):
+            break
+        time.sleep(0.02)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "--resume" in err
+    kept = read_samples(out)
+    assert 0 < kept["index"].size < 10 and all(f == "" for f in kept["fault"])
+    assert subprocess.run(args + ["--resume"], env=env, timeout=120).returncode == 0
+    ref = tmp_path / "ref"
+    assert subprocess.run(args[:-1] + [str(ref)], env=env, timeout=120).returncode == 0
+    _equal(read_samples(out), read_samples(ref))

@@ -175,6 +175,10 @@ def _virtual(setup: StudySetup, index: int, pvals: dict[str, float], record: boo
     cfg = SafetyConfig()
     res = run(ctrl, io, (t, r), rate_hz=1.0 / dt, duration=setup.duration, safety=cfg,
               handle_signals=False)
+    if res.exit_reason in ("interrupt", "terminate"):
+        # the runner turns Ctrl-C into a safe stop; for a study it stops the study, and the
+        # sample is not a result
+        raise KeyboardInterrupt
     out = _performance(res.t, res.r, res.y) if res.samples > 1 else {
         k: math.inf for k in ("itae", "iae", "overshoot", "settling", "max_abs_e")}
     fault = res.fault.name if res.fault is not None else ""
