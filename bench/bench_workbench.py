@@ -44,7 +44,7 @@ PAGE = os.sysconf("SC_PAGE_SIZE")
 PID_JSON = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.001,
             "umin": -5, "umax": 5}
 # overruns and link losses are counted, not stopping the run: a loaded machine is measured
-SAFETY = {"max_missed": 1000000, "frozen_time": 0}
+SAFETY = {"max_missed": 1000000, "frozen_time": 0, "rail_time": 0, "max_reversals": 0}
 #: seconds before the memory figures count (the page's 130 s data buffer fills first)
 WARM_S = 150.0
 
@@ -112,6 +112,44 @@ def drain(proc: subprocess.Popen) -> list[str]:
 def pct(a, q) -> float:
     a = np.asarray(a, dtype=float)
     return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+# ---------------------------------------------------------------------- channel choice
+
+def channel_cost(n: int = 100_000) -> dict:
+    """Cost in the tick of publishing one sample: the shared-memory ring (the choice) vs. a
+    multiprocessing queue with non-blocking puts (its feeder thread pickles and writes in
+    the loop process, taking the interpreter lock from the tick)."""
+    import multiprocessing as mp
+    import queue
+    from types import SimpleNamespace
+
+    from servotune.web.ring import Publisher, SampleRing
+
+    s = SimpleNamespace(k=0, t=0.0, r=5.0, y=5.0, u=0.1, v=5.1, d=0.0, lateness=1e-5,
+                        extra=(), safe=False, mode="hold", held=False)
+    ring = SampleRing()
+    pub = Publisher(ring)
+    t0 = time.perf_counter_ns()
+    for k in range(n):
+        s.k = k
+        pub.on_tick(s)
+    ring_ns = (time.perf_counter_ns() - t0) / n
+    ring.close()
+    q = mp.get_context("spawn").Queue(maxsize=4096)
+    dropped = 0
+    t0 = time.perf_counter_ns()
+    for k in range(n):
+        try:
+            q.put_nowait((k, k * 1e-3, 5.0, 5.0, 0.1, 5.1, 1e-5, float("nan"), 1, 0,
+                          time.time()))
+        except queue.Full:  # nobody reads: the producer cannot drop the oldest, only this
+            dropped += 1
+    queue_ns = (time.perf_counter_ns() - t0) / n
+    q.cancel_join_thread()
+    q.close()
+    return {"ring_ns_per_tick": ring_ns, "mp_queue_ns_per_tick": queue_ns,
+            "mp_queue_dropped_newest": dropped, "n": n}
 
 
 # ------------------------------------------------------------------------------- timing
@@ -239,8 +277,11 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                 try:
                     web_mb = rss_mb(web_pid)
                 except OSError:
-                    raise RuntimeError(f"the web process is gone after {el:.0f} s; stderr: "
-                                       f"{stderr_lines[-20:]}") from None
+                    time.sleep(1.0)
+                    raise RuntimeError(f"the web process is gone after {el:.0f} s (loop "
+                                       f"process: exit {proc.poll()}, stdout "
+                                       f"{proc.stdout.read() if proc.poll() is not None else ''!r}"
+                                       f"); stderr: {stderr_lines[-20:]}") from None
                 samples.append({"t": el, "loop_mb": rss_mb(proc.pid), "web_mb": web_mb,
                                 "js_heap_mb": heap})
                 print(f"  {el:6.0f} s  loop {samples[-1]['loop_mb']:6.1f} MB  web "
@@ -301,6 +342,11 @@ def main() -> int:
     from conftest import CHROMIUM_ARGS, chromium_path  # the test suite's chromium setup
 
     result: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}}
+    result["channel"] = channel_cost()
+    c = result["channel"]
+    print(f"publishing a sample: shared-memory ring {c['ring_ns_per_tick']:.0f} ns/tick, "
+          f"multiprocessing queue {c['mp_queue_ns_per_tick']:.0f} ns/tick (+ its feeder "
+          f"thread; {c['mp_queue_dropped_newest']} newest samples dropped when full)")
     with tempfile.TemporaryDirectory(prefix="bench-workbench-") as td, sync_playwright() as pw:
         tmp = Path(td)
         (tmp / "pid.json").write_text(json.dumps(PID_JSON))

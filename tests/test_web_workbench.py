@@ -34,8 +34,9 @@ def wb(tmp_path_factory):
     (d / "high.csv").write_text("t,r\n0,5\n1,20\n")
     (d.parent / "outside.json").write_text((d / "pid2.json").read_text())
     io = open_backend("virtual", rate_hz=1000, position=0.05, seed=0)
-    # a loaded 2-core machine misses deadlines in runs of more than 10: count, don't stop
-    safety = SafetyConfig(max_missed=10**6)
+    # a loaded 2-core machine misses deadlines in runs of more than 10, and a starved loop
+    # may ring against the valve's rails: count, don't stop (the safety layer has its tests)
+    safety = SafetyConfig(max_missed=10**6, rail_time=0, max_reversals=0)
     s = WorkbenchSession(pid, io, reference=5.0, rate_hz=1000, session_dir=d, port=0,
                          safety=safety,
                          engine_kw={"handle_signals": False})
@@ -173,15 +174,23 @@ def test_malformed_and_oversized_bodies(wb):
     assert state(wb)["controller"] == before["controller"]
 
 
-def test_scope_mode_refuses_workbench_commands():
+def test_scope_mode_refuses_workbench_commands_and_other_hosts_warn():
+    from types import SimpleNamespace
+
     from servotune.web.session import LivePage
 
-    page = LivePage(PID(KP, KI, 0.0, dt=0.001), rate_hz=1000, mode="scope")
+    page = LivePage(PID(KP, KI, 0.0, dt=0.001), rate_hz=1000, mode="scope", host="0.0.0.0",
+                    port=0)
     try:
-        status, msg = page.handle("profile", {"name": "step"})
-        assert status == 400 and "hil run --scope" in msg
-        assert page.handle("record", {"on": True})[0] == 400
-        assert page.handle("gains", {"kp": -1})[0] == 400
+        with pytest.warns(UserWarning, match="reachable from other machines"):
+            page.start_web()
+        page.publisher.on_start(SimpleNamespace(safe_volts=5.0))  # a run has started
+        page.url = page.url.replace("0.0.0.0", "127.0.0.1")
+        status, reply = jcall(page, "/api/profile", {"name": "step"})
+        assert status == 400 and "hil run --scope" in reply["error"]
+        assert jcall(page, "/api/record", {"on": True})[0] == 400
+        assert jcall(page, "/api/gains", {"kp": -1})[0] == 400
+        assert jcall(page, "/api/state")[1]["session"] == "scope"
     finally:
         page.close()
 
