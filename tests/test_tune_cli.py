@@ -5,13 +5,11 @@ import json
 import pytest
 
 from servotune.cli import main
-from servotune.models.catalog import seed001_rls_model
-from servotune.models.io import save_plant
 
 
 @pytest.fixture()
-def plant_file(tmp_path):
-    return str(save_plant(seed001_rls_model(), tmp_path / "model.json"))
+def plant_file(rls_plant_file):
+    return rls_plant_file
 
 
 def test_tune_pid_writes_controller_with_figures(tmp_path, plant_file, capsys):
@@ -62,7 +60,7 @@ def test_tune_rules_prints_table(tmp_path, plant_file, capsys):
                "--json", str(js)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "Cohen-Coon" in text and "UNSTABLE" in text and "seed ZN (Table 5.8)" in text
+    assert "Cohen-Coon" in text and "UNSTABLE" in text and "thesis ZN (Table 5.8)" in text
     assert len(json.loads(js.read_text())["rows"]) == 8
 
 

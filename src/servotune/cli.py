@@ -16,7 +16,8 @@ import warnings
 from servotune import __version__
 
 #: sub-command modules, in the order ``--help`` lists them
-COMMANDS = ("identify", "model", "tune", "robust", "rig", "hil", "workbench", "reproduce",
+COMMANDS = ("identify", "model", "tune", "robust", "rig", "hil", "workbench", "study",
+            "reproduce",
             "docs")
 
 #: exceptions that mean "the user asked for something wrong", not a bug

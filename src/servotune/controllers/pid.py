@@ -6,7 +6,7 @@ volts, ``y`` the measured position (cm on the rig; the seed's identified models 
 sensor units directly).
 
 Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)
---------------------------------------------------------------------------------
+---------------------------------------------------------------------------------
 Parallel form, seed 001 eq. (2.6), with set-point weights ``b`` (proportional) and ``c``
 (derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
 ``N`` of Simulink's PID block, ``D(s) = kd n s / (s + n)``)::
@@ -33,6 +33,7 @@ with direct feedthrough solvable exactly (``sim.loop``). ``"backcalc"`` adds
 
 from __future__ import annotations
 
+import difflib
 import math
 from typing import Any
 
@@ -72,8 +73,6 @@ def _refuse_misspelt_keys(d: dict, known: tuple[str, ...], where: str) -> None:
     error; one that differs from a parameter only by case, spaces or a typo is, because it
     would be ignored and the parameter would silently keep its default.
     """
-    import difflib
-
     for k in d:
         if not isinstance(k, str) or k in known:
             continue
@@ -461,6 +460,15 @@ class CascadePID:
         The derived velocity starts at rest at position ``y`` (or the measured velocity),
         the outer PID is initialised to ask for that velocity, the inner one to continue
         ``u`` (:meth:`PID.bumpless_init`).
+
+        Parameters
+        ----------
+        r : float
+            Position reference.
+        y : float or pair
+            Position, or ``[position, velocity]``.
+        u : float
+            The command that was applied (volts of deviation).
         """
         pos, vel = self._split(y)
         if vel is None:
@@ -472,6 +480,12 @@ class CascadePID:
 
     def set_gains(self, **gains: float) -> None:
         """Change gains without a bump: ``outer_kp=...``, ``inner_ki=...`` and so on.
+
+        Parameters
+        ----------
+        **gains : float
+            ``outer_`` or ``inner_`` followed by ``kp``, ``ki`` or ``kd``
+            (:meth:`PID.set_gains` of that loop).
 
         Raises
         ------

@@ -46,11 +46,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
+from servotune._checks import check_positive_float, check_positive_int
 from servotune.controllers.base import Controller
 from servotune.hil.clock import (
     DEFAULT_SPIN,
@@ -61,6 +63,7 @@ from servotune.hil.clock import (
     realtime,
 )
 from servotune.hil.io.base import IOBackend, LinkLost, capabilities, valve_command
+from servotune.hil.log import LogWriter
 from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
 
 __all__ = ["Engine", "TickSample", "RunInfo", "RunEnd", "Observer", "CommandChannel",
@@ -76,7 +79,12 @@ EXIT_REASONS = ("completed", "fault", "interrupt", "terminate", "stopped")
 class RigUnavailable(ValueError):
     """The backend could not be opened because nothing answers at its address.
 
-    ``detail`` is the backend's own reason (e.g. "connection refused").
+    Parameters
+    ----------
+    message : str
+        The one-line error (``"rig: no rig server at ..."``).
+    detail : str
+        The backend's own reason (e.g. "connection refused"), also as ``.detail``.
     """
 
     def __init__(self, message: str, detail: str = "") -> None:
@@ -206,11 +214,29 @@ class Observer(Protocol):
     an ``OSError`` of this observer a safety fault of that name instead of disabling it.
     """
 
-    def on_start(self, info: RunInfo) -> None: ...
+    def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
 
-    def on_tick(self, s: TickSample) -> None: ...
+        Parameters
+        ----------
+        info : RunInfo
+        """
 
-    def on_stop(self, end: RunEnd) -> None: ...
+    def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
+
+    def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
 
 
 # --------------------------------------------------------------------------------------
@@ -234,7 +260,18 @@ class Command:
     _done: threading.Event = field(default_factory=threading.Event, init=False, repr=False)
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Block the caller (never the loop) until the command was applied or refused."""
+        """Block the caller (never the loop) until the command was applied or refused.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds; None waits for good.
+
+        Returns
+        -------
+        bool
+            True when the command was handled (look at ``applied_at`` / ``error``).
+        """
         return self._done.wait(timeout)
 
     @property
@@ -252,14 +289,26 @@ class Command:
 
 @dataclass(eq=False)
 class SetPoint(Command):
-    """Hold the reference ``r`` from the next tick (mode ``"hold"``)."""
+    """Hold the reference ``r`` from the next tick (mode ``"hold"``).
+
+    Attributes
+    ----------
+    r : float
+    """
 
     r: float = 0.0
 
 
 @dataclass(eq=False)
 class StartProfile(Command):
-    """Play ``r(t)`` from the next tick (``t`` relative to it), then hold its last value."""
+    """Play ``r(t)`` from the next tick (``t`` relative to it), then hold its last value.
+
+    Attributes
+    ----------
+    t, r : array_like
+        Increasing times (s) and reference values, interpolated onto the tick grid.
+    name : str
+    """
 
     t: Any = None
     r: Any = None
@@ -273,14 +322,26 @@ class StopProfile(Command):
 
 @dataclass(eq=False)
 class SetGains(Command):
-    """``controller.set_gains(**gains)`` at a tick boundary (bumpless in PID)."""
+    """``controller.set_gains(**gains)`` at a tick boundary (bumpless in PID).
+
+    Attributes
+    ----------
+    gains : dict
+        Gain name -> finite number (``kp``, ``ki``, ``kd``; ``outer_kp``, ... for a cascade).
+    """
 
     gains: dict = field(default_factory=dict)
 
 
 @dataclass(eq=False)
 class SwapController(Command):
-    """Replace the controller at a tick; the new one continues the command (bumpless)."""
+    """Replace the controller at a tick; the new one continues the command (bumpless).
+
+    Attributes
+    ----------
+    controller : Controller
+        Same ``dt``, one output, with ``bumpless_init(r, y, u)``.
+    """
 
     controller: Any = None
 
@@ -297,7 +358,12 @@ class Reset(Command):
 
 @dataclass(eq=False)
 class Stop(Command):
-    """End the run (safe state, close, ``on_stop``)."""
+    """End the run (safe state, close, ``on_stop``).
+
+    Attributes
+    ----------
+    reason : str
+    """
 
     reason: str = "stopped"
 
@@ -319,7 +385,17 @@ class CommandChannel:
         self._lock = threading.Lock()
 
     def put(self, cmd: Command) -> Command:
-        """Queue ``cmd`` for the next tick (any thread) and return it."""
+        """Queue ``cmd`` for the next tick (any thread) and return it.
+
+        Parameters
+        ----------
+        cmd : Command
+
+        Returns
+        -------
+        Command
+            ``cmd``, to ``wait()`` on.
+        """
         if not isinstance(cmd, Command):
             raise TypeError(f"cmd: expected a Command, got {type(cmd).__name__}")
         with self._lock:
@@ -368,8 +444,22 @@ def choose_clock(clock: Any, io: IOBackend, period: float, spin: float = DEFAULT
                  spin_max: float | None = None, dodge: bool = False) -> Any:
     """The loop's clock: given, named, or the backend's default.
 
-    Default: simulated for a lockstep backend, external for one that paces the loop
-    (hardware-timed DAQ), otherwise the wall-clock :class:`~servotune.hil.clock.Ticker`.
+    Parameters
+    ----------
+    clock : {"realtime", "simulated", "external"}, clock object or None
+        None: simulated for a lockstep backend, external for one that paces the loop
+        (hardware-timed DAQ), otherwise the wall-clock :class:`~servotune.hil.clock.Ticker`.
+    io : IOBackend
+    period : float
+        Loop period (s).
+    spin, spin_max : float
+        The Ticker's smallest and largest busy-wait margin (s).
+    dodge : bool
+        The Ticker's opt-in grid shift off a periodic disturbance.
+
+    Returns
+    -------
+    clock object with ``start()`` and ``wait()``
     """
     if clock is None:
         caps = capabilities(io)
@@ -463,8 +553,6 @@ class Engine:
                  realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
                  spin_max: float | None = None, dodge: bool = False,
                  handle_signals: bool = True, name: str | None = None) -> None:
-        from servotune._checks import check_positive_float
-
         if rate_hz is None:
             cdt = getattr(controller, "dt", None)
             if cdt is None:
@@ -537,8 +625,10 @@ class Engine:
         try:
             self.backend.open()
         except LinkLost as e:
-            raise RigUnavailable(f"rig: no rig server at {self.name} ({e})", str(e)) \
-                from None
+            # a server that answered but refused us (busy, wrong key) is no missing server
+            msg = f"rig: {e}" if getattr(e, "server_answered", False) else \
+                f"rig: no rig server at {self.name} ({e})"
+            raise RigUnavailable(msg, str(e)) from None
         self._configured = True
 
     def state(self) -> dict[str, Any]:
@@ -560,8 +650,6 @@ class Engine:
         ticks : int, optional
             The number of ticks instead of ``duration``.
         """
-        from servotune._checks import check_positive_float, check_positive_int
-
         if self._running:
             raise RuntimeError("Engine.run: already running")
         n: int | None = None
@@ -672,8 +760,6 @@ class Engine:
 
 
 def _end_with_fault(end: RunEnd, fault: Fault) -> RunEnd:
-    from dataclasses import replace
-
     return replace(end, fault=fault, exit_reason="fault")
 
 
@@ -878,6 +964,8 @@ class _Loop:
                 # a sample it did not get
                 t_r = perf_ns()
                 rk = self.reference(k, math.nan)
+                if self.estop:  # latched: the safe value, whatever the link does
+                    self.u_prev, self.v_prev, dk = 0.0, safe, 0.0
                 t_w0 = perf_ns()
                 io.write(self.v_prev)
                 t_w1 = perf_ns()
@@ -1064,9 +1152,21 @@ class ArrayRecorder:
         self.safe_sample: TickSample | None = None
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self.i = 0
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.safe:
             self.safe_sample = s
             return
@@ -1079,12 +1179,25 @@ class ArrayRecorder:
         self.io_time[i] = s.t_read + s.t_write
 
     def on_tick_end(self, work: float) -> None:
+        """The tick's total work time.
+
+        Parameters
+        ----------
+        work : float
+            Wake-up to the end of the observers (s).
+        """
         i = self.i
         if i < self.n:
             self.work[i] = work
             self.i = i + 1
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -1113,8 +1226,6 @@ class LogObserver:
     fault_name = "log"
 
     def __init__(self, path: Any, *, flush_every: float = 0.1) -> None:
-        from pathlib import Path
-
         self.path = Path(path)
         self.flush_every = flush_every
         if self.path.suffix.lower() in (".parquet", ".pq"):
@@ -1132,20 +1243,36 @@ class LogObserver:
         return self.writer is not None
 
     def on_start(self, info: RunInfo) -> None:
-        from servotune.hil.log import LogWriter
+        """Before the first tick.
 
+        Parameters
+        ----------
+        info : RunInfo
+        """
         cols = ["t", "r", "y", "u", "v", "d", "lateness_us", *info.channels[1:], "safe"]
         self.writer = LogWriter(self.path, cols, rate_hz=info.rate_hz,
                                 flush_every=self.flush_every)
         self._append = self.writer.append
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6)
         if s.extra:
             row += s.extra
         self._append(row + ((1.0,) if s.safe else (0.0,)))
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         if self.writer is not None:
             self.writer.close()
 
@@ -1155,6 +1282,11 @@ class IdentObserver:
 
     ``v - safe`` is the valve deviation actually applied (after the limits, with the
     disturbance). An error disables the observer (the engine records it); the rig goes on.
+
+    Parameters
+    ----------
+    model : object
+        With ``update(u, y)``, e.g. :class:`servotune.ident.RLS`.
     """
 
     name = "ident"
@@ -1166,18 +1298,43 @@ class IdentObserver:
         self.safe = 0.0
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self.safe = info.safe_volts
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if not s.held and not s.safe:
             self.model.update(s.v - self.safe, s.y)
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass
 
 
 class StatusObserver:
-    """Calls ``status(t, r, y, u, lateness)`` every ``every`` seconds of ticks."""
+    """Calls ``status(t, r, y, u, lateness)`` every ``every`` seconds of ticks.
+
+    Parameters
+    ----------
+    status : callable
+    every : float
+        Seconds of ticks between calls.
+    """
 
     name = "status"
 
@@ -1191,10 +1348,22 @@ class StatusObserver:
         self._i = 0
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self._n = max(1, int(round(self.every * info.rate_hz)))
         self._i = 0
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.safe:
             return
         if self._i % self._n == 0:
@@ -1202,4 +1371,10 @@ class StatusObserver:
         self._i += 1
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass

@@ -36,14 +36,19 @@ from servotune._checks import (
 )
 from servotune.controllers.excitation import ProportionalExcitation
 from servotune.hil.engine import ArrayRecorder, CommandChannel, Engine, LogObserver, Stop
-from servotune.hil.io.base import IOBackend, link_stats
+from servotune.hil.io.base import IOBackend, LinkLost, link_stats
+from servotune.hil.io.virtual import VirtualRig
 from servotune.hil.safety import SafetyConfig
+from servotune.models.pneumatic import (
+    RIG_CALIBRATION,
+    PneumaticRig,
+    RigParams,
+    sensor_calibration,
+)
 from servotune.signals import EXCITATIONS
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-    from servotune.models.pneumatic import RigParams
 
 __all__ = ["record", "RecordResult", "SIGNALS"]
 
@@ -53,7 +58,34 @@ SIGNALS = EXCITATIONS
 
 @dataclass(frozen=True)
 class RecordResult:
-    """One excitation run: samples at ``t`` and the settings that produced them."""
+    """One excitation run: samples at ``t`` and the settings that produced them.
+
+    Attributes
+    ----------
+    t : ndarray (n,)
+        Sample times from the end of the lead-in (s).
+    u, u_volts : ndarray (n,)
+        Valve deviation applied (V) and the absolute command (V).
+    y, y_volts : ndarray (n,)
+        Position (cm) and sensor volts.
+    e : ndarray (n,)
+        The excitation (V).
+    rig, signal : str
+        Where it was recorded; the excitation's name (``"array"`` for given samples).
+    dt, kp, amplitude, reference : float
+        Period (s), loop gain (V/cm), excitation amplitude (V), held position (cm).
+    seed : int or None
+    elapsed : float
+        Wall time of the record (s).
+    settle : float
+        Lead-in (s).
+    link : str
+        A network rig's link figures.
+    log_path : Path or None
+        The engine's run log, when one was asked for.
+    missed : int
+        Deadlines missed (real time; every sample is kept).
+    """
 
     t: np.ndarray
     u: np.ndarray
@@ -86,7 +118,13 @@ class RecordResult:
         return s + (f"\n{self.link}" if self.link else "")
 
     def to_csv(self, path: str | Path) -> None:
-        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample)."""
+        """Write ``t, u, u_volts, y, y_volts, e`` (header line, then one row per sample).
+
+        Parameters
+        ----------
+        path : str or Path
+            The CSV file to write.
+        """
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(["t", "u", "u_volts", "y", "y_volts", "e"])
@@ -96,7 +134,17 @@ class RecordResult:
                             f"{row[3]:.6f}", f"{row[4]:.6f}", f"{row[5]:.6f}"])
 
     def plot(self, ax: Any = None) -> Figure:
-        """Valve deviation and position versus time (two axes; ``ax`` a pair, optional)."""
+        """Valve deviation and position versus time.
+
+        Parameters
+        ----------
+        ax : pair of Axes, optional
+            Where to draw; default a new figure.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         import matplotlib.pyplot as plt  # optional dependency, only for figures
 
         if ax is None:
@@ -134,22 +182,16 @@ class _StopAfter:
 
 
 def _calibration_for(params: Any):
-    from servotune.models.pneumatic import RIG_CALIBRATION, sensor_calibration
-
     return RIG_CALIBRATION if params is None else sensor_calibration(params)
 
 
 def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
              reference: float, link_timeout: float) -> tuple[Any, Any, str]:
     """(backend, calibration, name) for ``rig``."""
-    from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig, RigParams
-
     if not isinstance(rig, str):
         cal = getattr(rig, "calibration", None) or RIG_CALIBRATION
         return rig, cal, type(rig).__name__
     if rig == "virtual":
-        from servotune.hil.io.virtual import VirtualRig
-
         if params is not None and not isinstance(params, RigParams):
             params = RigParams.load(params)
         plant = PneumaticRig(params, seed=seed)
@@ -171,8 +213,6 @@ def _backend(rig: str | IOBackend, dt: float, seed: int | None, params: Any,
 
 def _reset_remote(io: Any) -> None:
     """Ask a rig server to put its rig back to rest; on failure leave the valve safe."""
-    from servotune.hil.io.base import LinkLost
-
     try:
         io.reset_rig()
     except BaseException as e:
@@ -246,8 +286,6 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         Ctrl-C during the record (after the safe state).
     """
     dt = check_positive_float("dt", dt)
-    if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
-        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     kp = check_finite_float("kp", kp)
     if kp < 0:
         raise ValueError(f"kp: expected >= 0 (negative feedback), got {kp}")
@@ -291,6 +329,9 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         ctl = ProportionalExcitation.from_signal(kp, name, n, dt=dt, amplitude=amplitude,
                                                  hold=hold, seed=seed, settle=n_settle,
                                                  guard=guard)
+    # after the sample count and the excitation's own dt checks (their messages say more)
+    if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
+        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     io, cal, rig_name = _backend(rig, dt, seed, params, reference, link_timeout)
     total = n_settle + n
     recorder = ArrayRecorder(total)

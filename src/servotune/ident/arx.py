@@ -19,16 +19,19 @@ Parameter vector ``params_ = [a_1 .. a_na, b_0 .. b_{nb-1}]``; regressor
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
+import control as ct
 import numba
 import numpy as np
+import scipy.signal as sig
 from numpy.typing import ArrayLike
 
-from servotune._checks import check_nonneg_float, check_positive_float, check_positive_int
-
-if TYPE_CHECKING:
-    import control as ct
+from servotune._checks import (
+    check_1d_finite,
+    check_nonneg_float,
+    check_positive_float,
+    check_positive_int,
+)
 
 __all__ = ["ARX", "RLS", "regressors", "arx_tf", "n_start"]
 
@@ -66,8 +69,6 @@ def arx_tf(a: np.ndarray, b: np.ndarray, nk: int, dt: float) -> ct.TransferFunct
     coefficients; trailing zeros of num are kept (a pole-free zero at z = 0, as the
     seed prints it).
     """
-    import control as ct
-
     na, nb = a.size, b.size
     order = max(na, nk + nb - 1)
     den = np.zeros(order + 1)
@@ -86,8 +87,6 @@ def _check_orders(na, nb, nk) -> tuple[int, int, int]:
 
 
 def _check_io(u, y, na: int, nb: int, nk: int) -> tuple[np.ndarray, np.ndarray]:
-    from servotune._checks import check_1d_finite
-
     u = check_1d_finite("u", u)
     y = check_1d_finite("y", y)
     if u.size != y.size:
@@ -118,6 +117,13 @@ def check_excitation(phi: np.ndarray, na: int, nb: int) -> None:
     exciting of order ``nb`` (e.g. a constant), or output lags that are linearly dependent
     (model order higher than the data support).
     """
+    with np.errstate(over="ignore"):
+        norms = np.linalg.norm(phi, axis=0)
+    if not np.all(np.isfinite(norms)):
+        # the norms overflow: the rank test would read "rank 0" and blame the excitation
+        big = float(np.max(np.abs(phi)))
+        raise ValueError(f"u, y: values up to {big:.3g} overflow the regressor (sums of "
+                         f"squares); scale the data (e.g. to volts and cm)")
     ucols = phi[:, na:]
     r = _rank(ucols)
     if r < nb:
@@ -229,8 +235,6 @@ class ARX:
         Same length as ``u``; samples before the record are taken as zero.
         """
         self._fitted()
-        from servotune._checks import check_1d_finite
-
         u = check_1d_finite("u", u)
         y = check_1d_finite("y", y)
         if u.size != y.size:
@@ -240,10 +244,6 @@ class ARX:
     def simulate(self, u: ArrayLike) -> np.ndarray:
         """Simulated (free-run) output :math:`B/A\\, u` from zero initial conditions."""
         self._fitted()
-        import scipy.signal as sig
-
-        from servotune._checks import check_1d_finite
-
         u = check_1d_finite("u", u)
         num = np.concatenate([np.zeros(self.nk), self.b_])
         return sig.lfilter(num, self.a_, u)
@@ -304,6 +304,42 @@ def _rls_update(theta, P, phi, kgain, pphi, ubuf, u_k, y_k, lam, na, nb, nk):
     e = _rls_step(theta, P, phi, kgain, pphi, y_k, lam)
     _rls_shift_y(phi, y_k, na)
     return e
+
+
+#: largest |u_k|, |y_k| RLS.update accepts: squares and products with P stay finite
+MAX_SAMPLE = 1e100
+
+
+@numba.njit(cache=True)
+def _rls_update_checked(theta, P, phi, kgain, pphi, ubuf, bak, u_k, y_k, lam, na, nb, nk):
+    # pragma: no cover - jitted
+    # one update, undone when it leaves anything non-finite (an overflow: a huge sample,
+    # or P grown without bound under forgetting); returns nan then, the state as before
+    d = theta.size
+    nu = ubuf.size
+    for i in range(d):
+        bak[i] = theta[i]
+        bak[d + i] = phi[i]
+        for j in range(d):
+            bak[2 * d + i * d + j] = P[i, j]
+    for i in range(nu):
+        bak[2 * d + d * d + i] = ubuf[i]
+    e = _rls_update(theta, P, phi, kgain, pphi, ubuf, u_k, y_k, lam, na, nb, nk)
+    ok = math.isfinite(e)
+    for i in range(d):
+        ok = ok and math.isfinite(theta[i])
+        for j in range(d):
+            ok = ok and math.isfinite(P[i, j])
+    if ok:
+        return e
+    for i in range(d):
+        theta[i] = bak[i]
+        phi[i] = bak[d + i]
+        for j in range(d):
+            P[i, j] = bak[2 * d + i * d + j]
+    for i in range(nu):
+        ubuf[i] = bak[2 * d + d * d + i]
+    return math.nan
 
 
 @numba.njit(cache=True)
@@ -385,6 +421,7 @@ class RLS(ARX):
         self._k = np.zeros(d)
         self._pphi = np.zeros(d)
         self._ubuf = np.zeros(self.nk + self.nb)
+        self._bak = np.zeros(d + d * d + d + self._ubuf.size)
         self.n_updates_ = 0
         self._set(self._theta)
 
@@ -403,6 +440,10 @@ class RLS(ARX):
         err = np.zeros(u.size)
         _rls_run(self._theta, self.P_, self._phi, self._k, self._pphi, self._ubuf, u, y, s,
                  self.forgetting, self.na, self.nb, self.nk, err)
+        if not (np.all(np.isfinite(self._theta)) and np.all(np.isfinite(self.P_))):
+            self.reset()
+            raise ValueError("u, y: the recursion overflowed on these data (samples too "
+                             "large; scale u and y)")
         self.errors_ = err
         self.n_updates_ = u.size - s
         self._set(self._theta)
@@ -423,8 +464,20 @@ class RLS(ARX):
             # one NaN would poison theta and P for good: refuse it, keep the estimate
             bad = "u_k" if not math.isfinite(u_k) else "y_k"
             raise ValueError(f"{bad}: expected a finite sample, got {u_k if bad == 'u_k' else y_k}")
-        e = _rls_update(self._theta, self.P_, self._phi, self._k, self._pphi, self._ubuf,
-                        u_k, y_k, self.forgetting, self.na, self.nb, self.nk)
+        if abs(u_k) > MAX_SAMPLE or abs(y_k) > MAX_SAMPLE:
+            # its square overflows phi' P phi, and it would stay in the regressor for the
+            # next nb / na updates: refuse it before it enters
+            bad = "u_k" if abs(u_k) > MAX_SAMPLE else "y_k"
+            raise ValueError(f"{bad}: {u_k if bad == 'u_k' else y_k:g} is too large for the "
+                             f"recursion (|sample| <= {MAX_SAMPLE:g}); refused, the estimate "
+                             f"is unchanged")
+        e = _rls_update_checked(self._theta, self.P_, self._phi, self._k, self._pphi,
+                                self._ubuf, self._bak, u_k, y_k, self.forgetting, self.na,
+                                self.nb, self.nk)
+        if e != e:  # nan: the update overflowed and was undone
+            raise ValueError(f"u_k, y_k: the update with u_k = {u_k:g}, y_k = {y_k:g} "
+                             f"overflows the recursion (samples too large, or P unbounded "
+                             f"under forgetting); refused, the estimate is unchanged")
         self.n_updates_ += 1
         return e
 

@@ -26,12 +26,17 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from servotune._checks import check_nonneg_float, check_positive_float
+from servotune._plotting import axes_for
 from servotune.controllers.pid import PID
 from servotune.lti import loop_margins, to_discrete
 from servotune.sim.loop import simulate
 from servotune.tune import criteria as cr
+from servotune.tune.pid import _reference
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
     from servotune.tune.pid import TuningResult
@@ -41,8 +46,8 @@ __all__ = ["ultimate_gain", "RelayResult", "relay_experiment", "FOPDT", "fit_fop
            "ComparisonRow", "compare_rules", "SEED001_GAINS"]
 
 #: gains printed in seed 001: Table 5.4 (PSO, single PID) and Table 5.8 (ZN, Saleem 2009)
-SEED001_GAINS = {"seed PSO (Table 5.4)": (1.5, 4.7568, 0.00062219),
-                 "seed ZN (Table 5.8)": (14.0, 6.0, 0.2)}
+SEED001_GAINS = {"thesis PSO (Table 5.4)": (1.5, 4.7568, 0.00062219),
+                 "thesis ZN (Table 5.8)": (14.0, 6.0, 0.2)}
 
 
 def _discrete(plant: ct.LTI, dt: float | None) -> ct.LTI:
@@ -112,10 +117,19 @@ class RelayResult:
                 f"{self.amplitude:.4g}, period {self.pu:.4g} s over {self.periods} periods "
                 f"-> Ku {self.ku:.4g}")
 
-    def plot(self) -> Figure:
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Sequence[Axes] | None = None) -> Figure:
+        """Output and command of the relay experiment (``ax``: two axes to draw on).
 
-        fig, (a0, a1) = plt.subplots(2, 1, sharex=True, figsize=(7, 4.5))
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        fig, (a0, a1) = axes_for(ax, 2, sharex=True, figsize=(7, 4.5))
         a0.plot(self.t, self.y)
         a0.set_ylabel("y")
         a1.step(self.t, self.u, where="post")
@@ -322,11 +336,19 @@ class Comparison:
                 "rows": [{k: (num(v) if isinstance(v, float) else v)
                           for k, v in r.__dict__.items()} for r in self.rows]}
 
-    def plot(self) -> Figure:
-        """Step responses of the stable rows."""
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Axes | None = None) -> Figure:
+        """Step responses of the stable rows.
 
-        fig, ax = plt.subplots(figsize=(7, 4))
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        fig, (ax,) = axes_for(ax, figsize=(7, 4))
         for r in self.rows:
             sim = self.simulations.get(r.method)
             if sim is not None and r.stable:
@@ -358,8 +380,6 @@ def compare_rules(plant: ct.LTI, *, reference: Any = "step", t_end: float = 2.0,
     look bounded: it is a limit cycle, not a controller). ``load_disturbance`` (volts at the
     plant input, per sample) is present in every run.
     """
-    from servotune.tune.pid import _reference
-
     G = _discrete(plant, dt)
     ts = float(G.dt)
     r = _reference(reference, check_positive_float("t_end", t_end), ts)
