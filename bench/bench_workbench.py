@@ -128,24 +128,26 @@ def channel_cost(n: int = 100_000) -> dict:
 
     s = SimpleNamespace(k=0, t=0.0, r=5.0, y=5.0, u=0.1, v=5.1, d=0.0, lateness=1e-5,
                         extra=(), safe=False, mode="hold", held=False)
+    # CPU time of this thread: on a loaded machine wall time counts the waits for a core
+    clock = time.thread_time_ns
     ring = SampleRing()
     pub = Publisher(ring)
-    t0 = time.perf_counter_ns()
+    t0 = clock()
     for k in range(n):
         s.k = k
         pub.on_tick(s)
-    ring_ns = (time.perf_counter_ns() - t0) / n
+    ring_ns = (clock() - t0) / n
     ring.close()
     q = mp.get_context("spawn").Queue(maxsize=4096)
     dropped = 0
-    t0 = time.perf_counter_ns()
+    t0 = clock()
     for k in range(n):
         try:
             q.put_nowait((k, k * 1e-3, 5.0, 5.0, 0.1, 5.1, 1e-5, float("nan"), 1, 0,
                           time.time()))
         except queue.Full:  # nobody reads: the producer cannot drop the oldest, only this
             dropped += 1
-    queue_ns = (time.perf_counter_ns() - t0) / n
+    queue_ns = (clock() - t0) / n  # the feeder thread's pickling and writes come on top
     q.cancel_join_thread()
     q.close()
     return {"ring_ns_per_tick": ring_ns, "mp_queue_ns_per_tick": queue_ns,
@@ -357,9 +359,10 @@ def main() -> int:
     result: dict = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}}
     result["channel"] = channel_cost()
     c = result["channel"]
-    print(f"publishing a sample: shared-memory ring {c['ring_ns_per_tick']:.0f} ns/tick, "
-          f"multiprocessing queue {c['mp_queue_ns_per_tick']:.0f} ns/tick (+ its feeder "
-          f"thread; {c['mp_queue_dropped_newest']} newest samples dropped when full)")
+    print(f"publishing a sample (CPU time in the tick's thread): shared-memory ring "
+          f"{c['ring_ns_per_tick']:.0f} ns/tick, multiprocessing queue "
+          f"{c['mp_queue_ns_per_tick']:.0f} ns/tick plus its feeder thread, and it drops the "
+          f"newest samples when full ({c['mp_queue_dropped_newest']} of {c['n']} here)")
     with tempfile.TemporaryDirectory(prefix="bench-workbench-") as td, sync_playwright() as pw:
         tmp = Path(td)
         (tmp / "pid.json").write_text(json.dumps(PID_JSON))
