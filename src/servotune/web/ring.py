@@ -16,6 +16,7 @@ stores made from one thread, which is all this needs).
 from __future__ import annotations
 
 import math
+import struct
 import time
 from dataclasses import dataclass
 from multiprocessing import shared_memory
@@ -69,6 +70,11 @@ class SampleRing:
         self.header[:] = 0
         self.rows[:] = math.nan  # touch every page now: the loop allocates nothing later
         self.written = 0
+        self._buf = self._shm.buf
+        self._row0 = 8 * _HEADER
+        self._row_bytes = 8 * ncols
+        self._pack_row = struct.Struct(f"={ncols}d").pack_into
+        self._pack_count = struct.Struct("=q").pack_into
 
     @property
     def info(self) -> RingInfo:
@@ -77,14 +83,16 @@ class SampleRing:
     def write(self, row: tuple[float, ...]) -> None:
         """Store one row (in :data:`COLUMNS` order) and publish it."""
         n = self.written
-        self.rows[n % self.capacity] = row
+        # struct stores into the shared buffer: about a fifth cheaper than NumPy's
+        # item assignment of a tuple, and this runs every tick
+        self._pack_row(self._buf, self._row0 + (n % self.capacity) * self._row_bytes, *row)
         n += 1
         self.written = n
-        self.header[0] = n
+        self._pack_count(self._buf, 0, n)
 
     def close(self) -> None:
         """Release and remove the shared memory (owner only; readers keep their mapping)."""
-        self.header = self.rows = None  # drop the views before closing the buffer
+        self.header = self.rows = self._buf = None  # drop the views before closing
         try:
             self._shm.close()
         finally:
