@@ -99,7 +99,12 @@ class VirtualRig:
         # the model's first step in a process pays a one-off cost (~30 ms: lazy compilation
         # of its kernels); pay it here on a copy, not in the first real-time tick, where it
         # trips the overrun fault
-        copy.deepcopy(self.plant).step(self.safe_volts, self.dt)
+        try:
+            warm = copy.deepcopy(self.plant)
+            warm.reset()
+            warm.step(self.safe_volts, self.dt)
+        except Exception:  # a plant that cannot be copied so pays its first step later
+            pass
         self._volts = _initial_volts(self.plant, self.plant.reset())
         self._v = self.safe_volts
         self._steps = 0
