@@ -48,7 +48,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -96,9 +96,12 @@ class RigUnavailable(ValueError):
 # what observers see
 
 
-@dataclass(slots=True)
-class TickSample:
+class TickSample(NamedTuple):
     """One executed tick (or the final safe-state write), as the observers receive it.
+
+    Immutable (a named tuple: an observer may hand it to another thread as it is), and
+    built in the loop without a Python-level constructor call (a tenth of the cost of a
+    dataclass's ``__init__``).
 
     Attributes
     ----------
@@ -590,11 +593,12 @@ class Engine:
         self.handle_signals = bool(handle_signals)
         self._configured = False
         self._running = False
-        self._state: dict[str, Any] = {"t": 0.0, "r": math.nan, "y": math.nan, "u": 0.0,
-                                       "mode": "idle", "fault": None, "ticks": 0,
-                                       "missed": 0}
-        n_late = max(1, int(round(self.rate_hz)))
-        self._late_ring = np.zeros(n_late)
+        # the loop publishes one tuple per tick (t, r, y, u, mode, ticks, missed): a single
+        # attribute store, so state() never sees half a tick
+        self._snap: tuple = (0.0, math.nan, math.nan, 0.0, "idle", 0, 0)
+        self._mode_override: str | None = None
+        self._fault_dict: dict | None = None
+        self._late_ring = [0.0] * max(1, int(round(self.rate_hz)))
         self._late_n = 0
 
     @staticmethod
@@ -632,10 +636,12 @@ class Engine:
     def state(self) -> dict[str, Any]:
         """A snapshot of the loop (t, r, y, u, mode, fault, ticks, missed, lateness p99 of
         the last second in s); cheap, and safe to call from any thread."""
-        s = dict(self._state)
-        n = min(self._late_n, self._late_ring.size)
-        s["lateness_p99"] = float(np.percentile(self._late_ring[:n], 99)) if n else math.nan
-        return s
+        t, r, y, u, mode, ticks, missed = self._snap
+        n = min(self._late_n, len(self._late_ring))
+        late = self._late_ring[:n]
+        return {"t": t, "r": r, "y": y, "u": u, "mode": self._mode_override or mode,
+                "fault": self._fault_dict, "ticks": ticks, "missed": missed,
+                "lateness_p99": float(np.percentile(late, 99)) if n else math.nan}
 
     def run(self, duration: float | None = None, *, ticks: int | None = None) -> RunEnd:
         """Configure, activate, tick until the end, safe state, close; return the :class:`RunEnd`.
@@ -684,7 +690,7 @@ class Engine:
             finally:
                 io.close()
             fault = Fault("backend", 0.0, f"{type(e).__name__}: {e}")
-            self._state.update(mode="ended", fault=fault.to_dict())
+            self._mode_override, self._fault_dict = "ended", fault.to_dict()
             return RunEnd(exit_reason="fault", fault=fault, samples=0, missed=0, elapsed=0.0,
                           realtime=RealtimeStatus(requested=self.realtime_mode))
         info = self._info(n)
@@ -751,7 +757,8 @@ class Engine:
                                                          f"{type(e).__name__}: {e}"))
                 else:
                     errors[_ob_name(ob)] = f"on_stop: {type(e).__name__}: {e}"
-        self._state.update(mode="ended", fault=end.fault.to_dict() if end.fault else None)
+        self._mode_override = "ended"
+        self._fault_dict = end.fault.to_dict() if end.fault else None
         for cmd in self.commands._drain() if self.commands is not None else ():
             cmd._refused(f"run ended ({end.exit_reason})")
         return end
@@ -890,154 +897,190 @@ class _Loop:
 
     # -- the ticks -------------------------------------------------------------------------
     def ticks(self) -> None:
+        """The tick loop (the per-cycle part of the lifecycle); returns at the end of the run.
+
+        The hot path keeps its state in locals and writes it back to ``self`` in the
+        ``finally`` (and before applying commands, which read it): attribute traffic on
+        ``self`` would cost about a microsecond a tick.
+        """
         eng = self.eng
+        eng._mode_override = eng._fault_dict = None
         io = eng.backend
         monitor = eng.monitor
         clock = eng.clock
         safe = eng.safe_volts
         v_lo, v_hi = eng.safety.v_min, eng.safety.v_max
+        period = eng.period
         n = self.n
         dist = eng._dist
         d_n = dist.size if dist is not None else 0
         d_at = dist.item if dist is not None else None
+        ref = eng._ref
+        ref_n = ref.size if ref is not None else 0
+        ref_at = ref.item if ref is not None else None
         channel = eng.commands
         queue = channel._q if channel is not None else ()
         sigs = self.sigs
         perf_ns = time.perf_counter_ns
-        state = eng._state
         ring = eng._late_ring
-        n_ring = ring.size
+        n_ring = len(ring)
         n_ch = eng.caps.n_channels
-        # plain floats per tick: numpy scalars make every later operation (the command sum,
-        # the limit, the backend's write, the observers) several times slower
+        no_extra = ()
+        held_extra = (math.nan,) * (n_ch - 1)
         on_tick = [(ob, ob.on_tick) for ob in self.live]
         on_end = [(ob, ob.on_tick_end) for ob in self.live
                   if callable(getattr(ob, "on_tick_end", None))]
         controller = eng.controller
         step = controller.step
+        check_timing = monitor.check_timing
+        check_measurement = monitor.check_measurement
         check_command = monitor.check_command
+        link_ok = monitor.link_ok
+        isfinite = math.isfinite
+        nan = math.nan
+        ndarray, f64 = np.ndarray, np.float64
+        new_sample = tuple.__new__  # TickSample without its Python-level __new__
+        # plain floats per tick: numpy scalars make every later operation (the command sum,
+        # the limit, the backend's write, the observers) several times slower
+        i, missed = self.i, self.missed
+        v_prev, u_prev, r_last, y_last = self.v_prev, self.u_prev, self.r_last, self.y_last
+        mode, estop = self.mode, self.estop
+        k = self.k_last
+        tk = self.t_last
         clock.start()
-        while True:
-            tick = clock.wait()
-            wake = perf_ns()
-            k = tick.index
-            if n is not None and k >= n:
-                self.missed += max(0, n - (k - tick.missed))
-                self.k_last = n
-                self.t_last = n * eng.period
-                break
-            self.missed += tick.missed
-            tk = tick.t
+        try:
+            while True:
+                tick = clock.wait()
+                wake = perf_ns()
+                k = tick.index
+                if n is not None and k >= n:
+                    missed += max(0, n - (k - tick.missed))
+                    k, tk = n, n * period
+                    break
+                missed += tick.missed
+                tk = tick.t
+                if sigs is not None and sigs.reason:
+                    self.exit_reason = sigs.reason
+                    self.fault = Fault(sigs.reason, tk, "SIGINT (Ctrl-C)" if sigs.reason ==
+                                       "interrupt" else "SIGTERM")
+                    break
+                if queue:
+                    self.v_prev, self.u_prev, self.r_last, self.y_last = \
+                        v_prev, u_prev, r_last, y_last
+                    self.mode, self.estop = mode, estop
+                    for cmd in channel._drain():
+                        self.apply(cmd, k)
+                    if self.exit_reason == "stopped":
+                        break
+                    mode, estop, u_prev = self.mode, self.estop, self.u_prev
+                    if eng.controller is not controller:
+                        controller = eng.controller
+                        step = controller.step
+                fault = check_timing(tk, tick.missed)
+                if fault:
+                    self.fault = fault
+                    break
+                dk = d_at(k) if k < d_n else 0.0
+                t_io = perf_ns()
+                try:
+                    meas = io.read()
+                    if type(meas) is not ndarray or meas.ndim != 1 or meas.dtype != f64:
+                        meas = np.asarray(meas, dtype=float).reshape(-1)
+                except LinkLost as e:
+                    fault = monitor.check_link_lost(tk, e)
+                    if fault:
+                        self.fault = fault
+                        break
+                    # hold the last command for this period; the controller is not stepped
+                    # on a sample it did not get
+                    t_r = perf_ns()
+                    if mode == "run" and k < ref_n:
+                        rk = ref_at(k)
+                    else:
+                        self.mode = mode
+                        rk = self.reference(k, nan)
+                        mode = self.mode
+                    if estop:  # latched: the safe value, whatever the link does
+                        u_prev, v_prev, dk = 0.0, safe, 0.0
+                    t_w0 = perf_ns()
+                    io.write(v_prev)
+                    t_w1 = perf_ns()
+                    s = new_sample(TickSample, (
+                        k, tk, rk, nan, u_prev, v_prev, dk, tick.lateness,
+                        (t_r - t_io) * 1e-9, (t_w0 - t_r) * 1e-9, (t_w1 - t_w0) * 1e-9, True,
+                        False, "estop" if estop else mode, held_extra))
+                    r_last = rk
+                    y_snap = nan
+                else:
+                    t_r = perf_ns()
+                    link_ok()
+                    fault = check_measurement(tk, meas, v_prev)
+                    yk = float(meas[0])
+                    y_last = yk
+                    if fault:
+                        self.fault = fault
+                        break
+                    if mode == "run" and k < ref_n:
+                        rk = ref_at(k)
+                    else:
+                        self.mode = mode
+                        rk = self.reference(k, yk)
+                        mode = self.mode
+                    if estop:
+                        uk, vk, dk = 0.0, safe, 0.0
+                        tick_mode = "estop"
+                    else:
+                        tick_mode = mode
+                        try:
+                            uk = step(rk, yk if meas.size == 1 else meas)
+                            if type(uk) is not float:
+                                uk = _as_float(uk)
+                        except Exception as e:  # any failure of the law is a safety stop
+                            self.fault = Fault("controller", tk, f"controller.step raised "
+                                               f"{type(e).__name__}: {e}")
+                            break
+                        if not isfinite(uk):
+                            self.fault = Fault("controller", tk,
+                                               f"non-finite command u = {uk}")
+                            break
+                        du = uk + dk
+                        vk = valve_command(safe, du, v_lo, v_hi)
+                        if vk != safe + du:
+                            monitor.clamped += 1
+                        fault = check_command(tk, vk)  # saturation / chatter
+                        if fault:
+                            self.fault = fault
+                            break
+                    t_w0 = perf_ns()
+                    io.write(vk)
+                    t_w1 = perf_ns()
+                    s = new_sample(TickSample, (
+                        k, tk, rk, yk, uk, vk, dk, tick.lateness, (t_r - t_io) * 1e-9,
+                        (t_w0 - t_r) * 1e-9, (t_w1 - t_w0) * 1e-9, False, False, tick_mode,
+                        no_extra if meas.size == 1 else tuple(meas[1:n_ch].tolist())))
+                    v_prev, u_prev, r_last, y_snap = vk, uk, rk, yk
+                i += 1
+                for ob, fn in on_tick:
+                    try:
+                        fn(s)
+                    except Exception as e:
+                        self._observer_failed(ob, e, tk, on_tick, on_end)
+                if on_end:
+                    work = (perf_ns() - wake) * 1e-9
+                    for ob, fn in on_end:
+                        try:
+                            fn(work)
+                        except Exception as e:
+                            self._observer_failed(ob, e, tk, on_tick, on_end)
+                ring[i % n_ring] = tick.lateness
+                eng._late_n = i
+                eng._snap = (tk, r_last, y_snap, u_prev, s.mode, i, missed)
+        finally:
+            self.i, self.missed = i, missed
+            self.v_prev, self.u_prev, self.r_last, self.y_last = v_prev, u_prev, r_last, y_last
+            self.mode, self.estop = mode, estop
             self.k_last, self.t_last = k, tk
-            if sigs is not None and sigs.reason:
-                self.exit_reason = sigs.reason
-                self.fault = Fault(sigs.reason, tk, "SIGINT (Ctrl-C)" if sigs.reason ==
-                                   "interrupt" else "SIGTERM")
-                break
-            if queue:
-                for cmd in channel._drain():
-                    self.apply(cmd, k)
-                if self.exit_reason == "stopped":
-                    break
-                if eng.controller is not controller:
-                    controller = eng.controller
-                    step = controller.step
-            fault = monitor.check_timing(tk, tick.missed)
-            if fault:
-                self.fault = fault
-                break
-            dk = d_at(k) if k < d_n else 0.0
-            t_io = perf_ns()
-            try:
-                meas = io.read()
-                if type(meas) is not np.ndarray or meas.ndim != 1 or \
-                        meas.dtype != np.float64:
-                    meas = np.asarray(meas, dtype=float).reshape(-1)
-            except LinkLost as e:
-                fault = monitor.check_link_lost(tk, e)
-                if fault:
-                    self.fault = fault
-                    break
-                # hold the last command for this period; the controller is not stepped on
-                # a sample it did not get
-                t_r = perf_ns()
-                rk = self.reference(k, math.nan)
-                if self.estop:  # latched: the safe value, whatever the link does
-                    self.u_prev, self.v_prev, dk = 0.0, safe, 0.0
-                t_w0 = perf_ns()
-                io.write(self.v_prev)
-                t_w1 = perf_ns()
-                s = TickSample(k, tk, rk, math.nan, self.u_prev, self.v_prev, dk,
-                               tick.lateness, (t_r - t_io) * 1e-9, (t_w0 - t_r) * 1e-9,
-                               (t_w1 - t_w0) * 1e-9, True, False,
-                               "estop" if self.estop else self.mode,
-                               (math.nan,) * (n_ch - 1))
-                self._observe(s, on_tick, on_end, wake)
-                self.r_last = rk
-                state.update(t=tk, r=rk, y=math.nan, ticks=self.i, missed=self.missed)
-                continue
-            t_r = perf_ns()
-            monitor.link_ok()
-            fault = monitor.check_measurement(tk, meas, self.v_prev)
-            yk = float(meas[0])
-            self.y_last = yk
-            if fault:
-                self.fault = fault
-                break
-            rk = self.reference(k, yk)
-            if self.estop:
-                uk, vk, dk = 0.0, safe, 0.0
-                mode = "estop"
-            else:
-                mode = self.mode
-                try:
-                    uk = step(rk, yk if meas.size == 1 else meas)
-                    if type(uk) is not float:
-                        uk = _as_float(uk)
-                except Exception as e:  # any failure of the law is a safety stop
-                    self.fault = Fault("controller", tk, f"controller.step raised "
-                                       f"{type(e).__name__}: {e}")
-                    break
-                if not math.isfinite(uk):
-                    self.fault = Fault("controller", tk, f"non-finite command u = {uk}")
-                    break
-                vk = valve_command(safe, uk + dk, v_lo, v_hi)
-                if vk != safe + (uk + dk):
-                    monitor.clamped += 1
-                fault = check_command(tk, vk)  # saturation / chatter of the limited command
-                if fault:
-                    self.fault = fault
-                    break
-            t_w0 = perf_ns()
-            io.write(vk)
-            t_w1 = perf_ns()
-            s = TickSample(k, tk, rk, yk, uk, vk, dk, tick.lateness, (t_r - t_io) * 1e-9,
-                           (t_w0 - t_r) * 1e-9, (t_w1 - t_w0) * 1e-9, False, False, mode,
-                           () if meas.size == 1 else tuple(meas[1:n_ch].tolist()))
-            self.v_prev, self.u_prev, self.r_last = vk, uk, rk
-            self._observe(s, on_tick, on_end, wake)
-            i = self.i
-            ring[i % n_ring] = tick.lateness
-            eng._late_n = i
-            # one dict store per field: state() copies the dict, never a half-written tick
-            state["t"], state["r"], state["y"], state["u"], state["mode"] = tk, rk, yk, uk, mode
-            state["ticks"], state["missed"] = i, self.missed
-
-    def _observe(self, s: TickSample, on_tick: list, on_end: list, wake: int) -> None:
-        """Hand the sample to every live observer; disable one that raises."""
-        self.i += 1
-        for ob, fn in on_tick:
-            try:
-                fn(s)
-            except Exception as e:
-                self._observer_failed(ob, e, s.t, on_tick, on_end)
-        if on_end:
-            work = (time.perf_counter_ns() - wake) * 1e-9
-            for ob, fn in on_end:
-                try:
-                    fn(work)
-                except Exception as e:
-                    self._observer_failed(ob, e, s.t, on_tick, on_end)
+            eng._snap = eng._snap[:5] + (i, missed)
 
     def _observer_failed(self, ob: Any, e: Exception, t: float, on_tick: list,
                          on_end: list) -> None:
@@ -1148,6 +1191,8 @@ class ArrayRecorder:
             self.io_time = (np.full(n, math.nan) for _ in range(9))
         self.i = 0
         self.safe_sample: TickSample | None = None
+        self._cols = (self.t, self.r, self.y, self.u, self.v, self.d, self.lateness,
+                      self.io_time)
 
     def on_start(self, info: RunInfo) -> None:
         """Before the first tick.
@@ -1171,10 +1216,9 @@ class ArrayRecorder:
         i = self.i
         if i >= self.n:
             return
-        self.t[i], self.r[i], self.y[i], self.u[i], self.v[i], self.d[i] = \
-            s.t, s.r, s.y, s.u, s.v, s.d
-        self.lateness[i] = s.lateness
-        self.io_time[i] = s.t_read + s.t_write
+        t, r, y, u, v, d, late, io = self._cols
+        t[i], r[i], y[i], u[i], v[i], d[i], late[i], io[i] = \
+            s.t, s.r, s.y, s.u, s.v, s.d, s.lateness, s.t_read + s.t_write
 
     def on_tick_end(self, work: float) -> None:
         """The tick's total work time.
@@ -1259,10 +1303,12 @@ class LogObserver:
         ----------
         s : TickSample
         """
-        row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6)
         if s.extra:
-            row += s.extra
-        self._append(row + ((1.0,) if s.safe else (0.0,)))
+            self._append((s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6, *s.extra,
+                          1.0 if s.safe else 0.0))
+        else:
+            self._append((s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6,
+                          1.0 if s.safe else 0.0))
 
     def on_stop(self, end: RunEnd) -> None:
         """After the safe state and the backend's close.
