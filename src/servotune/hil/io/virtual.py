@@ -98,8 +98,14 @@ class VirtualRig:
     def open(self) -> None:
         # the model's first step in a process pays a one-off cost (~30 ms: lazy compilation
         # of its kernels); pay it here on a copy, not in the first real-time tick, where it
-        # trips the overrun fault
-        copy.deepcopy(self.plant).step(self.safe_volts, self.dt)
+        # trips the overrun fault. Reset the copy first (a plant has no state before its
+        # first reset), and a plant that cannot be copied or warmed is simply not warmed
+        try:
+            warm = copy.deepcopy(self.plant)
+            warm.reset()
+            warm.step(self.safe_volts, self.dt)
+        except Exception:  # an optimisation only; the real reset below reports real errors
+            pass
         self._volts = _initial_volts(self.plant, self.plant.reset())
         self._v = self.safe_volts
         self._steps = 0
