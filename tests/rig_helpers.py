@@ -28,7 +28,7 @@ from servotune.hil.rig.protocol import (
     tag,
 )
 
-STARTUP = 30.0  # s: first start may compile/load the numba cache on a busy machine
+STARTUP = 90.0  # s: a start loads the numba cache; on a loaded two-core machine that is slow
 
 
 def start_server(*args: str, module: str = "servotune.hil.rig.server", quiet: bool = True):
@@ -42,7 +42,8 @@ def start_server(*args: str, module: str = "servotune.hil.rig.server", quiet: bo
         ready, _, _ = select.select([proc.stdout], [], [], STARTUP)
         line = proc.stdout.readline() if ready else ""
         if "listening on" not in line:
-            raise RuntimeError(f"server did not start: {line!r} {proc.stderr.read()}")
+            stop(proc)  # first: its stderr is complete only once it has ended
+            raise RuntimeError(f"server did not start within {STARTUP:g} s: {line!r}")
         port = int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
     except BaseException:
         stop(proc)
