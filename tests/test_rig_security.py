@@ -559,3 +559,18 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
     leases = [x for x in rig_helpers.LAST_LOG if "lease" in x or "watchdog" in x]
     assert stats["leases"] == 1 and stats["commands"] <= link["sent"], leases
     assert stats["refused commands"] > 1000 and stats["malformed"] > 10_000
+
+
+def test_rig_spec_takes_the_key_file(key_file):
+    from servotune.hil.io import open_backend, parse_spec
+
+    spec = f"udp://127.0.0.1:5599?mode=request&key-file={key_file}"
+    assert parse_spec(spec) == ("udp", {"host": "127.0.0.1", "port": 5599, "mode": "request",
+                                        "key_file": str(key_file)})
+    io = open_backend(spec, rate_hz=1000)
+    assert io.mode == "request" and io._key == key_file.read_bytes().strip()
+    for bad in ("udp://h:1?key-file=", "udp://h:1?key=abc", "udp://h:1?mode=push&mode=push"):
+        with pytest.raises(ValueError, match=r"expected udp://HOST:PORT\[\?mode"):
+            parse_spec(bad)
+    with pytest.raises(ValueError, match="key-file: cannot read"):
+        open_backend("udp://127.0.0.1:5599?key-file=/nonexistent/k")
