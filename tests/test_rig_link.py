@@ -50,8 +50,13 @@ def test_twenty_push_and_five_request_runs_complete_next_to_two_busy_loops(busy_
     try:
         for i in range(25):
             mode = "push" if i < 20 else "request"
+            # the link policy is the default (link_timeout 50 ms); the overrun limit is
+            # wide because on a shared two-core machine the busy loops (and whatever else
+            # runs) starve this process for tens of ms: that is the clock's fault path,
+            # tested with the clock, not the link's
             res = run_profile(_pid(), "step", duration=3.0, fast=False,
-                              rig=f"udp://127.0.0.1:{port}?mode={mode}")
+                              rig=f"udp://127.0.0.1:{port}?mode={mode}",
+                              safety=SafetyConfig(max_missed=500))
             assert res.exit_reason == "completed", (i, mode, res.fault, res.info.get("link"))
             link = res.info["link"]
             assert link["mode"] == mode and "samples held" in link["text"]

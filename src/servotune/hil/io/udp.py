@@ -70,7 +70,13 @@ def parse_udp_url(url: str) -> tuple[str, int]:
 
 def udp_url_options(url: str) -> dict[str, str]:
     """The query of ``udp://HOST:PORT?mode=push|request&key-file=PATH`` as keywords of
-    :class:`UDPRig` (``mode``, ``key_file``); ValueError naming ``url`` otherwise."""
+    :class:`UDPRig` (``mode``, ``key_file``); ValueError naming ``url`` otherwise.
+
+    Parameters
+    ----------
+    url : str
+        The rig spec.
+    """
     query = urlsplit(url).query
     if not query:
         return {}
@@ -108,6 +114,30 @@ class UDPRigStats:
     between two new samples seen by reads; ``superseded`` pushed samples replaced by a
     newer one before a read took them. ``server_late_max`` (s) and ``server_overruns``
     are the server's own tick lateness as it reported it: a slow server, not a lost link.
+
+    Attributes
+    ----------
+    sent, answered, lost, held, acks, stale : int
+        Datagrams sent; samples received, lost, held (repeated); answers to
+        fire-and-forget messages; stale or reordered datagrams.
+    rtt_mean, rtt_max : float
+        Round-trip time of awaited answers (s).
+    last_sample : int
+        Index of the last sample taken (-1 before any).
+    mode : str
+        ``"push"`` or ``"request"``.
+    superseded : int
+        Pushed samples replaced by a newer one before a read.
+    late : int
+        Reads that raised LinkLost (periods the runner held the command).
+    longest_gap : float
+        Longest time between two new samples seen by reads (s).
+    server_late_max : float
+        Largest lateness of the server's own tick reported in a sample (s).
+    server_overruns : int
+        Samples flagged with a late server tick.
+    authenticated : bool
+        The session is authenticated with a key.
     """
 
     sent: int

@@ -87,6 +87,33 @@ class LinkStats:
     is the largest lateness the server reported for the tick of a received sample and
     ``server_overruns`` the samples flagged with a late server tick: a slow server, as
     opposed to a lost link. ``auth_failed`` counts datagrams whose tag did not verify.
+
+    Attributes
+    ----------
+    sent : int
+        Datagrams sent.
+    received : int
+        Answers and pushed samples taken.
+    lost : int
+        Requests unanswered in time and gaps in the pushed sample indices.
+    acks : int
+        Answers to fire-and-forget messages.
+    stale : int
+        Late answers, reordered or replayed datagrams, samples too old on arrival.
+    bad : int
+        Malformed datagrams.
+    superseded : int
+        Pushed samples replaced by a newer one before anybody read them.
+    rtt_sum, rtt_max : float
+        Sum and largest round-trip time of awaited answers (s).
+    answers : int
+        Awaited answers (the count behind ``rtt_mean``).
+    server_late_max : float
+        Largest server tick lateness reported in a received sample (s).
+    server_overruns : int
+        Received samples flagged with a late server tick.
+    auth_failed : int
+        Datagrams whose tag did not verify.
     """
 
     sent: int = 0
@@ -212,6 +239,11 @@ class RigClient:
 
     def hello(self, *, timeout: float | None = None) -> str:
         """Open a session (HELLO / WELCOME); returns the granted role.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait for the answer (default: the client's ``timeout``).
 
         Raises :class:`RigBusy` when control was asked for and another client holds the
         owner lease, :class:`AuthFailed` when the keys do not match (or only one side has
@@ -343,14 +375,38 @@ class RigClient:
         return seq
 
     def command(self, volts: float) -> int:
-        """Send a valve command without waiting; returns its sequence number."""
+        """Send a valve command without waiting; returns its sequence number.
+
+        Parameters
+        ----------
+        volts : float
+            Valve command (V, absolute; the server clamps it to 0-10 V).
+        """
         return self._send_unanswered(CMD, volts)
 
     def request(self, kind: int, volts: float = 0.0, *, timeout: float | None = None
                 ) -> RigReply:
         """Send CMD/READ/RESET/SUBSCRIBE and wait for the STATE with the same sequence.
 
-        Raises :class:`NotOwner` when the server refused a CMD or RESET.
+        Parameters
+        ----------
+        kind : int
+            ``CMD``, ``READ``, ``RESET`` or ``SUBSCRIBE``.
+        volts : float
+            Valve command of a CMD (V).
+        timeout : float, optional
+            Seconds to wait for the answer (default: the client's ``timeout``).
+
+        Returns
+        -------
+        RigReply
+
+        Raises
+        ------
+        NotOwner
+            The server refused a CMD or RESET.
+        LinkLost
+            No answer in time.
         """
         if kind == CMD and self.subscribed:
             raise RuntimeError("exchange: the server does not answer a subscriber's "
@@ -376,15 +432,35 @@ class RigClient:
                 "(one controlling client at a time)")
 
     def read(self, *, timeout: float | None = None) -> RigReply:
-        """Latest sample (does not feed the server's watchdog)."""
+        """Latest sample (does not feed the server's watchdog).
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait for the answer (default: the client's ``timeout``).
+        """
         return self.request(READ, timeout=timeout)
 
     def exchange(self, volts: float, *, timeout: float | None = None) -> RigReply:
-        """Command the valve and get the latest sample in one round trip."""
+        """Command the valve and get the latest sample in one round trip.
+
+        Parameters
+        ----------
+        volts : float
+            Valve command (V).
+        timeout : float, optional
+            Seconds to wait for the answer (default: the client's ``timeout``).
+        """
         return self.request(CMD, volts, timeout=timeout)
 
     def reset(self, *, timeout: float | None = None) -> RigReply:
-        """Put the server's rig back to rest (mid-stroke, valve centred)."""
+        """Put the server's rig back to rest (mid-stroke, valve centred).
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait for the answer (default: the client's ``timeout``).
+        """
         return self.request(RESET, timeout=timeout)
 
     def subscribe(self, *, timeout: float | None = None) -> RigReply:
@@ -392,6 +468,11 @@ class RigClient:
 
         Raises :class:`SubscriptionRefused` when the server is full, :class:`LinkLost`
         when it does not answer.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds to wait for the answer (default: the client's ``timeout``).
         """
         self._subscribing = True
         try:

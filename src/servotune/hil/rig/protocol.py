@@ -112,8 +112,25 @@ MIN_KEY_CHARS = 32
 class RigReply:
     """One STATE or SAMPLE message: the server's latest sample.
 
-    ``server_late`` is the lateness (s) of the server tick that produced the sample, so a
-    slow server can be told from a lost link.
+    Attributes
+    ----------
+    seq : int
+        Sequence number of the request answered (0 in a pushed SAMPLE).
+    sample : int
+        Index of the server tick that produced the sample.
+    server_time : float
+        Server time of the answer (s since the server started).
+    sensor_volts : float
+        Position sensor reading (V).
+    valve_volts : float
+        Valve command applied at that tick, after the transport delay (V).
+    flags : int
+        ``FLAG_*`` bits (watchdog, overrun, refused, not owner, clamped).
+    bad_packets : int
+        Malformed datagrams the server has received so far.
+    server_late : float
+        Lateness (s) of the server tick that produced the sample, so a slow server can be
+        told from a lost link.
     """
 
     seq: int
@@ -158,13 +175,45 @@ class AuthFailed(LinkLost):
 
 
 def session_key(key: bytes, client_nonce: bytes, server_nonce: bytes, session: int) -> bytes:
-    """The per-session MAC key: HMAC-SHA256(key, label | nonces | session id)."""
+    """The per-session MAC key: HMAC-SHA256(key, label | nonces | session id).
+
+    Parameters
+    ----------
+    key : bytes
+        The pre-shared key.
+    client_nonce, server_nonce : bytes
+        The 16-byte nonces of the HELLO and of the WELCOME.
+    session : int
+        The session id (uint64) the WELCOME assigned.
+
+    Returns
+    -------
+    bytes
+        32 bytes.
+    """
     msg = b"servotune-rig-v2 session" + client_nonce + server_nonce + session.to_bytes(8, "little")
     return hmac.new(key, msg, hashlib.sha256).digest()
 
 
 def tag(key: bytes, body: bytes, session: int, counter: int) -> bytes:
-    """Truncated HMAC-SHA256 over header + payload (``body``), session id and counter."""
+    """Truncated HMAC-SHA256 over header + payload (``body``), session id and counter.
+
+    Parameters
+    ----------
+    key : bytes
+        The session key (the pre-shared key itself for a HELLO).
+    body : bytes
+        Header and payload of the datagram.
+    session : int
+        Session id (0 in a HELLO).
+    counter : int
+        The sender's counter of this datagram.
+
+    Returns
+    -------
+    bytes
+        The first :data:`TAG_SIZE` bytes of the MAC.
+    """
     mac = hmac.new(key, body, hashlib.sha256)
     mac.update(session.to_bytes(8, "little") + counter.to_bytes(8, "little"))
     return mac.digest()[:TAG_SIZE]
@@ -173,8 +222,21 @@ def tag(key: bytes, body: bytes, session: int, counter: int) -> bytes:
 def load_key(path: str | os.PathLike) -> bytes:
     """Read a pre-shared key file: its text, surrounding whitespace stripped.
 
-    Raises ValueError (naming ``key-file``) when the file cannot be read or the key is
-    shorter than :data:`MIN_KEY_CHARS` characters.
+    Parameters
+    ----------
+    path : path
+        The key file.
+
+    Returns
+    -------
+    bytes
+        The key.
+
+    Raises
+    ------
+    ValueError
+        Naming ``key-file``: the file cannot be read, or the key is shorter than
+        :data:`MIN_KEY_CHARS` characters.
     """
     p = Path(path)
     try:
@@ -192,7 +254,19 @@ def load_key(path: str | os.PathLike) -> bytes:
 def is_loopback(host: str) -> bool:
     """True when every address ``host`` resolves to is a loopback address.
 
-    Raises ValueError (naming ``host``) when it does not resolve.
+    Parameters
+    ----------
+    host : str
+        Address or host name.
+
+    Returns
+    -------
+    bool
+
+    Raises
+    ------
+    ValueError
+        Naming ``host``: it does not resolve.
     """
     try:
         infos = socket.getaddrinfo(host, None, type=socket.SOCK_DGRAM)
@@ -204,5 +278,15 @@ def is_loopback(host: str) -> bool:
 
 
 def late_us(seconds: float) -> int:
-    """Lateness in whole microseconds for the STATE layout (clamped to uint32)."""
+    """Lateness in whole microseconds for the STATE layout (clamped to uint32).
+
+    Parameters
+    ----------
+    seconds : float
+        Lateness (s); negative counts as 0.
+
+    Returns
+    -------
+    int
+    """
     return min(max(int(seconds * 1e6), 0), 0xFFFFFFFF)

@@ -109,7 +109,49 @@ _V2_MIN = HEADER.size + TRAILER.size
 
 @dataclass
 class ServerStats:
-    """Counters of a running server (printed on shutdown)."""
+    """Counters of a running server (printed on shutdown).
+
+    Attributes
+    ----------
+    ticks : int
+        Plant steps.
+    packets : int
+        Datagrams received.
+    bad_packets : int
+        Malformed datagrams (wrong size, magic, version, type; NaN command).
+    commands : int
+        Commands applied (the owner's).
+    watchdog_trips : int
+        Times the valve went to its safe centre for lack of the owner's commands.
+    late_ticks : int
+        Ticks later than one period.
+    max_lateness : float
+        Largest tick lateness (s).
+    pushed : int
+        SAMPLE datagrams pushed.
+    subscriptions : int
+        Push streams started.
+    lapsed : int
+        Push streams ended by the subscriber's silence.
+    refused : int
+        CMD / RESET refused: the sender does not hold the owner lease.
+    clamped : int
+        Commands outside 0-10 V, clamped before use.
+    rate_limited : int
+        Datagrams dropped by the per-source rate limit (not parsed, not answered).
+    auth_failed : int
+        Datagrams whose tag did not verify, or unauthenticated ones on a keyed server.
+    replayed : int
+        Datagrams whose counter was not above the session's last one (replays, reorders).
+    no_session : int
+        Version-2 datagrams naming an unknown session (answered with a short REJECT).
+    throttled : int
+        Pushes skipped because the subscriber had no push credit left.
+    sessions : int
+        Sessions opened.
+    leases : int
+        Times the owner lease was taken.
+    """
 
     ticks: int = 0
     packets: int = 0
@@ -121,19 +163,12 @@ class ServerStats:
     pushed: int = 0
     subscriptions: int = 0
     lapsed: int = 0
-    #: CMD / RESET refused because the sender does not hold the owner lease
     refused: int = 0
-    #: commands outside [V_MIN, V_MAX] V, clamped before use
     clamped: int = 0
-    #: datagrams dropped by the per-source rate limit (not parsed, not answered)
     rate_limited: int = 0
-    #: datagrams whose tag did not verify, or unauthenticated ones on a keyed server
     auth_failed: int = 0
-    #: datagrams whose counter was not above the session's last one (replays, reorders)
     replayed: int = 0
-    #: v2 datagrams naming an unknown session (answered with a short REJECT)
     no_session: int = 0
-    #: pushes skipped because the subscriber had no push credit left
     throttled: int = 0
     sessions: int = 0
     leases: int = 0
@@ -276,7 +311,19 @@ class RigServer:
     # ---- the loop --------------------------------------------------------------------
 
     def serve_forever(self, *, duration: float | None = None, log=None) -> ServerStats:
-        """Run the clock and answer requests until :meth:`stop` (or ``duration`` s)."""
+        """Run the clock and answer requests until :meth:`stop` (or ``duration`` s).
+
+        Parameters
+        ----------
+        duration : float, optional
+            Seconds to serve; None: until :meth:`stop`.
+        log : callable, optional
+            ``log(message)`` for the server's events (lease, watchdog, lapses).
+
+        Returns
+        -------
+        ServerStats
+        """
         if self._sock is None:
             self.bind()
         self._log = log
@@ -792,12 +839,24 @@ class RigServer:
 
 
 def is_loopback_ip(ip: str) -> bool:
-    """True for a loopback IP literal (the key of the one-push-stream-per-address rule)."""
+    """True for a loopback IP literal (the key of the one-push-stream-per-address rule).
+
+    Parameters
+    ----------
+    ip : str
+        An IP address as the socket reports it.
+    """
     return ip.startswith("127.") or ip == "::1" or ip.startswith("::ffff:127.")
 
 
 def check_rate(rate) -> float:
-    """The server clock rate (Hz): positive and at most :data:`MAX_RATE`."""
+    """The server clock rate (Hz): positive and at most :data:`MAX_RATE`.
+
+    Parameters
+    ----------
+    rate : float
+        Clock rate (Hz); ValueError naming ``rate`` otherwise.
+    """
     rate = check_positive_float("rate", rate)
     if rate > MAX_RATE:
         raise ValueError(f"rate: expected at most {MAX_RATE:g} Hz (one Python process "
@@ -815,8 +874,36 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
     asks for SCHED_FIFO, pins the process to ``cpu`` and holds the garbage collector off
     (:func:`servotune.hil.clock.realtime`); CPU 0 by default because the HIL runner pins
     itself to the last CPU, and two FIFO tasks of equal priority on one CPU do not
-    preempt each other. ``key_file`` holds the pre-shared key (needed for a non-loopback
-    ``host`` unless ``insecure``). Every input is checked before the plant is built.
+    preempt each other. Every input is checked before the plant is built.
+
+    Parameters
+    ----------
+    host, port : str, int
+        Address to bind (loopback by default; ``port=0`` picks a free port).
+    params : RigParams or path, optional
+        Rig parameters (default: the built-in rig).
+    seed : int, optional
+        Sensor noise seed.
+    rate : float
+        Clock rate (Hz), at most :data:`~servotune.hil.rig.protocol.MAX_RATE`.
+    watchdog : float
+        Seconds without a command from the owner before the valve goes safe.
+    duration : float, optional
+        Stop after this many seconds.
+    quiet : bool
+        No log on stderr.
+    realtime : bool
+        SCHED_FIFO, pinned CPU, GC off.
+    cpu : int
+        CPU to pin to with ``realtime``.
+    key_file : path, optional
+        Pre-shared key file (needed for a non-loopback ``host`` unless ``insecure``).
+    insecure : bool
+        Allow a non-loopback ``host`` without a key (with a warning).
+
+    Returns
+    -------
+    ServerStats
     """
     from servotune.hil.clock import realtime as realtime_block
     from servotune.models.pneumatic import PneumaticRig, RigParams
@@ -869,7 +956,13 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``python -m servotune.hil.rig.server`` and ``servotune rig serve``."""
+    """Options shared by ``python -m servotune.hil.rig.server`` and ``servotune rig serve``.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The parser to add them to.
+    """
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default: 127.0.0.1, loopback; anything else needs "
                         "--key-file or --insecure)")
@@ -898,7 +991,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def serve_args(args: argparse.Namespace) -> ServerStats:
-    """:func:`serve` with the options of :func:`add_arguments`."""
+    """:func:`serve` with the options of :func:`add_arguments`.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed options.
+    """
     return serve(host=args.host, port=args.port, params=args.params, seed=args.seed,
                  rate=args.rate, watchdog=args.watchdog, duration=args.duration,
                  quiet=args.quiet, realtime=args.realtime, cpu=args.cpu,
@@ -906,6 +1005,13 @@ def serve_args(args: argparse.Namespace) -> ServerStats:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m servotune.hil.rig.server``: serve; 2 on a user error.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments (default ``sys.argv[1:]``).
+    """
     p = argparse.ArgumentParser(prog="python -m servotune.hil.rig.server",
                                 description="virtual servo-pneumatic rig on UDP")
     add_arguments(p)
