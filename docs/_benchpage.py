@@ -1,4 +1,4 @@
-"""The ``bench-results`` directive: tables from the JSON the ``bench/`` scripts write.
+"""The ``bench-results`` directive (in a MyST page): tables from the JSON of ``bench/``.
 
 Each ``bench/results/<script>.json`` holds ``{"script", "command", "date", "machine",
 "description", "rows": [{column: value, ...}, ...], "notes": [...]}`` (written by
@@ -30,15 +30,15 @@ def _cell(value) -> str:
     return str(value).replace("|", "/")
 
 
-def results_rst(path: Path) -> list[str]:
-    """reStructuredText of one results file: heading, provenance, table, notes."""
+def results_markdown(path: Path) -> list[str]:
+    """Markdown (MyST) of one results file: heading, provenance, table, notes."""
     d = json.loads(path.read_text())
     title = d.get("title") or d.get("script", path.stem)
-    lines = [title, "-" * len(title), ""]
+    lines = [f"## {title}", ""]
     if d.get("description"):
         lines += [d["description"], ""]
     m = d.get("machine", {})
-    prov = [f"``{d['command']}``" if d.get("command") else None,
+    prov = [f"`{d['command']}`" if d.get("command") else None,
             f"run {d['date']}" if d.get("date") else None,
             f"{m.get('cpus')} CPUs" if m.get("cpus") else None,
             f"load average {m['load']:.2f} at the start" if m.get("load") is not None else None,
@@ -47,13 +47,11 @@ def results_rst(path: Path) -> list[str]:
     rows = d.get("rows", [])
     if rows:
         cols = list(dict.fromkeys(k for r in rows for k in r))
-        lines += [".. list-table::", "   :header-rows: 1", ""]
-        lines += ["   * - " + "\n     - ".join(c.replace("_", " ") for c in cols)]
-        for r in rows:
-            lines += ["   * - " + "\n     - ".join(_cell(r.get(c)) or "\\ " for c in cols)]
+        lines += ["| " + " | ".join(c.replace("_", " ") for c in cols) + " |",
+                  "|" + "|".join(" --- " for _ in cols) + "|"]
+        lines += ["| " + " | ".join(_cell(r.get(c)) for c in cols) + " |" for r in rows]
         lines += [""]
-    for note in d.get("notes", []):
-        lines += [f"- {note}"]
+    lines += [f"- {note}" for note in d.get("notes", [])]
     return lines + [""]
 
 
@@ -68,9 +66,9 @@ class BenchResults(SphinxDirective):
             self.env.note_dependency(str(f))
         lines = []
         for f in files:
-            lines += results_rst(f)
+            lines += results_markdown(f)
         if not files:
-            lines = ["No results yet: run the scripts in ``bench/``.", ""]
+            lines = ["No results yet: run the scripts in `bench/`.", ""]
         node = nodes.section()
         node.document = self.state.document
         self.state.nested_parse(StringList(lines, source=str(RESULTS)), self.content_offset,
