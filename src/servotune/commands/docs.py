@@ -24,6 +24,7 @@ def candidate_paths() -> list[Path]:
         The source checkout's ``docs/_build/html/index.html`` (an editable install), then
         ``<prefix>/share/doc/servotune/html/index.html``.
     """
+    # loaded on use: the CLI starts without it
     import servotune
 
     checkout = Path(servotune.__file__).resolve().parents[2]

@@ -24,6 +24,7 @@ excitation, so the ARX bias is negligible).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from servotune._checks import (
@@ -72,6 +73,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="virtual rig parameter JSON (default: the built-in rig)")
     pr.add_argument("--no-reset", action="store_true", help="do not reset the rig first")
     pr.add_argument("--plot", default=None, help="also save a figure, PNG/PDF (default: no figure)")
+    pr.add_argument("--log", default=None,
+                    help="also write the loop's run log, .csv or .parquet, with the columns of "
+                         "hil run (default: none)")
+    pr.add_argument("--overwrite", action="store_true",
+                    help="replace an existing --log file (default: refuse)")
+    pr.add_argument("--link-timeout", type=float, default=0.05, metavar="S",
+                    help="end the record when a udp rig is silent for longer, in s (default: "
+                         "0.05)")
     pr.add_argument("--out", required=True, help="CSV file to write")
     pr.set_defaults(func=_record)
 
@@ -95,24 +104,27 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from servotune.hil.record import record  # the recorder and its plant load on use only
-
     out = check_output_path("--out", args.out, mkdir=False)
     if args.plot:
         check_output_path("--plot", args.plot, figure=True)
-    from servotune.hil.io.base import LinkLost
+    if args.log:
+        check_output_path("--log", args.log)
+        if not args.overwrite and Path(args.log).exists():
+            raise ValueError(f"--log: {args.log} exists; pass --overwrite to replace it")
+    from servotune.hil.record import record  # the recorder and its plant load on use only
 
-    try:
-        res = record(args.rig, args.signal, args.duration, dt=args.dt,
-                     amplitude=args.amplitude, kp=args.kp, reference=args.reference,
-                     hold=args.hold, settle=args.settle, seed=args.seed,
-                     params=args.params, reset=not args.no_reset)
-    except LinkLost as e:  # no server at --rig, or it stopped answering
-        raise ValueError(f"--rig: {e}") from None
+    # no rig server, a guard trip or a link lost mid-record: ValueError, one line, exit 2
+    res = record(args.rig, args.signal, args.duration, dt=args.dt,
+                 amplitude=args.amplitude, kp=args.kp, reference=args.reference,
+                 hold=args.hold, settle=args.settle, seed=args.seed,
+                 params=args.params, reset=not args.no_reset, log=args.log,
+                 link_timeout=args.link_timeout)
     res.to_csv(out)
     print(res.summary())
     print(f"wrote {out} (columns t,u,u_volts,y,y_volts,e; for servotune identify: "
           "--u u --y y --t t)")
+    if res.log_path:
+        print(f"run log {res.log_path}")
     if args.plot:
         import matplotlib
 

@@ -25,8 +25,7 @@ Samples before the record are taken as zero.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
+import control as ct
 import numpy as np
 import scipy.signal as sig
 from numpy.typing import ArrayLike
@@ -34,9 +33,6 @@ from scipy.optimize import least_squares
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
 from servotune.ident.arx import ARX, arx_tf, check_excitation, n_start, regressors
-
-if TYPE_CHECKING:
-    import control as ct
 
 __all__ = ["ARMAX"]
 
@@ -154,7 +150,19 @@ class ARMAX:
         return np.r_[th[:na + nb], _reflect(c)[1:]]
 
     def fit(self, u: ArrayLike, y: ArrayLike, *, dt: float | None = None) -> ARMAX:
-        """Estimate ``A, B, C`` from input ``u`` and output ``y`` (1-D, same length)."""
+        """Estimate ``A, B, C`` from input ``u`` and output ``y``.
+
+        Parameters
+        ----------
+        u, y : array_like
+            Input and output samples (1-D, same length).
+        dt : float, optional
+            Sampling period (s); replaces the one given to the constructor.
+
+        Returns
+        -------
+        self
+        """
         if dt is not None:
             self.dt = check_positive_float("dt", dt)
         u = check_1d_finite("u", u)
@@ -234,8 +242,6 @@ class ARMAX:
 
     @property
     def noise_model_(self) -> ct.TransferFunction:
-        import control as ct
-
         self._fitted()
         n = max(self.na, self.nc)
         num = np.r_[self.c_, np.zeros(n - self.nc)]
@@ -243,7 +249,17 @@ class ARMAX:
         return ct.tf(num, den, self.dt)
 
     def predict(self, u: ArrayLike, y: ArrayLike) -> np.ndarray:
-        """One-step-ahead prediction :math:`\\hat y(t|t-1) = y(t) - \\varepsilon(t)`."""
+        """One-step-ahead prediction :math:`\\hat y(t|t-1) = y(t) - \\varepsilon(t)`.
+
+        Parameters
+        ----------
+        u, y : array_like
+            Input and measured output (1-D, same length).
+
+        Returns
+        -------
+        ndarray
+        """
         self._fitted()
         u = check_1d_finite("u", u)
         y = check_1d_finite("y", y)
@@ -252,7 +268,17 @@ class ARMAX:
         return y - self._eps(self.params_, u, y)
 
     def simulate(self, u: ArrayLike) -> np.ndarray:
-        """Noise-free output ``q^-nk B/A u`` from rest."""
+        """Noise-free output ``q^-nk B/A u`` from rest.
+
+        Parameters
+        ----------
+        u : array_like
+            Input samples.
+
+        Returns
+        -------
+        ndarray
+        """
         self._fitted()
         u = check_1d_finite("u", u)
         return sig.lfilter(np.r_[np.zeros(self.nk), self.b_], self.a_, u)

@@ -28,13 +28,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import control as ct
 import numpy as np
 import scipy.signal as sig
 from numpy.typing import ArrayLike
 
 from servotune._checks import check_1d_finite, check_positive_float, check_positive_int
+from servotune._plotting import axes_for
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["FRF", "frf_welch", "frf_periodic", "read_frf", "check_frequencies"]
@@ -97,7 +102,17 @@ class FRF:
         return "\n".join(lines)
 
     def to_csv(self, path: str | Path) -> Path:
-        """Write the FRF file (module docstring)."""
+        """Write the FRF file (module docstring).
+
+        Parameters
+        ----------
+        path : str or Path
+            CSV file to write (directories are created).
+
+        Returns
+        -------
+        Path
+        """
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         cols = [self.f, self.h.real, self.h.imag, self.mag_db, self.phase_deg, self.coherence]
@@ -107,18 +122,28 @@ class FRF:
             header.append("var_h")
         with p.open("w", newline="") as fh:
             if self.dt:
-                fh.write(f"# dt = {self.dt!r}\n")
+                fh.write(f"# dt = {self.dt:.12g}\n")
             w = csv.writer(fh)
             w.writerow(header)
             for row in np.column_stack(cols):
                 w.writerow([f"{v:.12g}" for v in row])
         return p
 
-    def plot(self, model: object | None = None) -> Figure:
-        """Bode magnitude and phase with coherence; ``model`` (python-control) overlaid."""
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Sequence[Axes] | None = None, *, model: object | None = None) -> Figure:
+        """Bode magnitude and phase with coherence; ``model`` (python-control) overlaid.
 
-        fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+        Parameters
+        ----------
+        ax : sequence of three Axes, optional
+            Magnitude, phase and coherence axes to draw on; a new figure by default.
+        model : control.LTI, optional
+            A model whose frequency response is drawn over the estimate.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        fig, ax = axes_for(ax, 3, figsize=(7, 8), sharex=True)
         f = np.where(self.f > 0, self.f, np.nan)
         ax[0].semilogx(f, self.mag_db, "C0", lw=1, label="estimate")
         ax[1].semilogx(f, self.phase_deg, "C0", lw=1)
@@ -127,8 +152,6 @@ class FRF:
             with np.errstate(divide="ignore", invalid="ignore"):
                 ax[0].semilogx(f, 20 * np.log10(sd), "C3:", lw=1, label="noise (std of H)")
         if model is not None:
-            import control as ct
-
             w = 2 * np.pi * self.f[self.f > 0]
             resp = ct.frequency_response(model, w)
             hm = np.asarray(resp.complex).ravel()
@@ -239,6 +262,8 @@ def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
     lines : array_like of int, optional
         Excited DFT lines (``PeriodicMultisine.lines``); default: the lines whose input
         power exceeds ``min_relative_power`` times the largest.
+    min_relative_power : float, default 1e-6
+        Threshold of the automatic line detection.
 
     Returns
     -------
@@ -286,7 +311,19 @@ def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
 
 
 def check_frequencies(f: np.ndarray, name: str = "f_hz") -> np.ndarray:
-    """ValueError unless ``f`` is finite, non-negative and strictly increasing."""
+    """ValueError unless ``f`` is finite, non-negative and strictly increasing.
+
+    Parameters
+    ----------
+    f : array_like
+        Frequencies (Hz).
+    name : str, default "f_hz"
+        Name used in the message (the file's column).
+
+    Returns
+    -------
+    ndarray
+    """
     f = check_1d_finite(name, f, min_len=1)
     neg = np.flatnonzero(f < 0)
     if neg.size:
@@ -301,7 +338,18 @@ def check_frequencies(f: np.ndarray, name: str = "f_hz") -> np.ndarray:
 
 
 def read_frf(path: str | Path) -> FRF:
-    """Read an FRF file (module docstring): ``f_hz`` and ``re, im`` or ``mag_db, phase_deg``."""
+    """Read an FRF file (module docstring): ``f_hz`` and ``re, im`` or ``mag_db, phase_deg``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+
+    Returns
+    -------
+    FRF
+        ``method = "file"``; ``dt`` from a ``# dt = ...`` first line, else 0.
+    """
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"FRF file: {p} is a directory, expected a CSV file")

@@ -22,20 +22,24 @@ import control as ct
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
+from slycot import tb01pd
 
 from servotune._checks import check_finite_float
+from servotune._plotting import axes_for
 from servotune.robust.hinf import (
     _freqresp_data,
     balance,
     default_grid,
     hinf_norm,
     is_stable,
+    sigma,
     ss_data,
 )
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = ["FEEDBACK", "rncf", "lncf", "eps_max", "gamma_min", "ncfsyn", "NCFSynResult",
@@ -219,8 +223,6 @@ def _minreal(sys, tol=1e-9) -> ct.StateSpace:
     A, B, C, D, dt = ss_data(sys)
     if A.shape[0] == 0:
         return ct.ss(A, B, C, D, dt)
-    from slycot import tb01pd
-
     n, m, p = A.shape[0], B.shape[1], C.shape[0]
     Ab, Bb, Cb, _ = balance(A, B, C)
     w = max(m, p)
@@ -264,6 +266,12 @@ def shaped_margin(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, W1: ct.LTI | Arr
     """
     K = _ss(K, "K")
     Gs = shape_plant(G, W1, W2)
+    if (K.noutputs, K.ninputs) != (Gs.ninputs, Gs.noutputs):
+        # python-control would broadcast a SISO K to K * I and report the margin of a
+        # controller nobody designed
+        raise ValueError(f"K: a {K.noutputs}x{K.ninputs} controller (outputs x inputs) for "
+                         f"a plant with {Gs.noutputs} outputs and {Gs.ninputs} inputs; "
+                         f"expected {Gs.ninputs}x{Gs.noutputs}")
     W2 = ct.ss([], [], [], np.eye(Gs.noutputs)) if W2 is None else _ss(W2, "W2")
     Kinf = _minreal(ct.series(_inverse(W2, "W2"), K, _inverse(_ss(W1, "W1"), "W1")))
     return ncf_margin(Gs, Kinf)
@@ -314,14 +322,25 @@ class NCFSynResult:
             f"  controller order {self.order}, {self.feedback} feedback",
         ])
 
-    def plot(self, G: ct.LTI | None = None, w: ArrayLike | None = None) -> Figure:
-        """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given)."""
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Axes | None = None, *, G: ct.LTI | None = None,
+             w: ArrayLike | None = None) -> Figure:
+        """Singular values of ``Gs`` and of the loop ``Gs Kinf`` (and ``G`` if given).
 
-        from servotune.robust.hinf import sigma
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+        G : control.LTI, optional
+            The unshaped plant, drawn dashed.
+        w : array_like, optional
+            Frequencies (rad/s).
 
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
         w = default_grid(self.Gs, 500) if w is None else w
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, (ax,) = axes_for(ax, figsize=(6, 4))
         if G is not None:
             ax.semilogx(w, 20 * np.log10(sigma(G, w)), "k--", lw=1)
         ax.semilogx(w, 20 * np.log10(sigma(self.Gs, w)), "b", lw=1)

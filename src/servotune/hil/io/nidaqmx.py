@@ -32,13 +32,14 @@ import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float
 from servotune.hil.io.base import Calibration
+from servotune.models.interface import SAFE_VOLTS, VALVE_MAX_VOLTS, VALVE_MIN_VOLTS
 
 __all__ = ["NIDAQmxBackend"]
 
 
 def _default_task_factory() -> Callable[[str], Any]:
     try:
-        import nidaqmx
+        import nidaqmx  # optional extra (servotune[daq])
     except ImportError:
         raise ValueError("the nidaqmx backend needs NI's nidaqmx package: "
                          "pip install 'servotune[daq]'") from None
@@ -70,8 +71,9 @@ class NIDAQmxBackend:
 
     def __init__(self, ai: str, ao: str, *, calibration: Calibration | None = None,
                  rate_hz: float = 1000.0, ai_range: tuple[float, float] = (-10.0, 10.0),
-                 ao_range: tuple[float, float] = (0.0, 10.0), timing: str = "auto",
-                 safe_volts: float = 5.0, task_factory: Callable[[str], Any] | None = None,
+                 ao_range: tuple[float, float] = (VALVE_MIN_VOLTS, VALVE_MAX_VOLTS),
+                 timing: str = "auto", safe_volts: float = SAFE_VOLTS,
+                 task_factory: Callable[[str], Any] | None = None,
                  read_timeout: float = 0.1) -> None:
         for name, chan in (("ai", ai), ("ao", ao)):
             if not isinstance(chan, str) or "/" not in chan:
@@ -105,7 +107,7 @@ class NIDAQmxBackend:
 
     def open(self) -> None:
         factory = self._factory or _default_task_factory()
-        from nidaqmx.constants import AcquisitionType
+        from nidaqmx.constants import AcquisitionType  # optional extra (servotune[daq])
 
         try:
             self._ao_task = factory("servotune-ao")

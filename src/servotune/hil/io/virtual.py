@@ -20,6 +20,7 @@ the *absolute* actuator command in volts (default: the servo-pneumatic
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from typing import Any
@@ -27,15 +28,15 @@ from typing import Any
 import numpy as np
 
 from servotune._checks import check_finite_float, check_positive_float
-from servotune.hil.io.base import Calibration
+from servotune.hil.io.base import Calibration, valve_command
+from servotune.models.interface import SAFE_VOLTS, VALVE_MAX_VOLTS, VALVE_MIN_VOLTS
+from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
 
 __all__ = ["VirtualRig", "DeviationPlant", "default_rig"]
 
 
 def default_rig(**kw: Any) -> tuple[Any, Calibration]:
     """The seed 001 servo-pneumatic rig model and its calibration (volts -> cm)."""
-    from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
-
     return PneumaticRig(**kw), RIG_CALIBRATION
 
 
@@ -72,7 +73,7 @@ class VirtualRig:
     """
 
     def __init__(self, plant: Any = None, calibration: Calibration | None = None, *,
-                 dt: float = 0.001, mode: str = "realtime", safe_volts: float = 5.0,
+                 dt: float = 0.001, mode: str = "realtime", safe_volts: float = SAFE_VOLTS,
                  **rig_kw: Any) -> None:
         if mode not in ("realtime", "lockstep"):
             raise ValueError(f"mode: expected 'realtime' or 'lockstep', got {mode!r}")
@@ -95,6 +96,10 @@ class VirtualRig:
         self._open = False
 
     def open(self) -> None:
+        # the model's first step in a process pays a one-off cost (~30 ms: lazy compilation
+        # of its kernels); pay it here on a copy, not in the first real-time tick, where it
+        # trips the overrun fault
+        copy.deepcopy(self.plant).step(self.safe_volts, self.dt)
         self._volts = _initial_volts(self.plant, self.plant.reset())
         self._v = self.safe_volts
         self._steps = 0
@@ -150,14 +155,16 @@ class DeviationPlant:
     """The loop as the controller sees it, for off-line simulation of a HIL run.
 
     ``step(u, dt)`` applies ``clip(safe_volts + u, v_min, v_max)`` to the rig model and
-    returns the calibrated measurement, i.e. exactly what :func:`servotune.hil.runner.run`
-    does between ``controller.step`` and the next ``read()``. A load disturbance is not
+    returns the calibrated measurement, i.e. exactly what the loop engine
+    (:mod:`servotune.hil.engine`, through the same
+    :func:`~servotune.hil.io.base.valve_command`) does between ``controller.step`` and
+    the next ``read()``. A load disturbance is not
     held here: :func:`servotune.sim.simulate` adds its ``load_disturbance`` to ``u``
     before the call, as the runner adds ``d_k`` to the command.
     """
 
-    def __init__(self, plant: Any, calibration: Calibration, *, safe_volts: float = 5.0,
-                 v_min: float = 0.0, v_max: float = 10.0) -> None:
+    def __init__(self, plant: Any, calibration: Calibration, *, safe_volts: float = SAFE_VOLTS,
+                 v_min: float = VALVE_MIN_VOLTS, v_max: float = VALVE_MAX_VOLTS) -> None:
         self.plant = plant
         self.calibration = calibration
         self.safe_volts = float(safe_volts)
@@ -168,5 +175,5 @@ class DeviationPlant:
         return float(self.calibration.to_units(_initial_volts(self.plant, self.plant.reset())))
 
     def step(self, u: float, dt: float) -> float:
-        v = min(max(self.safe_volts + float(u), self.v_min), self.v_max)
+        v = valve_command(self.safe_volts, float(u), self.v_min, self.v_max)
         return float(self.calibration.to_units(self.plant.step(v, dt)))
