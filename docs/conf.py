@@ -147,7 +147,36 @@ def _resolve_alias(app, env, node, contnode):
                     env, node["refdoc"], app.builder, canonical, node, contnode)), None)
             if found is not None:
                 return found
+    # an object that exists but is not part of the documented API (a module constant, a
+    # helper outside __all__): show the name as written, without a link
+    for name in tries:
+        if _exists(name):
+            return contnode
     return None
+
+
+def _exists(dotted: str) -> bool:
+    import importlib
+
+    parts = dotted.split(".")
+    if parts[0] != "servotune":
+        return False
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        try:
+            for attr in parts[i:]:
+                obj = getattr(obj, attr)
+        except AttributeError:
+            # a dataclass field or an instance attribute set in __init__
+            owner = obj
+            last = parts[-1]
+            fields = getattr(owner, "__dataclass_fields__", {}) or {}
+            return last in fields or last in getattr(owner, "__annotations__", {})
+        return True
+    return False
 
 
 def setup(app):
