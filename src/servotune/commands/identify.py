@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="frf: Welch segments; more give less noise and coarser lines "
                         "(default: 8)")
     p.add_argument("--window", default="hann", help="frf: Welch window (default: hann)")
+    p.add_argument("--band", default=None, metavar="LO,HI",
+                   help="frf: keep lines in this band (Hz), e.g. the multisine's band on a "
+                        "closed-loop record (default: all excited lines / up to Nyquist)")
     p.add_argument("--period", type=float, default=None,
                    help="frf: period in s of a periodic excitation (multisine): average whole "
                         "periods instead of Welch, with the noise variance per line (default: "
@@ -280,15 +283,33 @@ def _run_tfest_frf(args) -> int:
 def _run_frf(args, data) -> int:
     from servotune.ident import frf_periodic, frf_welch
 
+    band = None
+    if args.band is not None:
+        try:
+            band = tuple(float(v) for v in args.band.split(","))
+        except ValueError:
+            band = ()
+        if len(band) != 2 or not 0 <= band[0] < band[1]:
+            raise ValueError(f"--band: expected LO,HI in Hz with 0 <= LO < HI, got "
+                             f"{args.band!r}")
+
     if args.period is not None:
         period = check_positive_float("--period", args.period)
         n = int(round(period / data.ts))
         if abs(n * data.ts - period) > 1e-6 * period:
             raise ValueError(f"--period: {period:g} s is not a whole number of samples of "
                              f"{data.ts:g} s")
-        frf = frf_periodic(data.u, data.y, data.ts, n)
+        frf = frf_periodic(data.u, data.y, data.ts, n, band=band)
     else:
-        frf = frf_welch(data.u, data.y, data.ts, segments=args.segments, window=args.window)
+        frf = frf_welch(data.u, data.y, data.ts, segments=args.segments, window=args.window,
+                        f_max=None if band is None else band[1])
+        if band is not None:
+            from dataclasses import replace
+
+            keep = frf.f >= band[0]
+            if not keep.any():
+                raise ValueError(f"--band: no FRF line in {band[0]:g} .. {band[1]:g} Hz")
+            frf = replace(frf, f=frf.f[keep], h=frf.h[keep], coherence=frf.coherence[keep])
     print(f"data: {args.data}: {len(data)} samples, Ts = {data.ts:g} s")
     print(frf.summary())
     if args.out:

@@ -39,7 +39,7 @@ __all__ = ["register"]
 
 #: the excitation signals of ``rig record`` (servotune.hil.record.SIGNALS, kept here so the
 #: parser does not import the recorder and its plant at start-up)
-SIGNALS = ("prbs", "multisine", "steps")
+SIGNALS = ("prbs", "multisine", "chirp", "steps")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,7 +55,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     pr = rs.add_parser("record", help="record identification data (CSV)")
     pr.add_argument("--rig", default="virtual",
                     help="virtual or udp://HOST:PORT[?mode=request] (default: virtual)")
-    pr.add_argument("--signal", default="prbs", choices=SIGNALS, help="excitation (default: prbs)")
+    pr.add_argument("--signal", default="prbs", choices=SIGNALS,
+                    help="excitation: PRBS, periodic Schroeder multisine (for --method frf "
+                         "--period), logarithmic chirp, or random steps (default: prbs)")
+    pr.add_argument("--band", default=None, metavar="LO,HI",
+                    help="multisine/chirp band in Hz (default: 0.1,20)")
+    pr.add_argument("--period", type=float, default=None,
+                    help="multisine period in s, the frequency resolution is 1/period; chirp: "
+                         "one sweep (default: 10 s or the record, whichever is shorter)")
     pr.add_argument("--duration", type=float, default=20.0, help="record length in s (default: 20)")
     pr.add_argument("--dt", type=float, default=0.001, help="sampling period in s (default: 0.001)")
     pr.add_argument("--amplitude", type=float, default=0.5,
@@ -106,7 +113,8 @@ def _record(args: argparse.Namespace) -> int:
         res = record(args.rig, args.signal, args.duration, dt=args.dt,
                      amplitude=args.amplitude, kp=args.kp, reference=args.reference,
                      hold=args.hold, settle=args.settle, seed=args.seed,
-                     params=args.params, reset=not args.no_reset)
+                     params=args.params, reset=not args.no_reset,
+                     band=_band(args.band), period=args.period)
     except LinkLost as e:  # no server at --rig, or it stopped answering
         raise ValueError(f"--rig: {e}") from None
     res.to_csv(out)
@@ -119,6 +127,16 @@ def _record(args: argparse.Namespace) -> int:
         matplotlib.use("Agg")
         res.plot().savefig(args.plot, dpi=120)
     return 0
+
+
+def _band(text: str | None) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--band: expected LO,HI in Hz (e.g. 0.1,20), got {text!r}") from None
+    return lo, hi
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 __all__ = ["record", "RecordResult", "SIGNALS"]
 
-SIGNALS = ("prbs", "multisine", "steps")
+SIGNALS = ("prbs", "multisine", "chirp", "steps")
 _CENTRE = SAFE_VOLTS
 
 
@@ -65,6 +65,9 @@ class RecordResult:
     elapsed: float
     settle: float = 0.0
     link: str = ""
+    band: tuple[float, float] | None = None
+    period: float | None = None
+    crest_factor: float | None = None
 
     def summary(self) -> str:
         s = (f"rig record: {self.rig}, {self.signal} +/-{self.amplitude:g} V, kp {self.kp:g} "
@@ -72,6 +75,10 @@ class RecordResult:
              f"{1e3 * self.dt:g} ms in {self.elapsed:.2f} s (incl. {self.settle:g} s settling); "
              f"y in [{self.y.min():.3f}, "
              f"{self.y.max():.3f}] cm, u rms {np.sqrt(np.mean(self.u**2)):.3f} V")
+        if self.band is not None:
+            per = f", period {self.period:g} s" if self.period else ""
+            s += (f"\nexcitation band {self.band[0]:g} .. {self.band[1]:g} Hz{per}, crest factor "
+                  f"{self.crest_factor:.2f}")
         return s + (f"\n{self.link}" if self.link else "")
 
     def to_csv(self, path: str | Path) -> None:
@@ -109,22 +116,45 @@ class RecordResult:
         return fig
 
 
+def _default_band(dt: float) -> tuple[float, float]:
+    """0.1 Hz up to 20 Hz or a fifth of the sampling rate, whichever is lower."""
+    if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a fifth of the sampling rate
+        raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
+                         f"to 0.2/dt), got {dt:g}")
+    return 0.1, min(20.0, 0.2 / dt)
+
+
 def _excitation(signal: str, n: int, dt: float, amplitude: float, hold: float,
-                seed: int | None) -> np.ndarray:
+                seed: int | None, band: tuple[float, float] | None = None,
+                period: float | None = None) -> tuple[np.ndarray, dict]:
+    """The excitation samples and what describes them (band, period, crest factor)."""
     if signal == "prbs":
         return signals.prbs(n, amplitude=amplitude, hold=max(1, round(hold / dt)), order=10,
-                            seed=seed)
-    if signal == "multisine":
-        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a tenth of the sampling rate
-            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
-                             f"to 0.2/dt), got {dt:g}")
-        t = np.arange(n) * dt
-        return signals.multisine(t, amplitude=amplitude, f_min=0.1, f_max=min(20.0, 0.2 / dt),
-                                 n_tones=24, seed=seed)
+                            seed=seed), {}
+    if signal in ("multisine", "chirp"):
+        lo, hi = band if band is not None else _default_band(dt)
+        if not 0 < lo < hi < 0.5 / dt:
+            raise ValueError(f"band: expected 0 < low < high < {0.5 / dt:g} Hz (Nyquist), got "
+                             f"{lo:g}, {hi:g}")
+        per = min(10.0, n * dt) if period is None else check_positive_float("period", period)
+        if per > n * dt * (1 + 1e-9):
+            raise ValueError(f"period: {per:g} s is longer than the record ({n * dt:g} s)")
+        if signal == "multisine":
+            ms = signals.periodic_multisine(per, dt, f_min=lo, f_max=hi, amplitude=amplitude,
+                                            n_periods=-(-n // int(round(per / dt))),
+                                            seed=seed)
+            x = ms.signal[:n]
+            return x, {"band": (float(ms.freqs[0]), float(ms.freqs[-1])), "period": ms.period,
+                       "crest_factor": ms.crest_factor}
+        m = int(round(per / dt))
+        sweep = signals.chirp(np.arange(m) * dt, f0=lo, f1=hi, amplitude=amplitude)
+        x = np.tile(sweep, -(-n // m))[:n]
+        return x, {"band": (lo, hi), "period": m * dt if m < n else None,
+                   "crest_factor": signals.crest_factor(x)}
     if signal == "steps":
         h = max(1, round(hold / dt))
         return signals.random_steps(n, amplitude=amplitude, min_hold=h, max_hold=5 * h,
-                                    seed=seed)
+                                    seed=seed), {}
     raise ValueError(f"signal: expected one of {', '.join(SIGNALS)}, got {signal!r}")
 
 
@@ -133,7 +163,8 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
            reference: float = 5.0, hold: float | None = None, settle: float = 1.0,
            guard: float = 4.0, seed: int | None = 0,
            params: RigParams | str | Path | None = None,
-           reset: bool = True) -> RecordResult:
+           reset: bool = True, band: tuple[float, float] | None = None,
+           period: float | None = None) -> RecordResult:
     """Excite the rig around ``reference`` and record valve deviation and position.
 
     Parameters
@@ -141,8 +172,12 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
     rig : str
         ``"virtual"`` (in-process :class:`~servotune.models.pneumatic.PneumaticRig`) or
         ``"udp://host:port"`` (a running ``servotune rig serve``, paced in real time).
-    signal : {"prbs", "multisine", "steps"}
-        Excitation added to the valve command (:mod:`servotune.signals`).
+    signal : {"prbs", "multisine", "chirp", "steps"}
+        Excitation added to the valve command (:mod:`servotune.signals`). ``multisine``:
+        :func:`~servotune.signals.periodic_multisine`, every DFT line of the period inside
+        ``band`` with Schroeder phases (crest factor about 1.7), peak ``amplitude``;
+        ``chirp``: a logarithmic sweep over ``band`` (crest factor 1.41), once over the
+        record or once per ``period``.
     duration, dt : float
         Record length and sampling period (s).
     amplitude : float
@@ -164,6 +199,15 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
         Virtual rig parameters (ignored for a UDP rig).
     reset : bool
         Put the (virtual or remote) rig back to rest first.
+    band : (float, float), optional
+        Multisine / chirp band in Hz; default 0.1 Hz to ``min(20 Hz, 0.2 / dt)``.
+    period : float, optional
+        Multisine period (s; the frequency resolution is ``1 / period``), default
+        ``min(10 s, duration)``; for a chirp, the length of one sweep (default: the record).
+
+    Returns
+    -------
+    RecordResult
     """
     duration = check_positive_float("duration", duration)
     dt = check_positive_float("dt", dt)
@@ -186,7 +230,8 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
         raise ValueError(f"duration: {duration:g} s at dt = {dt:g} s gives {n} samples; "
                          "need at least 2")
     n_settle = max(0, int(round(settle / dt)))
-    e = np.concatenate([np.zeros(n_settle), _excitation(signal, n, dt, amplitude, hold, seed)])
+    x, described = _excitation(signal, n, dt, amplitude, hold, seed, band, period)
+    e = np.concatenate([np.zeros(n_settle), x])
     cal = RIG_CALIBRATION
     u_log = np.empty(n)
     yv_log = np.empty(n)
@@ -246,7 +291,7 @@ def record(rig: str = "virtual", signal: str = "prbs", duration: float = 20.0, *
                         y=cal.gain * yv_log + cal.offset, y_volts=yv_log,
                         e=e[n_settle:], rig=name, signal=signal, dt=dt, kp=kp,
                         amplitude=amplitude, reference=reference, seed=seed,
-                        elapsed=elapsed, settle=n_settle * dt, link=link)
+                        elapsed=elapsed, settle=n_settle * dt, link=link, **described)
 
 
 def _calibration_for(params):

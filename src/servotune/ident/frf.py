@@ -243,7 +243,8 @@ def frf_welch(u: ArrayLike, y: ArrayLike, dt: float, *, segments: int = 8,
 
 def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
                  discard: int = 1, lines: ArrayLike | None = None,
-                 min_relative_power: float = 1e-6) -> FRF:
+                 min_relative_power: float = 1e-3,
+                 band: tuple[float, float] | None = None) -> FRF:
     """Frequency response from whole periods of a periodic excitation.
 
     Parameters
@@ -259,8 +260,11 @@ def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
     lines : array_like of int, optional
         Excited DFT lines (``PeriodicMultisine.lines``); default: the lines whose input
         power exceeds ``min_relative_power`` times the largest.
-    min_relative_power : float, default 1e-6
+    min_relative_power : float, default 1e-3
         Threshold of the automatic line detection.
+    band : (float, float), optional
+        Only lines inside ``[low, high]`` Hz are detected: on closed-loop or nonlinear
+        records the measured input also carries lines the excitation did not.
 
     Returns
     -------
@@ -286,6 +290,11 @@ def frf_periodic(u: ArrayLike, y: ArrayLike, dt: float, period_samples: int, *,
     if lines is None:
         pu = np.abs(Um) ** 2
         pu[0] = 0.0
+        if band is not None:
+            fk = np.arange(pu.size) / (n * dt)
+            pu[(fk < band[0] * (1 - 1e-9)) | (fk > band[1] * (1 + 1e-9))] = 0.0
+            if not pu.max() > 0:
+                raise ValueError(f"band: no excited line in {band[0]:g} .. {band[1]:g} Hz")
         k = np.flatnonzero(pu > min_relative_power * pu.max())
     else:
         k = np.asarray(lines, dtype=int)
