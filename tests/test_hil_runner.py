@@ -83,8 +83,11 @@ def test_lockstep_loop_matches_closed_form_with_disturbance_and_clamp(tmp_path):
     assert res.clamped > 0 and res.v.max() == 10.0
     assert np.all(res.d[res.t >= 0.6] == -0.8) and np.all(res.d[res.t < 0.599] == 0.0)
     log = read_log(tmp_path / "p.csv")
-    assert list(log) == ["t", "r", "y", "u", "v", "d", "lateness_us"]
-    np.testing.assert_allclose(log["y"], res.y, rtol=1e-9)
+    assert list(log) == ["t", "r", "y", "u", "v", "d", "lateness_us", "safe"]
+    # one row per tick, then the final safe-state write (marked, valve at its centre)
+    assert log["safe"].size == n + 1 and np.all(log["safe"][:-1] == 0) and log["safe"][-1] == 1
+    assert log["v"][-1] == 5.0 and log["t"][-1] == pytest.approx(n * DT)
+    np.testing.assert_allclose(log["y"][:-1], res.y, rtol=1e-9)
     summary = json.loads((tmp_path / "p.summary.json").read_text())
     assert summary["samples"] == n and summary["exit_reason"] == "completed"
     assert summary["fault"] is None and summary["clamped_ticks"] == res.clamped
@@ -114,6 +117,7 @@ def test_virtual_rig_run_agrees_exactly_with_sim_simulate():
     assert res.y[-1] == pytest.approx(6.0, abs=0.3)  # it tracks
 
 
+@pytest.mark.realtime
 def test_short_realtime_run_agrees_with_simulation_within_tolerance(tmp_path):
     """1 s at 1 kHz on the wall clock. While every tick wakes less than half a period late,
     the virtual rig has advanced exactly k periods at tick k, so the run equals the off-line
@@ -265,6 +269,7 @@ def test_input_errors():
         VirtualRig(object(), CAL)
 
 
+@pytest.mark.realtime
 def test_virtual_rig_defaults_to_pneumatic_rig_and_realtime_catch_up():
     import time
 
@@ -328,7 +333,10 @@ def test_cascade_and_lti_controllers_run_unchanged_and_match_simulation():
                          PID(0.321653, 0.5442, 5.9563e-4, dt=DT, umin=-5, umax=5), nv=200.0)
     lti = LTIController.from_system(ct.tf([2.0, 4.0], [1.0, 0.0]), DT)
     for ctrl in (cascade, lti):
-        res = run(ctrl, VirtualRig(mode="lockstep", seed=2), r)
+        # the Table 5.6 cascade bangs its inner loop between the valve's rails at this
+        # step (chatter, hil.safety): off here, this test is about the arithmetic
+        res = run(ctrl, VirtualRig(mode="lockstep", seed=2), r,
+                  safety=SafetyConfig(max_reversals=0))
         sim = simulate(ctrl, DeviationPlant(PneumaticRig(seed=2), RIG_CALIBRATION), r,
                        umin=-5, umax=5)
         assert res.exit_reason == "completed", res.fault

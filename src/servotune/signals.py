@@ -19,10 +19,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import (
+    MAX_SAMPLES,
+    check_alloc,
     check_finite_float,
     check_nonneg_float,
     check_positive_float,
     check_positive_int,
+    check_samples,
 )
 
 if TYPE_CHECKING:
@@ -31,7 +34,7 @@ if TYPE_CHECKING:
 __all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "periodic_multisine",
            "PeriodicMultisine", "chirp", "crest_factor", "random_steps", "trapezoid",
            "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
-           "STROKE_CM"]
+           "STROKE_CM", "excitation", "EXCITATIONS", "excitation_band"]
 
 #: stroke of the seed 001 rig's cylinder (section 5.2), cm
 STROKE_CM = 10.0
@@ -39,9 +42,7 @@ STROKE_CM = 10.0
 
 def time_vector(duration: float, dt: float) -> np.ndarray:
     """Sample times ``0, dt, ..., < duration + dt/2`` (``round(duration/dt) + 1`` samples)."""
-    duration = check_positive_float("duration", duration)
-    dt = check_positive_float("dt", dt)
-    n = int(round(duration / dt)) + 1
+    n = check_samples(duration, dt) + 1
     return np.arange(n) * dt
 
 
@@ -67,7 +68,7 @@ def prbs(n: int, *, amplitude: float = 1.0, hold: int = 1, order: int = 10,
     is held for ``hold`` samples, so the spectrum is flat up to about ``fs / (2 hold)``.
     ``seed`` picks the (non-zero) initial register state, i.e. a shift of the sequence.
     """
-    n = check_positive_int("n", n)
+    n = check_alloc("n", check_positive_int("n", n), MAX_SAMPLES)
     hold = check_positive_int("hold", hold)
     taps = _LFSR_TAPS.get(order)
     if taps is None:
@@ -277,6 +278,7 @@ def chirp(t: np.ndarray, *, f0: float, f1: float, amplitude: float = 1.0,
     -------
     ndarray
     """
+    # scipy.signal loads only for this signal (start-up time)
     import scipy.signal as sig
 
     t = np.asarray(t, dtype=float)
@@ -305,7 +307,7 @@ def _rng(seed):
 def random_steps(n: int, *, amplitude: float = 1.0, min_hold: int = 50, max_hold: int = 500,
                  seed: int | None = None) -> np.ndarray:
     """Piecewise-constant levels uniform in ``[-amplitude, amplitude]``, random hold lengths."""
-    n = check_positive_int("n", n)
+    n = check_alloc("n", check_positive_int("n", n), MAX_SAMPLES)
     min_hold = check_positive_int("min_hold", min_hold)
     max_hold = check_positive_int("max_hold", max_hold, minimum=min_hold)
     rng = _rng(seed)
@@ -439,3 +441,96 @@ def reference(name: str, duration: float, dt: float,
     except TypeError as e:
         raise ValueError(f"reference {name!r}: {e}") from None
     return t, np.asarray(r, dtype=float)
+
+
+#: excitation signals by name (:func:`excitation`; ``servotune rig record --signal``)
+EXCITATIONS = ("prbs", "multisine", "chirp", "steps")
+
+
+def excitation_band(dt: float, band: tuple[float, float] | None = None) -> tuple[float, float]:
+    """The multisine / chirp band of :func:`excitation`: ``band`` checked, or the default.
+
+    Default 0.1 Hz to ``min(20 Hz, 0.2 / dt)`` (a fifth of the sampling rate).
+
+    Parameters
+    ----------
+    dt : float
+        Sampling period (s).
+    band : (float, float), optional
+        ``(low, high)`` in Hz, ``0 < low < high <`` Nyquist.
+
+    Returns
+    -------
+    (float, float)
+    """
+    dt = check_positive_float("dt", dt)
+    if band is None:
+        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a fifth of the sampling rate
+            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
+                             f"to 0.2/dt), got {dt:g}")
+        return 0.1, min(20.0, 0.2 / dt)
+    lo, hi = (check_positive_float("band", v) for v in band)
+    if not lo < hi < 0.5 / dt:
+        raise ValueError(f"band: expected 0 < low < high < {0.5 / dt:g} Hz (Nyquist), got "
+                         f"{lo:g}, {hi:g}")
+    return lo, hi
+
+
+def excitation(name: str, n: int, dt: float, *, amplitude: float = 0.5,
+               hold: float | None = None, seed: int | None = 0,
+               band: tuple[float, float] | None = None,
+               period: float | None = None) -> np.ndarray:
+    """A named identification excitation: ``n`` samples at ``dt`` (volts of valve deviation).
+
+    Parameters
+    ----------
+    name : {"prbs", "multisine", "chirp", "steps"}
+        ``"prbs"``: :func:`prbs` of order 10 with bits of ``hold`` s; ``"multisine"``:
+        :func:`periodic_multisine`, every DFT line of the period inside ``band`` with
+        Schroeder phases (crest factor about 1.7); ``"chirp"``: a logarithmic :func:`chirp`
+        over ``band``, once over the record or once per ``period``; ``"steps"``:
+        :func:`random_steps` held ``hold`` to ``5 hold`` s.
+    n : int
+        Samples.
+    dt : float
+        Sampling period (s).
+    amplitude : float
+        Peak amplitude.
+    hold : float, optional
+        PRBS bit length / shortest step (s): default 20 ms for PRBS, 200 ms for steps.
+    seed : int, optional
+    band : (float, float), optional
+        Multisine / chirp band in Hz (:func:`excitation_band`; default 0.1 to 20 Hz).
+    period : float, optional
+        Multisine period (s; resolution ``1 / period``), default ``min(10 s, n dt)``; chirp:
+        the length of one sweep (default: the whole record).
+
+    Returns
+    -------
+    ndarray (n,)
+    """
+    if name not in EXCITATIONS:
+        raise ValueError(f"signal: expected one of {', '.join(EXCITATIONS)}, got {name!r}")
+    dt = check_positive_float("dt", dt)
+    if hold is None:
+        hold = 0.2 if name == "steps" else 0.02
+    hold = check_positive_float("hold", hold)
+    if name == "prbs":
+        return prbs(n, amplitude=amplitude, hold=max(1, round(hold / dt)), order=10,
+                    seed=seed)
+    if name in ("multisine", "chirp"):
+        n = check_positive_int("n", n, minimum=2)
+        lo, hi = excitation_band(dt, band)
+        per = min(10.0, n * dt) if period is None else check_positive_float("period", period)
+        if per > n * dt * (1 + 1e-9):
+            raise ValueError(f"period: {per:g} s is longer than the record ({n * dt:g} s)")
+        m = int(round(per / dt))
+        if name == "multisine":
+            amp = check_positive_float("amplitude", abs(amplitude)) * np.sign(amplitude)
+            ms = periodic_multisine(m * dt, dt, f_min=lo, f_max=hi, amplitude=abs(amp),
+                                    n_periods=-(-n // m), seed=seed)
+            return np.sign(amp) * ms.signal[:n]
+        sweep = chirp(np.arange(max(m, 2)) * dt, f0=lo, f1=hi, amplitude=amplitude)
+        return np.tile(sweep, -(-n // sweep.size))[:n]
+    h = max(1, round(hold / dt))
+    return random_steps(n, amplitude=amplitude, min_hold=h, max_hold=5 * h, seed=seed)

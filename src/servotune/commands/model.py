@@ -46,8 +46,10 @@ def _delay_samples(delay: float, dt: float) -> int:
 
 
 def run_convert(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     import control as ct
 
+    # loaded on use: the CLI starts without it
     from servotune.models.convert import c2d, d2c, is_discrete
     from servotune.models.io import plant_from_dict, save_plant
 
@@ -84,6 +86,7 @@ def run_convert(args: argparse.Namespace) -> int:
 
 
 def run_info(args: argparse.Namespace) -> int:
+    # loaded on use: the CLI starts without it
     from servotune.models.convert import model_info
     from servotune.models.io import plant_from_dict
 

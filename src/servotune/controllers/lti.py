@@ -18,16 +18,14 @@ and MATLAB's ``ncfsyn``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import control as ct
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.signal import cont2discrete
 
 from servotune._checks import check_positive_float
-
-if TYPE_CHECKING:
-    import control as ct
 
 __all__ = ["LTIController"]
 
@@ -126,8 +124,6 @@ class LTIController:
                     feedback: str = "negative") -> LTIController:
         """From a python-control system: continuous ones are discretized at ``dt``;
         discrete ones are used as they are (``dt`` must then match or be None)."""
-        import control as ct
-
         if not isinstance(sys, ct.LTI):
             raise TypeError(f"sys: expected a python-control system, got {type(sys).__name__}")
         s = sys if isinstance(sys, ct.StateSpace) else ct.ss(sys)
@@ -166,6 +162,29 @@ class LTIController:
             u = self.D @ e
         return float(u[0]) if self.n_outputs == 1 else u
 
+    def bumpless_init(self, r: ArrayLike, y: ArrayLike, u: float) -> None:
+        """Take over a running loop: choose the state so that ``C x + D e = u`` now.
+
+        ``x`` is the least-squares (minimum-norm) solution, exact whenever ``u - D e`` is in
+        the range of ``C`` (a PI's integrator state, for example); a controller without
+        states cannot be initialised and only its ``D e`` acts.
+
+        Parameters
+        ----------
+        r, y : float or array
+            Reference and measurement of the tick before the takeover.
+        u : float
+            The command that was applied.
+        """
+        if not self.n_states:
+            return
+        e = self._sign * (np.asarray(r, dtype=float).reshape(-1)
+                          - np.asarray(y, dtype=float).reshape(-1))
+        if e.size != self.n_inputs:
+            e = np.full(self.n_inputs, e[0])
+        target = np.full(self.n_outputs, float(u)) - self.D @ e
+        self.x = np.linalg.lstsq(self.C, target, rcond=None)[0]
+
     # -- files -------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """``{"type": "lti", "A", "B", "C", "D", "dt", "feedback", "method"}`` (discrete)."""
@@ -196,8 +215,6 @@ class LTIController:
 
     def to_system(self) -> ct.StateSpace:
         """The discrete python-control ``StateSpace`` (negative-feedback sign applied)."""
-        import control as ct
-
         return ct.ss(self.A, self.B, self._sign * self.C, self._sign * self.D, self.dt) \
             if self.n_states else ct.ss([], [], [], self._sign * self.D, self.dt)
 

@@ -6,7 +6,7 @@ volts, ``y`` the measured position (cm on the rig; the seed's identified models 
 sensor units directly).
 
 Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)
---------------------------------------------------------------------------------
+---------------------------------------------------------------------------------
 Parallel form, seed 001 eq. (2.6), with set-point weights ``b`` (proportional) and ``c``
 (derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
 ``N`` of Simulink's PID block, ``D(s) = kd n s / (s + n)``)::
@@ -56,6 +56,32 @@ _DERIVATIVE = ("error", "measurement")
 
 def _limit(name: str, value: Any) -> float | None:
     return None if value is None else check_finite_float(name, value)
+
+
+#: the keys of a pid controller file (other keys are metadata: criterion, ms, source, ...)
+PID_KEYS = ("type", "kp", "ki", "kd", "n", "dt", "umin", "umax", "b", "c", "derivative",
+            "antiwindup", "kt", "bias")
+#: the keys of a cascade controller file
+CASCADE_KEYS = ("type", "outer", "inner", "dt", "velocity", "nv")
+
+
+def _refuse_misspelt_keys(d: dict, known: tuple[str, ...], where: str) -> None:
+    """Refuse a key that is almost a known one ("kP", "Ki", "umax ", "antiwindp").
+
+    Controller files carry metadata keys that are ignored, so an unknown key alone is not an
+    error; one that differs from a parameter only by case, spaces or a typo is, because it
+    would be ignored and the parameter would silently keep its default.
+    """
+    import difflib
+
+    for k in d:
+        if not isinstance(k, str) or k in known:
+            continue
+        norm = k.strip().lower().replace("-", "_")
+        near = [c for c in known if c == norm] or \
+            difflib.get_close_matches(norm, known, n=1, cutoff=0.8)
+        if near:
+            raise ValueError(f"{where}: unknown key {k!r} (did you mean {near[0]!r}?)")
 
 
 class PID:
@@ -127,7 +153,8 @@ class PID:
         self.i_state = 0.0
         self.d_state = 0.0
         self._ed_prev: float | None = None
-        self._last = (0.0, 0.0, 0.0)  # (ep, P, D) of the last step, for bumpless changes
+        # (ep, P, D, r, y) of the last step, for bumpless changes (r, y None before one)
+        self._last: tuple = (0.0, 0.0, 0.0, None, None)
 
     def _coeffs(self) -> tuple[float, float]:
         """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``."""
@@ -167,35 +194,83 @@ class PID:
         return self._compute(float(r), float(y))[0]
 
     def step(self, r: float, y: float) -> float:
-        """One period: reference ``r`` and measurement ``y`` in, command ``u`` (volts) out."""
+        """One period: reference ``r`` and measurement ``y`` in, command ``u`` (volts) out.
+
+        Raises ValueError for a non-finite ``r`` or ``y`` (a NaN would stay in the
+        integrator for ever; the state is left unchanged).
+        """
         r = float(r)
         y = float(y)
+        if not (math.isfinite(r) and math.isfinite(y)):
+            raise ValueError(f"pid.step: expected finite r and y, got r = {r}, y = {y}")
         u, v, i_new, d, ep, p = self._compute(r, y)
         if self.antiwindup == "backcalc":
             i_new += self.kt * self.dt * (u - v)
         self.i_state = i_new
         self.d_state = d
         self._ed_prev = self.c * r - y
-        self._last = (ep, p, d)
+        self._last = (ep, p, d, r, y)
         return u
 
     def set_gains(self, kp: float | None = None, ki: float | None = None,
-                  kd: float | None = None) -> None:
+                  kd: float | None = None, n: float | None = None, b: float | None = None,
+                  c: float | None = None) -> None:
         """Change gains without a bump: the integrator absorbs the change of ``P + D``.
 
         The last output is kept: ``I += (P_old + D_old) - (P_new + D_new)`` evaluated at
-        the last error, with the derivative state rescaled by ``kd_new / kd_old``.
+        the last sample, with the derivative state rescaled by ``kd_new / kd_old``. A new
+        set-point weight ``b`` changes ``P`` at the last sample (absorbed the same way), a
+        new ``c`` the derivative's previous input (no kick on the next step), a new filter
+        coefficient ``n`` (rad/s, > 0) only the filter's future dynamics. ``None`` keeps a
+        value; ``c`` must stay 0 with ``derivative="measurement"``.
         """
-        ep, p_old, d_old = self._last
+        ep, p_old, d_old, r_last, y_last = self._last
         kp = self.kp if kp is None else check_finite_float("kp", kp)
         ki = self.ki if ki is None else check_finite_float("ki", ki)
         kd = self.kd if kd is None else check_finite_float("kd", kd)
+        n = self.n if n is None else (None if n == math.inf else check_positive_float("n", n))
+        b = self.b if b is None else check_finite_float("b", b)
+        c = self.c if c is None else check_finite_float("c", c)
+        if self.derivative == "measurement" and c != 0.0:
+            raise ValueError(f"c: derivative='measurement' means c = 0, got c = {c!r}")
+        if r_last is not None:  # the weights act on the last sample's reference
+            ep = b * r_last - y_last
+            if self._ed_prev is not None:
+                self._ed_prev = c * r_last - y_last
         d_new = d_old * kd / self.kd if self.kd != 0 else 0.0
         p_new = kp * ep
         self.i_state += (p_old + d_old) - (p_new + d_new)
         self.d_state = d_new if self.kd != 0 else 0.0
-        self.kp, self.ki, self.kd = kp, ki, kd
-        self._last = (ep, p_new, d_new)
+        self.kp, self.ki, self.kd, self.n, self.b, self.c = kp, ki, kd, n, b, c
+        self._last = (ep, p_new, d_new, r_last, y_last)
+
+    def bumpless_init(self, r: float, y: float, u: float) -> None:
+        """Take over a running loop: the next ``step`` continues the command ``u``.
+
+        The integrator is set to ``u - P - bias`` at ``(r, y)``, the derivative filter to
+        rest with no kick (its previous input is this one), so a first step at the same
+        ``(r, y)`` returns ``u`` (within the output limits) and a new sample changes it by
+        the proportional, integral and derivative action on the change only.
+
+        Parameters
+        ----------
+        r, y : float
+            Reference and measurement of the tick before the takeover.
+        u : float
+            The command that was applied (volts of deviation).
+        """
+        r, y, u = float(r), float(y), float(u)
+        if self.umax is not None:
+            u = min(u, self.umax)
+        if self.umin is not None:
+            u = max(u, self.umin)
+        ep = self.b * r - y
+        p = self.kp * ep
+        self.d_state = 0.0
+        self._ed_prev = self.c * r - y
+        # the integral of the next step adds ki dt e: take it out so u continues exactly
+        self.i_state = u - p - self.bias - self.ki * self.dt * (r - y)
+        self._last = (ep, p, 0.0, r, y)
 
     # -- forms -------------------------------------------------------------------------
     @classmethod
@@ -279,13 +354,14 @@ class PID:
             raise ValueError("pid: expected a JSON object")
         if d.get("type", "pid") != "pid":
             raise ValueError(f"pid: type must be 'pid', got {d.get('type')!r}")
+        _refuse_misspelt_keys(d, PID_KEYS, "pid")
         if "dt" not in d:
             raise ValueError("pid: missing key 'dt'")
-        if not any(k in d for k in ("kp", "ki", "kd")):
-            # all three would default to 0: a controller that does nothing, silently
-            near = sorted(k for k in d if isinstance(k, str) and k.lower() in ("kp", "ki", "kd"))
-            hint = f" (keys are lower case: got {', '.join(map(repr, near))})" if near else ""
-            raise ValueError(f"pid: no gains, expected at least one of 'kp', 'ki', 'kd'{hint}")
+        if "kp" not in d:
+            # a missing kp would default to 0: a controller that does much less than meant,
+            # silently (write "kp": 0 for pure I or D control)
+            raise ValueError("pid: missing key 'kp' (the proportional gain; write \"kp\": 0 "
+                             "for none)")
         kw = {k: d[k] for k in ("n", "b", "umin", "umax", "antiwindup", "kt", "bias",
                                  "derivative") if k in d}
         if d.get("derivative", "error") != "measurement" and "c" in d:
@@ -379,6 +455,55 @@ class CascadePID:
         vref = self.outer.step(float(r), pos)
         return self.inner.step(vref, vel)
 
+    def bumpless_init(self, r: float, y: Any, u: float) -> None:
+        """Take over a running loop: the next ``step`` continues the command ``u``.
+
+        The derived velocity starts at rest at position ``y`` (or the measured velocity),
+        the outer PID is initialised to ask for that velocity, the inner one to continue
+        ``u`` (:meth:`PID.bumpless_init`).
+
+        Parameters
+        ----------
+        r : float
+            Position reference.
+        y : float or pair
+            Position, or ``[position, velocity]``.
+        u : float
+            The command that was applied (volts of deviation).
+        """
+        pos, vel = self._split(y)
+        if vel is None:
+            vel = 0.0
+            self.v_state = 0.0
+            self._y_prev = pos
+        self.outer.bumpless_init(r, pos, vel)
+        self.inner.bumpless_init(vel, vel, u)
+
+    def set_gains(self, **gains: float) -> None:
+        """Change gains without a bump: ``outer_kp=...``, ``inner_ki=...`` and so on.
+
+        Parameters
+        ----------
+        **gains : float
+            ``outer_`` or ``inner_`` followed by ``kp``, ``ki`` or ``kd``
+            (:meth:`PID.set_gains` of that loop).
+
+        Raises
+        ------
+        TypeError
+            A name that is not ``outer_`` or ``inner_`` followed by ``kp``, ``ki``, ``kd``.
+        """
+        parts: dict[str, dict[str, float]] = {"outer": {}, "inner": {}}
+        for key, val in gains.items():
+            loop, _, name = key.partition("_")
+            if loop not in parts or name not in ("kp", "ki", "kd"):
+                raise TypeError(f"set_gains: unknown gain {key!r} (expected outer_kp, "
+                                "outer_ki, outer_kd, inner_kp, inner_ki, inner_kd)")
+            parts[loop][name] = check_finite_float(key, val)
+        for loop, kw in parts.items():
+            if kw:
+                getattr(self, loop).set_gains(**kw)
+
     def velocity_tf(self) -> ct.TransferFunction:
         """Discrete ``Dv(z)`` from position to the derived velocity."""
         z = ct.tf([1.0, 0.0], [1.0], self.dt)
@@ -397,6 +522,7 @@ class CascadePID:
     def from_dict(cls, d: dict[str, Any]) -> CascadePID:
         if not isinstance(d, dict):
             raise ValueError("cascade: expected a JSON object")
+        _refuse_misspelt_keys(d, CASCADE_KEYS, "cascade")
         for key in ("outer", "inner"):
             if not isinstance(d.get(key), dict):
                 raise ValueError(f"cascade: missing object {key!r}")
@@ -407,7 +533,10 @@ class CascadePID:
             sub["type"] = "pid"
             if sub["dt"] is None:
                 raise ValueError(f"cascade: missing key 'dt' in {key!r}")
-            loops.append(PID.from_dict(sub))
+            try:
+                loops.append(PID.from_dict(sub))
+            except ValueError as e:
+                raise ValueError(f"cascade: {key}: {e}") from None
         return cls(loops[0], loops[1], velocity=d.get("velocity", "derivative"),
                    nv=d.get("nv"))
 

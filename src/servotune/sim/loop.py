@@ -14,12 +14,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from servotune._checks import check_nonneg_float, check_positive_float
+from servotune._plotting import axes_for
 from servotune.lti import discrete_ss, is_lti
 from servotune.metrics import performance
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterator, Sequence
 
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from numpy.typing import ArrayLike
 
@@ -72,14 +74,21 @@ class SimResult:
             head += " (DIVERGED)"
         return head + "\n" + perf.summary()
 
-    def plot(self, fig: Figure | None = None, *, title: str | None = None) -> Figure:
-        """Output and reference, command, error: three stacked axes; returns the Figure."""
-        import matplotlib.pyplot as plt
+    def plot(self, ax: Sequence[Axes] | None = None, *, title: str | None = None) -> Figure:
+        """Output and reference, command, error: three stacked axes; returns the Figure.
 
-        if fig is None:
-            fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
-        else:
-            axes = fig.subplots(3, 1, sharex=True)
+        Parameters
+        ----------
+        ax : Axes or sequence of Axes, optional
+            Axes to draw on (as many as the plot has); a new figure by default.
+        title : str, optional
+            Title of the first axes (default: the result's label).
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        fig, axes = axes_for(ax, 3, figsize=(7, 6.5), sharex=True)
         y = self.y if self.y.ndim == 1 else self.y[:, : (1 if self.r.ndim == 1 else
                                                          self.r.shape[1])]
         axes[0].plot(self.t, self.r, "k--", lw=1, label="reference")
@@ -197,6 +206,44 @@ def _solve_feedthrough(peek, r_k, cx, D, d_k, od_k, n_k, u_guess, umin, umax, sc
     raise RuntimeError("algebraic loop (plant feedthrough) did not converge")
 
 
+def _check_sizes(controller: Any, nu: int, ny: int) -> None:
+    """The plant's inputs must be the controller's outputs; a PID measures one output.
+
+    Found here, before the loop, with the sizes in the message (otherwise the first
+    ``step`` fails deep inside with numpy's "only 0-dimensional arrays ...").
+    """
+    from servotune.controllers.pid import PID
+
+    n_out = int(getattr(controller, "n_outputs", 1))
+    if nu != n_out:
+        raise ValueError(f"plant: {nu} inputs, but the controller "
+                         f"({type(controller).__name__}) has {n_out} output"
+                         f"{'s' * (n_out != 1)}; expected a plant with {n_out} input"
+                         f"{'s' * (n_out != 1)}")
+    if isinstance(controller, PID) and ny != 1:
+        raise ValueError(f"plant: {ny} outputs, but a PID measures one; expected a "
+                         f"single-output plant")
+    n_in = getattr(controller, "n_inputs", None)
+    if n_in is not None and ny not in (1, int(n_in)):
+        raise ValueError(f"plant: {ny} outputs, but the controller "
+                         f"({type(controller).__name__}) takes {int(n_in)} measurements")
+
+
+def _initial_state(x0: Any, nx: int) -> np.ndarray:
+    """``x0`` as a finite state vector of the plant's ``nx`` states (any 1-D-like shape)."""
+    try:
+        x = np.asarray(x0, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("x0: expected an array of numbers") from None
+    if x.size != nx or (x.ndim > 1 and max(x.shape) != x.size):
+        raise ValueError(f"x0: expected {nx} initial state value{'s' * (nx != 1)} (the "
+                         f"plant's state dimension), got shape {x.shape}")
+    x = x.reshape(nx)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("x0: non-finite initial state")
+    return x
+
+
 def simulate(controller: Controller, plant: Any,
              reference: ArrayLike | tuple[ArrayLike, ArrayLike], *, dt: float | None = None,
              umin: float | None = None, umax: float | None = None,
@@ -300,6 +347,7 @@ def simulate(controller: Controller, plant: Any,
                         "reset() and step(u, dt)")
     if nr > ny:
         raise ValueError(f"reference: {nr} channels for a plant with {ny} outputs")
+    _check_sizes(controller, nu, ny)
     dload = _signal("load_disturbance", load_disturbance, n, nu)
     dout = _signal("output_disturbance", output_disturbance, n, ny)
     noise = rng.normal(0.0, noise_std, (n, ny)) if noise_std > 0 else np.zeros((n, ny))
@@ -321,7 +369,7 @@ def simulate(controller: Controller, plant: Any,
         return u
 
     if is_lti(plant):
-        x = np.zeros(nx) if x0 is None else np.asarray(x0, dtype=float).reshape(nx)
+        x = np.zeros(nx) if x0 is None else _initial_state(x0, nx)
         feedthrough = bool(np.any(D != 0))
         peek = _peek_fn(controller) if feedthrough else None
         u_prev = np.zeros(nu)
