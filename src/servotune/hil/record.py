@@ -231,7 +231,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
            settle: float = 1.0, guard: float = 4.0, seed: int | None = 0,
            params: RigParams | str | Path | None = None, reset: bool = True,
            log: str | Path | None = None, observers: tuple = (),
-           link_timeout: float = 0.05) -> RecordResult:
+           link_timeout: float = 0.05, band: tuple[float, float] | None = None,
+           period: float | None = None) -> RecordResult:
     """Excite the rig around ``reference`` and record valve deviation and position.
 
     Parameters
@@ -240,7 +241,7 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         ``"virtual"`` (in-process :class:`~servotune.models.pneumatic.PneumaticRig`, lockstep),
         ``"udp://host:port"`` (a running ``servotune rig serve``, real time), or an unopened
         backend.
-    signal : {"prbs", "multisine", "steps"} or array_like
+    signal : {"prbs", "multisine", "chirp", "steps"} or array_like
         Excitation added to the valve command: a name for
         :func:`servotune.signals.excitation`, or volts per tick (then its length sets the
         record and ``duration`` may be None).
@@ -272,6 +273,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
     link_timeout : float
         A UDP rig silent for longer than this (s) ends the record (link_lost); shorter gaps
         repeat the last sample and are counted in the link figures.
+    band, period : optional
+        Multisine / chirp band (Hz) and period (s) (:func:`servotune.signals.excitation`).
 
     Returns
     -------
@@ -328,7 +331,7 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
     else:
         ctl = ProportionalExcitation.from_signal(kp, name, n, dt=dt, amplitude=amplitude,
                                                  hold=hold, seed=seed, settle=n_settle,
-                                                 guard=guard)
+                                                 guard=guard, band=band, period=period)
     # after the sample count and the excitation's own dt checks (their messages say more)
     if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
         raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
