@@ -174,7 +174,7 @@ def bench_tuning(tmp: Path, plant: str) -> dict:
     for name, res in (("nominal", nominal), ("robust", robust)):
         st, _ = study(tmp, f"tune-{name}", res.controller, plant, 1000, seed=7, perturb=spec,
                       scheduler="synchronous", spec="overshoot<=10,settling<=0.1")
-        s = st.summary
+        s = st.stats
         entry = {"gains": res.gains, "nominal_itae": res.value,
                  "stable_fraction": s["stable_fraction"], "spec": s["spec"]}
         for m in ("itae", "overshoot", "ms"):

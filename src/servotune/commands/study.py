@@ -81,7 +81,7 @@ def run_robustness(args: argparse.Namespace) -> int:
               "the same command with --resume finishes the rest", file=sys.stderr)
         return 130
     if not args.quiet:
-        print(res.text())
+        print(res.summary())
         print(f"wrote {res.out_dir / 'samples.parquet'}, {res.out_dir / 'summary.json'}"
               + (f", {len(res.figures)} figures" if res.figures else ""))
     return 0

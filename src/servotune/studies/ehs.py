@@ -14,6 +14,8 @@
    input disturbance 0.3 u(t) (Figs. 9-10), full order versus PI.
 6. ``robustness``: margins of both designs on a set of perturbed plants next to the nu-gap
    of each from the nominal.
+7. ``robustness_study``: the PI in a small robustness study over perturbed plants
+   (:mod:`servotune.studies.robustness`).
 
 Every controller and parameter written is for negative feedback, ``u = K (r - y)``.
 """

@@ -4,7 +4,8 @@ plausible range of the plant, and what is the worst case?
 The study draws ``N`` perturbed plants (:mod:`.perturb`), runs the closed loop on each
 (:mod:`.evaluate`), spreads the runs over a Dask cluster or runs them in this process
 (:mod:`.engine`), streams the rows to Parquet partitions and summarizes them
-(:mod:`.study`, :mod:`.summary`). :func:`robust_cost` puts the same sample set under a
+(:mod:`.study`, :mod:`.summary`).
+:func:`~servotune.studies.robustness.tuning.robust_set` puts the same sample plan under a
 PSO tuning (:mod:`.tuning`).
 
 Examples

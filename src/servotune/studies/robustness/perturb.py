@@ -328,7 +328,8 @@ def build_params(kind: str, values: dict[str, float | None], *,
         for k, v in values.items():
             out[k] = float(v)
         for k, f in factors.items():
-            out[k] = out[k] * f if k != "delay" else float(f) * 0.0
+            # a relative delay is relative to the nominal 0 s: it stays 0
+            out[k] = out[k] * float(f)
         for k in ("gain", "poles", "zeros"):
             if not out[k] > 0:
                 raise ValueError(f"{k}: expected a factor > 0, got {out[k]:g}")

@@ -15,7 +15,7 @@ SPEC_EHS = "overshoot<=40,settling<=0.15"
 
 
 def _row(label: str, res) -> list[Any]:
-    s = res.summary
+    s = res.stats
     sp = s["spec"]
     it, ov = s["metrics"]["itae"], s["metrics"]["overshoot"]
     return [label, s["samples"], round(100 * s["stable_fraction"], 1),
@@ -29,7 +29,7 @@ _COLUMNS = ["controller / plant", "samples", "stable %", "meets spec % (95 % CI)
 
 
 def _numbers(res) -> dict[str, Any]:
-    s = res.summary
+    s = res.stats
     return {"samples": s["samples"], "stable_fraction": s["stable_fraction"],
             "spec": s["spec"], "itae": {k: s["metrics"]["itae"][k] for k in ("p5", "p50",
                                                                              "p95")},
@@ -114,7 +114,7 @@ def ehs_stage(root: Path, K: Any, *, quick: bool, seed: int) -> dict[str, Any]:
     n = 12 if quick else 60
     res = robustness_study(k, "ehs", out, samples=n, seed=seed, spec=SPEC_EHS,
                            scheduler="synchronous", progress=False)
-    s = res.summary
+    s = res.stats
     b = s["metrics"]["ncf_margin"]
     return {"table": {"title": f"Robustness: the MIMO PI on {n} perturbed EHS plants "
                                "(mass ±50 %, valve gain ±20 %, bulk modulus ±30 %, viscous "

@@ -63,7 +63,7 @@ class StudyResult:
     out_dir : Path
     samples : dict of arrays
         The rows, ordered by sample index.
-    summary : dict
+    stats : dict
         Contents of ``summary.json``.
     engine : str
         Where the samples ran; ``workers`` how many processes; ``chunk`` samples per task.
@@ -73,7 +73,7 @@ class StudyResult:
 
     out_dir: Path
     samples: dict[str, np.ndarray]
-    summary: dict[str, Any]
+    stats: dict[str, Any]
     engine: str
     workers: int
     chunk: int
@@ -81,12 +81,9 @@ class StudyResult:
     computed: int
     figures: list[dict[str, str]] = field(default_factory=list)
 
-    def summary_text(self) -> str:
-        """Alias of :meth:`summary` kept short for the CLI."""
-        return self.text()
-
-    def text(self) -> str:
-        s = self.summary
+    def summary(self) -> str:
+        """Percentiles, worst samples and the spec fraction, as the CLI prints them."""
+        s = self.stats
         sp = s["spec"]
         lines = [f"robustness study: {s['samples']} samples, {s['stable']} stable "
                  f"({100 * s['stable_fraction']:.1f} %); ran {self.computed} on "
