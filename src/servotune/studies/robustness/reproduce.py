@@ -111,7 +111,7 @@ def ehs_stage(root: Path, K: Any, *, quick: bool, seed: int) -> dict[str, Any]:
     k = {"type": "lti", "domain": "continuous", "feedback": "negative", "dt": 1e-3,
          "A": np.asarray(K.A, float).tolist(), "B": np.asarray(K.B, float).tolist(),
          "C": np.asarray(K.C, float).tolist(), "D": np.asarray(K.D, float).tolist()}
-    n = 12 if quick else 60
+    n = 6 if quick else 60
     res = robustness_study(k, "ehs", out, samples=n, seed=seed, spec=SPEC_EHS,
                            scheduler="synchronous", progress=False)
     s = res.stats
