@@ -255,15 +255,22 @@ def session(tmp: Path, browser, minutes: float) -> dict:
             time.sleep(0.2)
         api.post("/api/record", {"on": False})
         ev = [json.loads(x) for x in (sdir / "events.jsonl").read_text().splitlines()]
-        eff = {k: [e["applied_at"] - e["arrived_tick"] for e in ev
-                   if e["command"] == k and e["error"] is None and e["applied_at"] is not None]
-               for k in ("gains", "estop")}
-        out["command_effect_periods"] = {k: {"n": len(v), "max": int(max(v)),
-                                             "p95": pct(v, 95), "values": v}
-                                         for k, v in eff.items()}
+        ok = [e for e in ev if e["error"] is None and e["applied_at"] is not None]
+        out["command_effect_periods"] = {}
+        for k in ("gains", "estop"):
+            mine = [e for e in ok if e["command"] == k]
+            v = [e["applied_at"] - e["arrived_tick"] for e in mine]
+            out["command_effect_periods"][k] = {
+                "n": len(v), "max": int(max(v)), "p95": pct(v, 95), "values": v,
+                # the parts: web server -> engine channel, channel -> effect (periods), and
+                # the ticks the loop executed between arrival and effect
+                "to_channel": [e["queued_tick"] - e["arrived_tick"] for e in mine],
+                "channel_to_effect": [e["applied_at"] - e["queued_tick"] for e in mine],
+                "executed_ticks_between": [e["ticks_between"] for e in mine]}
         # latency and memory while a speed profile plays again and again
         page.evaluate("window.__wb.latencies = []; window.__wb.latOldest = []")
         samples = []
+        restarts: list[dict] = []
         t0 = time.monotonic()
         next_profile = 0.0
         while time.monotonic() - t0 < minutes * 60:
@@ -276,14 +283,16 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                 heap = cdp.send("Runtime.getHeapUsage")["usedSize"] / 2**20
                 try:
                     web_mb = rss_mb(web_pid)
-                except OSError:
-                    time.sleep(1.0)
-                    raise RuntimeError(f"the web process is gone after {el:.0f} s (loop "
-                                       f"process: exit {proc.poll()}, stdout "
-                                       f"{proc.stdout.read() if proc.poll() is not None else ''!r}"
-                                       f"); stderr: {stderr_lines[-20:]}") from None
+                except OSError:  # killed (the workbench starts another at the same address)
+                    restarts.append({"t": el, "stderr": stderr_lines[-3:]})
+                    time.sleep(5.0)
+                    web_pid = web_child(proc.pid)
+                    if web_pid is None:
+                        raise RuntimeError(f"the web process is gone after {el:.0f} s and not "
+                                           f"back; stderr: {stderr_lines[-20:]}") from None
+                    web_mb = rss_mb(web_pid)
                 samples.append({"t": el, "loop_mb": rss_mb(proc.pid), "web_mb": web_mb,
-                                "js_heap_mb": heap})
+                                "js_heap_mb": heap, "web_pid": web_pid})
                 print(f"  {el:6.0f} s  loop {samples[-1]['loop_mb']:6.1f} MB  web "
                       f"{samples[-1]['web_mb']:6.1f} MB  JS heap {heap:6.2f} MB", flush=True)
             time.sleep(1.0)
@@ -299,13 +308,17 @@ def session(tmp: Path, browser, minutes: float) -> dict:
         # the page keeps 130 s of decimated data (for its largest window): its heap fills
         # for that long, then must stay flat
         warm = [s for s in samples if s["t"] >= WARM_S] or samples
-        n = max(1, min(6, len(warm) // 3))
 
         def drift(key):
-            a = np.mean([s[key] for s in warm[:n]])
-            b = np.mean([s[key] for s in warm[-n:]])
+            pts = warm
+            if key == "web_mb":  # over the last web process (a restarted one starts afresh)
+                pts = [s for s in warm if s["web_pid"] == warm[-1]["web_pid"]]
+            m = max(1, min(6, len(pts) // 3))
+            a = np.mean([s[key] for s in pts[:m]])
+            b = np.mean([s[key] for s in pts[-m:]])
             return 100 * (b - a) / a
 
+        out["web_restarts"] = restarts
         out["memory"] = {"minutes": minutes, "samples": samples,
                          "drift_pct": {k: float(drift(k)) for k in
                                        ("loop_mb", "web_mb", "js_heap_mb")}}
@@ -373,7 +386,9 @@ def main() -> int:
           f"of a frame), {lat['oldest_sample']['p95']:.1f} ms (oldest); goal <= 100 ms")
     for k, v in s["command_effect_periods"].items():
         print(f"  {k}: applied {v['max']} periods after arrival at most (p95 {v['p95']:.1f}, "
-              f"n {v['n']}); goal <= 2")
+              f"n {v['n']}); goal <= 2; of which web -> channel max "
+              f"{max(v['to_channel'])}, channel -> effect max {max(v['channel_to_effect'])}; "
+              f"ticks executed in between max {max(v['executed_ticks_between'])}")
     d = s["memory"]["drift_pct"]
     print(f"  memory drift over {args.minutes:g} min: loop {d['loop_mb']:+.2f} %, web "
           f"{d['web_mb']:+.2f} %, JS heap {d['js_heap_mb']:+.2f} %; goal +-5 %")
