@@ -74,7 +74,7 @@ def test_identify_order_scan(rig_csv, tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, msg", [
     (["--u", "nope", "--t", "time"], "no column 'nope'"),
-    (["--u", "valve", "--y", "pos"], "one of the arguments --t --ts is required"),
+    (["--u", "valve", "--y", "pos"], "--t: give the time column (--t NAME) or the sampling"),
     (["--u", "valve", "--y", "pos", "--ts", "-1"], "--ts"),
     (["--u", "valve", "--y", "pos", "--t", "time", "--validate-fraction", "1.5"],
      "--validate-fraction"),
