@@ -289,6 +289,8 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         Ctrl-C during the record (after the safe state).
     """
     dt = check_positive_float("dt", dt)
+    if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
+        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     kp = check_finite_float("kp", kp)
     if kp < 0:
         raise ValueError(f"kp: expected >= 0 (negative feedback), got {kp}")
@@ -332,9 +334,6 @@ def record(rig: str | IOBackend = "virtual", signal: str | Any = "prbs",
         ctl = ProportionalExcitation.from_signal(kp, name, n, dt=dt, amplitude=amplitude,
                                                  hold=hold, seed=seed, settle=n_settle,
                                                  guard=guard, band=band, period=period)
-    # after the sample count and the excitation's own dt checks (their messages say more)
-    if dt > 1.0:  # a sampling period; a real-time loop would sleep for it
-        raise ValueError(f"dt: expected a sampling period <= 1 s, got {dt:g}")
     io, cal, rig_name = _backend(rig, dt, seed, params, reference, link_timeout)
     total = n_settle + n
     recorder = ArrayRecorder(total)
