@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 __all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "periodic_multisine",
            "PeriodicMultisine", "chirp", "crest_factor", "random_steps", "trapezoid",
            "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
-           "STROKE_CM", "excitation", "EXCITATIONS"]
+           "STROKE_CM", "excitation", "EXCITATIONS", "excitation_band"]
 
 #: stroke of the seed 001 rig's cylinder (section 5.2), cm
 STROKE_CM = 10.0
@@ -444,18 +444,51 @@ def reference(name: str, duration: float, dt: float,
 
 
 #: excitation signals by name (:func:`excitation`; ``servotune rig record --signal``)
-EXCITATIONS = ("prbs", "multisine", "steps")
+EXCITATIONS = ("prbs", "multisine", "chirp", "steps")
+
+
+def excitation_band(dt: float, band: tuple[float, float] | None = None) -> tuple[float, float]:
+    """The multisine / chirp band of :func:`excitation`: ``band`` checked, or the default.
+
+    Default 0.1 Hz to ``min(20 Hz, 0.2 / dt)`` (a fifth of the sampling rate).
+
+    Parameters
+    ----------
+    dt : float
+        Sampling period (s).
+    band : (float, float), optional
+        ``(low, high)`` in Hz, ``0 < low < high <`` Nyquist.
+
+    Returns
+    -------
+    (float, float)
+    """
+    dt = check_positive_float("dt", dt)
+    if band is None:
+        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a fifth of the sampling rate
+            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
+                             f"to 0.2/dt), got {dt:g}")
+        return 0.1, min(20.0, 0.2 / dt)
+    lo, hi = (check_positive_float("band", v) for v in band)
+    if not lo < hi < 0.5 / dt:
+        raise ValueError(f"band: expected 0 < low < high < {0.5 / dt:g} Hz (Nyquist), got "
+                         f"{lo:g}, {hi:g}")
+    return lo, hi
 
 
 def excitation(name: str, n: int, dt: float, *, amplitude: float = 0.5,
-               hold: float | None = None, seed: int | None = 0) -> np.ndarray:
+               hold: float | None = None, seed: int | None = 0,
+               band: tuple[float, float] | None = None,
+               period: float | None = None) -> np.ndarray:
     """A named identification excitation: ``n`` samples at ``dt`` (volts of valve deviation).
 
     Parameters
     ----------
-    name : {"prbs", "multisine", "steps"}
-        ``"prbs"``: :func:`prbs` of order 10 with bits of ``hold`` s; ``"multisine"``: 24
-        tones from 0.1 Hz to ``min(20 Hz, 0.2 / dt)`` (:func:`multisine`); ``"steps"``:
+    name : {"prbs", "multisine", "chirp", "steps"}
+        ``"prbs"``: :func:`prbs` of order 10 with bits of ``hold`` s; ``"multisine"``:
+        :func:`periodic_multisine`, every DFT line of the period inside ``band`` with
+        Schroeder phases (crest factor about 1.7); ``"chirp"``: a logarithmic :func:`chirp`
+        over ``band``, once over the record or once per ``period``; ``"steps"``:
         :func:`random_steps` held ``hold`` to ``5 hold`` s.
     n : int
         Samples.
@@ -466,6 +499,11 @@ def excitation(name: str, n: int, dt: float, *, amplitude: float = 0.5,
     hold : float, optional
         PRBS bit length / shortest step (s): default 20 ms for PRBS, 200 ms for steps.
     seed : int, optional
+    band : (float, float), optional
+        Multisine / chirp band in Hz (:func:`excitation_band`; default 0.1 to 20 Hz).
+    period : float, optional
+        Multisine period (s; resolution ``1 / period``), default ``min(10 s, n dt)``; chirp:
+        the length of one sweep (default: the whole record).
 
     Returns
     -------
@@ -480,12 +518,19 @@ def excitation(name: str, n: int, dt: float, *, amplitude: float = 0.5,
     if name == "prbs":
         return prbs(n, amplitude=amplitude, hold=max(1, round(hold / dt)), order=10,
                     seed=seed)
-    if name == "multisine":
-        if 0.2 / dt <= 0.1:  # tones from 0.1 Hz up to a tenth of the sampling rate
-            raise ValueError(f"dt: the multisine excitation needs dt < 2 s (tones from 0.1 Hz "
-                             f"to 0.2/dt), got {dt:g}")
-        t = np.arange(n) * dt
-        return multisine(t, amplitude=amplitude, f_min=0.1, f_max=min(20.0, 0.2 / dt),
-                         n_tones=24, seed=seed)
+    if name in ("multisine", "chirp"):
+        n = check_positive_int("n", n, minimum=2)
+        lo, hi = excitation_band(dt, band)
+        per = min(10.0, n * dt) if period is None else check_positive_float("period", period)
+        if per > n * dt * (1 + 1e-9):
+            raise ValueError(f"period: {per:g} s is longer than the record ({n * dt:g} s)")
+        m = int(round(per / dt))
+        if name == "multisine":
+            amp = check_positive_float("amplitude", abs(amplitude)) * np.sign(amplitude)
+            ms = periodic_multisine(m * dt, dt, f_min=lo, f_max=hi, amplitude=abs(amp),
+                                    n_periods=-(-n // m), seed=seed)
+            return np.sign(amp) * ms.signal[:n]
+        sweep = chirp(np.arange(max(m, 2)) * dt, f0=lo, f1=hi, amplitude=amplitude)
+        return np.tile(sweep, -(-n // sweep.size))[:n]
     h = max(1, round(hold / dt))
     return random_steps(n, amplitude=amplitude, min_hold=h, max_hold=5 * h, seed=seed)
