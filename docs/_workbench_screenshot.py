@@ -22,9 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> int:
     sys.path.insert(0, str(ROOT / "tests"))
-    from conftest import CHROMIUM_ARGS, chromium_path
     from playwright.sync_api import sync_playwright
 
+    from conftest import CHROMIUM_ARGS, chromium_path
     from servotune.controllers.base import save_controller
     from servotune.controllers.pid import PID
     from servotune.hil.io import open_backend

@@ -333,11 +333,11 @@ def test_controller_swap_is_bumpless(wb, page):
     page.goto(wb.url)
     page.wait_for_function("document.querySelectorAll('#ctrl-file option').length >= 2",
                            timeout=10000)
-    y0 = state(wb)["y"]
-    assert jcall(wb, "/api/setpoint", {"r": y0 + 1.5 if y0 < 6 else y0 - 1.5})[0] == 200
     _record_on(page)
-    time.sleep(0.2)  # the piston is moving: u is far from zero
     page.select_option("#ctrl-file", "pid2.json")
+    y0 = state(wb)["y"]
+    assert jcall(wb, "/api/setpoint", {"r": y0 + 2.0 if y0 < 5 else y0 - 2.0})[0] == 200
+    time.sleep(0.05)  # the piston has just started: the error and u are far from zero
     page.click("#ctrl-load")
     page.wait_for_function("window.__wb.state && window.__wb.state.controller.kp === 3.0",
                            timeout=10000)
