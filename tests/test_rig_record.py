@@ -109,7 +109,9 @@ def test_record_over_udp_server(tmp_path):
         stop(proc)
     assert res.t.size == 1000
     assert np.all(np.abs(res.y - 5.0) < 2.0) and np.ptp(res.y) > 0.05
-    assert 0.9 < res.elapsed < 3.0  # paced in real time (loose: loaded CI machine)
+    # paced in real time (loose: loaded CI machine); a missed deadline is skipped and
+    # counted, and the record goes on until every sample is in, so it lasts that much longer
+    assert 0.9 < res.elapsed < 3.0 + 1.5e-3 * res.missed
     assert "udp link" in res.link
 
 
