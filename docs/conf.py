@@ -32,7 +32,6 @@ release = version = servotune.__version__
 
 extensions = [
     "sphinx.ext.autodoc",
-    "sphinx.ext.autosummary",
     "sphinx.ext.mathjax",
     "numpydoc",
     "myst_parser",
@@ -47,7 +46,14 @@ templates_path = []
 
 # MyST: `(label)=` targets, $math$, definition lists, and anchors for every heading down to
 # level 3 so pages can link to `page.md#a-heading` (other pages join the glob toctrees)
-myst_enable_extensions = ["colon_fence", "dollarmath", "deflist", "attrs_inline"]
+myst_enable_extensions = ["colon_fence", "dollarmath", "deflist", "attrs_inline",
+                          "substitution"]
+# the UDP protocol page is written by the rig-protocol work; link to it once it is there
+myst_substitutions = {
+    "rig_protocol": ("{doc}`the UDP rig protocol </reference/rig-protocol>`"
+                     if (HERE / "reference" / "rig-protocol.md").exists()
+                     else "the UDP rig protocol (``docs/reference/rig-protocol.md``)"),
+}
 myst_heading_anchors = 3
 
 # numpydoc renders Parameters / Returns; the class member tables would duplicate :members:
@@ -59,7 +65,6 @@ numpydoc_validation_checks: set[str] = set()
 autodoc_default_options = {"member-order": "bysource"}
 autodoc_typehints = "none"          # the numpydoc sections carry the types
 autodoc_preserve_defaults = True    # show `dt=0.001`, not an evaluated repr
-autosummary_generate = False
 
 
 html_theme = "pydata_sphinx_theme"
@@ -80,6 +85,8 @@ nitpick_ignore_regex = [
     (r"py:.*", r"(array_like|ArrayLike|optional|callable|Callable|Any|Path|Figure|Axes"
                r"|ndarray|TransferFunction|StateSpace|LTI|Iterable|Sequence|Mapping)"),
     (r"py:.*", r"(int|float|str|bool|dict|list|tuple|bytes|None|object|type|complex)"),
+    # private helpers, and fitted attributes (``stages_``) that are documented in prose
+    (r"py:.*", r"servotune\._.*|.*\._\w+|.*\.\w+_"),
 ]
 
 # In the manual the two source documents are named by what they are
@@ -140,7 +147,36 @@ def _resolve_alias(app, env, node, contnode):
                     env, node["refdoc"], app.builder, canonical, node, contnode)), None)
             if found is not None:
                 return found
+    # an object that exists but is not part of the documented API (a module constant, a
+    # helper outside __all__): show the name as written, without a link
+    for name in tries:
+        if _exists(name):
+            return contnode
     return None
+
+
+def _exists(dotted: str) -> bool:
+    import importlib
+
+    parts = dotted.split(".")
+    if parts[0] != "servotune":
+        return False
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        try:
+            for attr in parts[i:]:
+                obj = getattr(obj, attr)
+        except AttributeError:
+            # a dataclass field or an instance attribute set in __init__
+            owner = obj
+            last = parts[-1]
+            fields = getattr(owner, "__dataclass_fields__", {}) or {}
+            return last in fields or last in getattr(owner, "__annotations__", {})
+        return True
+    return False
 
 
 def setup(app):

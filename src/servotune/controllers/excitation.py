@@ -80,13 +80,14 @@ class ProportionalExcitation:
     @classmethod
     def from_signal(cls, kp: float, name: str, n: int, *, dt: float, amplitude: float = 0.5,
                     hold: float | None = None, seed: int | None = 0, settle: int = 0,
+                    band: tuple[float, float] | None = None, period: float | None = None,
                     **kw: Any) -> ProportionalExcitation:
         """``settle`` ticks of loop only, then ``n`` samples of a named excitation.
 
         Parameters
         ----------
         kp : float
-        name : {"prbs", "multisine", "steps"}
+        name : {"prbs", "multisine", "chirp", "steps"}
             For :func:`servotune.signals.excitation`.
         n : int
             Excitation samples.
@@ -96,12 +97,19 @@ class ProportionalExcitation:
         seed : int, optional
         settle : int
             Lead-in ticks.
+        band, period : optional
+            Multisine / chirp band (Hz) and period (s), for
+            :func:`servotune.signals.excitation`.
         **kw
             ``guard``, ``centre`` of the constructor.
         """
-        e = signals.excitation(name, n, dt, amplitude=amplitude, hold=hold, seed=seed)
+        e = signals.excitation(name, n, dt, amplitude=amplitude, hold=hold, seed=seed,
+                               band=band, period=period)
         spec = {"name": name, "n": int(n), "amplitude": float(amplitude),
                 "hold": None if hold is None else float(hold), "seed": seed}
+        if band is not None or period is not None:
+            spec.update(band=None if band is None else [float(v) for v in band],
+                        period=None if period is None else float(period))
         return cls(kp, np.concatenate([np.zeros(int(settle)), e]), dt=dt, settle=settle,
                    signal=spec, **kw)
 
