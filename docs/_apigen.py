@@ -167,14 +167,17 @@ def pages() -> dict[str, str]:
         lines = [title, "=" * len(title), ""]
         if page != PACKAGE:
             lines += [f".. automodule:: {page}", "   :no-members:", ""]
-            mods = [m for m in mods if m != page]
+            # the package's own objects (defined in private modules) first, then submodules
+            mods = [page] + [m for m in mods if m != page] if page in mods else mods
         for m in mods:
             own = sorted((e for e in entries.values() if e.module == m),
                          key=lambda e: ({"class": 0, "function": 1, "data": 2}[e.kind], e.name))
             if not own and m not in groups.get(page, []):
                 continue
-            sub = f"``{m}``"
-            lines += [sub, "-" * len(sub), "", f".. automodule:: {m}", "   :no-members:", ""]
+            if m != page:
+                sub = f"``{m}``"
+                lines += [sub, "-" * len(sub), "", f".. automodule:: {m}", "   :no-members:",
+                          ""]
             if not own:
                 continue
             lines += [f".. currentmodule:: {m}", "", ".. list-table::", "   :widths: 30 70",

@@ -150,13 +150,16 @@ def _resolve_alias(app, env, node, contnode):
     # an object that exists but is not part of the documented API (a module constant, a
     # helper outside __all__): show the name as written, without a link
     for name in tries:
-        if _exists(name):
+        if _exists(name, attribute=node["reftype"] == "attr"):
             return contnode
     return None
 
 
-def _exists(dotted: str) -> bool:
+def _exists(dotted: str, attribute: bool = False) -> bool:
+    """Whether ``dotted`` names a servotune object; with ``attribute``, an attribute of an
+    existing class counts (instance attributes set in ``__init__`` cannot be looked up)."""
     import importlib
+    import inspect
 
     parts = dotted.split(".")
     if parts[0] != "servotune":
@@ -174,6 +177,8 @@ def _exists(dotted: str) -> bool:
             owner = obj
             last = parts[-1]
             fields = getattr(owner, "__dataclass_fields__", {}) or {}
+            if attribute and inspect.isclass(owner) and parts.index(attr) == len(parts) - 1:
+                return True
             return last in fields or last in getattr(owner, "__annotations__", {})
         return True
     return False
