@@ -328,6 +328,7 @@ def test_out_under_a_file_is_one_line(tmp_path, capsys):
     assert f"--out: cannot create directory {f / 'sub'}" in err[0]
 
 
+@pytest.mark.slow
 def test_quick_run_report_reads_well_in_a_browser(quick_run, browser):
     """At 1400 px every table of the real report fits its box (Table 5.7 is split), every
     figure loads, and the report names no machine path, ticket or document code."""
