@@ -150,8 +150,8 @@ def test_every_command_shown_in_readme_and_manual_parses():
                 prog = Path(words[0]).name
                 if prog == "python" and words[1:3] == ["-m", "servotune"]:
                     words, prog = words[2:], "servotune"
-                if prog != "servotune":
-                    continue
+                if prog != "servotune" or any(w.startswith("[") for w in words):
+                    continue  # not servotune, or a usage synopsis ("[--method ...]")
                 try:
                     parser.parse_args(words[1:])
                 except BaseException as e:  # UsageError, or SystemExit from --help
