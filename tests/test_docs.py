@@ -185,5 +185,5 @@ def test_the_manual_builds_without_warnings(tmp_path):
     missing = [t for t in targets if f'id="{t}"' not in api]
     assert not missing, f"public objects without an entry in the built API pages: {missing}"
     cli = (out / "reference" / "cli.html").read_text()
-    assert all(f"servotune {c}" in cli for c in ("identify", "tune pid", "hil run", "docs"))
+    assert all(f'id="servotune-{c}"' in cli for c in ("identify", "tune-pid", "hil-run", "docs"))
     assert not forbidden_in((out / "index.html").read_text())
