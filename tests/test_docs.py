@@ -150,8 +150,8 @@ def test_every_command_shown_in_readme_and_manual_parses():
                 prog = Path(words[0]).name
                 if prog == "python" and words[1:3] == ["-m", "servotune"]:
                     words, prog = words[2:], "servotune"
-                if prog != "servotune":
-                    continue
+                if prog != "servotune" or any(w.startswith("[") for w in words):
+                    continue  # not servotune, or a usage synopsis ("[--method ...]")
                 try:
                     parser.parse_args(words[1:])
                 except BaseException as e:  # UsageError, or SystemExit from --help
@@ -185,5 +185,5 @@ def test_the_manual_builds_without_warnings(tmp_path):
     missing = [t for t in targets if f'id="{t}"' not in api]
     assert not missing, f"public objects without an entry in the built API pages: {missing}"
     cli = (out / "reference" / "cli.html").read_text()
-    assert all(f"servotune {c}" in cli for c in ("identify", "tune pid", "hil run", "docs"))
+    assert all(f'id="servotune-{c}"' in cli for c in ("identify", "tune-pid", "hil-run", "docs"))
     assert not forbidden_in((out / "index.html").read_text())
