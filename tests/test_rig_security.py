@@ -538,7 +538,13 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
         # the fuzz happened while the run held the lease (after its end anybody may
         # take the free lease, and a CMD still queued would)
         with RigClient("127.0.0.1", port, timeout=1.0, role="observe") as probe:
-            fuzz_ended_first = run.poll() is None and not probe.read().watchdog
+            for _ in range(5):  # the receive buffer may still be full of the fuzz
+                try:
+                    owned = not probe.read().watchdog
+                    break
+                except LinkLost:
+                    owned = False
+            fuzz_ended_first = run.poll() is None and owned
         out, err = run.communicate(timeout=120)
     finally:
         if run.poll() is None:
