@@ -46,11 +46,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+from servotune._checks import check_positive_float, check_positive_int
 from servotune.controllers.base import Controller
 from servotune.hil.clock import (
     DEFAULT_SPIN,
@@ -61,6 +63,7 @@ from servotune.hil.clock import (
     realtime,
 )
 from servotune.hil.io.base import IOBackend, LinkLost, capabilities, valve_command
+from servotune.hil.log import LogWriter
 from servotune.hil.safety import Fault, SafetyConfig, SafetyMonitor
 
 __all__ = ["Engine", "TickSample", "RunInfo", "RunEnd", "Observer", "CommandChannel",
@@ -76,7 +79,12 @@ EXIT_REASONS = ("completed", "fault", "interrupt", "terminate", "stopped")
 class RigUnavailable(ValueError):
     """The backend could not be opened because nothing answers at its address.
 
-    ``detail`` is the backend's own reason (e.g. "connection refused").
+    Parameters
+    ----------
+    message : str
+        The one-line error (``"rig: no rig server at ..."``).
+    detail : str
+        The backend's own reason (e.g. "connection refused"), also as ``.detail``.
     """
 
     def __init__(self, message: str, detail: str = "") -> None:
@@ -88,9 +96,12 @@ class RigUnavailable(ValueError):
 # what observers see
 
 
-@dataclass(slots=True)
-class TickSample:
+class TickSample(NamedTuple):
     """One executed tick (or the final safe-state write), as the observers receive it.
+
+    Immutable (a named tuple: an observer may hand it to another thread as it is), and
+    built in the loop without a Python-level constructor call (a tenth of the cost of a
+    dataclass's ``__init__``).
 
     Attributes
     ----------
@@ -206,11 +217,29 @@ class Observer(Protocol):
     an ``OSError`` of this observer a safety fault of that name instead of disabling it.
     """
 
-    def on_start(self, info: RunInfo) -> None: ...
+    def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
 
-    def on_tick(self, s: TickSample) -> None: ...
+        Parameters
+        ----------
+        info : RunInfo
+        """
 
-    def on_stop(self, end: RunEnd) -> None: ...
+    def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
+
+    def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
 
 
 # --------------------------------------------------------------------------------------
@@ -234,7 +263,18 @@ class Command:
     _done: threading.Event = field(default_factory=threading.Event, init=False, repr=False)
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Block the caller (never the loop) until the command was applied or refused."""
+        """Block the caller (never the loop) until the command was applied or refused.
+
+        Parameters
+        ----------
+        timeout : float, optional
+            Seconds; None waits for good.
+
+        Returns
+        -------
+        bool
+            True when the command was handled (look at ``applied_at`` / ``error``).
+        """
         return self._done.wait(timeout)
 
     @property
@@ -252,14 +292,26 @@ class Command:
 
 @dataclass(eq=False)
 class SetPoint(Command):
-    """Hold the reference ``r`` from the next tick (mode ``"hold"``)."""
+    """Hold the reference ``r`` from the next tick (mode ``"hold"``).
+
+    Attributes
+    ----------
+    r : float
+    """
 
     r: float = 0.0
 
 
 @dataclass(eq=False)
 class StartProfile(Command):
-    """Play ``r(t)`` from the next tick (``t`` relative to it), then hold its last value."""
+    """Play ``r(t)`` from the next tick (``t`` relative to it), then hold its last value.
+
+    Attributes
+    ----------
+    t, r : array_like
+        Increasing times (s) and reference values, interpolated onto the tick grid.
+    name : str
+    """
 
     t: Any = None
     r: Any = None
@@ -273,14 +325,26 @@ class StopProfile(Command):
 
 @dataclass(eq=False)
 class SetGains(Command):
-    """``controller.set_gains(**gains)`` at a tick boundary (bumpless in PID)."""
+    """``controller.set_gains(**gains)`` at a tick boundary (bumpless in PID).
+
+    Attributes
+    ----------
+    gains : dict
+        Gain name -> finite number (``kp``, ``ki``, ``kd``; ``outer_kp``, ... for a cascade).
+    """
 
     gains: dict = field(default_factory=dict)
 
 
 @dataclass(eq=False)
 class SwapController(Command):
-    """Replace the controller at a tick; the new one continues the command (bumpless)."""
+    """Replace the controller at a tick; the new one continues the command (bumpless).
+
+    Attributes
+    ----------
+    controller : Controller
+        Same ``dt``, one output, with ``bumpless_init(r, y, u)``.
+    """
 
     controller: Any = None
 
@@ -297,7 +361,12 @@ class Reset(Command):
 
 @dataclass(eq=False)
 class Stop(Command):
-    """End the run (safe state, close, ``on_stop``)."""
+    """End the run (safe state, close, ``on_stop``).
+
+    Attributes
+    ----------
+    reason : str
+    """
 
     reason: str = "stopped"
 
@@ -319,7 +388,17 @@ class CommandChannel:
         self._lock = threading.Lock()
 
     def put(self, cmd: Command) -> Command:
-        """Queue ``cmd`` for the next tick (any thread) and return it."""
+        """Queue ``cmd`` for the next tick (any thread) and return it.
+
+        Parameters
+        ----------
+        cmd : Command
+
+        Returns
+        -------
+        Command
+            ``cmd``, to ``wait()`` on.
+        """
         if not isinstance(cmd, Command):
             raise TypeError(f"cmd: expected a Command, got {type(cmd).__name__}")
         with self._lock:
@@ -368,8 +447,22 @@ def choose_clock(clock: Any, io: IOBackend, period: float, spin: float = DEFAULT
                  spin_max: float | None = None, dodge: bool = False) -> Any:
     """The loop's clock: given, named, or the backend's default.
 
-    Default: simulated for a lockstep backend, external for one that paces the loop
-    (hardware-timed DAQ), otherwise the wall-clock :class:`~servotune.hil.clock.Ticker`.
+    Parameters
+    ----------
+    clock : {"realtime", "simulated", "external"}, clock object or None
+        None: simulated for a lockstep backend, external for one that paces the loop
+        (hardware-timed DAQ), otherwise the wall-clock :class:`~servotune.hil.clock.Ticker`.
+    io : IOBackend
+    period : float
+        Loop period (s).
+    spin, spin_max : float
+        The Ticker's smallest and largest busy-wait margin (s).
+    dodge : bool
+        The Ticker's opt-in grid shift off a periodic disturbance.
+
+    Returns
+    -------
+    clock object with ``start()`` and ``wait()``
     """
     if clock is None:
         caps = capabilities(io)
@@ -463,8 +556,6 @@ class Engine:
                  realtime_mode: bool = False, spin: float = DEFAULT_SPIN,
                  spin_max: float | None = None, dodge: bool = False,
                  handle_signals: bool = True, name: str | None = None) -> None:
-        from servotune._checks import check_positive_float
-
         if rate_hz is None:
             cdt = getattr(controller, "dt", None)
             if cdt is None:
@@ -502,11 +593,12 @@ class Engine:
         self.handle_signals = bool(handle_signals)
         self._configured = False
         self._running = False
-        self._state: dict[str, Any] = {"t": 0.0, "r": math.nan, "y": math.nan, "u": 0.0,
-                                       "mode": "idle", "fault": None, "ticks": 0,
-                                       "missed": 0}
-        n_late = max(1, int(round(self.rate_hz)))
-        self._late_ring = np.zeros(n_late)
+        # the loop publishes one tuple per tick (t, r, y, u, mode, ticks, missed): a single
+        # attribute store, so state() never sees half a tick
+        self._snap: tuple = (0.0, math.nan, math.nan, 0.0, "idle", 0, 0)
+        self._mode_override: str | None = None
+        self._fault_dict: dict | None = None
+        self._late_ring = [0.0] * max(1, int(round(self.rate_hz)))
         self._late_n = 0
 
     @staticmethod
@@ -546,10 +638,12 @@ class Engine:
     def state(self) -> dict[str, Any]:
         """A snapshot of the loop (t, r, y, u, mode, fault, ticks, missed, lateness p99 of
         the last second in s); cheap, and safe to call from any thread."""
-        s = dict(self._state)
-        n = min(self._late_n, self._late_ring.size)
-        s["lateness_p99"] = float(np.percentile(self._late_ring[:n], 99)) if n else math.nan
-        return s
+        t, r, y, u, mode, ticks, missed = self._snap
+        n = min(self._late_n, len(self._late_ring))
+        late = self._late_ring[:n]
+        return {"t": t, "r": r, "y": y, "u": u, "mode": self._mode_override or mode,
+                "fault": self._fault_dict, "ticks": ticks, "missed": missed,
+                "lateness_p99": float(np.percentile(late, 99)) if n else math.nan}
 
     def run(self, duration: float | None = None, *, ticks: int | None = None) -> RunEnd:
         """Configure, activate, tick until the end, safe state, close; return the :class:`RunEnd`.
@@ -562,8 +656,6 @@ class Engine:
         ticks : int, optional
             The number of ticks instead of ``duration``.
         """
-        from servotune._checks import check_positive_float, check_positive_int
-
         if self._running:
             raise RuntimeError("Engine.run: already running")
         n: int | None = None
@@ -600,7 +692,7 @@ class Engine:
             finally:
                 io.close()
             fault = Fault("backend", 0.0, f"{type(e).__name__}: {e}")
-            self._state.update(mode="ended", fault=fault.to_dict())
+            self._mode_override, self._fault_dict = "ended", fault.to_dict()
             return RunEnd(exit_reason="fault", fault=fault, samples=0, missed=0, elapsed=0.0,
                           realtime=RealtimeStatus(requested=self.realtime_mode))
         info = self._info(n)
@@ -667,15 +759,14 @@ class Engine:
                                                          f"{type(e).__name__}: {e}"))
                 else:
                     errors[_ob_name(ob)] = f"on_stop: {type(e).__name__}: {e}"
-        self._state.update(mode="ended", fault=end.fault.to_dict() if end.fault else None)
+        self._mode_override = "ended"
+        self._fault_dict = end.fault.to_dict() if end.fault else None
         for cmd in self.commands._drain() if self.commands is not None else ():
             cmd._refused(f"run ended ({end.exit_reason})")
         return end
 
 
 def _end_with_fault(end: RunEnd, fault: Fault) -> RunEnd:
-    from dataclasses import replace
-
     return replace(end, fault=fault, exit_reason="fault")
 
 
@@ -808,152 +899,190 @@ class _Loop:
 
     # -- the ticks -------------------------------------------------------------------------
     def ticks(self) -> None:
+        """The tick loop (the per-cycle part of the lifecycle); returns at the end of the run.
+
+        The hot path keeps its state in locals and writes it back to ``self`` in the
+        ``finally`` (and before applying commands, which read it): attribute traffic on
+        ``self`` would cost about a microsecond a tick.
+        """
         eng = self.eng
+        eng._mode_override = eng._fault_dict = None
         io = eng.backend
         monitor = eng.monitor
         clock = eng.clock
         safe = eng.safe_volts
         v_lo, v_hi = eng.safety.v_min, eng.safety.v_max
+        period = eng.period
         n = self.n
         dist = eng._dist
         d_n = dist.size if dist is not None else 0
         d_at = dist.item if dist is not None else None
+        ref = eng._ref
+        ref_n = ref.size if ref is not None else 0
+        ref_at = ref.item if ref is not None else None
         channel = eng.commands
         queue = channel._q if channel is not None else ()
         sigs = self.sigs
         perf_ns = time.perf_counter_ns
-        state = eng._state
         ring = eng._late_ring
-        n_ring = ring.size
+        n_ring = len(ring)
         n_ch = eng.caps.n_channels
-        # plain floats per tick: numpy scalars make every later operation (the command sum,
-        # the limit, the backend's write, the observers) several times slower
+        no_extra = ()
+        held_extra = (math.nan,) * (n_ch - 1)
         on_tick = [(ob, ob.on_tick) for ob in self.live]
         on_end = [(ob, ob.on_tick_end) for ob in self.live
                   if callable(getattr(ob, "on_tick_end", None))]
         controller = eng.controller
         step = controller.step
+        check_timing = monitor.check_timing
+        check_measurement = monitor.check_measurement
         check_command = monitor.check_command
+        link_ok = monitor.link_ok
+        isfinite = math.isfinite
+        nan = math.nan
+        ndarray, f64 = np.ndarray, np.float64
+        new_sample = tuple.__new__  # TickSample without its Python-level __new__
+        # plain floats per tick: numpy scalars make every later operation (the command sum,
+        # the limit, the backend's write, the observers) several times slower
+        i, missed = self.i, self.missed
+        v_prev, u_prev, r_last, y_last = self.v_prev, self.u_prev, self.r_last, self.y_last
+        mode, estop = self.mode, self.estop
+        k = self.k_last
+        tk = self.t_last
         clock.start()
-        while True:
-            tick = clock.wait()
-            wake = perf_ns()
-            k = tick.index
-            if n is not None and k >= n:
-                self.missed += max(0, n - (k - tick.missed))
-                self.k_last = n
-                self.t_last = n * eng.period
-                break
-            self.missed += tick.missed
-            tk = tick.t
+        try:
+            while True:
+                tick = clock.wait()
+                wake = perf_ns()
+                k = tick.index
+                if n is not None and k >= n:
+                    missed += max(0, n - (k - tick.missed))
+                    k, tk = n, n * period
+                    break
+                missed += tick.missed
+                tk = tick.t
+                if sigs is not None and sigs.reason:
+                    self.exit_reason = sigs.reason
+                    self.fault = Fault(sigs.reason, tk, "SIGINT (Ctrl-C)" if sigs.reason ==
+                                       "interrupt" else "SIGTERM")
+                    break
+                if queue:
+                    self.v_prev, self.u_prev, self.r_last, self.y_last = \
+                        v_prev, u_prev, r_last, y_last
+                    self.mode, self.estop = mode, estop
+                    for cmd in channel._drain():
+                        self.apply(cmd, k)
+                    if self.exit_reason == "stopped":
+                        break
+                    mode, estop, u_prev = self.mode, self.estop, self.u_prev
+                    if eng.controller is not controller:
+                        controller = eng.controller
+                        step = controller.step
+                fault = check_timing(tk, tick.missed)
+                if fault:
+                    self.fault = fault
+                    break
+                dk = d_at(k) if k < d_n else 0.0
+                t_io = perf_ns()
+                try:
+                    meas = io.read()
+                    if type(meas) is not ndarray or meas.ndim != 1 or meas.dtype != f64:
+                        meas = np.asarray(meas, dtype=float).reshape(-1)
+                except LinkLost as e:
+                    fault = monitor.check_link_lost(tk, e)
+                    if fault:
+                        self.fault = fault
+                        break
+                    # hold the last command for this period; the controller is not stepped
+                    # on a sample it did not get
+                    t_r = perf_ns()
+                    if mode == "run" and k < ref_n:
+                        rk = ref_at(k)
+                    else:
+                        self.mode = mode
+                        rk = self.reference(k, nan)
+                        mode = self.mode
+                    if estop:  # latched: the safe value, whatever the link does
+                        u_prev, v_prev, dk = 0.0, safe, 0.0
+                    t_w0 = perf_ns()
+                    io.write(v_prev)
+                    t_w1 = perf_ns()
+                    s = new_sample(TickSample, (
+                        k, tk, rk, nan, u_prev, v_prev, dk, tick.lateness,
+                        (t_r - t_io) * 1e-9, (t_w0 - t_r) * 1e-9, (t_w1 - t_w0) * 1e-9, True,
+                        False, "estop" if estop else mode, held_extra))
+                    r_last = rk
+                    y_snap = nan
+                else:
+                    t_r = perf_ns()
+                    link_ok()
+                    fault = check_measurement(tk, meas, v_prev)
+                    yk = float(meas[0])
+                    y_last = yk
+                    if fault:
+                        self.fault = fault
+                        break
+                    if mode == "run" and k < ref_n:
+                        rk = ref_at(k)
+                    else:
+                        self.mode = mode
+                        rk = self.reference(k, yk)
+                        mode = self.mode
+                    if estop:
+                        uk, vk, dk = 0.0, safe, 0.0
+                        tick_mode = "estop"
+                    else:
+                        tick_mode = mode
+                        try:
+                            uk = step(rk, yk if meas.size == 1 else meas)
+                            if type(uk) is not float:
+                                uk = _as_float(uk)
+                        except Exception as e:  # any failure of the law is a safety stop
+                            self.fault = Fault("controller", tk, f"controller.step raised "
+                                               f"{type(e).__name__}: {e}")
+                            break
+                        if not isfinite(uk):
+                            self.fault = Fault("controller", tk,
+                                               f"non-finite command u = {uk}")
+                            break
+                        du = uk + dk
+                        vk = valve_command(safe, du, v_lo, v_hi)
+                        if vk != safe + du:
+                            monitor.clamped += 1
+                        fault = check_command(tk, vk)  # saturation / chatter
+                        if fault:
+                            self.fault = fault
+                            break
+                    t_w0 = perf_ns()
+                    io.write(vk)
+                    t_w1 = perf_ns()
+                    s = new_sample(TickSample, (
+                        k, tk, rk, yk, uk, vk, dk, tick.lateness, (t_r - t_io) * 1e-9,
+                        (t_w0 - t_r) * 1e-9, (t_w1 - t_w0) * 1e-9, False, False, tick_mode,
+                        no_extra if meas.size == 1 else tuple(meas[1:n_ch].tolist())))
+                    v_prev, u_prev, r_last, y_snap = vk, uk, rk, yk
+                i += 1
+                for ob, fn in on_tick:
+                    try:
+                        fn(s)
+                    except Exception as e:
+                        self._observer_failed(ob, e, tk, on_tick, on_end)
+                if on_end:
+                    work = (perf_ns() - wake) * 1e-9
+                    for ob, fn in on_end:
+                        try:
+                            fn(work)
+                        except Exception as e:
+                            self._observer_failed(ob, e, tk, on_tick, on_end)
+                ring[i % n_ring] = tick.lateness
+                eng._late_n = i
+                eng._snap = (tk, r_last, y_snap, u_prev, s.mode, i, missed)
+        finally:
+            self.i, self.missed = i, missed
+            self.v_prev, self.u_prev, self.r_last, self.y_last = v_prev, u_prev, r_last, y_last
+            self.mode, self.estop = mode, estop
             self.k_last, self.t_last = k, tk
-            if sigs is not None and sigs.reason:
-                self.exit_reason = sigs.reason
-                self.fault = Fault(sigs.reason, tk, "SIGINT (Ctrl-C)" if sigs.reason ==
-                                   "interrupt" else "SIGTERM")
-                break
-            if queue:
-                for cmd in channel._drain():
-                    self.apply(cmd, k)
-                if self.exit_reason == "stopped":
-                    break
-                if eng.controller is not controller:
-                    controller = eng.controller
-                    step = controller.step
-            fault = monitor.check_timing(tk, tick.missed)
-            if fault:
-                self.fault = fault
-                break
-            dk = d_at(k) if k < d_n else 0.0
-            t_io = perf_ns()
-            try:
-                meas = io.read()
-                if type(meas) is not np.ndarray or meas.ndim != 1 or \
-                        meas.dtype != np.float64:
-                    meas = np.asarray(meas, dtype=float).reshape(-1)
-            except LinkLost as e:
-                fault = monitor.check_link_lost(tk, e)
-                if fault:
-                    self.fault = fault
-                    break
-                # hold the last command for this period; the controller is not stepped on
-                # a sample it did not get
-                t_r = perf_ns()
-                rk = self.reference(k, math.nan)
-                t_w0 = perf_ns()
-                io.write(self.v_prev)
-                t_w1 = perf_ns()
-                s = TickSample(k, tk, rk, math.nan, self.u_prev, self.v_prev, dk,
-                               tick.lateness, (t_r - t_io) * 1e-9, (t_w0 - t_r) * 1e-9,
-                               (t_w1 - t_w0) * 1e-9, True, False,
-                               "estop" if self.estop else self.mode,
-                               (math.nan,) * (n_ch - 1))
-                self._observe(s, on_tick, on_end, wake)
-                self.r_last = rk
-                state.update(t=tk, r=rk, y=math.nan, ticks=self.i, missed=self.missed)
-                continue
-            t_r = perf_ns()
-            monitor.link_ok()
-            fault = monitor.check_measurement(tk, meas, self.v_prev)
-            yk = float(meas[0])
-            self.y_last = yk
-            if fault:
-                self.fault = fault
-                break
-            rk = self.reference(k, yk)
-            if self.estop:
-                uk, vk, dk = 0.0, safe, 0.0
-                mode = "estop"
-            else:
-                mode = self.mode
-                try:
-                    uk = step(rk, yk if meas.size == 1 else meas)
-                    if type(uk) is not float:
-                        uk = _as_float(uk)
-                except Exception as e:  # any failure of the law is a safety stop
-                    self.fault = Fault("controller", tk, f"controller.step raised "
-                                       f"{type(e).__name__}: {e}")
-                    break
-                if not math.isfinite(uk):
-                    self.fault = Fault("controller", tk, f"non-finite command u = {uk}")
-                    break
-                vk = valve_command(safe, uk + dk, v_lo, v_hi)
-                if vk != safe + (uk + dk):
-                    monitor.clamped += 1
-                fault = check_command(tk, vk)  # saturation / chatter of the limited command
-                if fault:
-                    self.fault = fault
-                    break
-            t_w0 = perf_ns()
-            io.write(vk)
-            t_w1 = perf_ns()
-            s = TickSample(k, tk, rk, yk, uk, vk, dk, tick.lateness, (t_r - t_io) * 1e-9,
-                           (t_w0 - t_r) * 1e-9, (t_w1 - t_w0) * 1e-9, False, False, mode,
-                           () if meas.size == 1 else tuple(meas[1:n_ch].tolist()))
-            self.v_prev, self.u_prev, self.r_last = vk, uk, rk
-            self._observe(s, on_tick, on_end, wake)
-            i = self.i
-            ring[i % n_ring] = tick.lateness
-            eng._late_n = i
-            # one dict store per field: state() copies the dict, never a half-written tick
-            state["t"], state["r"], state["y"], state["u"], state["mode"] = tk, rk, yk, uk, mode
-            state["ticks"], state["missed"] = i, self.missed
-
-    def _observe(self, s: TickSample, on_tick: list, on_end: list, wake: int) -> None:
-        """Hand the sample to every live observer; disable one that raises."""
-        self.i += 1
-        for ob, fn in on_tick:
-            try:
-                fn(s)
-            except Exception as e:
-                self._observer_failed(ob, e, s.t, on_tick, on_end)
-        if on_end:
-            work = (time.perf_counter_ns() - wake) * 1e-9
-            for ob, fn in on_end:
-                try:
-                    fn(work)
-                except Exception as e:
-                    self._observer_failed(ob, e, s.t, on_tick, on_end)
+            eng._snap = eng._snap[:5] + (i, missed)
 
     def _observer_failed(self, ob: Any, e: Exception, t: float, on_tick: list,
                          on_end: list) -> None:
@@ -1064,29 +1193,55 @@ class ArrayRecorder:
             self.io_time = (np.full(n, math.nan) for _ in range(9))
         self.i = 0
         self.safe_sample: TickSample | None = None
+        self._cols = (self.t, self.r, self.y, self.u, self.v, self.d, self.lateness,
+                      self.io_time)
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self.i = 0
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.safe:
             self.safe_sample = s
             return
         i = self.i
         if i >= self.n:
             return
-        self.t[i], self.r[i], self.y[i], self.u[i], self.v[i], self.d[i] = \
-            s.t, s.r, s.y, s.u, s.v, s.d
-        self.lateness[i] = s.lateness
-        self.io_time[i] = s.t_read + s.t_write
+        t, r, y, u, v, d, late, io = self._cols
+        t[i], r[i], y[i], u[i], v[i], d[i], late[i], io[i] = \
+            s.t, s.r, s.y, s.u, s.v, s.d, s.lateness, s.t_read + s.t_write
 
     def on_tick_end(self, work: float) -> None:
+        """The tick's total work time.
+
+        Parameters
+        ----------
+        work : float
+            Wake-up to the end of the observers (s).
+        """
         i = self.i
         if i < self.n:
             self.work[i] = work
             self.i = i + 1
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -1115,8 +1270,6 @@ class LogObserver:
     fault_name = "log"
 
     def __init__(self, path: Any, *, flush_every: float = 0.1) -> None:
-        from pathlib import Path
-
         self.path = Path(path)
         self.flush_every = flush_every
         if self.path.suffix.lower() in (".parquet", ".pq"):
@@ -1134,20 +1287,38 @@ class LogObserver:
         return self.writer is not None
 
     def on_start(self, info: RunInfo) -> None:
-        from servotune.hil.log import LogWriter
+        """Before the first tick.
 
+        Parameters
+        ----------
+        info : RunInfo
+        """
         cols = ["t", "r", "y", "u", "v", "d", "lateness_us", *info.channels[1:], "safe"]
         self.writer = LogWriter(self.path, cols, rate_hz=info.rate_hz,
                                 flush_every=self.flush_every)
         self._append = self.writer.append
 
     def on_tick(self, s: TickSample) -> None:
-        row = (s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6)
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.extra:
-            row += s.extra
-        self._append(row + ((1.0,) if s.safe else (0.0,)))
+            self._append((s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6, *s.extra,
+                          1.0 if s.safe else 0.0))
+        else:
+            self._append((s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6,
+                          1.0 if s.safe else 0.0))
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         if self.writer is not None:
             self.writer.close()
 
@@ -1157,6 +1328,11 @@ class IdentObserver:
 
     ``v - safe`` is the valve deviation actually applied (after the limits, with the
     disturbance). An error disables the observer (the engine records it); the rig goes on.
+
+    Parameters
+    ----------
+    model : object
+        With ``update(u, y)``, e.g. :class:`servotune.ident.RLS`.
     """
 
     name = "ident"
@@ -1168,18 +1344,43 @@ class IdentObserver:
         self.safe = 0.0
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self.safe = info.safe_volts
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if not s.held and not s.safe:
             self.model.update(s.v - self.safe, s.y)
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass
 
 
 class StatusObserver:
-    """Calls ``status(t, r, y, u, lateness)`` every ``every`` seconds of ticks."""
+    """Calls ``status(t, r, y, u, lateness)`` every ``every`` seconds of ticks.
+
+    Parameters
+    ----------
+    status : callable
+    every : float
+        Seconds of ticks between calls.
+    """
 
     name = "status"
 
@@ -1193,10 +1394,22 @@ class StatusObserver:
         self._i = 0
 
     def on_start(self, info: RunInfo) -> None:
+        """Before the first tick.
+
+        Parameters
+        ----------
+        info : RunInfo
+        """
         self._n = max(1, int(round(self.every * info.rate_hz)))
         self._i = 0
 
     def on_tick(self, s: TickSample) -> None:
+        """After the write of every executed tick, and once for the safe-state write.
+
+        Parameters
+        ----------
+        s : TickSample
+        """
         if s.safe:
             return
         if self._i % self._n == 0:
@@ -1204,4 +1417,10 @@ class StatusObserver:
         self._i += 1
 
     def on_stop(self, end: RunEnd) -> None:
+        """After the safe state and the backend's close.
+
+        Parameters
+        ----------
+        end : RunEnd
+        """
         pass

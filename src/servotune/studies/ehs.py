@@ -14,6 +14,8 @@
    input disturbance 0.3 u(t) (Figs. 9-10), full order versus PI.
 6. ``robustness``: margins of both designs on a set of perturbed plants next to the nu-gap
    of each from the nominal.
+7. ``robustness_study``: the PI in a small robustness study over perturbed plants
+   (:mod:`servotune.studies.robustness`).
 
 Every controller and parameter written is for negative feedback, ``u = K (r - y)``.
 """
@@ -183,6 +185,12 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
     fastest = {name: float(np.max(np.abs(np.linalg.eigvals(np.asarray(
         closed_loop(G, K).A))))) for name, K in controllers.items()}
 
+    # loaded on use: a worker imports only what its plant kind needs (start-up)
+    from servotune.studies.robustness.reproduce import ehs_stage
+
+    rstudy = st.run("robustness_study", lambda: ehs_stage(out_dir, design.K, quick=quick,
+                                                          seed=seed), optional=True)
+
     figures: list[dict[str, str]] = []
     st.run("figures", lambda: figures.extend(_figures(out_dir, G, res["Gs"], full, design,
                                                       runs, plants, table,
@@ -242,6 +250,9 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
                        "columns": table.columns(), "rows": table.rows(),
                        "note": "robust stability is guaranteed where nu-gap < b of the "
                                "design on the nominal plant (Vinnicombe); b = 0: unstable"})
+    if rstudy is not None:
+        tables.append(rstudy["table"])
+        figures.append(rstudy["figure"])
     summary = (f"Stand-in EHS plant, weights of eq. (13): eps_max {e_max:.4f}; full-order "
                f"McFarlane-Glover controller eps {full.eps:.4f} (order {full.order}); MIMO "
                f"PI by PSO eps {design.eps:.4f} (best of {len(runs)} seeds "
@@ -269,6 +280,7 @@ def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         "seed_pi_on_stand_in": seed_pi,
         "fastest_closed_loop_pole": fastest,
         "stages_eps": design.stages,
+        "robustness_study": rstudy["numbers"] if rstudy is not None else None,
     })
     return out
 
@@ -348,7 +360,8 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
               "Fig. 7: unit step on the position command, nominal plant"),
              ("fig8_step_force", G, 0, None, 0.4,
               "Fig. 8: unit step on the force command, nominal plant (time on a log axis "
-              "from 0.1 ms: the force transient is over within about 10 ms)"),
+              "from 1 us: the force responds within microseconds and settles within a few "
+              "ms; the coupling into position lasts about 0.1 s)"),
              ("fig9_perturbed_position", Gp, 1, dist, 0.8,
               f"Fig. 9: perturbed plant ({FIG9_CASE}), unit step on the position command "
               f"and input disturbance {dist} u(t)"),
@@ -359,8 +372,7 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
         # the force loop is about 40x faster than the position loop: its step on a linear
         # 0.4 s axis would sit in the first pixels, so Fig. 8 uses a log time axis
         log_time = fname == "fig8_step_force"
-        t = (np.concatenate([[0.0], np.geomspace(1e-4, tend, 1600)]) if log_time
-             else np.linspace(0, tend, 1601))
+        t = np.linspace(0, tend, 1601)
         r = np.zeros(2)
         r[ch] = 1.0
         dv = None if d is None else np.full(2, d)
@@ -368,13 +380,22 @@ def _figures(out_dir, G, Gs, full, design, runs, plants, table, dist) -> list[di
         axes = fig.subplots(1, 2)
         for K, lab, sty in ((full.K, "H-inf loop shaping", "b-"), (design.K, "PSO PI", "r--")):
             s = step_response(plant, K, t, reference=r, disturbance=dv, label=lab)
+            tt, yy = t, s.y
+            if log_time:
+                # the responses need equally spaced samples: a 1 us grid over the first 2 ms
+                # joined to the 0.25 ms grid after it (both from rest, the same response)
+                tf = np.linspace(0, 2e-3, 2001)
+                sf = step_response(plant, K, tf, reference=r, disturbance=dv, label=lab)
+                late = t > tf[-1]
+                tt = np.concatenate([tf, t[late]])
+                yy = np.concatenate([sf.y, s.y[:, late]], axis=1)
             for i, k in enumerate((1, 0)):
-                axes[i].plot(t, s.y[k], sty, lw=1.2, label=lab)
+                axes[i].plot(tt, yy[k], sty, lw=1.2, label=lab)
                 axes[i].set_ylabel(names[k])
         for a in axes:
             if log_time:
                 a.set_xscale("log")
-                a.set_xlim(1e-4, tend)
+                a.set_xlim(1e-6, tend)
             a.set_xlabel("time (s)")
             a.grid(True, alpha=0.3)
             a.legend(fontsize=8)
