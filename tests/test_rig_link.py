@@ -135,6 +135,8 @@ def test_server_stopped_for_500_ms_ends_in_link_lost_and_the_safe_state(mode):
      "--link-timeout: expected a finite number"),
     (["rig", "record", "--rig", "udp://127.0.0.1:9", "--link-timeout", "-1", "--out", "{out}"],
      "link_timeout: expected a positive number"),
+    (["workbench", "--controller", "{pid}", "--dir", "{dir}", "--link-timeout", "0"],
+     "--link-timeout: expected a positive number"),
 ])
 def test_link_timeout_options_reject_bad_values(tmp_path, capsys, argv, needle):
     from servotune.cli import main
@@ -142,7 +144,7 @@ def test_link_timeout_options_reject_bad_values(tmp_path, capsys, argv, needle):
 
     pid = save_controller(_pid(), tmp_path / "pid.json")
     argv = [a.replace("{pid}", str(pid)).replace("{out}", str(tmp_path / "x.csv"))
-            for a in argv]
+            .replace("{dir}", str(tmp_path)) for a in argv]
     rc = main(argv)
     err = capsys.readouterr().err
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1

@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=None,
                    help="loop rate in Hz (default 1/controller dt)")
     p.add_argument("--safety", metavar="JSON", help="safety limits (SafetyConfig keys)")
+    p.add_argument("--link-timeout", type=float, default=None, metavar="S",
+                   help="a rig link silent for longer than this is a link_lost fault "
+                        "(default 0.05 s; ~0.01 on real hardware)")
     p.add_argument("--calibration", metavar="GAIN,OFFSET[,VMIN,VMAX]", default=None,
                    help="sensor volts -> cm of a udp/nidaqmx rig (as for hil run)")
     p.add_argument("--seed", type=int, default=0, help="virtual rig sensor-noise seed")
@@ -70,6 +73,12 @@ def cmd_workbench(args: argparse.Namespace) -> int:
         from servotune._checks import read_json_file
 
         safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
+    if args.link_timeout is not None:  # wins over the safety file's link_timeout
+        # loaded on use: only when the option is given
+        from dataclasses import replace
+
+        safety = replace(safety, link_lost_periods=None,
+                         link_timeout=check_positive_float("--link-timeout", args.link_timeout))
     pos = check_finite_float("--position", args.position)
     if (safety.y_min is not None and pos < safety.y_min) or \
             (safety.y_max is not None and pos > safety.y_max):
