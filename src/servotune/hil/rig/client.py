@@ -250,24 +250,32 @@ class RigClient:
         one), :class:`LinkLost` when the server does not answer.
         """
         timeout = self.timeout if timeout is None else timeout
-        seq = self._next_seq()
-        cnonce = os.urandom(16)
-        body = HEADER.pack(MAGIC, VERSION_2, HELLO, seq) + \
-            V2_HELLO.pack(_ROLES[self.role], cnonce) + bytes(HELLO_PAD)
-        t = _NO_TAG if self._psk is None else tag(self._psk, body, 0, 0)
         self.session = None
         self.subscribed = False
         t0 = time.perf_counter()
-        self._send(body + TRAILER.pack(0, 0, t))
         deadline = t0 + timeout
+        # a lost HELLO (or WELCOME) is asked again, at most every 100 ms, with a new
+        # nonce and sequence: only the answer to the latest attempt opens the session
+        # (the server ends this socket's earlier session on each HELLO)
+        resend = min(0.1, timeout / 3)
         perf = time.perf_counter
+        t_next = t0
         while True:
-            remaining = deadline - perf()
+            now = perf()
+            if now >= t_next:
+                seq = self._next_seq()
+                cnonce = os.urandom(16)
+                body = HEADER.pack(MAGIC, VERSION_2, HELLO, seq) + \
+                    V2_HELLO.pack(_ROLES[self.role], cnonce) + bytes(HELLO_PAD)
+                t = _NO_TAG if self._psk is None else tag(self._psk, body, 0, 0)
+                self._send(body + TRAILER.pack(0, 0, t))
+                t_next = now + resend
+            remaining = deadline - now
             if remaining <= 0:
                 self.stats.lost += 1
                 raise LinkLost(f"{self._name}: no answer to the handshake within "
                                f"{1e3 * timeout:.1f} ms")
-            ready, _, _ = select.select(self._rlist, (), (), remaining)
+            ready, _, _ = select.select(self._rlist, (), (), min(remaining, t_next - now))
             if not ready:
                 continue
             try:
@@ -285,7 +293,7 @@ class RigClient:
                 continue
             if len(data) != _WELCOME_SIZE or data[:2] != MAGIC or data[2] != VERSION_2 or \
                     data[3] != WELCOME or HEADER.unpack_from(data)[3] != seq:
-                continue  # a late answer of an earlier session, or garbage
+                continue  # an answer to an earlier attempt or session, or garbage
             return self._welcome(data, cnonce, perf() - t0)
 
     def _welcome(self, data: bytes, cnonce: bytes, rtt: float) -> str:
