@@ -494,7 +494,7 @@ def test_fuzz_100k_datagrams_while_a_legitimate_hil_run_completes(tmp_path):
     # the loop's timing is not what this test is about (test_rig_link is), so the overrun
     # and link limits are wide here
     safety = tmp_path / "safety.json"
-    safety.write_text(json.dumps({"max_missed": 1000, "link_timeout": 0.5}))
+    safety.write_text(json.dumps({"max_missed": 10**6, "link_timeout": 2.0}))
     log = tmp_path / "run.csv"
     run = subprocess.Popen(
         [sys.executable, "-m", "servotune.cli", "hil", "run", "--rig", f"udp://127.0.0.1:{port}",
