@@ -315,7 +315,7 @@ def _run_frf(args, data) -> int:
         frf = frf_welch(data.u, data.y, data.ts, segments=args.segments, window=args.window,
                         f_max=None if band is None else band[1])
         if band is not None:
-            from dataclasses import replace
+            from dataclasses import replace  # only with --band (start-up time)
 
             keep = frf.f >= band[0]
             if not keep.any():
