@@ -135,6 +135,12 @@ def bench_tcp(tmp: Path, n: int, duration: float, local: dict | None) -> dict:
                 env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         with Client(addr, timeout="30s", set_as_default=False) as c:
             c.wait_for_workers(2, timeout=60)
+        ref_local = local if (local or {}).get("samples") == n else None
+        if ref_local is None:
+            lres, _ = study(tmp, "tcp-local", PID, "virtual", n, duration=duration,
+                            scheduler="processes", workers=2)
+            ref_local = {"workers2": {"loop_s": lres.elapsed}}
+        local = ref_local
         res, wall = study(tmp, "tcp", PID, "virtual", n, duration=duration, scheduler=addr)
         la = load()
         out = {"samples": n, "loop_s": res.elapsed, "wall_s": wall, "chunk": res.chunk,
