@@ -291,6 +291,16 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     computed = 0
     elapsed = 0.0
     size = 0
+    pilot = None
+    if missing.size and setup.kind == "lti":
+        # one linear sample is cheaper than the fixed cost of a chunk: time a few real
+        # samples (their rows are kept and written first)
+        first = missing[:min(20, missing.size)]
+        if np.array_equal(first, np.arange(first[0], first[0] + first.size)):
+            t0 = time.perf_counter()
+            pilot = evaluate_chunk(setup, first, plan.values[first])
+            t_one = (time.perf_counter() - t0) / first.size
+            missing = missing[first.size:]
     if missing.size and own:
         # an unreachable scheduler fails here, before anything is written
         eng = open_engine(scheduler, workers=workers, estimate_s=t_one * missing.size)
@@ -302,6 +312,9 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
         if own and eng is not None:
             eng.close()
         raise ValueError(f"--out: cannot write {out} ({e.strerror or e})") from None
+    if pilot is not None:
+        write_partition(part_dir, pilot)
+        computed += int(pilot["index"].size)
     if missing.size:
         size = chunk or chunk_size(t_one, int(missing.size), eng.workers)
         tasks = [(f"robustness-{os.getpid()}-{int(c[0])}-{int(c[-1])}",
