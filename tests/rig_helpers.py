@@ -28,7 +28,7 @@ from servotune.hil.rig.protocol import (
     tag,
 )
 
-STARTUP = 30.0  # s: first start may compile/load the numba cache on a busy machine
+STARTUP = 90.0  # s: a start loads the numba cache; on a loaded two-core machine that is slow
 
 
 def start_server(*args: str, module: str = "servotune.hil.rig.server", quiet: bool = True):
@@ -42,7 +42,8 @@ def start_server(*args: str, module: str = "servotune.hil.rig.server", quiet: bo
         ready, _, _ = select.select([proc.stdout], [], [], STARTUP)
         line = proc.stdout.readline() if ready else ""
         if "listening on" not in line:
-            raise RuntimeError(f"server did not start: {line!r} {proc.stderr.read()}")
+            stop(proc)  # first: its stderr is complete only once it has ended
+            raise RuntimeError(f"server did not start within {STARTUP:g} s: {line!r}")
         port = int(line.split("listening on ")[1].split()[0].rsplit(":", 1)[1])
     except BaseException:
         stop(proc)
@@ -137,6 +138,13 @@ class RawSession:
         return self.send(CMD, V2_CMD.pack(volts))
 
     def close(self) -> None:
+        """End the session (BYE) and close the socket."""
+        from servotune.hil.rig.protocol import BYE
+
+        try:
+            self.sock.send(self.message(BYE))
+        except OSError:
+            pass
         self.sock.close()
 
 
@@ -172,14 +180,19 @@ class FakeServer:
         self.sock.sendto(body + TRAILER.pack(self.sid, self.ctr, bytes(16)), self.peer)
 
 
+LAST_LOG: list[str] = []
+
+
 def stop_and_stats(proc: subprocess.Popen) -> dict[str, int]:
-    """Stop a server started with ``quiet=False``; the counters of its last log line."""
+    """Stop a server started with ``quiet=False``; the counters of its last log line (the
+    whole log is kept in ``LAST_LOG``)."""
     import re
 
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
     err = proc.stderr.read()
+    LAST_LOG[:] = err.splitlines()
     stop(proc)
     line = [x for x in err.splitlines() if "stopped:" in x]
     assert line, err

@@ -52,8 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="virtual rig only: lockstep, simulated clock, as fast as possible")
     r.add_argument("--calibration", metavar="GAIN,OFFSET[,VMIN,VMAX]", default=None,
                    help="sensor volts -> cm of a udp/nidaqmx rig, cm = GAIN V + OFFSET, "
-                   "readings outside [VMIN, VMAX] V are a sensor fault (default: the seed "
-                   "001 rig's potentiometer, RIG_CALIBRATION)")
+                   "readings outside [VMIN, VMAX] V are a sensor fault (default: the "
+                   "pneumatic thesis rig's potentiometer, RIG_CALIBRATION)")
     r.add_argument("--seed", type=int, default=0,
                    help="virtual rig sensor-noise seed (default 0)")
     r.add_argument("--log", default="run.csv", help="log file, .csv or .parquet (default "
@@ -76,6 +76,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: refuse)")
     r.add_argument("--plot", metavar="PNG",
                    help="write a figure of the run (default: no figure)")
+    r.add_argument("--scope", metavar="[HOST:]PORT", default=None,
+                   help="live page of the run (scope, gains, E-stop) at http://HOST:PORT "
+                        "(default host 127.0.0.1; needs servotune[web]; default: none)")
     st = r.add_mutually_exclusive_group()
     st.add_argument("--status", dest="status", action="store_true", default=None,
                     help="live status line (default: when stderr is a terminal)")
@@ -210,12 +213,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         # "--realtime: SCHED_FIFO not granted ..." as one line, when it happens
         warnings.showwarning = _one_line_warning
-        result = run_profile(controller, profile, duration=duration, rig=args.rig,
-                             fast=args.fast, seed=args.seed, rate_hz=rate,
-                             calibration=calibration, safety=safety, log=args.log,
-                             online_ident=ident, disturbance=args.disturbance,
-                             realtime_mode=args.realtime,
-                             status=_status_printer(sys.stderr) if show else None, info=info)
+        page = None
+        if args.scope:  # the live page: its observers and command channel join the run
+            from servotune.web.session import open_scope
+
+            page = open_scope(args.scope, controller, rate_hz=rate, safety=safety)
+        try:
+            result = run_profile(controller, profile, duration=duration, rig=args.rig,
+                                 fast=args.fast, seed=args.seed, rate_hz=rate,
+                                 calibration=calibration, safety=safety, log=args.log,
+                                 online_ident=ident, disturbance=args.disturbance,
+                                 realtime_mode=args.realtime,
+                                 status=_status_printer(sys.stderr) if show else None,
+                                 info=info, **({"observers": page.observers,
+                                                "commands": page.channel} if page else {}))
+        finally:
+            if page is not None:
+                page.close()
     if show and sys.stderr.isatty():
         sys.stderr.write("\n")
     print(result.summary())

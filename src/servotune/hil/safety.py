@@ -1,7 +1,7 @@
 """Safety layer of the HIL loop: output limits and the faults that put the rig in its safe state.
 
-The pneumatic thesis (section 6.1) names safety as a reason for HIL: an aggressive gain set by mistake
-"may harm anyone in the scene or cause a potential damage to the components". The runner
+The pneumatic thesis (section 6.1) names safety as a reason for HIL: an aggressive gain set
+by mistake "may harm anyone in the scene or cause a potential damage to the components". The runner
 checks every tick, in this order, and on the first fault drives the backend to its safe
 state (valve centre, 5 V on the thesis' 5/3 valve), stops, flushes the log and records the
 :class:`Fault`:
@@ -112,13 +112,14 @@ class SafetyConfig:
         (for ``saturation`` and ``chatter``); below half the command range.
     rail_time : float
         Seconds the command may stay on one rail before ``saturation`` trips; 0 disables.
-        2 s: a step of the whole stroke saturates the valve for a few hundred ms; a valve
-        held open for seconds means the loop lost control (piston on an end stop, sign error,
-        broken actuator).
+        2 s: an 8 cm step of the tuned PID saturates the virtual rig's valve for 50 ms (a
+        slower real valve for longer); a valve held open for seconds means the loop lost
+        control (piston on an end stop, sign error, broken actuator).
     max_reversals : int
         Rail-to-rail reversals allowed within any one second before ``chatter`` trips; 0
-        disables. 10: tuned loops reverse a few times while braking a large step; an
-        absurd gain (kp = 1e6 on the virtual rig) reverses about 33 times a second.
+        disables. 10: the tuned loops of the reproduce study never go from one rail to the
+        other; an absurd gain (kp = 1e6 on the virtual rig) does 33-40 times a second, and
+        any kp from the ultimate gain (about 4) up does more than 10.
     """
 
     v_min: float = 0.0
