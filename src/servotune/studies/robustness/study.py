@@ -292,7 +292,7 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     elapsed = 0.0
     size = 0
     pilot = None
-    if missing.size and setup.kind == "lti":
+    if missing.size > 40 and setup.kind == "lti":
         # one linear sample is cheaper than the fixed cost of a chunk: time a few real
         # samples (their rows are kept and written first)
         first = missing[:min(20, missing.size)]
@@ -301,7 +301,8 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
             pilot = evaluate_chunk(setup, first, plan.values[first])
             t_one = (time.perf_counter() - t0) / first.size
             missing = missing[first.size:]
-    if missing.size and own:
+    remote = str(scheduler or "").startswith("tcp://")
+    if own and (missing.size or remote):
         # an unreachable scheduler fails here, before anything is written
         eng = open_engine(scheduler, workers=workers, estimate_s=t_one * missing.size)
     try:
@@ -312,6 +313,8 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
         if own and eng is not None:
             eng.close()
         raise ValueError(f"--out: cannot write {out} ({e.strerror or e})") from None
+    if own and eng is not None and not missing.size:
+        eng.close()  # connected only to check the address: nothing left to run there
     if pilot is not None:
         write_partition(part_dir, pilot)
         computed += int(pilot["index"].size)
