@@ -125,8 +125,18 @@ def test_websocket_checks_origin(wb):
             except aiohttp.WSServerHandshakeError as e:
                 return e.status
 
-    assert asyncio.run(attempt("http://evil.example")) == 403
-    assert asyncio.run(attempt(_base(wb))) == "hello"
+    def run_apart(coro):
+        # Playwright's sync API keeps an event loop running in this thread once a browser
+        # test has run, and asyncio.run refuses to nest: the client gets a thread of its own
+        out = []
+        th = threading.Thread(target=lambda: out.append(asyncio.run(coro)))
+        th.start()
+        th.join(timeout=30)
+        assert out, "the WebSocket attempt did not finish within 30 s"
+        return out[0]
+
+    assert run_apart(attempt("http://evil.example")) == 403
+    assert run_apart(attempt(_base(wb))) == "hello"
 
 
 BAD = [
@@ -336,14 +346,20 @@ def test_controller_swap_is_bumpless(wb, page):
     assert jcall(wb, "/api/reset", {})[0] == 200  # whatever an earlier test left latched
     _record_on(page)
     page.select_option("#ctrl-file", "pid2.json")
-    y0 = state(wb)["y"]
-    assert jcall(wb, "/api/setpoint", {"r": y0 + 2.0 if y0 < 5 else y0 - 2.0})[0] == 200
-    time.sleep(0.05)  # the piston has just started: the error and u are far from zero
+    # swap while the piston moves along the speed profile, so the error and u are far from
+    # zero (a swap at rest would be bumpless trivially); polled, not slept, so that a slow
+    # machine cannot let the transient end first
+    assert jcall(wb, "/api/profile", {"name": "speed", "duration": 6})[0] == 200
+    deadline = time.monotonic() + 10
+    while abs(state(wb)["u"]) < 0.15:
+        assert time.monotonic() < deadline, "the piston never moved under the speed profile"
+        time.sleep(0.002)
     page.click("#ctrl-load")
     page.wait_for_function("window.__wb.state && window.__wb.state.controller.kp === 3.0",
                            timeout=10000)
     time.sleep(0.2)
     _record_off(page)
+    assert jcall(wb, "/api/stop", {})[0] == 200  # hold: later tests see no profile running
     ev = [e for e in events(wb) if e["command"] == "controller" and e["error"] is None][-1]
     log = read_log(sorted(wb.session_dir.glob("rec-*.csv"))[-1])
     k = np.rint(log["t"] * 1000).astype(int)
