@@ -284,7 +284,7 @@ def rig_server():
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("query", ["", "?mode=request"])
+@pytest.mark.parametrize("query", ["", pytest.param("?mode=request", marks=pytest.mark.slow)])
 def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path, query):
     from servotune.controllers.pid import PID
 

@@ -66,8 +66,9 @@ _CRASH = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("name,readable", [("c.csv", "c.csv"),
-                                           ("p.parquet", "p.parquet.arrows")])
+@pytest.mark.parametrize("name,readable", [
+    pytest.param("c.csv", "c.csv", marks=pytest.mark.slow),  # a process of its own each
+    ("p.parquet", "p.parquet.arrows")])
 def test_a_crash_loses_at_most_one_chunk(tmp_path, name, readable):
     path = tmp_path / name
     proc = subprocess.run([sys.executable, "-c", _CRASH, str(path), "1250"],

@@ -107,7 +107,8 @@ def test_killed_server_ends_in_link_lost_within_the_link_timeout(mode):
     assert res.fault.time > 0.25
 
 
-@pytest.mark.parametrize("mode", ["push", pytest.param("request", marks=pytest.mark.slow)])
+@pytest.mark.slow  # a rig server of its own, stopped for half a second
+@pytest.mark.parametrize("mode", ["push", "request"])
 def test_server_stopped_for_500_ms_ends_in_link_lost_and_the_safe_state(mode):
     proc, port = start_server("--seed", "0")
     try:

@@ -98,6 +98,7 @@ def test_cli_record_missing_directory(tmp_path, capsys):
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 @pytest.mark.realtime
 def test_record_over_udp_server(tmp_path):
     from rig_helpers import start_server, stop

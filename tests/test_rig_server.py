@@ -75,6 +75,7 @@ def test_commands_move_the_piston_and_silent_client_trips_watchdog(server):
         assert c.stats.acks > 0  # the fire-and-forget commands were answered too
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 def test_garbage_packets_are_counted_and_dropped(server):
     proc, port = server
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -101,6 +102,7 @@ def test_garbage_packets_are_counted_and_dropped(server):
     assert r.watchdog and r.valve_volts == 5.0  # no garbage reached the valve
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 def test_sigterm_shuts_down_cleanly():
     proc, port = start_server("--seed", "2")
     try:
@@ -112,6 +114,7 @@ def test_sigterm_shuts_down_cleanly():
         stop(proc)
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 @pytest.mark.realtime
 def test_server_killed_client_times_out_clearly():
     proc, port = start_server()
@@ -189,6 +192,7 @@ def test_udp_backend_open_without_server_explains():
         UDPRig("127.0.0.1", port).read()
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 def test_cli_serve_runs_for_duration_and_exits():
     proc, port = start_server("--duration", "1.0", "--seed", "0", module="servotune.cli")
     try:
@@ -281,6 +285,7 @@ def test_push_stream_quiet_commands_and_unsubscribe(server):
         raw.close()
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 def test_silent_subscriber_lapses_and_server_limits_subscribers(server):
     from servotune.hil.rig.protocol import (
         FLAG_REFUSED,
@@ -402,6 +407,7 @@ def test_push_backend_holds_then_raises_when_samples_stop():
         UDPRig("127.0.0.1", 1, mode="poll")
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 def test_reset_while_subscribed_never_returns_the_pre_reset_sample(server):
     _, port = server
     with RigClient("127.0.0.1", port, timeout=0.5) as c:
@@ -419,6 +425,7 @@ def test_reset_while_subscribed_never_returns_the_pre_reset_sample(server):
                 r.sensor_volts) == pytest.approx(5.0, abs=0.2))
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 @pytest.mark.realtime
 def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(server):
     from servotune.hil.rig.protocol import FLAG_WATCHDOG
@@ -447,6 +454,7 @@ def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(serv
         raw.close()
 
 
+@pytest.mark.slow  # starts a rig server process: runs in CI's slow step
 @pytest.mark.realtime
 def test_samples_left_behind_by_a_long_pause_are_not_taken_as_current(server):
     from servotune.hil.rig.client import MAX_SAMPLE_AGE

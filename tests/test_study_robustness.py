@@ -271,6 +271,7 @@ def test_cli_controller_does_not_fit_plant(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow  # waits out the connection attempt's bound
 def test_cli_unreachable_scheduler(tmp_path, files, capsys):
     import distributed  # noqa: F401  (imported first: the bound is on the connection attempt)
 
