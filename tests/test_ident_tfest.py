@@ -109,9 +109,12 @@ def test_noisy_realisations_many():
         d, _ = pole_errors(m.poles_, true)
         errs.append(d[np.lexsort((true.imag, true.real))])
     errs = np.array(errs)
-    mean, sd = errs.mean(axis=0), errs.std(axis=0, ddof=1)
+    # the bias of each part of each pole within 4 standard errors of that part (the spread
+    # of a complex error is real, so each part gets its own)
     for part in (np.real, np.imag):
-        assert np.all(np.abs(part(mean)) <= 4 * part(sd) / np.sqrt(len(errs)) + 1e-9)
+        p = part(errs)
+        sd = p.std(axis=0, ddof=1)
+        assert np.all(np.abs(p.mean(axis=0)) <= 4 * sd / np.sqrt(len(errs)) + 1e-9)
 
 
 def test_validate_and_order_scan_on_a_continuous_estimate():

@@ -1138,7 +1138,8 @@ def _stage_robustness(s: _Study) -> None:
     # nominal vs robust-tuned PID over perturbed models, the PID on perturbed rigs
     from servotune.studies.robustness.reproduce import pneumatic_stage
 
-    pneumatic_stage(s)
+    key, G = _design_model(s)
+    pneumatic_stage(s, G, s.out.pid.controller, key)
 
 
 def run(out_dir: Path, *, quick: bool = False, seed: int = 0,

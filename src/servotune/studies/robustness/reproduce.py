@@ -42,11 +42,20 @@ def _figure(root: Path, res, name: str, caption: str) -> dict[str, str]:
     return {"file": rel, "caption": caption}
 
 
-def pneumatic_stage(s: Any) -> None:
+def pneumatic_stage(s: Any, G: Any, pid: Any, key: str) -> None:
     """Nominal vs robust-tuned PID over perturbed models, and the PID on perturbed rigs.
 
-    ``s`` is the pneumatic study's stage context (``data``, ``dir``, ``root``, ``quick``,
-    ``seed``, ``log``, ``table``, ``figures``, ``numbers``).
+    Parameters
+    ----------
+    s : object
+        The pneumatic study's stage context (``dir``, ``root``, ``quick``, ``seed``,
+        ``table``, ``figures``, ``numbers``).
+    G : control.TransferFunction
+        The design model the PID was tuned on.
+    pid : PID
+        The study's tuned PID.
+    key : str
+        Which model ``G`` is (``"rls"`` or ``"oe"``), for the table's title.
     """
     # loaded on use: a worker imports only what its plant kind needs (start-up)
     import shutil
@@ -56,9 +65,6 @@ def pneumatic_stage(s: Any) -> None:
     from servotune.studies.robustness.tuning import robust_set
     from servotune.tune.pid import tune_pid
 
-    key = s.numbers.get("design_model", {}).get("model") or "rls"
-    G = s.data[key]
-    pid = s.data["pid"]
     dt = float(pid.dt)
     quick = s.quick
     root = Path(s.root)
