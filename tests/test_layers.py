@@ -243,17 +243,6 @@ def test_no_import_cycles():
         " <-> ".join(c) for c in cycles)
 
 
-#: modules other work is rewriting (the loop engine, the rig protocol, the hardening); their
-#: function-level imports get their reasons there
-REASONS_PENDING = {
-    "servotune.commands.hil", "servotune.commands.rig", "servotune.hil.runner",
-    "servotune.hil.rig.server", "servotune.hil.rig.client", "servotune.hil.io.udp",
-    "servotune.hil.log",
-    "servotune.hil.safety", "servotune.hil.engine", "servotune.controllers.excitation",
-    "servotune.web", "servotune.web.server", "servotune.web.session",
-}
-
-
 def _unexplained_function_imports(path: Path) -> list[int]:
     """Lines of function-level imports with no reason comment (on the line, on the line
     above, or above the run of imports it belongs to)."""
@@ -285,7 +274,7 @@ def _unexplained_function_imports(path: Path) -> list[int]:
 
 
 def test_function_level_imports_say_why():
-    bad = [f"{m}:{n}" for m, p in MODULES.items() if m not in REASONS_PENDING
+    bad = [f"{m}:{n}" for m, p in MODULES.items()
            for n in _unexplained_function_imports(p)]
     assert not bad, ("function-level imports are for optional dependencies and start-up "
                      "time, with a one-line reason comment: " + ", ".join(bad))

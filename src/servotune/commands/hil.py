@@ -12,11 +12,17 @@ import argparse
 import math
 import sys
 import warnings
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    import numpy as np
+import numpy as np
+
+from servotune._checks import (
+    check_output_path,
+    check_positive_float,
+    check_positive_int,
+    read_json_file,
+)
 
 PROFILES = ("step", "ramp", "speed", "multi-speed")
 
@@ -103,6 +109,7 @@ def _no_sub(p: argparse.ArgumentParser) -> int:
 
 
 def _parse_ident(spec: str, dt: float, forgetting: float):
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.ident import RLS
 
     try:
@@ -117,6 +124,7 @@ def _parse_ident(spec: str, dt: float, forgetting: float):
 
 
 def _parse_calibration(spec: str):
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.hil.io.base import Calibration
 
     try:
@@ -151,13 +159,14 @@ def _status_printer(stream):
 def _load_plant_arg(spec: str):
     if spec == "virtual":
         return "virtual"
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.models.io import load_plant
 
     return load_plant(spec)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from servotune._checks import check_output_path, check_positive_float, check_positive_int
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.controllers.base import load_controller
     from servotune.hil.io import parse_spec
     from servotune.hil.runner import compare, read_log_columns, run_profile
@@ -188,12 +197,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         duration = args.duration if args.duration is not None else 10.0
     safety = None
     if args.safety:
-        from servotune._checks import read_json_file
-
         safety = SafetyConfig.from_dict(read_json_file(args.safety, "safety"))
     if args.link_timeout is not None:  # wins over the safety file's link_timeout
-        from dataclasses import replace
-
         lt = check_positive_float("--link-timeout", args.link_timeout)
         safety = replace(safety or SafetyConfig(), link_timeout=lt,
                          link_lost_periods=None)
@@ -201,6 +206,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ValueError("--calibration: the virtual rig has its own (RIG_CALIBRATION)")
     calibration = None
     if kind != "virtual":
+        # loaded on use: the rig model brings numba, and the parser starts without it
         from servotune.models.pneumatic import RIG_CALIBRATION
 
         calibration = (_parse_calibration(args.calibration) if args.calibration
@@ -215,6 +221,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         warnings.showwarning = _one_line_warning
         page = None
         if args.scope:  # the live page: its observers and command channel join the run
+            # loaded on use: only --scope needs the live page (start-up)
             from servotune.web.session import open_scope
 
             page = open_scope(args.scope, controller, rate_hz=rate, safety=safety)
@@ -250,6 +257,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _refuse_existing(log: str, ident: bool, overwrite: bool) -> None:
     """An earlier run's log, summary or RLS model is replaced only with ``--overwrite``."""
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.hil.log import summary_path_for
 
     if overwrite:
@@ -273,6 +281,7 @@ def _check_one_output(controller, path) -> None:
 
 def _check_gains(controller, path) -> None:
     """Negative PID gains are positive feedback on the rig (more valve volts, piston out)."""
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.controllers import PID, CascadePID
 
     loops = ([("", controller)] if isinstance(controller, PID) else
@@ -287,8 +296,7 @@ def _check_gains(controller, path) -> None:
 
 
 def read_log_columns_tr(path: str) -> dict[str, np.ndarray]:
-    import numpy as np
-
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.hil.log import read_log
 
     cols = read_log(path)
@@ -305,7 +313,7 @@ def read_log_columns_tr(path: str) -> dict[str, np.ndarray]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from servotune._checks import check_output_path, check_positive_int
+    # loaded on use: the parser starts without the library (start-up)
     from servotune.controllers.base import load_controller
     from servotune.hil.log import read_summary, summary_path_for
     from servotune.hil.runner import compare
@@ -336,7 +344,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _save(fig, path: str) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib loads only when a figure is written
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -25,16 +25,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from servotune._checks import (
     check_finite_float,
     check_output_path,
 )
-
-if TYPE_CHECKING:
-
-    pass
+from servotune.hil.rig.server import add_arguments, serve_args
+from servotune.signals import crest_factor
 
 __all__ = ["register"]
 
@@ -46,8 +43,6 @@ SIGNALS = ("prbs", "multisine", "chirp", "steps")
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rig", help="virtual servo-pneumatic rig: serve, record, info")
     rs = p.add_subparsers(dest="rig_command", metavar="ACTION", parser_class=type(p))
-
-    from servotune.hil.rig.server import add_arguments
 
     ps = rs.add_parser("serve", help="run the rig model as a real-time UDP server")
     add_arguments(ps)
@@ -104,8 +99,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from servotune.hil.rig.server import serve_args
-
     serve_args(args)
     return 0
 
@@ -130,8 +123,6 @@ def _record(args: argparse.Namespace) -> int:
     res.to_csv(out)
     print(res.summary())
     if args.signal in ("multisine", "chirp"):
-        from servotune.signals import crest_factor
-
         lo, hi = band or (0.1, min(20.0, 0.2 / args.dt))
         per = (min(10.0, args.duration) if args.period is None else args.period) \
             if args.signal == "multisine" or args.period is not None else None
@@ -142,7 +133,7 @@ def _record(args: argparse.Namespace) -> int:
     if res.log_path:
         print(f"run log {res.log_path}")
     if args.plot:
-        import matplotlib
+        import matplotlib  # matplotlib loads only when a figure is written
 
         matplotlib.use("Agg")
         res.plot().savefig(args.plot, dpi=120)
@@ -160,6 +151,7 @@ def _band(text: str | None) -> tuple[float, float] | None:
 
 
 def _info(args: argparse.Namespace) -> int:
+    # loaded on use: the rig model brings numba, and the parser starts without it
     from servotune.models.pneumatic import PneumaticRig, RigParams
 
     if args.write_params:
@@ -182,7 +174,7 @@ def _info(args: argparse.Namespace) -> int:
     if args.write_params:
         params.save(args.write_params)
     if args.plot:
-        import matplotlib
+        import matplotlib  # matplotlib loads only when a figure is written
 
         matplotlib.use("Agg")
         lin.plot().savefig(args.plot, dpi=120)

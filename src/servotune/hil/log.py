@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from servotune._checks import check_positive_float, check_positive_int
+from servotune._checks import check_positive_float, check_positive_int, read_json_file
 
 __all__ = ["LogWriter", "LogWriteError", "LogColumns", "read_log", "table57_stats",
            "write_summary", "read_summary", "summary_path_for"]
@@ -200,6 +200,7 @@ class LogWriter:
 
     def _open_parquet(self, queue_chunks: int) -> None:
         try:
+            # optional: the parquet extra
             import pyarrow as pa
             import pyarrow.ipc  # noqa: F401
         except ImportError:
@@ -416,7 +417,7 @@ class LogWriter:
             self._thread.join(timeout=_FLUSH_TIMEOUT)
 
     def _convert_spool(self) -> None:
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # optional: the parquet extra
 
         pa = self._pa
         tmp = self.path.with_name(self.path.name + ".tmp")
@@ -486,6 +487,7 @@ def read_log(path: str | Path) -> LogColumns:
 
 def _read_spool(p: Path, out: LogColumns) -> dict[str, np.ndarray]:
     try:
+        # optional: the parquet extra
         import pyarrow as pa
         import pyarrow.ipc  # noqa: F401
     except ImportError:
@@ -511,6 +513,7 @@ def _read_spool(p: Path, out: LogColumns) -> dict[str, np.ndarray]:
 
 def _read_parquet(p: Path) -> dict[str, np.ndarray]:
     try:
+        # optional: the parquet extra
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
@@ -611,6 +614,4 @@ def write_summary(path: str | Path, summary: dict[str, Any]) -> Path:
 def read_summary(path: str | Path) -> dict[str, Any]:
     """Read a summary JSON written by :func:`write_summary` (one-line errors, as every
     JSON file: :func:`servotune._checks.read_json_file`)."""
-    from servotune._checks import read_json_file
-
     return read_json_file(path, "summary")

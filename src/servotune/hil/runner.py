@@ -35,12 +35,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from servotune import signals
 from servotune._checks import check_positive_float
 from servotune.controllers.base import Controller
 from servotune.hil.clock import DEFAULT_SPIN, RealtimeStatus
@@ -55,10 +56,12 @@ from servotune.hil.engine import (
     StatusObserver,
     choose_clock,
 )
+from servotune.hil.io import open_backend, parse_spec
 from servotune.hil.io.base import IOBackend, link_stats
-from servotune.hil.log import summary_path_for, table57_stats, write_summary
+from servotune.hil.log import read_log, summary_path_for, table57_stats, write_summary
 from servotune.hil.safety import Fault, SafetyConfig
 from servotune.hil.verdict import run_warnings
+from servotune.models.io import save_plant
 
 __all__ = ["RunResult", "run", "run_profile", "profile_reference", "PROFILE_OPTIONS",
            "Comparison", "compare", "disturbance_signal", "reference_signal",
@@ -217,7 +220,7 @@ class RunResult:
 
     def plot(self) -> Any:
         """Figure: reference and position, command, lateness histogram."""
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
 
         fig, axes = plt.subplots(3, 1, figsize=(8, 8), constrained_layout=True)
         ax = axes[0]
@@ -252,9 +255,7 @@ def reference_signal(reference: Any, n: int, period: float) -> np.ndarray:
     """
     t = np.arange(n) * period
     if isinstance(reference, str):
-        from servotune.signals import reference as profile
-
-        _, r = profile(reference, (n - 1) * period, period)
+        _, r = signals.reference(reference, (n - 1) * period, period)
         return _fit_length(np.asarray(r, dtype=float), n, "reference")
     if callable(reference):
         r = np.broadcast_to(np.asarray(reference(t), dtype=float), (n,)).copy()
@@ -452,8 +453,6 @@ def run(controller: Controller, io: IOBackend | str, reference: Any, *,
     d_arr = disturbance_signal(disturbance, n, period)
     backend_name = io if isinstance(io, str) else type(io).__name__
     if isinstance(io, str):
-        from servotune.hil.io import open_backend
-
         io = open_backend(io, rate_hz=rate_hz)
     log_path = Path(log) if log is not None else None
     recorder = ArrayRecorder(n)
@@ -487,8 +486,6 @@ def _result(end: RunEnd, engine: Engine, recorder: ArrayRecorder, log_obs: Any,
     if ident_obs is not None and ident_error is None:
         ident_model = getattr(ident_obs.model, "model_", None)
         if ident_model is not None and log_path is not None:
-            from servotune.models.io import save_plant
-
             ident_path = log_path.with_name(log_path.stem + ".rls.json")
             try:
                 save_plant(ident_model, ident_path)
@@ -530,8 +527,6 @@ def _result(end: RunEnd, engine: Engine, recorder: ArrayRecorder, log_obs: Any,
 
 
 def _replace(result: RunResult, **kw: Any) -> RunResult:
-    from dataclasses import replace
-
     return replace(result, **kw)
 
 
@@ -594,7 +589,7 @@ class Comparison:
                 "max_abs_dy": self.max_abs_dy, "rms_dy": self.rms_dy}
 
     def plot(self) -> Any:
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # matplotlib loads only when a figure is drawn
 
         fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
         axes[0].plot(self.t, self.r, label="r")
@@ -640,6 +635,7 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
     -------
     Comparison
     """
+    # loaded on use: servotune.sim brings numba, which only the off-line comparison needs
     from servotune.sim.loop import is_lti, simulate
 
     cols = read_log_columns(log)
@@ -661,6 +657,7 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
         if plant != "virtual":
             raise ValueError(f"plant: expected 'virtual', a plant object or an LTI model, "
                              f"got {plant!r}")
+        # loaded on use: the rig model brings numba, which servotune.hil starts without
         from servotune.hil.io.virtual import DeviationPlant, default_rig
 
         rig, cal = default_rig(seed=seed, **(rig_kw or {}))
@@ -670,6 +667,7 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
         sim_plant, label = plant, "linear model"
         offset = float(cols["y"][np.isfinite(cols["y"])][0])
     else:
+        # loaded on use: the rig model brings numba, which servotune.hil starts without
         from servotune.hil.io.virtual import DeviationPlant
         from servotune.models.pneumatic import RIG_CALIBRATION
 
@@ -696,8 +694,6 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
 def read_log_columns(log: str | Path | dict) -> dict[str, np.ndarray]:
     """Columns of a run log given as a path or already as a dict (checked for t, r, y, u);
     the controller's ticks only (the rows marked ``safe`` are left out)."""
-    from servotune.hil.log import read_log
-
     cols = log if isinstance(log, dict) else read_log(log)
     missing = [c for c in ("t", "r", "y", "u") if c not in cols]
     if missing:
@@ -723,11 +719,9 @@ PROFILE_OPTIONS: dict[str, dict[str, float]] = {
 def profile_reference(name: str, duration: float, dt: float,
                       **options: Any) -> tuple[np.ndarray, np.ndarray]:
     """A seed 001 profile for the rig, ``(t, r)`` in cm: :data:`PROFILE_OPTIONS` + ``options``."""
-    from servotune.signals import REFERENCES, reference
-
-    if name not in REFERENCES:
-        raise ValueError(f"profile: expected one of {REFERENCES}, got {name!r}")
-    return reference(name, duration, dt, **{**PROFILE_OPTIONS[name], **options})
+    if name not in signals.REFERENCES:
+        raise ValueError(f"profile: expected one of {signals.REFERENCES}, got {name!r}")
+    return signals.reference(name, duration, dt, **{**PROFILE_OPTIONS[name], **options})
 
 
 def run_profile(controller: Controller, profile: str | tuple = "step", *,
@@ -777,8 +771,6 @@ def run_profile(controller: Controller, profile: str | tuple = "step", *,
     >>> res.exit_reason
     'completed'
     """
-    from servotune.hil.io import open_backend, parse_spec
-
     rate = 1.0 / float(controller.dt) if rate_hz is None else \
         check_positive_float("rate_hz", rate_hz)
     if isinstance(profile, str):

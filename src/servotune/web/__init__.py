@@ -12,6 +12,8 @@ Needs the ``web`` extra (aiohttp and uplot-python): ``pip install 'servotune[web
 
 from __future__ import annotations
 
+import importlib.util
+
 __all__ = ["require_web", "MISSING_EXTRA"]
 
 MISSING_EXTRA = ("the live page needs the web extra (aiohttp, uplot-python): "
@@ -20,8 +22,6 @@ MISSING_EXTRA = ("the live page needs the web extra (aiohttp, uplot-python): "
 
 def require_web() -> None:
     """Raise ValueError naming the ``web`` extra when aiohttp or uplot-python is missing."""
-    import importlib.util
-
     for module in ("aiohttp", "uplot"):
         if importlib.util.find_spec(module) is None:
             raise ValueError(f"{MISSING_EXTRA} ({module} is not installed)")

@@ -20,6 +20,8 @@ import hmac
 import importlib.resources
 import itertools
 import json
+import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -364,9 +366,6 @@ def serve(fd: int) -> int:
     process answers ``{"ready": port}`` or ``{"error": message}``, then carries API
     requests and replies. When the loop process hangs up, this process exits.
     """
-    import socket
-    import sys
-
     sock = socket.socket(fileno=fd)
 
     async def main() -> int:
@@ -411,7 +410,6 @@ if __name__ == "__main__":
     import argparse
     import faulthandler
     import signal
-    import sys
 
     faulthandler.enable()  # a crash of this process leaves its reason on stderr
     # the loop process owns Ctrl-C and stops this process itself

@@ -21,9 +21,13 @@ from __future__ import annotations
 
 import datetime as _dt
 import importlib
+import inspect
 import json
 import math
+import os
 import secrets
+import socket
+import subprocess
 import sys
 import threading
 import time
@@ -33,6 +37,11 @@ from typing import Any
 
 import numpy as np
 
+from servotune.controllers.base import load_controller
+from servotune.hil.log import LogWriter, read_log, summary_path_for, write_summary
+from servotune.hil.runner import profile_reference
+from servotune.hil.safety import SafetyConfig
+from servotune.web import require_web
 from servotune.web import validate as V
 from servotune.web.ring import (
     _K,
@@ -165,8 +174,6 @@ class Recorder:
 
     def start(self, fmt: str, controller: dict) -> str:
         """Open a new log ``rec-<time>.<fmt>`` in the session directory; returns its name."""
-        from servotune.hil.log import LogWriter
-
         with self._lock:
             if self._w is not None:
                 raise ValueError(f"already recording {self._w.path.name}")
@@ -202,8 +209,6 @@ class Recorder:
             return w.path.name
 
     def _finish(self, w: Any) -> None:
-        from servotune.hil.log import summary_path_for, write_summary
-
         path = w.close()
         m = self._meta
         n = m.get("n", 0)
@@ -252,8 +257,6 @@ class LivePage:
                  session_dir: str | Path | None = None, host: str = "127.0.0.1",
                  port: int = 8765, engine_module: Any = None, frame_hz: float = 40.0,
                  title: str | None = None) -> None:
-        from servotune.hil.safety import SafetyConfig
-
         if mode not in ("workbench", "scope"):
             raise ValueError(f"mode: expected 'workbench' or 'scope', got {mode!r}")
         if not 20 <= frame_hz <= 50:
@@ -318,10 +321,6 @@ class LivePage:
 
     def _spawn_web(self, timeout: float) -> None:
         """Start ``python -m servotune.web.server`` on a new socket pair; wait until ready."""
-        import os
-        import socket
-        import subprocess
-
         ours, theirs = socket.socketpair()
         ring = self.ring.info
         config = {"token": self.token, "mode": self.mode, "rate_hz": self.rate_hz,
@@ -596,8 +595,6 @@ class LivePage:
                  ) -> tuple[np.ndarray, np.ndarray]:
         period = 1.0 / self.rate_hz
         if path is None:
-            from servotune.hil.runner import profile_reference
-
             t, r = profile_reference(name, float(duration), period)
         else:
             t, r = _reference_csv(path, duration)
@@ -609,8 +606,6 @@ class LivePage:
         return np.asarray(t, dtype=float), np.asarray(r, dtype=float)
 
     def _load_controller(self, path: Path) -> Any:
-        from servotune.controllers.base import load_controller
-
         c = load_controller(path)
         dt = getattr(c, "dt", None)
         if dt is None or abs(float(dt) * self.rate_hz - 1.0) > 1e-9:
@@ -651,8 +646,6 @@ class LivePage:
 
 
 def _reference_csv(path: Path, duration: float | None) -> tuple[np.ndarray, np.ndarray]:
-    from servotune.hil.log import read_log
-
     cols = read_log(path)
     if "t" not in cols or "r" not in cols:
         raise ValueError(f"{path.name}: a reference needs columns t and r")
@@ -670,8 +663,6 @@ def _reference_csv(path: Path, duration: float | None) -> tuple[np.ndarray, np.n
 
 def editable_gains(controller: Any) -> tuple[str, ...]:
     """The gains ``controller.set_gains`` takes while running (of each loop for a cascade)."""
-    import inspect
-
     inner = getattr(controller, "inner", None)
     target = inner if inner is not None else controller
     setter = getattr(target, "set_gains", None)
@@ -767,8 +758,6 @@ def open_scope(spec: str, controller: Any, *, rate_hz: float, backend: Any = Non
     Prints ``scope: http://HOST:PORT/?token=TOKEN`` on stderr; hand ``page.observers`` and
     ``page.channel`` to the run, and ``page.close()`` afterwards.
     """
-    from servotune.web import require_web
-
     require_web()
     host, port = parse_scope(spec)
     page = LivePage(controller, rate_hz=rate_hz, backend=backend, safety=safety,

@@ -34,6 +34,7 @@ import numpy as np
 
 from servotune._checks import check_positive_float
 from servotune.hil.io.base import Calibration, LinkLost
+from servotune.hil.rig.client import RigClient
 from servotune.hil.rig.protocol import (
     AuthFailed,
     NotOwner,
@@ -227,6 +228,7 @@ class UDPRig:
             key = load_key(key_file)
         self._key = key
         if calibration is None:
+            # loaded on use: the rig model brings numba, which a UDP client does without
             from servotune.models.pneumatic import RIG_CALIBRATION
 
             calibration = RIG_CALIBRATION
@@ -262,8 +264,6 @@ class UDPRig:
         Raises :class:`LinkLost` (no server), :class:`RigBusy` (another client controls the
         rig), :class:`AuthFailed` (keys differ) or :class:`SubscriptionRefused`.
         """
-        from servotune.hil.rig.client import RigClient
-
         if self._client is not None:
             return
         client = RigClient(self.host, self.port, timeout=self.reply_timeout, key=self._key,

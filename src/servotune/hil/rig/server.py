@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from hmac import compare_digest
 
 from servotune._checks import check_positive_float
+from servotune.hil.clock import realtime as realtime_block
 from servotune.hil.rig.protocol import (
     BYE,
     CMD,
@@ -257,6 +258,7 @@ class RigServer:
         self.key = key
         self.insecure = bool(insecure) and key is None and not self.loopback
         if rig is None:
+            # loaded on use: the rig model brings numba; the CLI's parser imports this module
             from servotune.models.pneumatic import PneumaticRig
 
             rig = PneumaticRig(seed=seed)
@@ -905,7 +907,7 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
     -------
     ServerStats
     """
-    from servotune.hil.clock import realtime as realtime_block
+    # loaded on use: the rig model brings numba; the CLI's parser imports this module
     from servotune.models.pneumatic import PneumaticRig, RigParams
 
     rate = check_rate(rate)
