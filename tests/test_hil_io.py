@@ -16,6 +16,7 @@ from servotune.hil.io.nidaqmx import NIDAQmxBackend
 from servotune.hil.io.virtual import VirtualRig
 from servotune.hil.runner import run
 from servotune.hil.safety import SafetyConfig
+from servotune.models.pneumatic import RIG_CALIBRATION
 
 DT = 0.001
 
@@ -331,3 +332,31 @@ def test_hw_timed_card_paces_the_loop_with_the_external_clock(fake_daq):
     res = run(PI(), b, np.full(101, 6.0), safety=SafetyConfig(frozen_time=0.0))
     assert res.exit_reason == "completed" and res.samples == 101 and res.missed == 0
     assert np.all(res.lateness[1:] == 0.0) and res.lateness[0] < DT
+
+
+def test_virtual_rig_warms_the_plant_without_copying_it():
+    class Plant:
+        def __init__(self):
+            self.warmed, self.steps = [], 0
+
+        def __deepcopy__(self, memo):  # open() must not copy the live plant
+            raise AssertionError("the plant was copied")
+
+        def warm_up(self, dt):
+            self.warmed.append(dt)
+
+        def reset(self):
+            self.steps = 0
+            return 5.0
+
+        def step(self, u, dt):
+            self.steps += 1
+            return u
+
+    plant = Plant()
+    rig = VirtualRig(plant, RIG_CALIBRATION, dt=0.002, mode="lockstep")
+    rig.open()
+    assert plant.warmed == [0.002] and plant.steps == 0
+    rig.write(5.5)
+    assert plant.steps == 1 and rig.read()[0] == pytest.approx(RIG_CALIBRATION.to_units(5.5))
+    rig.close()

@@ -186,3 +186,18 @@ def test_pid_file_without_gains_is_refused():
     with pytest.raises(ValueError, match="pid: missing key 'kp'"):
         controller_from_dict({"type": "pid", "dt": 0.001})
     assert PID.from_dict({"type": "pid", "kp": 2.0, "dt": 0.001}).kp == 2.0
+
+
+def test_gain_attributes_recompute_the_discretization():
+    # the coefficients are cached for step(); a gain set as an attribute must reach them
+    a = PID(1.5, 4.7568, 0.00062219, dt=0.001, n=200.0)
+    a.ki, a.kd, a.n = 2.0, 0.01, 50.0
+    b = PID(1.5, 2.0, 0.01, dt=0.001, n=50.0)
+    c = PID(1.5, 4.7568, 0.00062219, dt=0.002, n=200.0)
+    c.dt = 0.001
+    d = PID(1.5, 4.7568, 0.00062219, dt=0.001, n=200.0)
+    for r, y in ((1.0, 0.0), (1.0, 0.2), (0.5, 0.4), (0.5, 0.45)):
+        assert a.step(r, y) == b.step(r, y)
+        assert c.step(r, y) == d.step(r, y)
+    a.n = None  # back to the pure difference: beta = kd / dt
+    assert a._coeffs() == (0.0, 0.01 / 0.001)

@@ -363,3 +363,15 @@ def test_invariants_hold_for_any_command_sequence(levels, hold, dt, load):
             assert lo <= s.p_a <= hi and lo <= s.p_b <= hi
             assert math.isfinite(s.velocity) and abs(s.velocity) < 5.0
             assert -10.0 <= y <= 10.0 and 0.0 <= s.valve_volts <= 10.0
+
+
+def test_warm_up_leaves_the_rig_untouched():
+    warmed, fresh = PneumaticRig(seed=3), PneumaticRig(seed=3)
+    warmed.step(6.0, 0.001)
+    fresh.step(6.0, 0.001)
+    before = warmed.state
+    warmed.warm_up(0.001)
+    assert warmed.state == before
+    # the same state and noise stream: the next samples are the ones of an unwarmed rig
+    assert [warmed.step(6.5, 0.001) for _ in range(20)] == \
+        [fresh.step(6.5, 0.001) for _ in range(20)]

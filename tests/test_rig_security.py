@@ -580,3 +580,21 @@ def test_rig_spec_takes_the_key_file(key_file):
             parse_spec(bad)
     with pytest.raises(ValueError, match="key-file: cannot read"):
         open_backend("udp://127.0.0.1:5599?key-file=/nonexistent/k")
+
+
+def test_command_fast_path_sends_the_datagram_of_the_general_path():
+    # the per-tick CMD is packed in one struct; it must be byte for byte _message(CMD, ...)
+    class Sock:
+        sent: list = []
+
+        def send(self, data):
+            self.sent.append(bytes(data))
+
+    with RigClient("127.0.0.1", 9, timeout=0.01) as c:
+        c._sock.close()
+        c._sock = Sock()
+        c.session, c._tx, c._seq = 77, 4, 8
+        seq = c.command(5.25)
+        c._tx, c._seq = 4, 8
+        assert seq == 9 and Sock.sent == [c._message(CMD, 9, c._payload(CMD, 5.25))]
+        c._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # for close()

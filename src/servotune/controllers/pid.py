@@ -121,11 +121,12 @@ class PID:
                  derivative: str = "error", umin: float | None = None,
                  umax: float | None = None, antiwindup: str = "clamping",
                  kt: float | None = None, bias: float = 0.0) -> None:
-        self.dt = check_positive_float("dt", dt)
+        self._dt = check_positive_float("dt", dt)
         self.kp = check_finite_float("kp", kp)
-        self.ki = check_finite_float("ki", ki)
-        self.kd = check_finite_float("kd", kd)
-        self.n = None if n is None or n == math.inf else check_positive_float("n", n)
+        self._ki = check_finite_float("ki", ki)
+        self._kd = check_finite_float("kd", kd)
+        self._n = None if n is None or n == math.inf else check_positive_float("n", n)
+        self._discretize()
         self.b = check_finite_float("b", b)
         if derivative not in _DERIVATIVE:
             raise ValueError(f"derivative: expected one of {_DERIVATIVE}, got {derivative!r}")
@@ -155,9 +156,55 @@ class PID:
         # (ep, P, D, r, y) of the last step, for bumpless changes (r, y None before one)
         self._last: tuple = (0.0, 0.0, 0.0, None, None)
 
+    # -- the gains the discretization depends on: each change recomputes the coefficients
+    # once, so that step() does not (three calls, about 0.4 us of a 1 kHz tick)
+    def _discretize(self) -> None:
+        self._alpha, self._beta = derivative_coeffs(self._kd, filter_code(self._n), self._dt)
+        self._ki_dt = integral_coeff(self._ki, self._dt)
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return self._dt
+
+    @dt.setter
+    def dt(self, value: float) -> None:
+        self._dt = value
+        self._discretize()
+
+    @property
+    def ki(self) -> float:
+        """Integral gain (1/s)."""
+        return self._ki
+
+    @ki.setter
+    def ki(self, value: float) -> None:
+        self._ki = value
+        self._discretize()
+
+    @property
+    def kd(self) -> float:
+        """Derivative gain (s)."""
+        return self._kd
+
+    @kd.setter
+    def kd(self, value: float) -> None:
+        self._kd = value
+        self._discretize()
+
+    @property
+    def n(self) -> float | None:
+        """Derivative filter coefficient (rad/s), None for the pure backward difference."""
+        return self._n
+
+    @n.setter
+    def n(self, value: float | None) -> None:
+        self._n = value
+        self._discretize()
+
     def _coeffs(self) -> tuple[float, float]:
         """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``."""
-        return derivative_coeffs(self.kd, filter_code(self.n), self.dt)
+        return self._alpha, self._beta
 
     def _compute(self, r: float, y: float) -> tuple[float, float, float, float, float, float]:
         """(u, v, I_new, D_new, ep, P) for measurement ``y``, without touching the state."""
@@ -165,10 +212,9 @@ class PID:
         ep = self.b * r - y
         ed = self.c * r - y
         ed_prev = ed if self._ed_prev is None else self._ed_prev
-        alpha, beta = self._coeffs()
-        d = alpha * self.d_state + beta * (ed - ed_prev)
+        d = self._alpha * self.d_state + self._beta * (ed - ed_prev)
         p = self.kp * ep
-        inc = integral_coeff(self.ki, self.dt) * e
+        inc = self._ki_dt * e
         rest = p + d + self.bias
         i_new = self.i_state + inc
         if self.antiwindup == "clamping":

@@ -1193,8 +1193,11 @@ class ArrayRecorder:
             self.io_time = (np.full(n, math.nan) for _ in range(9))
         self.i = 0
         self.safe_sample: TickSample | None = None
-        self._cols = (self.t, self.r, self.y, self.u, self.v, self.d, self.lateness,
-                      self.io_time)
+        # memoryviews of the same arrays: a float stored through one costs half of a numpy
+        # __setitem__ (nine stores a tick, about 0.4 us saved)
+        self._cols = tuple(memoryview(a) for a in (self.t, self.r, self.y, self.u, self.v,
+                                                    self.d, self.lateness, self.io_time))
+        self._work = memoryview(self.work)
 
     def on_start(self, info: RunInfo) -> None:
         """Before the first tick.
@@ -1212,15 +1215,16 @@ class ArrayRecorder:
         ----------
         s : TickSample
         """
-        if s.safe:
+        _k, tk, rk, yk, uk, vk, dk, late, t_read, _t_upd, t_write, _held, safe, _m, _x = s
+        if safe:
             self.safe_sample = s
             return
         i = self.i
         if i >= self.n:
             return
-        t, r, y, u, v, d, late, io = self._cols
-        t[i], r[i], y[i], u[i], v[i], d[i], late[i], io[i] = \
-            s.t, s.r, s.y, s.u, s.v, s.d, s.lateness, s.t_read + s.t_write
+        t, r, y, u, v, d, lat, io = self._cols
+        t[i], r[i], y[i], u[i], v[i], d[i], lat[i], io[i] = \
+            tk, rk, yk, uk, vk, dk, late, t_read + t_write
 
     def on_tick_end(self, work: float) -> None:
         """The tick's total work time.
@@ -1232,7 +1236,7 @@ class ArrayRecorder:
         """
         i = self.i
         if i < self.n:
-            self.work[i] = work
+            self._work[i] = work
             self.i = i + 1
 
     def on_stop(self, end: RunEnd) -> None:
@@ -1305,12 +1309,11 @@ class LogObserver:
         ----------
         s : TickSample
         """
-        if s.extra:
-            self._append((s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6, *s.extra,
-                          1.0 if s.safe else 0.0))
+        _k, t, r, y, u, v, d, late, _tr, _tu, _tw, _held, safe, _mode, extra = s
+        if extra:
+            self._append((t, r, y, u, v, d, late * 1e6, *extra, 1.0 if safe else 0.0))
         else:
-            self._append((s.t, s.r, s.y, s.u, s.v, s.d, s.lateness * 1e6,
-                          1.0 if s.safe else 0.0))
+            self._append((t, r, y, u, v, d, late * 1e6, 1.0 if safe else 0.0))
 
     def on_stop(self, end: RunEnd) -> None:
         """After the safe state and the backend's close.

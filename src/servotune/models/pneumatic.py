@@ -728,6 +728,22 @@ class PneumaticRig:
         self._y = self._sense()
         return self._y
 
+    def warm_up(self, dt: float = 0.001) -> None:
+        """Pay the kernels' one-off first-call cost (lazy compilation, ~30 ms) now.
+
+        Steps a fresh rig of the same parameters, never this one: this rig's state, noise
+        stream and attributes are untouched. (A copy of this rig would do the same work,
+        but ``copy``/``pickle`` read the instance's ``__dict__``, and on CPython 3.11 an
+        object whose ``__dict__`` was read keeps slower attribute access: 2-3x on every
+        later ``self.x``, about 4 us per :meth:`step`.)
+
+        Parameters
+        ----------
+        dt : float
+            Period of the warming step (s).
+        """
+        PneumaticRig(self.params, seed=0).step(SAFE_VOLTS, dt)
+
     def _centre_pressure(self) -> float:
         """Pressure where the leakage in from supply equals the leakage out (closed valve)."""
         P = self._P

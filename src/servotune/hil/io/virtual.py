@@ -20,7 +20,6 @@ the *absolute* actuator command in volts (default: the servo-pneumatic
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from typing import Any
@@ -96,16 +95,17 @@ class VirtualRig:
         self._open = False
 
     def open(self) -> None:
-        # the model's first step in a process pays a one-off cost (~30 ms: lazy compilation
-        # of its kernels); pay it here on a copy, not in the first real-time tick, where it
-        # trips the overrun fault. Reset the copy first (a plant has no state before its
-        # first reset), and a plant that cannot be copied or warmed is simply not warmed
-        try:
-            warm = copy.deepcopy(self.plant)
-            warm.reset()
-            warm.step(self.safe_volts, self.dt)
-        except Exception:  # an optimisation only; the real reset below reports real errors
-            pass
+        # a model's first step in a process pays a one-off cost (~30 ms: lazy compilation
+        # of its kernels); a plant that offers warm_up() pays it here, not in the first
+        # real-time tick, where it trips the overrun fault. Not on a copy of the plant:
+        # copying reads its __dict__, which on CPython 3.11 leaves every later attribute
+        # read of the live plant slower (measured: +4 us per tick of the pneumatic rig)
+        warm = getattr(self.plant, "warm_up", None)
+        if callable(warm):
+            try:
+                warm(self.dt)
+            except Exception:  # an optimisation only; the reset below reports real errors
+                pass
         self._volts = _initial_volts(self.plant, self.plant.reset())
         self._v = self.safe_volts
         self._steps = 0

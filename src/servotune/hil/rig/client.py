@@ -12,6 +12,7 @@ import math
 import os
 import select
 import socket
+import struct
 import time
 from dataclasses import dataclass
 from hmac import compare_digest
@@ -69,6 +70,10 @@ __all__ = ["RigClient", "LinkStats", "RENEW_AFTER", "MAX_SAMPLE_AGE", "RigReply"
            "SubscriptionRefused", "ServerNotRunning", "RigBusy", "NotOwner", "AuthFailed"]
 
 _NO_TAG = bytes(TAG_SIZE)
+#: RigReply without its Python-level __new__ (one per tick on the loop's path)
+_new_reply = tuple.__new__
+#: an unkeyed CMD datagram in one struct: header, valve volts, trailer
+_CMD_DATAGRAM = struct.Struct("<" + HEADER.format[1:] + V2_CMD.format[1:] + TRAILER.format[1:])
 _STATE_SIZE = HEADER.size + V2_STATE.size + TRAILER.size
 _WELCOME_SIZE = HEADER.size + V2_WELCOME.size + TRAILER.size
 _REJECT_SIZE = HEADER.size + V2_REJECT.size
@@ -390,7 +395,19 @@ class RigClient:
         volts : float
             Valve command (V, absolute; the server clamps it to 0-10 V).
         """
-        return self._send_unanswered(CMD, volts)
+        if self._skey is not None or self.session is None or self._session_lost:
+            return self._send_unanswered(CMD, volts)
+        # the loop's per-tick path: the same datagram as _message(CMD, ...) without a key,
+        # packed in one call (no intermediate buffers; about 2 us less per tick)
+        seq = self._seq = (self._seq + 1) & 0xFFFFFFFF
+        pending = self._pending
+        if len(pending) > 1024:
+            pending.clear()
+        pending[seq] = CMD
+        tx = self._tx = self._tx + 1
+        self._send(_CMD_DATAGRAM.pack(MAGIC, VERSION_2, CMD, seq, float(volts), self.session,
+                                      tx, _NO_TAG))
+        return seq
 
     def request(self, kind: int, volts: float = 0.0, *, timeout: float | None = None
                 ) -> RigReply:
@@ -634,10 +651,10 @@ class RigClient:
             self._last_sample = sample
             st.received += 1
             self._server_timing(flags, late_s)
-            return RigReply(rseq, sample, t_srv, yv, vv, flags, bad, late_s)
+            return _new_reply(RigReply, (rseq, sample, t_srv, yv, vv, flags, bad, late_s))
         if rseq == seq:
             self._server_timing(flags, late_s)
-            return RigReply(rseq, sample, t_srv, yv, vv, flags, bad, late_s)
+            return _new_reply(RigReply, (rseq, sample, t_srv, yv, vv, flags, bad, late_s))
         sent = self._pending.pop(rseq, None)
         if sent is None:
             st.stale += 1  # a late answer to a request that already timed out

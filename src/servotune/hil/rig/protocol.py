@@ -17,8 +17,8 @@ import ipaddress
 import os
 import socket
 import struct
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from servotune.hil.io.base import LinkLost
 
@@ -108,9 +108,11 @@ RX_BUF = 2048
 MIN_KEY_CHARS = 32
 
 
-@dataclass(frozen=True)
-class RigReply:
+class RigReply(NamedTuple):
     """One STATE or SAMPLE message: the server's latest sample.
+
+    A named tuple, not a dataclass: the loop builds one per tick, and a frozen dataclass
+    costs about 2.5 us to construct against 0.2 us here.
 
     Attributes
     ----------
