@@ -11,7 +11,6 @@ benchmark page from ``bench/results/*.json``.
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 
@@ -88,23 +87,6 @@ nitpick_ignore_regex = [
     # private helpers, and fitted attributes (``stages_``) that are documented in prose
     (r"py:.*", r"servotune\._.*|.*\._\w+|.*\.\w+_"),
 ]
-
-# In the manual the two source documents are named by what they are
-_DOC_NAMES = [
-    (re.compile(r"\bseed 000's\b"), "the EHS paper's"),
-    (re.compile(r"\bseed 001's\b"), "the pneumatic thesis'"),
-    (re.compile(r"\bseed 000\b"), "the EHS paper"),
-    (re.compile(r"\bseed 001\b"), "the pneumatic thesis"),
-    (re.compile(r"\bseeds' "), "source documents' "),
-]
-
-
-def _name_documents(app, what, name, obj, options, lines):
-    for i, line in enumerate(lines):
-        for pattern, text in _DOC_NAMES:
-            line = pattern.sub(text, line)
-        lines[i] = line
-
 
 #: dotted name an object is reachable under -> the dotted name it is documented under
 _ALIASES: dict[str, str] = {}
@@ -187,5 +169,4 @@ def _exists(dotted: str, attribute: bool = False) -> bool:
 def setup(app):
     app.connect("builder-inited", _generate)
     app.connect("missing-reference", _resolve_alias)
-    app.connect("autodoc-process-docstring", _name_documents)
     return {"parallel_read_safe": True}

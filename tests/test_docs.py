@@ -119,6 +119,15 @@ def test_pages_have_no_internal_references():
     assert not bad, "\n".join(bad)
 
 
+def test_docstrings_name_the_documents():
+    # help() and the API reference show docstrings as written: the documents by name there
+    # too, and no internal references
+    src = ROOT / "src" / "servotune"
+    bad = [f"{p.relative_to(ROOT)}: {line}" for p in sorted(src.rglob("*.py"))
+           for line in forbidden_in(p.read_text())]
+    assert not bad, "\n".join(bad)
+
+
 def test_rig_info_has_no_internal_references(capsys):
     assert main(["rig", "info"]) == 0
     assert not forbidden_in(capsys.readouterr().out)

@@ -104,7 +104,7 @@ def test_virtual_rig_run_agrees_exactly_with_sim_simulate():
     from servotune.models.pneumatic import RIG_CALIBRATION, PneumaticRig
     from servotune.sim.loop import simulate
 
-    pid = PID(1.5, 4.7568, 0.00062219, dt=DT, umin=-5, umax=5)  # seed 001 Table 5.4
+    pid = PID(1.5, 4.7568, 0.00062219, dt=DT, umin=-5, umax=5)  # the pneumatic thesis' Table 5.4
     n = 1201
     r = np.where(np.arange(n) >= 50, 6.0, 5.0)
     d = disturbance_signal("pulse:0.5@0.7:0.2", n, DT)
@@ -295,7 +295,7 @@ def test_virtual_rig_defaults_to_pneumatic_rig_and_realtime_catch_up():
 
 @pytest.mark.parametrize("profile", ["step", "speed", "multi-speed"])
 def test_run_profile_with_and_without_disturbance_matches_simulation(profile):
-    """What the reproduce study calls: a seed 001 section 5.7 experiment on the virtual
+    """What the reproduce study calls: a the pneumatic thesis' section 5.7 experiment on the virtual
     rig, each agreeing exactly with its off-line simulation."""
     from servotune.controllers.pid import PID
     from servotune.hil.runner import profile_reference, run_profile
@@ -318,7 +318,8 @@ def test_run_profile_with_and_without_disturbance_matches_simulation(profile):
 
 
 def test_cascade_and_lti_controllers_run_unchanged_and_match_simulation():
-    """Any Controller runs in the loop as verified off-line: CascadePID (seed 001 Table 5.6
+    """Any Controller runs in the loop as verified off-line: CascadePID (the pneumatic thesis'
+    Table 5.6
     gains) and an LTIController built from a discretized PI."""
     import control as ct
 

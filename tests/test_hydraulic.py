@@ -1,4 +1,4 @@
-"""The EHS stand-in plant of seed 000 eq. (1)."""
+"""The EHS stand-in plant of the EHS paper's eq. (1)."""
 
 import control as ct
 import numpy as np

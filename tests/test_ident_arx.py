@@ -1,4 +1,4 @@
-"""ARX by least squares and RLS (seed 001 section 5.3): against closed forms and each other."""
+"""ARX by least squares and RLS (pneumatic thesis, 5.3): against closed forms and each other."""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def test_forgetting_tracks_a_gain_change():
 
 
 def test_equation_noise_arx_within_two_percent():
-    # seed 001 RLS model, white equation noise e: A y = B u + e, the ARX model structure
+    # the pneumatic thesis RLS model, white equation noise e: A y = B u + e, the ARX model structure
     u = prbs(20000, hold=2, seed=7)
     e = 0.01 * np.random.default_rng(7).standard_normal(u.size)
     y = sig.lfilter(NUM, DEN, u) + sig.lfilter([1.0], DEN, e)

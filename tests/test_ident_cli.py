@@ -135,7 +135,7 @@ def test_identify_with_separate_step_validation_record(rig_csv, tmp_path, capsys
     g = seed001_rls_model()
     n = 1500
     t = np.arange(n) * 1e-3
-    u = np.where(t >= 0.1, 1.0, 0.0)  # a step test, as seed 001 Fig. 5.4
+    u = np.where(t >= 0.1, 1.0, 0.0)  # a step test, as the pneumatic thesis' Fig. 5.4
     y = sig.lfilter(g.num[0][0], g.den[0][0], u)
     step = tmp_path / "step.csv"
     np.savetxt(step, np.column_stack([t, u, y]), delimiter=",", header="time,valve,pos",

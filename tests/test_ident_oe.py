@@ -1,4 +1,4 @@
-"""PSO output-error identification (seed 001 eq. (3.1), section 5.4), fast-sampling robustness."""
+"""PSO output-error identification (pneumatic thesis eq. (3.1), 5.4), fast-sampling robustness."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def test_ct_parametrization_maps_poles_exactly():
 
 
 def test_output_noise_arx_biased_oe_consistent():
-    # seed 001 G1 with white output noise at SNR 20 dB (reference check (b) of issue 3)
+    # the pneumatic thesis G1 with white output noise at SNR 20 dB (reference check (b) of issue 3)
     g = seed001_rls_model()
     num, den = g.num[0][0], g.den[0][0]
     n, n_est = 30000, 20000
@@ -227,7 +227,8 @@ def test_sos_parametrization_roundtrip_and_stability():
 
 
 def test_negative_real_pole_uses_sos():
-    # seed 001 G2 (section 5.4, normalized) has a pole at -0.6041: no continuous-time image
+    # the pneumatic thesis G2 (section 5.4, normalized) has a pole at -0.6041: no continuous-time
+    # image
     from servotune.models.catalog import seed001_pso_model
 
     g = seed001_pso_model()
@@ -252,7 +253,7 @@ def test_diverging_candidate_costs_inf_not_an_error():
 
 @pytest.mark.slow
 def test_seed_budget_defaults_on_seed_case():
-    # the defaults as shipped: 500 particles x 100 iterations (seed 001 Table 5.1)
+    # the defaults as shipped: 500 particles x 100 iterations (the pneumatic thesis' Table 5.1)
     g = seed001_rls_model()
     num, den = g.num[0][0], g.den[0][0]
     u = prbs(20000, hold=1, order=15, seed=2)

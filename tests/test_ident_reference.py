@@ -1,4 +1,4 @@
-"""Seed 001 section 5.5 reference numbers from the printed models (Table 5.2, Figs. 5.10-5.11).
+"""Pneumatic thesis 5.5: reference numbers of the printed models (Table 5.2, Figs. 5.10-5.11).
 
 Both printed transfer functions (servotune.models.catalog) are checked as printed: the
 margins are those of G itself as the loop gain under unity negative feedback (what MATLAB's

@@ -130,7 +130,7 @@ def test_init_particles_are_used():
 def test_constant_inertia_and_schedule():
     assert np.array_equal(_inertia_schedule(1.0, 4), np.ones(4))
     w = _inertia_schedule((0.9, 0.6), 100)
-    # seed 000 eq. (9): Q_i = Qmax - (Qmax - Qmin) i / imax
+    # the EHS paper's eq. (9): Q_i = Qmax - (Qmax - Qmin) i / imax
     assert w[0] == 0.9 and w[50] == pytest.approx(0.75) and w[-1] == pytest.approx(0.603)
     res = minimize(sphere, [(-1, 1)] * 2, inertia=0.7, max_iter=50, seed=0)
     assert res.fun < 1e-6

@@ -53,7 +53,7 @@ def test_parse_criterion():
 
 
 def test_reference_case_seed_gains_robustness():
-    # seed 001 Table 5.4 on the RLS model: Ms about 1.23 (issue's reference case)
+    # the pneumatic thesis' Table 5.4 on the RLS model: Ms about 1.23 (issue's reference case)
     rb = cr.robustness(PID(1.5, 4.7568, 0.00062219, dt=DT), G)
     assert rb.stable
     assert rb.ms == pytest.approx(1.232, abs=0.002)

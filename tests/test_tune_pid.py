@@ -1,4 +1,4 @@
-"""PSO tuning: the issue's reference case on the seed 001 RLS model, cascade modes, options."""
+"""PSO tuning: the issue's reference case on the thesis' RLS model, cascade modes, options."""
 
 import math
 
@@ -14,7 +14,7 @@ from servotune.tune.pid import parse_bounds
 
 DT = 0.001
 G = seed001_rls_model()
-SEED_GAINS = (1.5, 4.7568, 0.00062219)   # seed 001 Table 5.4
+SEED_GAINS = (1.5, 4.7568, 0.00062219)   # the pneumatic thesis' Table 5.4
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +144,7 @@ def test_cascade_with_measured_velocity_channel():
 @pytest.mark.slow
 def test_default_budget_is_the_seeds_with_early_stop(seed_case):
     perf, _ = seed_case
-    res = tune_pid(G, seed=0)          # 200 x 5000 (seed 001 Table 5.3), patience 200
+    res = tune_pid(G, seed=0)          # 200 x 5000 (the pneumatic thesis' Table 5.3), patience 200
     assert res.swarm.nit < 5000 and "over 200 iterations" in res.swarm.message
     assert res.swarm.nfev == 200 * (res.swarm.nit + 1)
     assert res.feasible and res.value < perf.itae / 1000 and res.settling_time < 0.05

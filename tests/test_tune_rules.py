@@ -17,7 +17,7 @@ G = seed001_rls_model()
 
 def test_ultimate_gain_puts_loop_on_the_limit():
     ku, pu = rules.ultimate_gain(G)
-    # seed 001 Table 5.2 prints GM 23.9 dB for the RLS model: Ku = 10^(23.9/20)
+    # the pneumatic thesis' Table 5.2 prints GM 23.9 dB for the RLS model: Ku = 10^(23.9/20)
     assert 20 * math.log10(ku) == pytest.approx(23.9, abs=0.1)
     for k, stable in ((0.99 * ku, True), (1.01 * ku, False)):
         poles = ct.feedback(k * G, 1).poles()

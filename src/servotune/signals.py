@@ -1,11 +1,13 @@
 """Reference and excitation signals sampled on a uniform grid.
 
 Excitation for identification (PRBS, multisine, random steps) and references for tuning and
-the loop (step, ramp, trapezoidal speed and multi-speed profiles of seed 001 Figs. 5.15 and
+the loop (step, ramp, trapezoidal speed and multi-speed profiles of the pneumatic thesis' Figs.
+5.15 and
 5.20-5.27, load disturbances). Every function returns plain float arrays; ``time_vector`` gives
 the matching sample times and :func:`reference` a named profile as ``(t, r)``.
 
-Positions are in cm inside the rig's 10 cm stroke (seed 001 section 5.2). The seed shows the
+Positions are in cm inside the rig's 10 cm stroke (the pneumatic thesis' section 5.2). The seed
+shows the
 profiles only as figures; the defaults here are documented choices that stay 1 cm away from
 the end stops: a speed profile 1 -> 7 cm at up to 5 cm/s, a multi-speed profile through
 1 -> 4 -> 7 -> 2 cm at 3, 6 and 8 cm/s with 0.5 s dwells, accelerations 50 cm/s^2.
@@ -36,7 +38,7 @@ __all__ = ["time_vector", "step", "ramp", "prbs", "multisine", "periodic_multisi
            "speed_profile", "multi_speed_profile", "load_step", "reference", "REFERENCES",
            "STROKE_CM", "excitation", "EXCITATIONS", "excitation_band"]
 
-#: stroke of the seed 001 rig's cylinder (section 5.2), cm
+#: stroke of the pneumatic thesis' rig's cylinder (section 5.2), cm
 STROKE_CM = 10.0
 
 
@@ -352,7 +354,7 @@ def trapezoid(t: np.ndarray, start: float, end: float, *, v_max: float, a_max: f
 
 def speed_profile(t: np.ndarray, *, start: float = 1.0, end: float = 7.0, v_max: float = 5.0,
                   a_max: float = 50.0, t0: float = 0.5) -> np.ndarray:
-    """Seed 001 Fig. 5.15 / 5.20 speed profile: hold ``start``, one trapezoidal move, hold.
+    """The pneumatic thesis' Fig. 5.15 / 5.20 speed profile: hold, one trapezoidal move, hold.
 
     Defaults (cm, cm/s, cm/s^2, s) are this package's choice, inside the 10 cm stroke.
     """
@@ -365,7 +367,7 @@ def multi_speed_profile(t: np.ndarray, *,
                         waypoints: Sequence[float] = (1.0, 4.0, 7.0, 2.0),
                         speeds: Sequence[float] = (3.0, 6.0, 8.0), a_max: float = 50.0,
                         dwell: float = 0.5, t0: float = 0.5) -> np.ndarray:
-    """Seed 001 Fig. 5.24 multi-speed profile: moves between ``waypoints`` at ``speeds``.
+    """The pneumatic thesis' Fig. 5.24 multi-speed profile: ``waypoints`` at ``speeds``.
 
     Each move is a :func:`trapezoid` at its own top speed, followed by ``dwell`` seconds of
     rest; the first move starts at ``t0``.

@@ -1,4 +1,4 @@
-"""``servotune reproduce``: the seeds' case studies end to end, with a report.
+"""``servotune reproduce``: the source documents' case studies end to end, with a report.
 
 ``servotune reproduce [ehs|pneumatic|all] --out DIR [--quick] [--seed N] [--quiet]`` runs
 each study's ``run(out_dir, *, quick, seed, log) -> dict`` (``servotune.studies.<name>``),

@@ -6,9 +6,10 @@
   with columns ``t, u, u_volts, y, y_volts, e`` for ``servotune identify --u u --y y
   --t t``.
 - ``rig info``: every parameter with unit and source, and the linearization at
-  mid-stroke next to seed 001's identified model (sec. 5.5).
+  mid-stroke next to the pneumatic thesis' identified model (sec. 5.5).
 
-The excitation of ``rig record`` (seed 001 sec. 5.3 ran the rig "open loop"; an open-loop
+The excitation of ``rig record`` (the pneumatic thesis' sec. 5.3 ran the rig "open loop"; an
+open-loop
 cylinder is an integrator and drifts into a stop within a second): a low-gain
 proportional loop holds the piston around the reference (mid-stroke), and the excitation
 signal ``e`` is added to the valve command::

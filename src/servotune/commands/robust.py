@@ -25,7 +25,7 @@ def _plant(arg: str, flag: str = "--plant"):
     from servotune.models.io import load_plant
 
     G = load_plant(arg)
-    if G.dt not in (None, 0):  # loop shaping here is continuous-time (seed 000)
+    if G.dt not in (None, 0):  # loop shaping here is continuous-time (the EHS paper)
         raise ValueError(f"{flag}: {arg} is discrete (dt = {G.dt:g}); robust needs a "
                          f"continuous model (\"dt\": 0): convert it with 'servotune model "
                          f"convert {arg} --to continuous --out MODEL_CT.json'")

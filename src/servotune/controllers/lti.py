@@ -1,6 +1,6 @@
 """A linear time-invariant controller in discrete state space, for any number of channels.
 
-The runtime form of the H-infinity loop-shaping controllers of seed 000 (the full-order
+The runtime form of the H-infinity loop-shaping controllers of the EHS paper (the full-order
 McFarlane-Glover controller, Appendix A, and the fixed-structure PI of eq. (14)): the same
 object runs in ``sim.loop`` and in the HIL runner.
 

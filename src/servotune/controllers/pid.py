@@ -1,4 +1,4 @@
-"""Discrete PID and cascaded PID, the runtime laws of seed 001 chapters 2.4-2.5 and 5.6.
+"""Discrete PID and cascaded PID, the runtime laws of the pneumatic thesis (ch. 2.4-2.5, 5.6).
 
 Both follow the Controller protocol (``controllers/base.py``): ``u = step(r, y)`` once per
 period ``dt``; ``u`` is the valve command as a deviation from the valve's closed centre in
@@ -7,8 +7,8 @@ sensor units directly).
 
 Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)
 ---------------------------------------------------------------------------------
-Parallel form, seed 001 eq. (2.6), with set-point weights ``b`` (proportional) and ``c``
-(derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
+Parallel form, the pneumatic thesis' eq. (2.6), with set-point weights ``b`` (proportional) and
+``c`` (derivative) and a first-order derivative filter of coefficient ``n`` (rad/s, as the
 ``N`` of Simulink's PID block, ``D(s) = kd n s / (s + n)``)::
 
     e_k   = r_k - y_k,   ep_k = b r_k - y_k,   ed_k = c r_k - y_k
@@ -84,14 +84,14 @@ def _refuse_misspelt_keys(d: dict, known: tuple[str, ...], where: str) -> None:
 
 
 class PID:
-    """Discrete parallel-form PID, seed 001 eq. (2.6) (discretization in the module doc).
+    """Discrete parallel-form PID, the pneumatic thesis' eq. (2.6) (discretization: module doc).
 
     Parameters
     ----------
     kp, ki, kd : float
         Proportional, integral (1/s) and derivative (s) gains of ``kp + ki/s + kd s``.
     dt : float
-        Control period in seconds (seed 001: 1 ms).
+        Control period in seconds (the pneumatic thesis: 1 ms).
     n : float or None
         Derivative filter coefficient in rad/s (``kd n s/(s + n)``); ``None`` (default) is
         the pure backward difference.
@@ -107,11 +107,12 @@ class PID:
         Back-calculation tracking gain in 1/s (default ``1/(10 dt)``, a tracking time of
         ten periods).
     bias : float
-        Constant output offset, the ``b`` of seed 001 eq. (2.1).
+        Constant output offset, the ``b`` of the pneumatic thesis' eq. (2.1).
 
     Examples
     --------
-    >>> pid = PID(1.5, 4.7568, 0.00062219, dt=0.001, umin=-5, umax=5)   # seed 001 Table 5.4
+    >>> # the pneumatic thesis' Table 5.4
+    >>> pid = PID(1.5, 4.7568, 0.00062219, dt=0.001, umin=-5, umax=5)
     >>> round(pid.step(1.0, 0.0), 6)
     1.504757
     """
@@ -320,7 +321,7 @@ class PID:
     # -- forms -------------------------------------------------------------------------
     @classmethod
     def from_standard(cls, kc: float, ti: float | None, td: float = 0.0, **kw: Any) -> PID:
-        """Standard (non-interacting) form, seed 001 eq. (2.4): ``Kc (1 + 1/(Ti s) + Td s)``.
+        """Standard (non-interacting) form ``Kc (1 + 1/(Ti s) + Td s)``, the thesis' eq. (2.4).
 
         ``ti=None`` (or inf) means no integral action.
         """
@@ -330,7 +331,7 @@ class PID:
 
     @classmethod
     def from_series(cls, kc: float, ti: float | None, td: float = 0.0, **kw: Any) -> PID:
-        """Series (interacting) form ``Kc (1 + 1/(Ti s)) (1 + Td s)``, seed 001 eq. (2.5).
+        """Series (interacting) form ``Kc (1 + 1/(Ti s)) (1 + Td s)``, the thesis' eq. (2.5).
 
         The extracted text of eq. (2.5) shows a sum; the interacting form named there is the
         product (Astrom and Hagglund 1995), which is what this implements:
@@ -421,7 +422,7 @@ class PID:
 
 
 class CascadePID:
-    """Outer position PID -> inner velocity PID, seed 001 Fig. 2.1 / Fig. 5.16.
+    """Outer position PID -> inner velocity PID, the pneumatic thesis' Fig. 2.1 / Fig. 5.16.
 
     The outer PID turns the position error into a velocity reference (its ``umin``/``umax``
     are the velocity limits, cm/s); the inner PID turns the velocity error into the valve

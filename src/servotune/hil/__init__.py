@@ -1,8 +1,8 @@
-"""servotune.hil: run a verified controller in the loop with a rig (seed 001 ch. 3.5-3.6, 5.7).
+"""servotune.hil: run a verified controller in the loop with a rig (pneumatic thesis, 3.5-3.6, 5.7).
 
 :func:`run` steps any Controller against an I/O backend (virtual rig, UDP rig server, NI DAQ
 card) at a fixed rate with safety checks, streaming logs and optional on-line RLS;
-:func:`compare` sets a logged run next to its off-line simulation (seed 001 Table 5.7).
+:func:`compare` sets a logged run next to its off-line simulation (the pneumatic thesis' Table 5.7).
 """
 
 import importlib

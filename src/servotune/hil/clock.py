@@ -1,6 +1,7 @@
 """Fixed-rate scheduling for the hardware-in-the-loop runner.
 
-Seed 001 runs its HIL loop at Ts = 1 ms under MATLAB Real-Time Windows Target (section 5.2);
+The pneumatic thesis runs its HIL loop at Ts = 1 ms under MATLAB Real-Time Windows Target (section
+5.2);
 servotune runs the same loop from Python on an ordinary Linux kernel. Three clocks share one
 interface (``start()``, ``wait() -> Tick``, ``period``):
 

@@ -563,7 +563,7 @@ def _read_csv(p: Path, out: LogColumns) -> dict[str, np.ndarray]:
 
 
 def table57_stats(x: np.ndarray) -> dict[str, float]:
-    """min, max, mean, std of the finite samples of ``x`` (seed 001 Table 5.7 columns)."""
+    """min, max, mean, std of the finite samples of ``x`` (the thesis' Table 5.7 columns)."""
     a = np.asarray(x, dtype=float)
     a = a[np.isfinite(a)]
     if a.size == 0:

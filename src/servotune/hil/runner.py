@@ -1,6 +1,7 @@
 """The hardware-in-the-loop runner: read -> controller.step(r, y) -> limit -> write -> log.
 
-Seed 001 chapters 3.5-3.6 and 5.7: the controller verified off-line is applied to the rig
+The pneumatic thesis' chapters 3.5-3.6 and 5.7: the controller verified off-line is applied to the
+rig
 through a DAQ card, swapped by replacing one component, while its signals are monitored,
 logged and fed to identification. :func:`run` does this for any Controller (PID,
 CascadePID, LTIController) against any IOBackend (virtual rig, UDP rig server, NI card).
@@ -15,7 +16,8 @@ model around the centre runs unchanged. Each tick the runner writes the absolute
 
 with ``io.safe_volts`` = 5 V for the seed's 5/3 valve, ``[v_min, v_max]`` = 0-10 V
 (:class:`~servotune.hil.safety.SafetyConfig`), and ``d_k`` the optional *load disturbance*:
-volts added to the controller's command at the valve, the "small disturbance" of seed 001
+volts added to the controller's command at the valve, the "small disturbance" of the pneumatic
+thesis
 Figs. 5.22, 5.26, 5.31 and 5.33. ``y`` is the position in engineering units (cm on the
 rig) through the backend's :class:`~servotune.hil.io.base.Calibration`.
 
@@ -143,7 +145,7 @@ class RunResult:
         return self.r - self.y
 
     def stats(self) -> dict[str, Any]:
-        """The numbers of the summary JSON (timing, faults, seed 001 Table 5.7 statistics)."""
+        """The numbers of the summary JSON (timing, faults, the Table 5.7 statistics)."""
         late_us = self.lateness * 1e6
         work_us = self.work * 1e6
 
@@ -389,7 +391,7 @@ def run(controller: Controller, io: IOBackend | str, reference: Any, *,
         See :func:`reference_signal`; profile names (``"step"``, ``"ramp"``, ``"speed"``,
         ``"multi-speed"``) need ``duration``.
     rate_hz : float
-        Loop rate (seed 001: 1 kHz).
+        Loop rate (the pneumatic thesis: 1 kHz).
     duration : float, optional
         Seconds of profile; the run has ``round(duration * rate_hz) + 1`` ticks. Default: one
         tick per reference sample.
@@ -443,7 +445,7 @@ def run(controller: Controller, io: IOBackend | str, reference: Any, *,
 
     Notes
     -----
-    Seed 001 Table 5.7 compares min, max, mean and std of simulated and experimental
+    The pneumatic thesis' Table 5.7 compares min, max, mean and std of simulated and experimental
     responses; ``RunResult.stats()["tracking"]`` gives them for ``y`` and for ``|r - y|``.
     """
     rate_hz = check_positive_float("rate_hz", rate_hz)
@@ -551,7 +553,7 @@ class Comparison:
     u_run, u_sim : ndarray
         Logged and simulated controller output (deviation volts).
     stats_run, stats_sim : dict
-        Seed 001 Table 5.7 statistics (min, max, mean, std) of ``y`` and of ``|e|``.
+        The pneumatic thesis' Table 5.7 statistics (min, max, mean, std) of ``y`` and of ``|e|``.
     max_abs_dy, rms_dy : float
         Largest and RMS difference ``y_run - y_sim``.
     plant : str
@@ -608,7 +610,7 @@ class Comparison:
 def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
             seed: int | None = None, rig_kw: dict | None = None, safe_volts: float = 5.0,
             v_min: float = 0.0, v_max: float = 10.0) -> Comparison:
-    """Simulate a logged run off-line and set the two side by side (seed 001 Table 5.7).
+    """Simulate a logged run off-line and set the two side by side (pneumatic thesis, Table 5.7).
 
     Parameters
     ----------
@@ -618,7 +620,8 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
     controller : Controller
         The controller of the run (e.g. loaded from the same ``pid.json``).
     plant : "virtual", nonlinear plant object, or python-control LTI model
-        ``"virtual"`` is the seed 001 pneumatic rig model with ``seed`` for its sensor noise
+        ``"virtual"`` is the pneumatic thesis' pneumatic rig model with ``seed`` for its sensor
+        noise
         (the rig of ``--rig virtual``). A nonlinear object takes absolute valve volts and
         returns sensor volts, calibrated with the rig's ``RIG_CALIBRATION``. A linear model
         maps valve deviation volts to the log's position units around the first logged
@@ -718,7 +721,7 @@ PROFILE_OPTIONS: dict[str, dict[str, float]] = {
 
 def profile_reference(name: str, duration: float, dt: float,
                       **options: Any) -> tuple[np.ndarray, np.ndarray]:
-    """A seed 001 profile for the rig, ``(t, r)`` in cm: :data:`PROFILE_OPTIONS` + ``options``."""
+    """A profile of the thesis, ``(t, r)`` in cm: :data:`PROFILE_OPTIONS` + ``options``."""
     if name not in signals.REFERENCES:
         raise ValueError(f"profile: expected one of {signals.REFERENCES}, got {name!r}")
     return signals.reference(name, duration, dt, **{**PROFILE_OPTIONS[name], **options})
@@ -729,7 +732,7 @@ def run_profile(controller: Controller, profile: str | tuple = "step", *,
                 fast: bool = True, seed: int | None = 0, log: str | Path | None = None,
                 rate_hz: float | None = None, calibration: Any = None,
                 **kw: Any) -> RunResult:
-    """One seed 001 experiment (section 5.7): a profile, with or without load disturbance.
+    """One experiment of the pneumatic thesis (5.7): a profile, with or without load disturbance.
 
     The entry point of the reproduce study and of ``servotune hil run``: builds the profile
     (:func:`profile_reference`), on the virtual rig starts the piston where the profile

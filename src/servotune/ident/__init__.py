@@ -1,8 +1,8 @@
-"""System identification from rig data (seed 001 chapters 3 and 5.3-5.5).
+"""System identification from rig data (the pneumatic thesis' chapters 3 and 5.3-5.5).
 
 Estimators in scikit-learn style (``fit`` returns self, learned values end in ``_``):
 :class:`ARX` (least squares), :class:`RLS` (recursive, forgetting, on-line ``update``),
-:class:`OutputErrorPSO` (seed 001 eq. (3.1) by particle swarm, SRIV start, pole
+:class:`OutputErrorPSO` (the pneumatic thesis' eq. (3.1) by particle swarm, SRIV start, pole
 parametrization, least-squares polish), :class:`ARMAX` (prediction error),
 :class:`TFEst` (continuous-time transfer functions by SRIVC, from records or from an
 FRF); frequency responses (:mod:`~servotune.ident.frf`): :func:`frf_welch`,

@@ -1,6 +1,6 @@
-r"""ARX models by batch least squares and by recursive least squares (seed 001 section 5.3).
+r"""ARX models by batch least squares and by recursive least squares (pneumatic thesis, 5.3).
 
-Model, seed 001 eqs. (5.1)-(5.3) with a general input delay ``nk``:
+Model, the pneumatic thesis' eqs. (5.1)-(5.3) with a general input delay ``nk``:
 
 .. math::
 
@@ -10,7 +10,7 @@ Model, seed 001 eqs. (5.1)-(5.3) with a general input delay ``nk``:
 i.e. :math:`y = \frac{B(q^{-1})}{A(q^{-1})} u + \frac{1}{A(q^{-1})} e`, MATLAB's
 ``arx(data, [na nb nk])`` convention (``nb`` counts coefficients, ``nk`` is the delay in
 samples). ``nk=0`` gives a direct term, which both printed rig models have: the RLS model
-of seed 001 section 5.5 is ARX with ``na=4, nb=4, nk=0``.
+of the pneumatic thesis' section 5.5 is ARX with ``na=4, nb=4, nk=0``.
 
 Parameter vector ``params_ = [a_1 .. a_na, b_0 .. b_{nb-1}]``; regressor
 :math:`\varphi(t) = [-y(t-1) .. -y(t-n_a), u(t-n_k) .. u(t-n_k-n_b+1)]`.
@@ -151,7 +151,7 @@ def _prepare_fit(est, u: ArrayLike, y: ArrayLike, dt: float | None):
     return u, y, s, phi
 
 class ARX:
-    """ARX model estimated by linear least squares, seed 001 eqs. (5.1)-(5.3).
+    """ARX model estimated by linear least squares, the pneumatic thesis' eqs. (5.1)-(5.3).
 
     Parameters
     ----------
@@ -355,7 +355,7 @@ def _rls_run(theta, P, phi, kgain, pphi, ubuf, u, y, start, lam, na, nb, nk, err
 class RLS(ARX):
     r"""ARX model estimated by recursive least squares with exponential forgetting.
 
-    The recursion of seed 001 section 5.3 (Saleem et al. 2009), in Ljung's form, with
+    The recursion of the pneumatic thesis' section 5.3 (Saleem et al. 2009), in Ljung's form, with
     a-priori error :math:`e(t) = y(t) - \varphi(t)^T\hat\theta(t-1)`:
 
     .. math::

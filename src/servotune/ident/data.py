@@ -1,6 +1,6 @@
 """Input/output records for identification: CSV loading, checks, detrending, splitting.
 
-A rig log (seed 001 section 5.3: open-loop runs sampled at 1 ms) becomes an
+A rig log (the pneumatic thesis' section 5.3: open-loop runs sampled at 1 ms) becomes an
 :class:`IdentData` with uniformly spaced samples. Everything that would make the
 estimate meaningless is refused with a message naming where it went wrong: a cell
 that is not a number (first bad row, counted as in a spreadsheet, header = row 1), a

@@ -1,4 +1,4 @@
-r"""Output-error identification by particle swarm, seed 001 sections 3.3 and 5.4.
+r"""Output-error identification by particle swarm, the pneumatic thesis' sections 3.3 and 5.4.
 
 The model is :math:`y(t) = \frac{B(q^{-1})}{F(q^{-1})} u(t) + e(t)` with
 
@@ -7,7 +7,8 @@ The model is :math:`y(t) = \frac{B(q^{-1})}{F(q^{-1})} u(t) + e(t)` with
     F = 1 + f_1 q^{-1} + \dots + f_{n_f} q^{-n_f},\qquad
     B = q^{-n_k}(b_0 + b_1 q^{-1} + \dots + b_{n_b-1} q^{-n_b+1})
 
-and the swarm minimizes seed 001 eq. (3.1), :math:`f = \sqrt{\sum (Y_m - Y_a)^2}`, where
+and the swarm minimizes the pneumatic thesis' eq. (3.1), :math:`f = \sqrt{\sum (Y_m - Y_a)^2}`,
+where
 :math:`Y_m` is the *simulated* model output (free run from rest), not a one-step
 prediction.
 
@@ -20,7 +21,7 @@ Stages (each reported in ``OutputErrorPSO.stages_``):
    batched, jitted evaluation. Three parametrizations:
 
    - ``"poly"``: the seed's coding, raw coefficients ``[f_1..f_nf, b_0..b_{nb-1}]`` in the
-     box ``[-5, 10]`` (seed 001 section 5.4). Unstable candidates get a graded penalty.
+     box ``[-5, 10]`` (the pneumatic thesis' section 5.4). Unstable candidates get a graded penalty.
    - ``"ct"``: the denominator by its continuous-time poles, pairs ``(log wn, zeta)`` (and
      ``log a`` for a real pole when ``nf`` is odd), mapped exactly to z through
      :math:`z = e^{sT}`; every candidate is stable by construction. The numerator is not
@@ -356,7 +357,7 @@ def _simulate(f: np.ndarray, b: np.ndarray, nk: int, u: np.ndarray) -> np.ndarra
 
 
 def oe_cost(f: np.ndarray, b: np.ndarray, nk: int, u: ArrayLike, y: ArrayLike) -> float:
-    """Seed 001 eq. (3.1): ``sqrt(sum (y - B/F u)^2)`` for one model (inf if it diverges)."""
+    """The pneumatic thesis' eq. (3.1): ``sqrt(sum (y - B/F u)^2)`` of one model (inf: diverged)."""
     with np.errstate(over="ignore", invalid="ignore"):
         e = np.asarray(y, float) - _simulate(np.asarray(f, float), np.asarray(b, float), nk,
                                              np.asarray(u, float))
@@ -446,7 +447,7 @@ def sriv(u: ArrayLike, y: ArrayLike, nf: int, nb: int, nk: int = 1, *, max_iter:
 
 @dataclass(frozen=True)
 class OEStage:
-    """One stage of :class:`OutputErrorPSO`: its cost (seed 001 eq. (3.1)), fit and time."""
+    """One stage of :class:`OutputErrorPSO`: its cost (the thesis' eq. (3.1)), fit and time."""
 
     name: str
     cost: float
@@ -461,7 +462,7 @@ class OEStage:
 
 
 class OutputErrorPSO:
-    """Output-error model ``B/F`` by particle swarm (seed 001 eq. (3.1), Table 5.1).
+    """Output-error model ``B/F`` by particle swarm (the pneumatic thesis' eq. (3.1), Table 5.1).
 
     Parameters
     ----------
@@ -481,12 +482,12 @@ class OutputErrorPSO:
     polish : bool, default True
         Run the local least-squares stage after the swarm.
     bounds : (lo, hi) or array (n_dims, 2), optional
-        Swarm box. Default: seed 001 section 5.4, ``(-5, 10)`` for every ``"poly"``
+        Swarm box. Default: the pneumatic thesis' section 5.4, ``(-5, 10)`` for every ``"poly"``
         coefficient; for ``"ct"`` a box around the start (wn within a factor 5,
         zeta in ``[0.001, 3]``); for ``"sos"`` +/- 2 around the start in section
         coordinates.
     n_particles, max_iter, c1, c2, inertia, v_max, seed
-        Passed to :func:`servotune.optim.pso.minimize`. Defaults: seed 001 Table 5.1
+        Passed to :func:`servotune.optim.pso.minimize`. Defaults: the pneumatic thesis' Table 5.1
         (500 particles, 100 iterations, c1 = c2 = 2); inertia (0.9, 0.4).
     patience : int, None or "auto", default "auto"
         Early stop of the swarm when its best cost improved by less than ``tol``
@@ -516,7 +517,7 @@ class OutputErrorPSO:
         The start actually used (``"sriv"``, or ``"arx"`` when it simulated better; None
         without a start).
     cost_ : float
-        Final seed 001 eq. (3.1) cost on the estimation data.
+        Final the pneumatic thesis' eq. (3.1) cost on the estimation data.
     """
 
     def __init__(self, nf: int, nb: int, nk: int = 1, *, parametrization: str = "auto",

@@ -132,7 +132,7 @@ def residual_test(e: ArrayLike, u: ArrayLike, *, max_lag: int = 25,
 
 
 def pole_zero_table(sys: ct.LTI, decimals: int = 4) -> str:
-    """Poles and zeros as seed 001 Table 5.2 prints them."""
+    """Poles and zeros as the pneumatic thesis' Table 5.2 prints them."""
     def fmt(v):
         v = np.sort_complex(np.asarray(v))[::-1]
         out = []
@@ -154,7 +154,7 @@ def simulate_ic(sys: ct.TransferFunction, u: ArrayLike,
     ``y - forced response`` (MATLAB ``compare`` with estimated initial conditions): a
     validation segment cut from a running record does not start at rest, and a zero
     initial state would charge the model for the cut (the "high error at the beginning"
-    of seed 001 Fig. 5.7).
+    of the pneumatic thesis' Fig. 5.7).
     """
     num = np.asarray(sys.num[0][0], float)
     den = np.asarray(sys.den[0][0], float)
@@ -174,11 +174,11 @@ def simulate_ic(sys: ct.TransferFunction, u: ArrayLike,
 
 @dataclass(frozen=True)
 class ValidationReport:
-    """How well a model explains a (held-out) record; seed 001 Figs. 5.4-5.12 in one place.
+    """How well a model explains a (held-out) record (the pneumatic thesis' Figs. 5.4-5.12).
 
     ``fit_sim``/``mse_sim`` compare the free-run simulation (what a controller designer
     relies on); ``fit_pred``/``mse_pred`` the one-step prediction (what ARX minimizes, and
-    what seed 001 Fig. 5.2 shows), which is always flattering at 1 ms sampling.
+    what the pneumatic thesis' Fig. 5.2 shows), which is always flattering at 1 ms sampling.
     """
 
     fit_sim: float

@@ -1,6 +1,6 @@
 """MIMO electro-hydraulic servo (EHS): position cylinder and force cylinder on one load.
 
-Seed 000 eq. (1): ``x' = A x + B u``, ``y = C x`` with states ``x = [Pp, Pf, y, v]`` (load
+The EHS paper's eq. (1): ``x' = A x + B u``, ``y = C x`` with states ``x = [Pp, Pf, y, v]`` (load
 pressure of the position cylinder, of the force cylinder, actuator position, velocity),
 inputs ``u1, u2`` (servo-valve commands of the position and force systems) and outputs
 ``F2`` (force, kN) and ``y1`` (position, cm).
@@ -28,13 +28,13 @@ STATE_NAMES = ("Pp", "Pf", "y", "v")
 INPUT_NAMES = ("u1", "u2")
 OUTPUT_NAMES = ("F2", "y1")
 
-#: seed 000 Figs. 9-10: input disturbance 0.3 u(t) (a step of 0.3 on each valve command)
+#: the EHS paper's Figs. 9-10: input disturbance 0.3 u(t) (a step of 0.3 on each valve command)
 SEED_DISTURBANCE = 0.3
 
 
 @dataclass(frozen=True)
 class EHSParameters:
-    """Physical parameters of the EHS in SI units (seed 000 eq. (1)).
+    """Physical parameters of the EHS in SI units (the EHS paper's eq. (1)).
 
     Attributes
     ----------
@@ -85,7 +85,7 @@ class EHSParameters:
         return dataclasses.replace(self, **{k: getattr(self, k) * v for k, v in factors.items()})
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """A, B, C, D of seed 000 eq. (1) in SI, outputs in kN and cm."""
+        """A, B, C, D of the EHS paper's eq. (1) in SI, outputs in kN and cm."""
         be = self.beta_e
         A = np.array([
             [-4 * be * self.Ctp / self.Vp, 0.0, 0.0, -4 * be * self.Ap / self.Vp],
@@ -106,7 +106,7 @@ class EHSParameters:
 
 
 def ehs_plant(params: EHSParameters | None = None, **overrides: float) -> ct.StateSpace:
-    """The EHS plant of seed 000 eq. (1) as a continuous python-control ``StateSpace``.
+    """The EHS plant of the EHS paper's eq. (1) as a continuous python-control ``StateSpace``.
 
     Parameters
     ----------
@@ -132,7 +132,7 @@ def ehs_plant(params: EHSParameters | None = None, **overrides: float) -> ct.Sta
 
 def ehs_weights(k: float = 0.53, z: float = 62.0, p: float = 0.001) -> tuple[ct.StateSpace,
                                                                                  ct.StateSpace]:
-    """Seed 000 eq. (13): ``W1 = diag((k s + z)/(s + p))`` twice, ``W2 = I``."""
+    """The EHS paper's eq. (13): ``W1 = diag((k s + z)/(s + p))`` twice, ``W2 = I``."""
     k = check_positive_float("k", k)
     z = check_positive_float("z", z)
     p = check_nonneg_float("p", p)
@@ -143,7 +143,7 @@ def ehs_weights(k: float = 0.53, z: float = 62.0, p: float = 0.001) -> tuple[ct.
 
 
 def perturbed_plants(params: EHSParameters | None = None) -> dict[str, ct.StateSpace]:
-    """The perturbed-plant set used by the EHS study (seed 000 Figs. 9-10 and the margin table).
+    """The perturbed-plant set used by the EHS study (the EHS paper's Figs. 9-10, margin table).
 
     The seed names mass increase, torque-motor (valve) gain variation and disturbances
     without numbers; this set spans +/-50 % mass, +/-20 % valve gain, +/-30 % bulk modulus,

@@ -1,9 +1,9 @@
-"""Nonlinear servo-pneumatic positioning rig: the virtual twin of seed 001 section 5.2.
+"""Nonlinear servo-pneumatic positioning rig: the virtual twin of the pneumatic thesis' section 5.2.
 
 A double-acting cylinder (27 mm bore, 8 mm rod, 100 mm stroke) driven by a proportional
 5/3 servo valve with 1/8" ports (0-10 V, 5 V = closed centre), position read by a rotary
-potentiometer (2-12 kOhm on a 10 V supply) through a 16-bit +/-10 V DAQ (seed 001
-sec. 5.2). The model has what makes the real rig hard to control (seed 001 sec. 3.5:
+potentiometer (2-12 kOhm on a 10 V supply) through a 16-bit +/-10 V DAQ (the pneumatic thesis
+sec. 5.2). The model has what makes the real rig hard to control (the pneumatic thesis' sec. 3.5:
 "considerable nonlinearities ... poor damping and low stiffness"):
 
 - two chambers with dead volumes, polytropic gas law (Richer & Hurmuzlu 2000, eq. 9-10):
@@ -153,7 +153,7 @@ class FrictionParams:
 
 @dataclass(frozen=True)
 class SensorParams:
-    """Rotary potentiometer on a 10 V supply, read by a 16-bit +/-10 V DAQ (seed 001 5.2)."""
+    """Rotary potentiometer on a 10 V supply, 16-bit +/-10 V DAQ (pneumatic thesis, 5.2)."""
 
     supply_volts: float = _p(10.0, "V", "the pneumatic thesis sec. 5.2")
     r_start: float = _p(2e3, "Ohm", "the pneumatic thesis sec. 5.2 (2 kOhm at x = 0)")
@@ -185,7 +185,7 @@ _GROUPS = {"cylinder": CylinderParams, "gas": GasParams, "valve": ValveParams,
 
 @dataclass(frozen=True)
 class RigParams:
-    """All parameters of the virtual rig, grouped; ``RigParams()`` is the seed 001 rig."""
+    """All parameters of the virtual rig, grouped; ``RigParams()`` is the pneumatic thesis' rig."""
 
     cylinder: CylinderParams = field(default_factory=CylinderParams)
     gas: GasParams = field(default_factory=GasParams)
@@ -491,7 +491,7 @@ class RigState:
 
 
 def sensor_calibration(params: RigParams | None = None) -> Calibration:
-    """Linear map sensor volts -> position cm of the potentiometer (seed 001 sec. 5.2).
+    """Linear map sensor volts -> position cm of the potentiometer (the pneumatic thesis' sec. 5.2).
 
     ``v_min``/``v_max`` bracket the stroke ends by 2 % of the span: readings outside are a
     sensor fault (broken wiper, cable).
@@ -568,7 +568,7 @@ class RigLinearization:
         return float(C[0, 0] * z_ss[0, 0])
 
     def summary(self) -> str:
-        """Rest point, poles and modes, and the seed 001 sec. 5.5 RLS model's poles."""
+        """Rest point, poles and modes, and the pneumatic thesis' sec. 5.5 RLS model's poles."""
         # the catalog needs python-control, which the rig server starts without
         from servotune.models.catalog import TS_RIG, seed001_rls_model
 
@@ -646,7 +646,7 @@ class PneumaticRig:
     Parameters
     ----------
     params : RigParams, optional
-        Physical parameters (default: the seed 001 rig, ``RigParams()``).
+        Physical parameters (default: the pneumatic thesis' rig, ``RigParams()``).
     seed : int, optional
         Seed of the sensor noise generator (``None``: fresh entropy).
     position : float, optional
@@ -867,7 +867,7 @@ class PneumaticRig:
         Jacobian of the smooth part of the dynamics (friction reduced to viscous) by central
         differences; input valve deviation (V) about ``u_eq``, output sensor deviation (V).
         With ``dt`` the ZOH discretization including the transport delay is attached, ready
-        to hold next to seed 001 sec. 5.5's G1/G2 (``summary()``, ``plot()``).
+        to hold next to the pneumatic thesis' sec. 5.5's G1/G2 (``summary()``, ``plot()``).
         """
         import control as ct  # on use: the rig server starts without python-control
 

@@ -1,4 +1,4 @@
-"""Particle swarm optimization with a vectorized cost, after both seeds.
+"""Particle swarm optimization with a vectorized cost, after both source documents.
 
 One public function, :func:`minimize`, in the style of
 ``scipy.optimize.differential_evolution``: options are checked up front, a private
@@ -64,7 +64,7 @@ class SwarmResult:
     nfev : int
         Cost evaluations (particles evaluated), including the initial swarm.
     history : ndarray, shape (nit + 1,)
-        Best cost after the initial evaluation and after every iteration (seed 000 Fig. 6).
+        Best cost after the initial evaluation and after every iteration (the EHS paper's Fig. 6).
     elapsed : float
         Wall time in seconds.
     seed : int or None
@@ -178,7 +178,7 @@ def params_at_bounds(x: ArrayLike, bounds: ArrayLike, names: Sequence[str] | Non
 
 
 def _inertia_schedule(inertia: Any, max_iter: int) -> np.ndarray:
-    """Inertia weight per iteration: seed 000 eq. (9), or a constant."""
+    """Inertia weight per iteration: the EHS paper's eq. (9), or a constant."""
     if np.isscalar(inertia):
         w = check_nonneg_float("inertia", inertia)
         return np.full(max_iter, w)
@@ -317,11 +317,11 @@ class _Swarm:
             r1 = self.rng.random((self.n, self.d))
             r2 = self.rng.random((self.n, self.d))
             gbest = pbest_x[g]
-            # seed 000 eq. (10) / thesis eq. (3.2)
+            # the EHS paper's eq. (10) / thesis eq. (3.2)
             self.v = (self.w[it] * self.v + self.c1 * r1 * (pbest_x - self.x)
                       + self.c2 * r2 * (gbest - self.x))
             self.v = self._clamp_velocity(self.v)
-            # seed 000 eq. (11) / thesis eq. (3.3)
+            # the EHS paper's eq. (11) / thesis eq. (3.3)
             self.x = self.x + self.v
             self._enforce_bounds()
             f = self.evaluate(self.x)
@@ -388,18 +388,19 @@ def minimize(
     bounds : sequence of (lower, upper) pairs, shape (n_dims, 2)
         The search box; enforced every iteration.
     n_particles : int, default 50
-        Swarm size (seed 000 Table 1 uses 500; seed 001 Tables 5.1/5.3/5.5 use 500/200/500).
+        Swarm size (the EHS paper's Table 1 uses 500; the pneumatic thesis' Tables 5.1/5.3/5.5 use
+        500/200/500).
     max_iter : int, default 200
         Iterations after the initial evaluation.
     inertia : float or (start, end), default (0.9, 0.4)
-        A pair gives the linearly decreasing weight of seed 000 eq. (9),
+        A pair gives the linearly decreasing weight of the EHS paper's eq. (9),
         ``Q_i = Q_start - (Q_start - Q_end) i / max_iter``; a float is constant
-        (1.0 gives the thesis' plain update, seed 001 eqs. (3.2)-(3.3)).
+        (1.0 gives the thesis' plain update, the pneumatic thesis' eqs. (3.2)-(3.3)).
     c1, c2 : float, default 2.0
-        Cognitive and social acceleration coefficients (seed 000 Table 1: 2.1).
+        Cognitive and social acceleration coefficients (the EHS paper's Table 1: 2.1).
     v_max, v_min : float
         Speed limits per coordinate as fractions of that parameter's range
-        (seed 000 Table 1: 0.2 and 0). ``v_max=None`` leaves speed unlimited.
+        (the EHS paper's Table 1: 0.2 and 0). ``v_max=None`` leaves speed unlimited.
     init : array_like, shape (k, n_dims), optional
         Positions for the first ``k`` particles (e.g. a known controller); clipped to the box.
         The others are uniform in the box.
@@ -434,7 +435,7 @@ def minimize(
     Notes
     -----
     Each iteration ``i`` updates every particle ``p`` with velocity ``v``
-    (seed 000 eqs. (10)-(11), thesis eqs. (3.2)-(3.3)):
+    (the EHS paper's eqs. (10)-(11), thesis eqs. (3.2)-(3.3)):
 
     .. math::
 

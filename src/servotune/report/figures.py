@@ -142,7 +142,7 @@ def mark_event(fig: Figure, t: float, label: str) -> None:
 
 def plot_pzmap(poles: Sequence[complex], zeros: Sequence[complex], *, title: str = "",
                locus: np.ndarray | None = None, view: float | None = 1.6) -> Figure:
-    """Pole-zero map in the z-plane with the unit circle (seed 001 Figs. 5.8-5.9).
+    """Pole-zero map in the z-plane with the unit circle (the pneumatic thesis' Figs. 5.8-5.9).
 
     ``locus`` (optional, complex array of shape (n_gains, n_poles)) adds the root-locus
     branches of the closed loop under proportional feedback. ``view`` is the half-width of

@@ -1,5 +1,5 @@
 """Robust control: exact H-infinity norms, normalized coprime factors, McFarlane-Glover loop
-shaping (full order and fixed structure by PSO), and robustness analysis (seed 000).
+shaping (full order and fixed structure by PSO), and robustness analysis (the EHS paper).
 
 Every controller in this package is for negative feedback, ``u = K (r - y)``;
 see :mod:`servotune.robust.ncf` for the conversion helpers.

@@ -1,5 +1,5 @@
 """Robustness of given controllers: margins on perturbed plants next to their nu-gap, and
-closed-loop time responses (seed 000 Figs. 7-10).
+closed-loop time responses (the EHS paper's Figs. 7-10).
 
 Controllers are negative feedback, ``u = K (r - y)`` (see :mod:`servotune.robust.ncf`).
 """
@@ -103,7 +103,7 @@ class StepResponse:
 def step_response(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, t: ArrayLike, *,
                   reference: ArrayLike | None = None, disturbance: ArrayLike | None = None,
                   t_disturbance: float = 0.0, label: str = "") -> StepResponse:
-    """Response to step references and an input-disturbance step (seed 000 Figs. 7-10).
+    """Response to step references and an input-disturbance step (the EHS paper's Figs. 7-10).
 
     Parameters
     ----------
@@ -111,7 +111,7 @@ def step_response(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, t: ArrayLike, *,
     t : array of times (s)
     reference : length-p vector of step amplitudes (default: unit step on channel 1)
     disturbance : length-m vector added to the commands from ``t_disturbance`` on
-        (seed 000 Figs. 9-10: 0.3 on each valve)
+        (the EHS paper's Figs. 9-10: 0.3 on each valve)
     """
     G, K = _ss(G, "G"), _ss(K, "K")
     t = np.asarray(t, dtype=float)

@@ -1,6 +1,6 @@
 """Normalized coprime factors, the optimal stability margin and H-infinity loop shaping.
 
-McFarlane-Glover loop shaping as in seed 000 section III.A and Skogestad & Postlethwaite,
+McFarlane-Glover loop shaping as in the EHS paper's section III.A and Skogestad & Postlethwaite,
 *Multivariable Feedback Control*, 2nd ed. (S&P), sec. 4.1.5 and 9.4.
 
 **Feedback convention.** Every controller that goes into or comes out of this package is
@@ -56,7 +56,7 @@ def to_positive_feedback(K: ct.LTI) -> ct.LTI:
 
 
 def from_positive_feedback(K: ct.LTI) -> ct.LTI:
-    """Positive-feedback controller (seed 000, S&P, MATLAB ``ncfsyn``) -> negative feedback."""
+    """Positive-feedback controller (the EHS paper, S&P, MATLAB ``ncfsyn``) -> negative feedback."""
     return -K
 
 
@@ -134,7 +134,7 @@ def gamma_min(Gs: ct.LTI) -> float:
 
 
 def eps_max(Gs: ct.LTI) -> float:
-    """Optimal stability margin ``eps_max = 1 / gamma_min`` (seed 000 eq. (4), S&P eq. (9.66)).
+    """Optimal stability margin ``eps_max = 1 / gamma_min`` (EHS paper eq. (4); S&P (9.66)).
 
     Parameters
     ----------
@@ -159,7 +159,7 @@ def eps_max(Gs: ct.LTI) -> float:
 
 
 def four_block(G: ct.LTI, K: ct.LTI) -> ct.StateSpace:
-    """``[I; K] (I + G K)^-1 [I, G]`` (negative feedback), the T_zw of seed 000 eq. (7).
+    """``[I; K] (I + G K)^-1 [I, G]`` (negative feedback), the T_zw of the EHS paper's eq. (7).
 
     Inputs ``[w1 (output disturbance), w2 (input disturbance)]``, outputs ``[v, K v]``; the
     realization has the states of G then those of K, both balanced first.
@@ -196,7 +196,7 @@ def four_block(G: ct.LTI, K: ct.LTI) -> ct.StateSpace:
 def ncf_margin(G: ct.LTI, K: ct.LTI, *, feedback: str = FEEDBACK) -> float:
     """Stability margin ``b(G, K) = 1 / ||[I; K](I + GK)^-1 [I, G]||_inf``; 0 if unstable.
 
-    Seed 000 eqs. (7), (12) with ``Gs, Kinf``. ``feedback="positive"`` reads ``K`` as a
+    The EHS paper's eqs. (7), (12) with ``Gs, Kinf``. ``feedback="positive"`` reads ``K`` as a
     positive-feedback controller (the seed's, S&P's).
     """
     if feedback not in ("negative", "positive"):
@@ -236,7 +236,7 @@ def _minreal(sys, tol=1e-9) -> ct.StateSpace:
 
 def shape_plant(G: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike,
                 W2: ct.LTI | ArrayLike | None = None) -> ct.StateSpace:
-    """``Gs = W2 G W1`` (seed 000 eq. (2)) as a minimal state space."""
+    """``Gs = W2 G W1`` (the EHS paper's eq. (2)) as a minimal state space."""
     G = _ss(G, "G")
     W1 = _ss(W1, "W1")
     W2 = ct.ss([], [], [], np.eye(G.noutputs)) if W2 is None else _ss(W2, "W2")
@@ -261,7 +261,7 @@ def shaped_margin(G: ct.LTI | ArrayLike, K: ct.LTI | ArrayLike, W1: ct.LTI | Arr
                   W2: ct.LTI | ArrayLike | None = None) -> float:
     """Margin of a final controller ``K`` in the shaped loop: ``b(Gs, W1^-1 K W2^-1)``.
 
-    Seed 000 eq. (12); ``K`` negative feedback. Cancellations between ``W1^-1`` and ``K``
+    The EHS paper's eq. (12); ``K`` negative feedback. Cancellations between ``W1^-1`` and ``K``
     (the PI of eq. (14) shares the pole of W1) are removed by a minimal realization.
     """
     K = _ss(K, "K")
@@ -284,7 +284,7 @@ class NCFSynResult:
     Attributes
     ----------
     K : control.StateSpace
-        Final controller ``W1 Kinf W2`` (seed 000 eq. (6)), minimal.
+        Final controller ``W1 Kinf W2`` (the EHS paper's eq. (6)), minimal.
     Kinf : control.StateSpace
         Central controller for the shaped plant.
     Gs : control.StateSpace
@@ -353,7 +353,7 @@ class NCFSynResult:
 
 def ncfsyn(G: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike | None = None,
            W2: ct.LTI | ArrayLike | None = None, factor: float = 1.1) -> NCFSynResult:
-    """McFarlane-Glover H-infinity loop-shaping controller (seed 000 eqs. (2)-(6)).
+    """McFarlane-Glover H-infinity loop-shaping controller (the EHS paper's eqs. (2)-(6)).
 
     Parameters
     ----------

@@ -288,7 +288,8 @@ def simulate(controller: Controller, plant: Any,
     -----
     Sample ``k`` of an LTI plant ``x+ = A x + B u``, ``y = C x + D u``: the controller sees
     ``y_k`` and returns ``u_k``, then the state advances. With ``D != 0`` (the seed's RLS
-    model, ``b0 = 0.0070699``, seed 001 section 5.5) ``y_k`` depends on ``u_k`` and ``u_k``
+    model, ``b0 = 0.0070699``, the pneumatic thesis' section 5.5) ``y_k`` depends on ``u_k`` and
+    ``u_k``
     on ``y_k``: this algebraic loop is solved exactly at every sample (``_solve_feedthrough``)
     rather than broken by an extra delay. The root is unique when ``1 + D g > 0`` on every
     affine piece of the law (``g = -du/dy``): any PID with non-negative gains on a plant with

@@ -1,4 +1,4 @@
-"""The seeds' case studies, end to end, as ``servotune reproduce`` runs them.
+"""The source documents' case studies, end to end, as ``servotune reproduce`` runs them.
 
 Each study is a module with one function::
 
@@ -12,8 +12,8 @@ that writes its files under ``out_dir/<study>/`` and returns a JSON-able dict wi
 (``[{"name", "status", "seconds", "message"}]``; a failed stage makes the study
 ``"partial"``) and the study's numbers. :mod:`servotune.report.html` renders it.
 
-- :mod:`servotune.studies.ehs`: seed 000, H-infinity loop shaping and the PSO PI controller
+- :mod:`servotune.studies.ehs`: the EHS paper, H-infinity loop shaping and the PSO PI controller
   of the electro-hydraulic servo.
-- :mod:`servotune.studies.pneumatic`: seed 001, identification, PID tuning and the
+- :mod:`servotune.studies.pneumatic`: the pneumatic thesis, identification, PID tuning and the
   real-time loop of the servo-pneumatic rig, on the virtual rig.
 """

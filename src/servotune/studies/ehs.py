@@ -1,4 +1,4 @@
-"""Seed 000 end to end: robust PI for the MIMO electro-hydraulic servo.
+"""The EHS paper end to end: robust PI for the MIMO electro-hydraulic servo.
 
 :func:`run` repeats the paper's case study on the documented stand-in plant of
 :mod:`servotune.models.hydraulic` (the paper omits its numbers):
@@ -53,10 +53,10 @@ from servotune.robust import (
 
 __all__ = ["run", "PUBLISHED", "SEED_PI"]
 
-#: numbers printed in seed 000 (its own plant)
+#: numbers printed in the EHS paper (its own plant)
 PUBLISHED = {"eps_max": 0.5522, "eps_pi": 0.3905, "iterations": 56, "eps_full": 0.5217,
              "order": 8}
-#: seed 000 eq. (15), the paper's PI (its plant, positive-feedback convention of eq. (8))
+#: the EHS paper's eq. (15), the paper's PI (its plant, positive-feedback convention of eq. (8))
 SEED_PI = np.array([-0.5284, 36.683, -0.0717, 8.0878, -0.0322, 3.2293, -0.8966, 38.441])
 #: the perturbed plant of Figs. 9-10 (the paper: "mass increasing, torque motor gain
 #: variation"; no numbers): mass x1.5 and valve gains x0.8

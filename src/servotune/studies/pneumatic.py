@@ -1,11 +1,11 @@
-"""Seed 001 end to end on the virtual servo-pneumatic rig (thesis chapter 5).
+"""The pneumatic thesis end to end on the virtual servo-pneumatic rig (thesis chapter 5).
 
 :func:`run` repeats the thesis' case study with servotune's pieces, on the virtual rig of
 :mod:`servotune.models.pneumatic` instead of the thesis' hardware:
 
 1. ``record``: identification data from the rig (PRBS valve excitation around mid-stroke
    under a low-gain stabilizing loop, ``servotune rig record``), plus a step and a ramp
-   experiment for validation (seed 001 sec. 5.4, Figs. 5.4-5.7).
+   experiment for validation (the pneumatic thesis' sec. 5.4, Figs. 5.4-5.7).
 2. ``ident_rls``: 4th-order ARX by recursive least squares (sec. 5.3, Fig. 5.2).
 3. ``ident_oe``: 4th-order output-error model by PSO (sec. 5.4, Table 5.1, eq. (3.1)).
 4. ``models``: poles and zeros (Table 5.2), root loci and Bode plots with margins
@@ -19,7 +19,8 @@
 8. ``loop``: each PSO controller in the real-time 1 kHz loop against the rig with step,
    speed and multi-speed profiles, with and without a load disturbance (sec. 5.7,
    Figs. 5.20-5.34).
-9. ``table57``: seed 001 Table 5.7 (min, max, mean, std of the position) of the loop runs
+9. ``table57``: the pneumatic thesis' Table 5.7 (min, max, mean, std of the position) of the loop
+runs
    next to the off-line simulation on the identified model.
 
 Every stage is isolated: one that fails (or needs a piece missing from this build) is
@@ -74,9 +75,9 @@ from servotune.tune.pid import TuningResult, tune_cascade, tune_pid
 
 __all__ = ["run", "PUBLISHED"]
 
-#: sampling period of the rig and of every model (seed 001 sec. 5.3: 1 ms)
+#: sampling period of the rig and of every model (the pneumatic thesis' sec. 5.3: 1 ms)
 DT = 0.001
-#: model orders (seed 001 sec. 5.3-5.4: 4th order; nk = 1 sample, the ZOH delay)
+#: model orders (the pneumatic thesis' sec. 5.3-5.4: 4th order; nk = 1 sample, the ZOH delay)
 NA = NB = 4
 NK = 1
 #: fraction of the PRBS record held out for validation
@@ -87,11 +88,11 @@ VALIDATE_FRACTION = 0.3
 LOOP_RETRIES = 3
 #: seconds to wait before such a repeat
 LOOP_RETRY_PAUSE = 0.5
-#: "small disturbance" of seed 001 Figs. 5.22, 5.26, 5.31, 5.33 (no size given): a load
+#: "small disturbance" of the pneumatic thesis' Figs. 5.22, 5.26, 5.31, 5.33 (no size given): a load
 #: step of 0.5 V at the valve (10 % of its half range) during the run
 DISTURBANCE_V = 0.5
 
-#: the numbers seed 001 prints that this study recomputes (chapter 5)
+#: the numbers the pneumatic thesis prints that this study recomputes (chapter 5)
 PUBLISHED: dict[str, Any] = {
     "table_5_1": {"population": 500, "iterations": 100, "c1": 2, "c2": 2, "bounds": [-5, 10]},
     "table_5_2": {
@@ -392,7 +393,7 @@ def _stage_record(s: _Study) -> None:
     rec.to_csv(csv)
     s.file("ident_data", csv)
     # validation experiments: the same stabilizing loop, a step and then a ramp in the valve
-    # excitation (seed 001 Figs. 5.4 and 5.6 use a step and a ramp input)
+    # excitation (the pneumatic thesis' Figs. 5.4 and 5.6 use a step and a ramp input)
     rig = PneumaticRig(seed=s.seed + 1)
     s.out.rec = RecordOutput(rec, {kind: _excite(rig, kind, rec.kp, rec.reference)
                                    for kind in ("step", "ramp")})
@@ -1144,7 +1145,7 @@ def _stage_robustness(s: _Study) -> None:
 
 def run(out_dir: Path, *, quick: bool = False, seed: int = 0,
         log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the seed 001 case study on the virtual rig and return its result dict.
+    """Run the pneumatic thesis' case study on the virtual rig and return its result dict.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""PSO tuning of single and cascaded PID loops, seed 001 chapter 4 and section 5.6.
+"""PSO tuning of single and cascaded PID loops, the pneumatic thesis' chapter 4 and section 5.6.
 
 The seed tunes off-line on the identified model with a particle swarm minimizing an error
 criterion (Tables 5.3-5.6). servotune does the same with three differences that matter:
@@ -54,7 +54,7 @@ __all__ = ["TuningResult", "tune_pid", "tune_cascade", "DEFAULT_PID_BOUNDS",
 #: default search box of ``tune_pid`` (the CLI's ``--bounds kp=0:50,ki=0:200,kd=0:0.05``)
 DEFAULT_PID_BOUNDS = {"kp": (0.0, 50.0), "ki": (0.0, 200.0), "kd": (0.0, 0.05)}
 #: cascade: outer position loop (cm -> cm/s) and inner velocity loop (cm/s -> V)
-#: (sized for the seed 001 rig model with the default 100 rad/s velocity filter)
+#: (sized for the pneumatic thesis' rig model with the default 100 rad/s velocity filter)
 DEFAULT_OUTER_BOUNDS = {"kp": (0.0, 100.0), "ki": (0.0, 100.0), "kd": (0.0, 0.5)}
 DEFAULT_INNER_BOUNDS = {"kp": (0.0, 0.5), "ki": (0.0, 20.0), "kd": (0.0, 0.001)}
 
@@ -537,7 +537,7 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
              init: Any = None, prune: bool = True, n_grid: int = 400,
              progress: bool | int = False, callback: Any = None,
              robust: Any = None) -> TuningResult:
-    """Tune a PID on a linear plant model by particle swarm, seed 001 section 5.6.1.
+    """Tune a PID on a linear plant model by particle swarm, the pneumatic thesis' section 5.6.1.
 
     Parameters
     ----------
@@ -627,14 +627,14 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
                  c2: float = 2.0, inertia: Any = (0.9, 0.4), seed: int | None = None,
                  prune: bool = True, n_grid: int = 400,
                  progress: bool | int = False, robust: Any = None) -> TuningResult:
-    """Tune a cascade (outer position PID -> inner velocity PID), seed 001 section 5.6.2.
+    """Tune a cascade (outer position PID -> inner velocity PID), the pneumatic thesis' 5.6.2.
 
     ``mode="sequential"`` is the seed's procedure (and the usual practice, 2.5.2): the inner
     loop first, alone, on a velocity step of ``velocity_step`` (plant units/s) through the
     velocity channel (filtered derivative of position, or the plant's second output with
     ``velocity="measured"``); then the outer loop with the inner one fixed.
     ``mode="simultaneous"`` searches all six gains at once on the position reference,
-    the tuning seed 001 section 2.5.3 calls an open challenge. Both stages use the same
+    the tuning the pneumatic thesis' section 2.5.3 calls an open challenge. Both stages use the same
     criterion, Ms constraint (inner stage: on the inner loop; final: at the plant input)
     and budget. Default budget the seed's Table 5.5, 500 x 6000 with early stop.
 

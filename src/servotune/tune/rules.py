@@ -1,11 +1,11 @@
-"""Classic PID tuning rules and a comparison table, seed 001 sections 2.4.3 and 5.7.3.
+"""Classic PID tuning rules and a comparison table, the pneumatic thesis' sections 2.4.3 and 5.7.3.
 
 * Ziegler-Nichols closed loop (ultimate sensitivity) from the model's ultimate gain and
   period (gain margin and phase-crossover frequency of the discrete model), and from a
-  simulated relay experiment (Astrom-Hagglund 1984, seed 001 2.4.3.3):
+  simulated relay experiment (Astrom-Hagglund 1984, the pneumatic thesis, sec. 2.4.3.3):
   ``Kp = 0.6 Ku, Ti = Pu/2, Td = Pu/8``.
 * Ziegler-Nichols open loop (reaction curve) and Cohen-Coon from a first-order-plus-dead-time
-  fit ``K e^{-Ls}/(T s + 1)`` of the model's step response (seed 001 eq. (2.7): the
+  fit ``K e^{-Ls}/(T s + 1)`` of the model's step response (the pneumatic thesis' eq. (2.7): the
   controllability ratio ``L/T``).
 * AMIGO (Astrom and Hagglund 2006, PID for FOPDT) and SIMC (Skogestad 2003, PI for FOPDT
   with ``tau_c = L``).
@@ -45,7 +45,8 @@ __all__ = ["ultimate_gain", "RelayResult", "relay_experiment", "FOPDT", "fit_fop
            "zn_closed_loop", "zn_open_loop", "cohen_coon", "amigo", "simc", "Comparison",
            "ComparisonRow", "compare_rules", "SEED001_GAINS"]
 
-#: gains printed in seed 001: Table 5.4 (PSO, single PID) and Table 5.8 (ZN, Saleem 2009)
+# : gains printed in the pneumatic thesis: Table 5.4 (PSO, single PID) and Table 5.8 (ZN, Saleem
+# 2009)
 SEED001_GAINS = {"thesis PSO (Table 5.4)": (1.5, 4.7568, 0.00062219),
                  "thesis ZN (Table 5.8)": (14.0, 6.0, 0.2)}
 
@@ -191,7 +192,7 @@ class FOPDT:
 
     @property
     def ratio(self) -> float:
-        """Controllability ratio ``L/T``, seed 001 eq. (2.7)."""
+        """Controllability ratio ``L/T``, the pneumatic thesis' eq. (2.7)."""
         return self.L / self.T
 
 

@@ -5,7 +5,7 @@
 ==============================  =============================================================
 spec                            backend
 ==============================  =============================================================
-``virtual``                     :class:`~servotune.hil.io.virtual.VirtualRig`, the seed 001
+``virtual``                     :class:`~servotune.hil.io.virtual.VirtualRig`, the pneumatic thesis
                                 pneumatic rig model in-process (``mode="realtime"`` or
                                 ``"lockstep"`` as a keyword)
 ``udp://HOST:PORT``             :class:`~servotune.hil.io.udp.UDPRig`, a ``servotune rig

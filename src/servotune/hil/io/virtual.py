@@ -2,7 +2,7 @@
 
 The plant is any object with ``reset()`` and ``step(u_volts, dt) -> sensor_volts`` taking
 the *absolute* actuator command in volts (default: the servo-pneumatic
-:class:`~servotune.models.pneumatic.PneumaticRig` of seed 001 section 5.2 with its
+:class:`~servotune.models.pneumatic.PneumaticRig` of the pneumatic thesis' section 5.2 with its
 ``RIG_CALIBRATION``, volts -> cm). Two modes:
 
 ``"realtime"``
@@ -35,7 +35,7 @@ __all__ = ["VirtualRig", "DeviationPlant", "default_rig"]
 
 
 def default_rig(**kw: Any) -> tuple[Any, Calibration]:
-    """The seed 001 servo-pneumatic rig model and its calibration (volts -> cm)."""
+    """The pneumatic thesis' servo-pneumatic rig model and its calibration (volts -> cm)."""
     return PneumaticRig(**kw), RIG_CALIBRATION
 
 
@@ -59,7 +59,8 @@ class VirtualRig:
     Parameters
     ----------
     plant : object, optional
-        ``reset()`` / ``step(u_volts, dt) -> sensor_volts``; default the seed 001 pneumatic rig.
+        ``reset()`` / ``step(u_volts, dt) -> sensor_volts``; default the pneumatic thesis'
+        pneumatic rig.
     calibration : Calibration, optional
         Sensor volts -> engineering units; default the rig's (required with a custom plant).
     dt : float

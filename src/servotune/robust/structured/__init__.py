@@ -1,12 +1,12 @@
-"""Fixed-structure H-infinity loop shaping by particle swarm (seed 000 sec. III.B).
+"""Fixed-structure H-infinity loop shaping by particle swarm (the EHS paper's sec. III.B).
 
 The swarm chooses the parameters ``p`` of a controller of given structure ``K(p)`` (the
-MIMO PI of seed 000 eq. (14), decentralized PI, PID with derivative filter, lead-lag, or any
+MIMO PI of the EHS paper's eq. (14), decentralized PI, PID with derivative filter, lead-lag, or any
 user callable) to maximize the stability margin of the shaped loop,
 
     eps(p) = 1 / || [I; Kinf] (I + Gs Kinf)^-1 [I, Gs] ||_inf,  Kinf = W1^-1 K(p) W2^-1
 
-(seed 000 eqs. (7), (8), (12), written here for negative feedback, see
+(the EHS paper's eqs. (7), (8), (12), written here for negative feedback, see
 :mod:`servotune.robust.ncf`).
 
 How the swarm's cost is made fast without being fooled:

@@ -96,7 +96,7 @@ def _lam_max_psd_product(A1, A2):
 
 
 class ShapedLoopCost:
-    """Batched margin of fixed-structure controllers in the shaped loop (seed 000 eq. (12)).
+    """Batched margin of fixed-structure controllers in the shaped loop (the EHS paper's eq. (12)).
 
     ``cost(P)`` returns ``-eps`` for stable particles and ``log1p(alpha)`` (alpha the
     closed-loop spectral abscissa in units of the plant's bandwidth) for unstable ones.

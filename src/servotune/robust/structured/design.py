@@ -121,7 +121,7 @@ class StructuredResult:
         return "\n".join(lines)
 
     def plot(self, ax: Axes | None = None, label: str | None = None) -> Figure:
-        """Best eps versus iteration (seed 000 Fig. 6).
+        """Best eps versus iteration (the EHS paper's Fig. 6).
 
         Parameters
         ----------
@@ -171,7 +171,7 @@ def loopsyn_structured(
     seed: int | None = None,
     progress: bool | int = False,
 ) -> StructuredResult:
-    """Fixed-structure H-infinity loop shaping by PSO (seed 000 sec. III.B, eqs. (7)-(12)).
+    """Fixed-structure H-infinity loop shaping by PSO (the EHS paper's sec. III.B, eqs. (7)-(12)).
 
     Parameters
     ----------
@@ -179,10 +179,10 @@ def loopsyn_structured(
         The plant (any units).
     W1, W2 : control systems or matrices, optional
         Loop-shaping weights (stable, minimum phase, biproper); default identity.
-    structure : Structure, default MIMOPI for the plant's size (seed 000 eq. (14))
-    bounds : (n_params, 2), default ``[-60, 60]`` for every parameter (seed 000 Table 1)
+    structure : Structure, default MIMOPI for the plant's size (the EHS paper's eq. (14))
+    bounds : (n_params, 2), default ``[-60, 60]`` for every parameter (the EHS paper's Table 1)
     n_particles, max_iter, c, inertia, v_max, v_min :
-        Swarm options, defaults from seed 000 Table 1 (500 particles, 100 iterations,
+        Swarm options, defaults from the EHS paper's Table 1 (500 particles, 100 iterations,
         c1 = c2 = 2.1, inertia 0.9 -> 0.6, speed 0 .. 0.2 of the range).
     max_evaluations : int or None, default 50_000
         Total budget of margin evaluations (swarm + refinement + exact checks); the swarm's
@@ -210,7 +210,7 @@ def loopsyn_structured(
 
     Notes
     -----
-    Seed 000 eq. (12) maximizes ``eps = 1/||T_zw||``; the swarm minimizes ``-eps`` (stable)
+    The EHS paper's eq. (12) maximizes ``eps = 1/||T_zw||``; the swarm minimizes ``-eps`` (stable)
     or the graded instability penalty. On the EHS stand-in with the seed's weights and
     bounds, 10 seeds give eps best 0.3157, median 0.3144 (README); a 900,000-evaluation
     differential evolution reaches 0.3160.
