@@ -19,8 +19,7 @@
 8. ``loop``: each PSO controller in the real-time 1 kHz loop against the rig with step,
    speed and multi-speed profiles, with and without a load disturbance (sec. 5.7,
    Figs. 5.20-5.34).
-9. ``table57``: the pneumatic thesis' Table 5.7 (min, max, mean, std of the position) of the loop
-runs
+9. ``table57``: the thesis' Table 5.7 (min, max, mean, std of the position) of the loop runs
    next to the off-line simulation on the identified model.
 
 Every stage is isolated: one that fails (or needs a piece missing from this build) is
