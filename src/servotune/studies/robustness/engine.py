@@ -18,6 +18,12 @@
 Samples go to the workers in chunks of contiguous indices carrying at least
 :data:`MIN_TASK_S` of work each, and come back as they finish. Dask re-runs the chunks of
 a worker that died, so a study completes as long as one worker is left.
+
+The workers of a local cluster run without Dask's statistical profiler
+(:data:`WORKER_CONFIG`): every 10 ms it takes the interpreter lock to walk the running
+task's stack, which made the virtual rig's pure-Python loop about 10 % slower in a worker
+than in this process. A remote cluster's workers keep their own settings; start them with
+``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` for the same effect.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Engine", "open_engine", "chunks", "MIN_TASK_S", "SYNC_BELOW_S", "DASK_EXTRA",
-           "require_dask"]
+           "WORKER_CONFIG", "require_dask"]
 
 #: least work per task (s): Dask's per-task cost is around a millisecond, so 50 ms keeps
 #: the scheduling overhead near 2 %
@@ -39,6 +45,8 @@ MIN_TASK_S = 0.05
 #: below this much estimated work (s) the local default runs in this process (a two-worker
 #: LocalCluster takes about 2-3 s to start and warm up on the 2-core build machine)
 SYNC_BELOW_S = 4.0
+#: Dask settings of the workers of a local cluster: no statistical profiler (see above)
+WORKER_CONFIG = {"distributed": {"worker": {"profile": {"enabled": False}}}}
 #: install hint for the optional engine
 DASK_EXTRA = "pip install 'servotune[dask]'"
 
@@ -209,6 +217,7 @@ def local_cluster(workers: int | None = None) -> Engine:
     """An Engine on a new LocalCluster of ``workers`` single-threaded processes."""
     require_dask()
     # optional dependency (servotune[dask]): loaded on use
+    import dask.config
     from distributed import Client, LocalCluster
 
     _quiet_dask()
@@ -219,9 +228,12 @@ def local_cluster(workers: int | None = None) -> Engine:
         dash: str | None = "127.0.0.1:0"
     except ImportError:
         dash = None
+    # config= goes to each worker's nanny, which hands it to the worker process in place
+    # of this process' settings (a shallow merge): hence the whole configuration, deep-merged
+    config = dask.config.merge(dask.config.config, WORKER_CONFIG)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            dashboard_address=dash, silence_logs=logging.CRITICAL,
-                           host="127.0.0.1")
+                           host="127.0.0.1", config=config)
     client = Client(cluster, set_as_default=False)
     return Engine("local cluster", n, client=client, cluster=cluster,
                   dashboard=client.dashboard_link if dash else None)

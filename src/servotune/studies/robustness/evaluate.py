@@ -25,6 +25,7 @@ settling time against the reference's final value (:mod:`servotune.tune.criteria
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +33,7 @@ import numpy as np
 
 from servotune.studies.robustness.perturb import build_params, sample_seed
 
-__all__ = ["StudySetup", "evaluate_chunk", "evaluate_sample", "METRICS", "LOWER_IS_WORSE",
+__all__ = ["StudySetup", "evaluate_chunk", "timed_chunk", "evaluate_sample", "METRICS", "LOWER_IS_WORSE",
            "Trace", "NOMINAL_INDEX"]
 
 #: metric columns per kind (after ``index`` and the perturbed parameters)
@@ -126,6 +127,31 @@ def evaluate_chunk(setup: StudySetup, indices: np.ndarray,
         else:
             cols[m] = np.array([r[m] for r in rows], dtype=float)
     return cols
+
+
+def timed_chunk(setup: StudySetup, indices: np.ndarray,
+                values: np.ndarray) -> tuple[dict[str, np.ndarray], float]:
+    """:func:`evaluate_chunk` and the seconds it took where it ran (the study's task).
+
+    The time is measured inside the task, around the evaluation only, so the study can tell
+    the work from its own cost (sending tasks, results coming back, writing partitions).
+
+    Parameters
+    ----------
+    setup : StudySetup
+    indices : int array (k,)
+    values : array (k, d)
+
+    Returns
+    -------
+    cols : dict
+        The rows, as :func:`evaluate_chunk` returns them.
+    seconds : float
+        Wall time of the evaluation (``time.perf_counter``).
+    """
+    t0 = time.perf_counter()
+    cols = evaluate_chunk(setup, indices, values)
+    return cols, time.perf_counter() - t0
 
 
 def evaluate_sample(setup: StudySetup, index: int, values: Any, *,

@@ -37,6 +37,7 @@ from servotune.studies.robustness.evaluate import (
     StudySetup,
     evaluate_chunk,
     evaluate_sample,
+    timed_chunk,
 )
 from servotune.studies.robustness.perturb import SamplePlan
 
@@ -69,6 +70,15 @@ class StudyResult:
         Where the samples ran; ``workers`` how many processes; ``chunk`` samples per task.
     elapsed : float
         Wall time of the sample runs (s); ``computed`` how many ran this time.
+    figures : list of dict
+    compute_s : float
+        The work in ``elapsed``: the sum of the tasks' own evaluation times, each measured
+        inside its task where it ran (s). The linear kind's pilot samples, timed before
+        the engine starts, are in ``computed`` but in neither ``elapsed`` nor this.
+    task_s : tuple of float
+        Each task's evaluation time (s), ordered by its first sample index.
+    write_s : float
+        Time this process spent writing Parquet partitions during ``elapsed`` (s).
     """
 
     out_dir: Path
@@ -80,6 +90,22 @@ class StudyResult:
     elapsed: float
     computed: int
     figures: list[dict[str, str]] = field(default_factory=list)
+    compute_s: float = 0.0
+    task_s: tuple[float, ...] = ()
+    write_s: float = 0.0
+
+    @property
+    def overhead(self) -> float:
+        """The engine's own cost as a fraction of the work it ran.
+
+        ``(workers * elapsed - compute_s) / compute_s``: the worker time the study held
+        (each of ``workers`` processes for ``elapsed``) that was not spent evaluating
+        samples, i.e. sending tasks, results coming back, writing partitions, the progress
+        bar and workers idle at the end; nan when nothing ran.
+        """
+        if self.compute_s <= 0.0:
+            return math.nan
+        return (max(self.workers, 1) * self.elapsed - self.compute_s) / self.compute_s
 
     def summary(self) -> str:
         """Percentiles, worst samples and the spec fraction, as the CLI prints them."""
@@ -291,6 +317,8 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     computed = 0
     elapsed = 0.0
     size = 0
+    task_times: dict[int, float] = {}
+    write_s = 0.0
     pilot = None
     if missing.size > 40 and setup.kind == "lti":
         # one linear sample is cheaper than the fixed cost of a chunk: time a few real
@@ -334,8 +362,11 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
         eng.warm(_warm, setup)
         t1 = time.perf_counter()
         try:
-            for _, cols in eng.run(evaluate_chunk, tasks):
+            for _, (cols, seconds) in eng.run(timed_chunk, tasks):
+                task_times[int(np.asarray(cols["index"])[0])] = float(seconds)
+                tw = time.perf_counter()
                 write_partition(part_dir, cols)
+                write_s += time.perf_counter() - tw
                 k = int(np.asarray(cols["index"]).size)
                 computed += k
                 bar.update(k)
@@ -372,8 +403,10 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     summ["figures"] = figs
     (out / "summary.json").write_text(json.dumps(_jsonable(summ), indent=2) + "\n")
     name = eng.name if eng is not None else "none (all samples were on disk)"
+    task_s = tuple(task_times[k] for k in sorted(task_times))
     return StudyResult(out, rows, summ, name, eng.workers if eng is not None else 0, size,
-                       elapsed, computed, figs)
+                       elapsed, computed, figs, compute_s=float(sum(task_s)), task_s=task_s,
+                       write_s=write_s)
 
 
 def _warm(setup: StudySetup) -> bool:
