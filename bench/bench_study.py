@@ -5,8 +5,10 @@ Side by side in one run, each figure printed with the load average when it was t
 
 1. ``virtual``: N samples (default 1000) of 2 s nonlinear virtual-rig step runs, on a local
    cluster of 1 and of 2 worker processes: wall time, speed-up (goal >= 1.7x) and the
-   per-sample scheduling overhead against the same samples run in this process (goal
-   <= 5 % of the per-sample work).
+   per-sample scheduling overhead (goal <= 5 % of the per-sample work): the engine's own
+   cost, ``(workers x loop wall - the tasks' own evaluation time) / that time``, each task
+   timing its evaluation where it runs. Beside it, the 1-worker loop against the very same
+   samples evaluated in this process.
 2. ``lti``: samples per second for a plant JSON (the pneumatic thesis' RLS model), in this
    process and on 2 workers (goal >= 1000/s on two cores).
 3. ``ehs``: samples per second for the EHS stand-in (closed loop, NCF margin, nu-gap).
@@ -40,7 +42,8 @@ import numpy as np
 from servotune.models.catalog import seed001_rls_model
 from servotune.models.io import save_plant
 from servotune.studies.robustness import prepare, robustness_study
-from servotune.studies.robustness.evaluate import evaluate_chunk
+from servotune.studies.robustness.engine import chunks
+from servotune.studies.robustness.evaluate import evaluate_chunk, timed_chunk
 
 ROOT = Path(__file__).resolve().parents[1]
 PID = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.001, "umin": -5.0,
@@ -61,36 +64,58 @@ def study(tmp: Path, name: str, controller, plant, n: int, **kw):
     return res, wall
 
 
-def in_process_time(controller, plant, n: int, **kw) -> float:
-    """Seconds per sample, the samples evaluated here one chunk at a time (no engine)."""
+def in_process_time(controller, plant, n: int, chunk: int, **kw) -> float:
+    """Seconds of work of the same ``n`` samples as the study, evaluated here chunk by chunk.
+
+    Timed like the study's tasks time themselves (:func:`timed_chunk`), in the same chunks,
+    with no engine around them.
+    """
     setup, plan, _ = prepare(controller, plant, samples=n, **kw)
     evaluate_chunk(setup, np.arange(1), plan.values[:1])   # warm: imports, kernels
-    t0 = time.perf_counter()
-    evaluate_chunk(setup, np.arange(n), plan.values)
-    return (time.perf_counter() - t0) / n
+    return sum(timed_chunk(setup, c, plan.values[c])[1] for c in chunks(np.arange(n), chunk))
 
 
 def bench_virtual(tmp: Path, n: int, duration: float) -> dict:
-    m = min(n, 100)
-    per = in_process_time(PID, "virtual", m, duration=duration)
-    la0 = load()
-    print(f"virtual: {per * 1e3:.1f} ms per {duration:g} s run in this process "
-          f"(mean of {m}; load {la0})")
-    out = {"samples": n, "duration_s": duration, "per_sample_s": per, "load_per_sample": la0}
+    """1 and 2 local workers, and the same samples in this process between them.
+
+    The overhead goal is judged on the engine's own cost: ``(workers x loop wall - the
+    tasks' own evaluation time) / that time``, both measured in the same run. The loop wall
+    against the same samples run in this process is printed too; it adds whatever makes the
+    work itself slower or faster in a worker process than here (and the load, which the two
+    runs do not share).
+    """
+    out: dict = {"samples": n, "duration_s": duration}
     for w in (1, 2):
         res, wall = study(tmp, f"virtual{w}", PID, "virtual", n, duration=duration,
                           scheduler="processes", workers=w)
         la = load()
         out[f"workers{w}"] = {"wall_s": wall, "loop_s": res.elapsed, "chunk": res.chunk,
-                              "load": la}
+                              "compute_s": res.compute_s, "write_s": res.write_s,
+                              "overhead": res.overhead, "load": la}
         print(f"  {w} worker(s): {res.elapsed:.1f} s for {n} samples ({wall:.1f} s with "
-              f"start-up, {res.chunk} per task; load {la})")
-    s = out["workers1"]["loop_s"] / out["workers2"]["loop_s"]
-    overhead = out["workers1"]["loop_s"] / (n * per) - 1.0
+              f"start-up, {res.chunk} per task); the tasks' own evaluation "
+              f"{res.compute_s:.1f} s, partition writes {res.write_s:.2f} s; engine's own "
+              f"cost {100 * res.overhead:.1f} % of the work; load {la}")
+        if w == 1:
+            # right after the 1-worker run, so that both see about the same load
+            inproc = in_process_time(PID, "virtual", n, res.chunk, duration=duration)
+            la0 = load()
+            out.update(per_sample_s=inproc / n, in_process_s=inproc, load_per_sample=la0)
+            print(f"  the same {n} samples in this process: {inproc:.1f} s "
+                  f"({1e3 * inproc / n:.1f} ms per {duration:g} s run; load {la0})")
+    w1 = out["workers1"]
+    s = w1["loop_s"] / out["workers2"]["loop_s"]
     out["speedup_2_vs_1"] = s
-    out["overhead_per_sample"] = overhead
-    print(f"  speed-up 2 vs 1 workers: {s:.2f}x (goal >= 1.7x); scheduling overhead per "
-          f"sample: {100 * overhead:.1f} % of the work (goal <= 5 %)")
+    out["overhead_per_sample"] = w1["overhead"]
+    out["overhead_vs_in_process"] = w1["loop_s"] / out["in_process_s"] - 1.0
+    out["work_in_worker_vs_in_process"] = w1["compute_s"] / out["in_process_s"] - 1.0
+    print(f"  speed-up 2 vs 1 workers: {s:.2f}x (goal >= 1.7x)")
+    print(f"  scheduling overhead per sample (1 worker: loop wall - the tasks' own "
+          f"evaluation, over that evaluation): {100 * w1['overhead']:.1f} % of the work "
+          f"(goal <= 5 %, judged on this figure)")
+    print(f"  1-worker loop against the same samples in this process: "
+          f"{100 * out['overhead_vs_in_process']:+.1f} % (of which the work itself in the "
+          f"worker: {100 * out['work_in_worker_vs_in_process']:+.1f} %)")
     return out
 
 
@@ -117,8 +142,11 @@ def _free_port() -> int:
 def bench_tcp(tmp: Path, n: int, duration: float, local: dict | None) -> dict:
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
+    # the workers run with the settings of a local cluster's (engine.WORKER_CONFIG)
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src") + os.pathsep
-           + os.environ.get("PYTHONPATH", "")}
+           + os.environ.get("PYTHONPATH", ""),
+           "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False",
+           "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "200ms"}
     dask = [sys.executable, "-m"]
     procs = [subprocess.Popen(dask + ["distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                                       "--port", str(port), "--no-dashboard"], env=env,
@@ -208,16 +236,28 @@ def to_results(d: dict, command: str) -> dict:
     rows = []
     v = d.get("virtual")
     if v:
-        rows.append(_row(f"virtual rig, ms per {v['duration_s']:g} s run (in process)",
-                         1e3 * v["per_sample_s"], load=v["load_per_sample"]))
+        rows.append(_row(f"virtual rig, ms per {v['duration_s']:g} s run (in process, the "
+                         f"same {v['samples']} samples)", 1e3 * v["per_sample_s"],
+                         load=v["load_per_sample"]))
         for w in (1, 2):
             e = v[f"workers{w}"]
             rows.append(_row(f"virtual rig, {v['samples']} samples, {w} local worker(s), s",
-                             e["loop_s"], load=e["load"], note=f"{e['chunk']} per task"))
+                             e["loop_s"], load=e["load"],
+                             note=f"{e['chunk']} per task; the tasks' own evaluation "
+                                  f"{e['compute_s']:.1f} s"))
         rows.append(_row("virtual rig, speed-up 2 vs 1 workers", v["speedup_2_vs_1"],
                          ">= 1.7", v["workers2"]["load"]))
-        rows.append(_row("virtual rig, scheduling overhead per sample, %",
-                         100 * v["overhead_per_sample"], "<= 5", v["workers1"]["load"]))
+        rows.append(_row("virtual rig, scheduling overhead per sample (1 worker), %",
+                         100 * v["overhead_per_sample"], "<= 5", v["workers1"]["load"],
+                         note="the engine's own cost: loop wall less the tasks' own "
+                              "evaluation time, over that time"))
+        rows.append(_row("virtual rig, the same with 2 workers, %",
+                         100 * v["workers2"]["overhead"], "", v["workers2"]["load"],
+                         note="includes a worker idle while the other ends the last task"))
+        rows.append(_row("virtual rig, 1-worker loop vs the same samples in process, %",
+                         100 * v["overhead_vs_in_process"], "", v["load_per_sample"],
+                         note=f"the work itself in the worker: "
+                              f"{100 * v['work_in_worker_vs_in_process']:+.1f} %"))
     for kind, label in (("lti", "plant JSON"), ("ehs", "EHS")):
         e = d.get(kind)
         if e:
@@ -255,6 +295,11 @@ def to_results(d: dict, command: str) -> dict:
             "rows": rows,
             "notes": ["goals: speed-up >= 1.7x with 2 workers, scheduling overhead <= 5 % "
                       "of the per-sample work, >= 1000 linear samples/s on two cores",
+                      "scheduling overhead: each task times its own evaluation where it "
+                      "runs; the overhead is the worker time the study held (workers x loop "
+                      "wall) beyond that work, over that work. The comparison with the same "
+                      "samples run in this process adds any difference in the work itself "
+                      "between a worker process and this one, and in the load",
                       "a load average above the 2 cores means the workers shared the CPUs "
                       "with other processes: the speed-up and the rates are then lower "
                       "bounds"],

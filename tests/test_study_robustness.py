@@ -28,6 +28,7 @@ from servotune.studies.robustness.evaluate import (
     margins,
     nugap_grid,
     perturb_polys,
+    timed_chunk,
 )
 from servotune.studies.robustness.perturb import parse_perturb, sample_plan, sample_seed
 from servotune.studies.robustness.summary import clopper_pearson, parse_spec
@@ -181,6 +182,40 @@ def _equal(a, b):
             assert np.array_equal(a[k], b[k], equal_nan=True), k
 
 
+def _check_timing(res, in_process=True):
+    """The study's own accounting of its time: work inside the loop's wall time."""
+    assert all(t > 0 for t in res.task_s)
+    assert res.compute_s == pytest.approx(sum(res.task_s), rel=1e-12)
+    assert 0 < res.compute_s <= res.workers * res.elapsed
+    assert res.write_s >= 0
+    assert res.overhead == pytest.approx(
+        (res.workers * res.elapsed - res.compute_s) / res.compute_s, rel=1e-12)
+    if in_process:
+        # in this process the tasks and the partition writes take turns within the loop
+        assert res.compute_s + res.write_s <= res.elapsed
+
+
+def test_overhead_accounting_of_a_result(tmp_path):
+    from servotune.studies.robustness.study import StudyResult
+
+    r = StudyResult(tmp_path, {}, {}, "local cluster", 2, 5, 10.0, 40, compute_s=19.0,
+                    task_s=(9.0, 10.0), write_s=0.2)
+    assert r.overhead == pytest.approx(1.0 / 19.0)
+    idle = StudyResult(tmp_path, {}, {}, "none (all samples were on disk)", 0, 0, 0.0, 0)
+    assert math.isnan(idle.overhead) and idle.task_s == () and idle.compute_s == 0.0
+
+
+def test_timed_chunk_is_the_chunk_and_its_time():
+    setup, plan, _ = prepare(PID, "virtual", samples=2, seed=2, duration=0.3,
+                             perturb="load_mass=0.3:0.9")
+    ref = evaluate_chunk(setup, np.array([0, 1]), plan.values)
+    t0 = time.perf_counter()
+    cols, seconds = timed_chunk(setup, np.array([0, 1]), plan.values)
+    wall = time.perf_counter() - t0
+    _equal(cols, ref)
+    assert 0 < seconds <= wall
+
+
 def test_linear_study_independent_of_chunking_and_resume(tmp_path, files):
     ctrl, plant = files
     kw = dict(samples=60, seed=5, perturb="gain=±30%,poles=±30%,delay=0:3ms",
@@ -189,12 +224,16 @@ def test_linear_study_independent_of_chunking_and_resume(tmp_path, files):
     robustness_study(ctrl, plant, tmp_path / "b", chunk=60, **kw)
     _equal(_table(tmp_path / "a"), _table(tmp_path / "b"))
     assert np.array_equal(a.samples["index"], np.arange(60))
+    # 20 pilot samples run before the engine (timed apart), then 40 in tasks of 7
+    assert a.computed == 60 and len(a.task_s) == 6
+    _check_timing(a)
     # lose some partitions (as after Ctrl-C): resume computes only those
     parts = sorted((tmp_path / "a" / "samples.parquet").glob("part-*.parquet"))
     for p in parts[2:5]:
         p.unlink()
     c = robustness_study(ctrl, plant, tmp_path / "a", chunk=7, resume=True, **kw)
-    assert c.computed == 21
+    assert c.computed == 21 and len(c.task_s) == 3
+    _check_timing(c)
     _equal(_table(tmp_path / "a"), _table(tmp_path / "b"))
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert s["samples"] == 60 and set(s["metrics"]) >= {"itae", "ms", "nugap", "pm_deg"}
@@ -358,11 +397,44 @@ def test_cluster_study_survives_a_killed_worker_bit_for_bit(tmp_path):
         th.join(timeout=180)
         assert not th.is_alive() and "res" in box
         assert len(list(parts.glob("part-*.parquet"))) == 12
-        assert box["res"].computed == 24
+        assert box["res"].computed == 24 and len(box["res"].task_s) == 12
+        _check_timing(box["res"], in_process=False)
         _equal(read_samples(out), read_samples(tmp_path / "local"))
         assert local.stats["metrics"] == box["res"].stats["metrics"]
     finally:
         _stop(procs)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_local_cluster_workers_settings_and_study_timing(tmp_path):
+    import dask.config
+
+    from servotune.studies.robustness.engine import local_cluster
+
+    def settings(dask_worker):
+        return (dask.config.get("distributed.worker.profile.enabled"),
+                "profile" in dask_worker.periodic_callbacks,
+                dask_worker.periodic_callbacks["tick"].callback_time)
+
+    own = dask.config.get("distributed.worker.profile.enabled")
+    eng = local_cluster(1)
+    try:
+        # no statistical profiler and a 200 ms event-loop check in the worker
+        assert list(eng.client.run(settings).values()) == [(False, False, 200.0)]
+    finally:
+        eng.close()
+    # this process' own settings are left alone
+    assert dask.config.get("distributed.worker.profile.enabled") == own
+    kw = dict(samples=6, seed=3, duration=0.4, perturb="load_mass=0.3:0.9,friction=±30%",
+              progress=False, figures=False, chunk=2)
+    local = robustness_study(PID, "virtual", tmp_path / "s", scheduler="synchronous", **kw)
+    res = robustness_study(PID, "virtual", tmp_path / "c", scheduler="processes", workers=1,
+                           **kw)
+    _equal(res.samples, local.samples)
+    assert res.engine == "local cluster" and len(res.task_s) == 3
+    _check_timing(res, in_process=False)
+    _check_timing(local)
 
 
 def test_swarm_workers_takes_a_dask_client_map():

@@ -19,11 +19,14 @@ Samples go to the workers in chunks of contiguous indices carrying at least
 :data:`MIN_TASK_S` of work each, and come back as they finish. Dask re-runs the chunks of
 a worker that died, so a study completes as long as one worker is left.
 
-The workers of a local cluster run without Dask's statistical profiler
-(:data:`WORKER_CONFIG`): every 10 ms it takes the interpreter lock to walk the running
-task's stack, which made the virtual rig's pure-Python loop about 10 % slower in a worker
-than in this process. A remote cluster's workers keep their own settings; start them with
-``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` for the same effect.
+A worker runs its task in one thread and its event loop in another, and every periodic
+callback of the loop takes the interpreter lock from the task. The workers of a local
+cluster therefore run without Dask's statistical profiler, which every 10 ms walks the
+running task's stack (it made the virtual rig's pure-Python loop about 10 % slower in a
+worker than in this process), and check their event loop's health every 200 ms instead of
+every 20 ms (about 1.5 %): :data:`WORKER_CONFIG`. A remote cluster's workers keep their own
+settings; start them with ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` and
+``DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL=200ms`` for the same effect.
 """
 
 from __future__ import annotations
@@ -45,8 +48,10 @@ MIN_TASK_S = 0.05
 #: below this much estimated work (s) the local default runs in this process (a two-worker
 #: LocalCluster takes about 2-3 s to start and warm up on the 2-core build machine)
 SYNC_BELOW_S = 4.0
-#: Dask settings of the workers of a local cluster: no statistical profiler (see above)
-WORKER_CONFIG = {"distributed": {"worker": {"profile": {"enabled": False}}}}
+#: Dask settings of the workers of a local cluster: no statistical profiler, a slower
+#: event-loop health check (see above)
+WORKER_CONFIG = {"distributed": {"worker": {"profile": {"enabled": False}},
+                                 "admin": {"tick": {"interval": "200ms"}}}}
 #: install hint for the optional engine
 DASK_EXTRA = "pip install 'servotune[dask]'"
 

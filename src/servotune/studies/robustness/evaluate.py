@@ -33,8 +33,8 @@ import numpy as np
 
 from servotune.studies.robustness.perturb import build_params, sample_seed
 
-__all__ = ["StudySetup", "evaluate_chunk", "timed_chunk", "evaluate_sample", "METRICS", "LOWER_IS_WORSE",
-           "Trace", "NOMINAL_INDEX"]
+__all__ = ["StudySetup", "evaluate_chunk", "timed_chunk", "evaluate_sample", "METRICS",
+           "LOWER_IS_WORSE", "Trace", "NOMINAL_INDEX"]
 
 #: metric columns per kind (after ``index`` and the perturbed parameters)
 METRICS = {
