@@ -288,7 +288,8 @@ def to_results(d: dict, command: str) -> dict:
             "machine": {"cpus": os.cpu_count(), "load": d["machine"]["load_at_start"][0],
                         "python": platform.python_version()},
             "description": "servotune study robustness: wall times and rates of the "
-                           "per-sample closed loops on 1 and 2 local Dask workers, through a "
+                           "per-sample closed loops on 1 and 2 local Dask workers, the "
+                           "engine's own cost beyond the work of its tasks, through a "
                            "tcp:// cluster, and a nominal-tuned against a robust-tuned PID "
                            "over 1000 perturbed models. The machine was shared with other "
                            "jobs: each figure carries the load average when it was taken.",
