@@ -64,15 +64,16 @@ def study(tmp: Path, name: str, controller, plant, n: int, **kw):
     return res, wall
 
 
-def in_process_time(controller, plant, n: int, chunk: int, **kw) -> float:
-    """Seconds of work of the same ``n`` samples as the study, evaluated here chunk by chunk.
+def in_process_time(controller, plant, n: int, chunk: int, **kw) -> tuple[float, float]:
+    """Wall and CPU seconds of the same ``n`` samples as the study, evaluated here.
 
     Timed like the study's tasks time themselves (:func:`timed_chunk`), in the same chunks,
     with no engine around them.
     """
     setup, plan, _ = prepare(controller, plant, samples=n, **kw)
     evaluate_chunk(setup, np.arange(1), plan.values[:1])   # warm: imports, kernels
-    return sum(timed_chunk(setup, c, plan.values[c])[1] for c in chunks(np.arange(n), chunk))
+    times = [timed_chunk(setup, c, plan.values[c])[1:] for c in chunks(np.arange(n), chunk)]
+    return sum(t[0] for t in times), sum(t[1] for t in times)
 
 
 def bench_virtual(tmp: Path, n: int, duration: float) -> dict:
@@ -90,32 +91,41 @@ def bench_virtual(tmp: Path, n: int, duration: float) -> dict:
                           scheduler="processes", workers=w)
         la = load()
         out[f"workers{w}"] = {"wall_s": wall, "loop_s": res.elapsed, "chunk": res.chunk,
-                              "compute_s": res.compute_s, "write_s": res.write_s,
+                              "compute_s": res.compute_s, "compute_cpu_s": res.compute_cpu_s,
+                              "write_s": res.write_s,
                               "overhead": res.overhead, "load": la}
         print(f"  {w} worker(s): {res.elapsed:.1f} s for {n} samples ({wall:.1f} s with "
               f"start-up, {res.chunk} per task); the tasks' own evaluation "
-              f"{res.compute_s:.1f} s, partition writes {res.write_s:.2f} s; engine's own "
-              f"cost {100 * res.overhead:.1f} % of the work; load {la}")
+              f"{res.compute_s:.1f} s ({res.compute_cpu_s:.1f} s CPU), partition writes "
+              f"{res.write_s:.2f} s; engine's own cost {100 * res.overhead:.1f} % of the "
+              f"work; load {la}")
         if w == 1:
             # right after the 1-worker run, so that both see about the same load
-            inproc = in_process_time(PID, "virtual", n, res.chunk, duration=duration)
+            inproc, inproc_cpu = in_process_time(PID, "virtual", n, res.chunk,
+                                                 duration=duration)
             la0 = load()
-            out.update(per_sample_s=inproc / n, in_process_s=inproc, load_per_sample=la0)
+            out.update(per_sample_s=inproc / n, in_process_s=inproc,
+                       in_process_cpu_s=inproc_cpu, load_per_sample=la0)
             print(f"  the same {n} samples in this process: {inproc:.1f} s "
-                  f"({1e3 * inproc / n:.1f} ms per {duration:g} s run; load {la0})")
+                  f"({inproc_cpu:.1f} s CPU; {1e3 * inproc / n:.1f} ms per {duration:g} s run; "
+                  f"load {la0})")
     w1 = out["workers1"]
     s = w1["loop_s"] / out["workers2"]["loop_s"]
     out["speedup_2_vs_1"] = s
     out["overhead_per_sample"] = w1["overhead"]
     out["overhead_vs_in_process"] = w1["loop_s"] / out["in_process_s"] - 1.0
     out["work_in_worker_vs_in_process"] = w1["compute_s"] / out["in_process_s"] - 1.0
+    out["work_cpu_in_worker_vs_in_process"] = (w1["compute_cpu_s"] / out["in_process_cpu_s"]
+                                               - 1.0)
     print(f"  speed-up 2 vs 1 workers: {s:.2f}x (goal >= 1.7x)")
     print(f"  scheduling overhead per sample (1 worker: loop wall - the tasks' own "
           f"evaluation, over that evaluation): {100 * w1['overhead']:.1f} % of the work "
           f"(goal <= 5 %, judged on this figure)")
     print(f"  1-worker loop against the same samples in this process: "
           f"{100 * out['overhead_vs_in_process']:+.1f} % (of which the work itself in the "
-          f"worker: {100 * out['work_in_worker_vs_in_process']:+.1f} %)")
+          f"worker: {100 * out['work_in_worker_vs_in_process']:+.1f} %, its CPU time "
+          f"{100 * out['work_cpu_in_worker_vs_in_process']:+.1f} %: the rest is waiting for a "
+          f"core or for the interpreter lock)")
     return out
 
 
@@ -257,7 +267,8 @@ def to_results(d: dict, command: str) -> dict:
         rows.append(_row("virtual rig, 1-worker loop vs the same samples in process, %",
                          100 * v["overhead_vs_in_process"], "", v["load_per_sample"],
                          note=f"the work itself in the worker: "
-                              f"{100 * v['work_in_worker_vs_in_process']:+.1f} %"))
+                              f"{100 * v['work_in_worker_vs_in_process']:+.1f} %, its CPU "
+                              f"time {100 * v['work_cpu_in_worker_vs_in_process']:+.1f} %"))
     for kind, label in (("lti", "plant JSON"), ("ehs", "EHS")):
         e = d.get(kind)
         if e:

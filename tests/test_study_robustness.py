@@ -188,6 +188,9 @@ def _check_timing(res, in_process=True):
     assert res.compute_s == pytest.approx(sum(res.task_s), rel=1e-12)
     assert 0 < res.compute_s <= res.workers * res.elapsed
     assert res.write_s >= 0
+    # CPU time of the evaluating threads: at most their wall time (a 10 ms clock tick of
+    # slack per task for the coarser CPU clock)
+    assert 0 < res.compute_cpu_s <= res.compute_s + 0.01 * len(res.task_s)
     assert res.overhead == pytest.approx(
         (res.workers * res.elapsed - res.compute_s) / res.compute_s, rel=1e-12)
     if in_process:
@@ -210,10 +213,10 @@ def test_timed_chunk_is_the_chunk_and_its_time():
                              perturb="load_mass=0.3:0.9")
     ref = evaluate_chunk(setup, np.array([0, 1]), plan.values)
     t0 = time.perf_counter()
-    cols, seconds = timed_chunk(setup, np.array([0, 1]), plan.values)
+    cols, seconds, cpu = timed_chunk(setup, np.array([0, 1]), plan.values)
     wall = time.perf_counter() - t0
     _equal(cols, ref)
-    assert 0 < seconds <= wall
+    assert 0 < seconds <= wall and 0 < cpu <= seconds + 0.01
 
 
 def test_linear_study_independent_of_chunking_and_resume(tmp_path, files):

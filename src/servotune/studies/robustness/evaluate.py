@@ -130,11 +130,12 @@ def evaluate_chunk(setup: StudySetup, indices: np.ndarray,
 
 
 def timed_chunk(setup: StudySetup, indices: np.ndarray,
-                values: np.ndarray) -> tuple[dict[str, np.ndarray], float]:
-    """:func:`evaluate_chunk` and the seconds it took where it ran (the study's task).
+                values: np.ndarray) -> tuple[dict[str, np.ndarray], float, float]:
+    """:func:`evaluate_chunk` and the time it took where it ran (the study's task).
 
-    The time is measured inside the task, around the evaluation only, so the study can tell
-    the work from its own cost (sending tasks, results coming back, writing partitions).
+    The times are measured inside the task, around the evaluation only, so the study can
+    tell the work from its own cost (sending tasks, results coming back, writing
+    partitions).
 
     Parameters
     ----------
@@ -148,10 +149,13 @@ def timed_chunk(setup: StudySetup, indices: np.ndarray,
         The rows, as :func:`evaluate_chunk` returns them.
     seconds : float
         Wall time of the evaluation (``time.perf_counter``).
+    cpu_seconds : float
+        CPU time of the evaluating thread (``time.thread_time``): less than ``seconds`` by
+        the time the thread waited for a core or for the interpreter lock.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     cols = evaluate_chunk(setup, indices, values)
-    return cols, time.perf_counter() - t0
+    return cols, time.perf_counter() - t0, time.thread_time() - c0
 
 
 def evaluate_sample(setup: StudySetup, index: int, values: Any, *,

@@ -77,6 +77,9 @@ class StudyResult:
         the engine starts, are in ``computed`` but in neither ``elapsed`` nor this.
     task_s : tuple of float
         Each task's evaluation time (s), ordered by its first sample index.
+    compute_cpu_s : float
+        CPU time of the same evaluations (s, the evaluating threads' ``thread_time``):
+        ``compute_s`` less the time they waited for a core or for the interpreter lock.
     write_s : float
         Time this process spent writing Parquet partitions during ``elapsed`` (s).
     """
@@ -93,6 +96,7 @@ class StudyResult:
     compute_s: float = 0.0
     task_s: tuple[float, ...] = ()
     write_s: float = 0.0
+    compute_cpu_s: float = 0.0
 
     @property
     def overhead(self) -> float:
@@ -318,6 +322,7 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     elapsed = 0.0
     size = 0
     task_times: dict[int, float] = {}
+    cpu_s = 0.0
     write_s = 0.0
     pilot = None
     if missing.size > 40 and setup.kind == "lti":
@@ -362,8 +367,9 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
         eng.warm(_warm, setup)
         t1 = time.perf_counter()
         try:
-            for _, (cols, seconds) in eng.run(timed_chunk, tasks):
+            for _, (cols, seconds, cpu) in eng.run(timed_chunk, tasks):
                 task_times[int(np.asarray(cols["index"])[0])] = float(seconds)
+                cpu_s += float(cpu)
                 tw = time.perf_counter()
                 write_partition(part_dir, cols)
                 write_s += time.perf_counter() - tw
@@ -406,7 +412,7 @@ def run_study(setup: StudySetup, plan: SamplePlan, out_dir: str | Path, *,
     task_s = tuple(task_times[k] for k in sorted(task_times))
     return StudyResult(out, rows, summ, name, eng.workers if eng is not None else 0, size,
                        elapsed, computed, figs, compute_s=float(sum(task_s)), task_s=task_s,
-                       write_s=write_s)
+                       write_s=write_s, compute_cpu_s=cpu_s)
 
 
 def _warm(setup: StudySetup) -> bool:
