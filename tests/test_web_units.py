@@ -182,9 +182,8 @@ def test_cli_bad_arguments_are_one_line_exit_2(capsys, tmp_path):
 
 
 def test_cascade_velocity_reaches_the_ring():
-    from types import SimpleNamespace
-
     from servotune.controllers.pid import PID, CascadePID
+    from servotune.hil.engine import TickSample
     from servotune.web.session import LivePage
 
     casc = CascadePID(PID(2.0, 0.0, dt=0.001), PID(0.5, 1.0, dt=0.001), nv=200.0)
@@ -192,9 +191,10 @@ def test_cascade_velocity_reaches_the_ring():
     try:
         for k, y in enumerate((1.0, 1.001, 1.003)):
             casc.step(2.0, y)
-            page.publisher.on_tick(SimpleNamespace(k=k, t=k / 1000, r=2.0, y=y, u=0.0, v=5.0,
-                                                   lateness=0.0, extra=(), safe=False,
-                                                   mode="hold", held=False))
+            page.publisher.on_tick(TickSample(k=k, t=k / 1000, r=2.0, y=y, u=0.0, v=5.0,
+                                              d=0.0, lateness=0.0, t_read=0.0, t_update=0.0,
+                                              t_write=0.0, held=False, safe=False,
+                                              mode="hold"))
         vel = page.ring.rows[:3, COLUMNS.index("vel")]
         assert vel[-1] == casc.v_state and vel[-1] > 0
         assert page.state()["editable_gains"] == ["kp", "ki", "kd"]

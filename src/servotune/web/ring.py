@@ -167,11 +167,18 @@ class Publisher:
         self.started = True
 
     def on_tick(self, s: Any) -> None:
-        extra = s.extra
-        self.ring.write((s.k, s.t, s.r, s.y, s.u, s.v, s.lateness,
-                         extra[0] if extra else self.velocity(),
-                         5 if s.safe else self._codes.get(s.mode, 0), 1.0 if s.held else 0.0,
-                         self._wall()))
+        # SampleRing.write inlined (same module): the row goes straight into the struct
+        # store, without a tuple and a call in between (2.7 -> 1.9 us a tick)
+        k, t, r, y, u, v, _d, late, _tr, _tu, _tw, held, safe, mode, extra = s
+        ring = self.ring
+        n = ring.written
+        ring._pack_row(ring._buf, ring._row0 + (n % ring.capacity) * ring._row_bytes,
+                       k, t, r, y, u, v, late, extra[0] if extra else self.velocity(),
+                       5 if safe else self._codes.get(mode, 0), 1.0 if held else 0.0,
+                       self._wall())
+        n += 1
+        ring.written = n
+        ring._pack_count(ring._buf, 0, n)
 
     def on_stop(self, end: Any) -> None:
         self.end = end
