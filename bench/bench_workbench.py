@@ -63,7 +63,10 @@ def servotune(*args: str) -> list[str]:
 
 def rss_mb(pid: int) -> float:
     with open(f"/proc/{pid}/statm") as fh:
-        return int(fh.read().split()[1]) * PAGE / 2**20
+        pages = int(fh.read().split()[1])
+    if pages == 0:  # a zombie: exited, not yet reaped by its parent
+        raise OSError(f"process {pid} has exited")
+    return pages * PAGE / 2**20
 
 
 def web_child(pid: int) -> int | None:
@@ -75,8 +78,8 @@ def web_child(pid: int) -> int | None:
             cmd = Path(f"/proc/{d}/cmdline").read_bytes()
         except OSError:
             continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == pid and b"servotune.web.server" in cmd:
+        state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+        if int(ppid) == pid and state != "Z" and b"servotune.web.server" in cmd:
             return int(d)
     return None
 
@@ -285,10 +288,16 @@ def session(tmp: Path, browser, minutes: float) -> dict:
                 heap = cdp.send("Runtime.getHeapUsage")["usedSize"] / 2**20
                 try:
                     web_mb = rss_mb(web_pid)
-                except OSError:  # killed (the workbench starts another at the same address)
-                    restarts.append({"t": el, "stderr": stderr_lines[-3:]})
-                    time.sleep(5.0)
-                    web_pid = web_child(proc.pid)
+                except OSError:  # gone (the workbench starts another at the same address)
+                    web_pid = None
+                    for _ in range(60):  # up to 30 s: a restart imports aiohttp afresh
+                        time.sleep(0.5)
+                        web_pid = web_child(proc.pid)
+                        if web_pid is not None:
+                            break
+                    restarts.append({"t": el, "stderr": stderr_lines[-5:]})
+                    print(f"  the web process was replaced at {el:.0f} s: "
+                          f"{stderr_lines[-5:]}", flush=True)
                     if web_pid is None:
                         raise RuntimeError(f"the web process is gone after {el:.0f} s and not "
                                            f"back; stderr: {stderr_lines[-20:]}") from None
