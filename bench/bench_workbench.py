@@ -125,19 +125,18 @@ def channel_cost(n: int = 100_000) -> dict:
     the loop process, taking the interpreter lock from the tick)."""
     import multiprocessing as mp
     import queue
-    from types import SimpleNamespace
-
+    from servotune.hil.engine import TickSample
     from servotune.web.ring import Publisher, SampleRing
 
-    s = SimpleNamespace(k=0, t=0.0, r=5.0, y=5.0, u=0.1, v=5.1, d=0.0, lateness=1e-5,
-                        extra=(), safe=False, mode="hold", held=False)
+    samples = [TickSample(k=k, t=k * 1e-3, r=5.0, y=5.0, u=0.1, v=5.1, d=0.0, lateness=1e-5,
+                          t_read=0.0, t_update=0.0, t_write=0.0, held=False, safe=False,
+                          mode="hold") for k in range(n)]
     # CPU time of this thread: on a loaded machine wall time counts the waits for a core
     clock = time.thread_time_ns
     ring = SampleRing()
     pub = Publisher(ring)
     t0 = clock()
-    for k in range(n):
-        s.k = k
+    for s in samples:
         pub.on_tick(s)
     ring_ns = (clock() - t0) / n
     ring.close()
