@@ -125,6 +125,7 @@ def channel_cost(n: int = 100_000) -> dict:
     the loop process, taking the interpreter lock from the tick)."""
     import multiprocessing as mp
     import queue
+
     from servotune.hil.engine import TickSample
     from servotune.web.ring import Publisher, SampleRing
 
