@@ -159,11 +159,14 @@ def channel_cost(n: int = 100_000) -> dict:
 
 # ------------------------------------------------------------------------------- timing
 
-def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser) -> dict:
+def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser,
+            realtime: bool = False) -> dict:
     log = tmp / f"{tag}.csv"
     args = ["hil", "run", "--rig", "virtual", "--controller", str(tmp / "pid.json"),
             "--profile", "speed", "--duration", str(duration), "--log", str(log),
             "--safety", str(tmp / "safety.json"), "--no-status"]
+    if realtime:
+        args.append("--realtime")
     if scope:
         args += ["--scope", "0"]
     proc = subprocess.Popen(servotune(*args), env=env(), stdout=subprocess.PIPE,
@@ -193,13 +196,14 @@ def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser) -> dict:
             "samples": s["samples"], "frames_seen": frames}
 
 
-def timing(tmp: Path, browser, pairs: int, duration: float) -> dict:
+def timing(tmp: Path, browser, pairs: int, duration: float, realtime: bool = False) -> dict:
     rows = {"without": [], "with": []}
     for i in range(pairs):
         order = (False, True) if i % 2 == 0 else (True, False)
         for scope in order:
             key = "with" if scope else "without"
-            r = one_run(tmp, f"t{i}-{key}", duration, scope, browser)
+            r = one_run(tmp, f"t{i}-{key}{'-rt' if realtime else ''}", duration, scope,
+                        browser, realtime)
             rows[key].append(r)
             print(f"  pair {i} {key:7s} scope: late p99 {r['lateness_p99_us']:7.1f} us  work "
                   f"p50 {r['work_p50_us']:6.1f} us  misses {r['miss_pct']:.3f} %"
@@ -356,6 +360,8 @@ def main() -> int:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--minutes", type=float, default=5.0)
+    ap.add_argument("--realtime", action="store_true",
+                    help="also the loop timing pairs with hil run --realtime (SCHED_FIFO)")
     ap.add_argument("--skip-timing", action="store_true",
                     help="only the workbench session (latency, commands, memory)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_workbench.json"))
@@ -388,6 +394,15 @@ def main() -> int:
                 print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
                       f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp -> "
                       f"{'PASS' if t['pass'] else 'FAIL'}")
+                if args.realtime:
+                    print(f"loop timing with --realtime, {args.pairs} pairs x "
+                          f"{args.duration:g} s")
+                    result["timing_realtime"] = timing(tmp, browser, args.pairs,
+                                                       args.duration, realtime=True)
+                    t = result["timing_realtime"]
+                    print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
+                          f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp "
+                          f"-> {'PASS' if t['pass'] else 'FAIL'}")
             print(f"workbench session, {args.minutes:g} min with one page open")
             result["session"] = session(tmp, browser, args.minutes)
         finally:
@@ -406,10 +421,52 @@ def main() -> int:
           f"{d['web_mb']:+.2f} %, JS heap {d['js_heap_mb']:+.2f} %; goal +-5 %")
     print(f"  Ctrl-C: exit {s['ctrl_c_exit_code']} ({s['ctrl_c_output'].splitlines()[-1:]})")
     result["machine"]["load_avg_end"] = os.getloadavg()
+    # the manual's benchmark page reads bench/_results.py's format: figures as rows; the
+    # raw runs and samples stay in the same file
+    result.update(summary_fields(result, args))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
+
+
+def summary_fields(result: dict, args) -> dict:
+    """``script``, ``title``, ``command``, ``date``, ``rows``, ``notes`` for the manual."""
+    import datetime as _dt
+
+    la = result["machine"]["load_avg_start"][0]
+    rows = []
+    for key, label in (("timing", "loop with vs without a page"),
+                       ("timing_realtime", "loop with vs without a page, --realtime")):
+        t = result.get(key)
+        if t:
+            a, b = t["median"]["without"], t["median"]["with"]
+            rows += [
+                {"figure": f"{label}: lateness p99, us", "value": f"{a['lateness_p99_us']:.1f}"
+                 f" / {b['lateness_p99_us']:.1f}", "goal": "+10 %", "met": t[
+                     "lateness_p99_ratio"] <= 1.1},
+                {"figure": f"{label}: work per tick p50, us", "value": f"{a['work_p50_us']:.1f}"
+                 f" / {b['work_p50_us']:.1f}", "goal": "+10 %", "met": t["work_p50_ratio"] <= 1.1},
+                {"figure": f"{label}: deadline misses, %", "value": f"{a['miss_pct']:.3f} / "
+                 f"{b['miss_pct']:.3f}", "goal": "+0.1 pp", "met": t["miss_pp_delta"] <= 0.1}]
+    s = result["session"]
+    lat = s["latency_ms"]["newest_sample"]["p95"]
+    rows.append({"figure": "sample -> page latency p95, ms", "value": round(lat, 1),
+                 "goal": "<= 100", "met": lat <= 100})
+    for k, v in s["command_effect_periods"].items():
+        rows.append({"figure": f"{k} from the API: periods from arrival to effect (max)",
+                     "value": v["max"], "goal": "<= 2", "met": v["max"] <= 2})
+    for k, name in (("loop_mb", "loop process RSS"), ("web_mb", "web process RSS"),
+                    ("js_heap_mb", "page JS heap")):
+        d = s["memory"]["drift_pct"][k]
+        rows.append({"figure": f"{name} drift over {s['memory']['minutes']:g} min, %",
+                     "value": round(d, 2), "goal": "+-5", "met": abs(d) <= 5})
+    return {"script": "bench_workbench", "title": "Live workbench",
+            "description": __doc__.split("\n\n")[0].replace("\n", " "),
+            "command": " ".join(["python", "bench/bench_workbench.py", *sys.argv[1:]]),
+            "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+            "rows": rows, "notes": ["values are 'without / with' a page where two are given",
+                                    f"load average {la:.2f} at the start"]}
 
 
 if __name__ == "__main__":

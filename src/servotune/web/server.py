@@ -20,6 +20,7 @@ import hmac
 import importlib.resources
 import itertools
 import json
+import os
 import socket
 import sys
 import time
@@ -38,6 +39,8 @@ __all__ = ["make_app", "serve", "COMMANDS"]
 COMMANDS = ("gains", "setpoint", "profile", "stop", "estop", "reset", "record", "controller")
 #: replies slower than this are a 504 (the loop process is gone or stuck)
 REPLY_TIMEOUT = 5.0
+#: niceness of the web process: below the loop's priority when both want a core
+WEB_NICE = 5
 #: frames per client waiting to be sent; a slow page loses the oldest
 CLIENT_QUEUE = 8
 
@@ -181,7 +184,7 @@ def make_app(config: dict[str, Any], link: LoopLink | Any,
     assets = _load_assets()
     session_dir = Path(config["session_dir"]).resolve() if config.get("session_dir") else None
     rate = float(config["rate_hz"])
-    bc = Broadcaster(reader, float(config.get("frame_hz", 40.0)))
+    bc = Broadcaster(reader, float(config.get("frame_hz", 25.0)))
 
     @web.middleware
     async def require_token(request: web.Request, handler):
@@ -412,6 +415,10 @@ if __name__ == "__main__":
     import signal
 
     faulthandler.enable()  # a crash of this process leaves its reason on stderr
+    try:  # the page waits, the loop must not: the scheduler favours the loop process
+        os.nice(WEB_NICE)
+    except OSError:
+        pass
     # the loop process owns Ctrl-C and stops this process itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     ap = argparse.ArgumentParser(prog="python -m servotune.web.server")

@@ -248,14 +248,15 @@ class LivePage:
         Where CommandChannel and the commands come from (default
         :mod:`servotune.hil.engine`; tests pass a stand-in).
     frame_hz : float
-        Frames per second to each page (20-50).
+        Frames per second to each page (20-50; 25 by default: each frame costs the
+        browser a redraw, on the machine that runs the loop when the page is local).
     title : str, optional
     """
 
     def __init__(self, controller: Any, *, rate_hz: float, backend: Any = None,
                  safety: Any = None, mode: str = "workbench",
                  session_dir: str | Path | None = None, host: str = "127.0.0.1",
-                 port: int = 8765, engine_module: Any = None, frame_hz: float = 40.0,
+                 port: int = 8765, engine_module: Any = None, frame_hz: float = 25.0,
                  title: str | None = None) -> None:
         if mode not in ("workbench", "scope"):
             raise ValueError(f"mode: expected 'workbench' or 'scope', got {mode!r}")
@@ -494,19 +495,27 @@ class LivePage:
         if self.mode == "scope" and kind not in SCOPE_COMMANDS:
             return 400, (f"/api/{kind} is not available in `hil run --scope` (its profile and "
                          f"log are fixed): use `servotune workbench`")
-        arrived = self._tick_at(received) if received is not None else self._tick_now()
+        # the tick of arrival is looked up in the ring's history after the hand-over: the
+        # command reaches the engine first (this thread shares the interpreter lock with the
+        # tick, so every bit of work before the put can cost the command a period)
+        now = self._tick_now() if received is None else None
+
+        def arrival() -> int | None:
+            return self._tick_at(received) if received is not None else now
+
         try:
             if kind == "record":
                 return 200, self._record(body)
             cmd = self._command(kind, body)
         except (ValueError, TypeError, OSError, KeyError) as e:
             reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            self._log_event(kind, body, arrived, None, reason)
+            self._log_event(kind, body, arrival(), None, reason)
             return 400, reason
         if not self.publisher.started or self.publisher.end is not None:
             return 409, "the loop is not running"
-        queued = self._tick_now()
+        queued = self._tick_now()  # one row read
         self.channel.put(cmd)
+        arrived = arrival()
         if not cmd.wait(APPLY_TIMEOUT):
             self._log_event(kind, body, arrived, None, "not applied in time", queued)
             return 504, f"the loop did not apply the command within {APPLY_TIMEOUT:g} s"

@@ -43,6 +43,12 @@
   // two points per bucket: (t, min) and (t + half a bucket, max): the line spans the
   // bucket's whole range, so a one-tick spike is drawn at every zoom level
   const X = [], CH = {r: [], y: [], u: [], e: [], vel: [], v: []};
+  const TRIM_S = 5;               // seconds beyond KEEP_S before the buffers are trimmed
+  function firstAtOrAfter(t) {    // index of the first X >= t (X is sorted)
+    let lo = 0, hi = X.length;
+    while (lo < hi) { const mid = (lo + hi) >> 1; if (X[mid] < t) lo = mid + 1; else hi = mid; }
+    return lo;
+  }
   let rate = 1000, lastR = null, hasVel = false, dirty = false;
   function addFrame(f) {
     const half = f.bucket / rate / 2;
@@ -52,10 +58,11 @@
       if (f.min.vel[i] !== null) hasVel = true;
       checkTrigger(f.t[i], f.min.r[i], f.max.r[i]);
     }
+    // drop what is older than KEEP_S, a few seconds at a time: a splice moves the whole
+    // buffer, so doing it every frame cost the page (and the loop's machine) CPU for nothing
     const tmax = X.length ? X[X.length - 1] : 0;
-    let cut = 0;
-    while (cut < X.length && X[cut] < tmax - KEEP_S) cut++;
-    if (cut > 0) {  // every frame: the buffers keep one size, the heap stays flat
+    if (X.length && X[0] < tmax - KEEP_S - TRIM_S) {
+      const cut = firstAtOrAfter(tmax - KEEP_S);
       X.splice(0, cut);
       for (const c in CH) CH[c].splice(0, cut);
     }
@@ -114,8 +121,12 @@
         "triggered at t = " + trigger.t.toFixed(3) + " s"; trigger = null; setPaused(true); }
     }
     $("plot-vel").style.display = hasVel ? "" : "none";
+    // only the window goes to the plots (one point before it, so the line enters from
+    // the left edge): uPlot's cost grows with the points it is given, not the ones shown
+    const i0 = Math.max(0, firstAtOrAfter(lo) - 1);
+    const xs = X.slice(i0);
     for (const [p, chans] of plots) {
-      p.setData([X].concat(chans.map((c) => CH[c])), false);
+      p.setData([xs].concat(chans.map((c) => CH[c].slice(i0))), false);
       p.setScale("x", {min: lo, max: lo + W});
     }
     wb.xrange = [lo, lo + W];
