@@ -203,3 +203,22 @@ def test_cascade_velocity_reaches_the_ring():
         pid_page.close()
     finally:
         page.close()
+
+
+def test_arrival_tick_is_the_newest_row_written_by_then():
+    from servotune.controllers.pid import PID
+    from servotune.web.session import LivePage
+
+    page = LivePage(PID(1.0, dt=0.001), rate_hz=1000)
+    try:
+        assert page._tick_at(5.0) is None
+        for k in range(40):  # tick k written at wall time 100 + k ms
+            row = [math.nan] * len(COLUMNS)
+            row[COLUMNS.index("k")], row[COLUMNS.index("wall")] = k, 100.0 + 1e-3 * k
+            page.ring.write(tuple(row))
+        assert page._tick_at(100.0125) == 12
+        assert page._tick_at(100.012) == 12
+        assert page._tick_at(200.0) == 39
+        assert page._tick_at(99.0) == 0  # before the history kept: the oldest row
+    finally:
+        page.close()

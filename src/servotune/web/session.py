@@ -515,8 +515,9 @@ class LivePage:
             return 409, "the loop is not running"
         queued = self._tick_now()  # one row read
         self.channel.put(cmd)
+        applied = cmd.wait(APPLY_TIMEOUT)
         arrived = arrival()
-        if not cmd.wait(APPLY_TIMEOUT):
+        if not applied:
             self._log_event(kind, body, arrived, None, "not applied in time", queued)
             return 504, f"the loop did not apply the command within {APPLY_TIMEOUT:g} s"
         if cmd.error:
@@ -534,15 +535,21 @@ class LivePage:
         return int(self.ring.rows[(n - 1) % self.ring.capacity][_K]) if n else None
 
     def _tick_at(self, wall: float) -> int | None:
-        """The newest tick written at or before wall-clock time ``wall`` (from the ring)."""
+        """The newest tick written at or before wall-clock time ``wall`` (from the ring).
+
+        A walk back from the newest row: the time asked for is a few periods old, so this
+        reads a handful of rows (at most four seconds of them) and copies none.
+        """
         ring = self.ring
         n = ring.written
         if n == 0:
             return None
-        m = min(n, ring.capacity, 4 * int(self.rate_hz))
-        rows = ring.rows[np.arange(n - m, n) % ring.capacity]
-        i = int(np.searchsorted(rows[:, _WALL], wall, side="right")) - 1
-        return int(rows[max(i, 0), _K])
+        rows, cap = ring.rows, ring.capacity
+        j = n - 1
+        stop = max(0, n - min(n, cap, 4 * int(self.rate_hz)))
+        while j > stop and rows[j % cap, _WALL] > wall:
+            j -= 1
+        return int(rows[j % cap, _K])
 
     def _executed_between(self, a: int | None, b: int | None) -> int | None:
         """Ticks executed after tick ``a`` and before tick ``b`` (missed ones do not count)."""
