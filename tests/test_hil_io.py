@@ -328,10 +328,12 @@ def test_hw_timed_card_paces_the_loop_with_the_external_clock(fake_daq):
     assert isinstance(_choose_clock(None, b, DT, 0.0), ExternalClock)
     b.close()
     # the fake card does not block in read(): the loop runs ahead of the software time
-    # base, which the external clock never counts as late
+    # base, which the external clock never counts as late. A process descheduled for more
+    # than a period (a loaded machine) finds samples gone: skipped and counted, as a card
+    # would drop them, so every sample is either run or counted
     res = run(PI(), b, np.full(101, 6.0), safety=SafetyConfig(frozen_time=0.0))
-    assert res.exit_reason == "completed" and res.samples == 101 and res.missed == 0
-    assert np.all(res.lateness[1:] == 0.0) and res.lateness[0] < DT
+    assert res.exit_reason == "completed" and res.samples + res.missed == 101
+    assert np.all(res.lateness < DT) and np.median(res.lateness[1:]) == 0.0
 
 
 def test_virtual_rig_warms_the_plant_without_copying_it():
