@@ -222,3 +222,52 @@ def test_arrival_tick_is_the_newest_row_written_by_then():
         assert page._tick_at(99.0) == 0  # before the history kept: the oldest row
     finally:
         page.close()
+
+
+def test_rate_limits_per_client_with_a_bounded_table(monkeypatch):
+    from servotune.web import server
+
+    now = [0.0]
+    lim = server.RateLimits(clock=lambda: now[0])
+    burst = int(server.RATE_BURST)
+    assert all(lim.allow("a") for _ in range(burst)) and not lim.allow("a")
+    assert lim.allow("b")  # another client has its own budget
+    now[0] += 1.0  # a second refills RATE_PER_S requests, no more
+    assert sum(lim.allow("a") for _ in range(burst)) == int(server.RATE_PER_S)
+    fails = int(server.FAILED_BURST)
+    assert all(lim.allow_failure("a") for _ in range(fails)) and not lim.allow_failure("a")
+    monkeypatch.setattr(server, "MAX_PEERS", 8)
+    for i in range(100):
+        lim.allow(f"10.0.0.{i}")
+    assert len(lim._all) == 8 and "10.0.0.99" in lim._all and "a" not in lim._all
+
+
+def test_flood_gets_429_and_never_reaches_the_loop(monkeypatch):
+    import asyncio
+
+    from aiohttp.test_utils import TestClient, TestServer
+
+    from servotune.web import server
+
+    monkeypatch.setattr(server, "RATE_BURST", 3.0)
+    monkeypatch.setattr(server, "RATE_PER_S", 0.01)
+    asked = []
+
+    class Link:
+        async def ask(self, kind, body=None):
+            asked.append(kind)
+            return 200, {"ok": True}
+
+    config = {"token": "t" * 32, "mode": "workbench", "rate_hz": 1000.0, "session_dir": None}
+
+    async def go():
+        async with TestClient(TestServer(server.make_app(config, Link(), None))) as c:
+            auth = {"Authorization": "Bearer " + "t" * 32}
+            codes = [(await c.post("/api/estop", json={}, headers=auth)).status
+                     for _ in range(5)]
+            r = await c.get("/api/state", headers=auth)
+            return codes, r.status, r.headers.get("Retry-After"), await r.json()
+
+    codes, status, retry, body = asyncio.run(go())
+    assert codes == [200, 200, 200, 429, 429] and status == 429 and retry == "1"
+    assert body["error"].startswith("too many requests") and asked == ["estop"] * 3

@@ -24,6 +24,7 @@ import os
 import socket
 import sys
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,12 @@ COMMANDS = ("gains", "setpoint", "profile", "stop", "estop", "reset", "record", 
 REPLY_TIMEOUT = 5.0
 #: niceness of the web process: below the loop's priority when both want a core
 WEB_NICE = 5
+#: requests per second and burst per client address (the page needs about five a second)
+RATE_PER_S, RATE_BURST = 50.0, 200.0
+#: requests with a wrong or missing token per second and burst per address
+FAILED_PER_S, FAILED_BURST = 5.0, 50.0
+#: client addresses remembered by the rate limits
+MAX_PEERS = 1024
 #: frames per client waiting to be sent; a slow page loses the oldest
 CLIENT_QUEUE = 8
 
@@ -60,6 +67,62 @@ def _load_assets() -> dict[str, tuple[bytes, str]]:
     assets.update({name: (_asset("uplot.static", name), ctype)
                    for name, ctype in _UPLOT.items()})
     return assets
+
+
+class _Bucket:
+    """Token bucket: ``rate`` per second, at most ``burst`` at once."""
+
+    __slots__ = ("rate", "burst", "tokens", "t")
+
+    def __init__(self, rate: float, burst: float, now: float) -> None:
+        self.rate, self.burst, self.tokens, self.t = rate, burst, burst, now
+
+    def take(self, now: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+        self.t = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class RateLimits:
+    """Per-client request budgets: every request, and (stricter) requests with a wrong token.
+
+    Written here rather than taken from a package: aiohttp has no limiter of its own, and
+    two token buckets per address are a few lines. At most ``MAX_PEERS`` addresses are
+    remembered (the least recently seen go first), so a flood of addresses cannot grow it.
+    """
+
+    def __init__(self, clock: Any = time.monotonic) -> None:
+        self.clock = clock
+        self._all: OrderedDict[str, _Bucket] = OrderedDict()
+        self._failed: OrderedDict[str, _Bucket] = OrderedDict()
+
+    def _take(self, table: OrderedDict, peer: str, rate: float, burst: float) -> bool:
+        now = self.clock()
+        b = table.get(peer)
+        if b is None:
+            if len(table) >= MAX_PEERS:
+                table.popitem(last=False)
+            b = table[peer] = _Bucket(rate, burst, now)
+        else:
+            table.move_to_end(peer)
+        return b.take(now)
+
+    def allow(self, peer: str) -> bool:
+        """One more request from ``peer``: within its budget?"""
+        return self._take(self._all, peer, RATE_PER_S, RATE_BURST)
+
+    def allow_failure(self, peer: str) -> bool:
+        """One more refused token from ``peer``: within its (small) budget?"""
+        return self._take(self._failed, peer, FAILED_PER_S, FAILED_BURST)
+
+
+def _too_many(message: str) -> web.Response:
+    r = _error(429, f"too many requests: {message}; slow down")
+    r.headers["Retry-After"] = "1"
+    return r
 
 
 def _error(status: int, message: str) -> web.Response:
@@ -186,9 +249,17 @@ def make_app(config: dict[str, Any], link: LoopLink | Any,
     rate = float(config["rate_hz"])
     bc = Broadcaster(reader, float(config.get("frame_hz", 25.0)))
 
+    limits = RateLimits()
+
     @web.middleware
     async def require_token(request: web.Request, handler):
+        peer = request.remote or "?"
+        if not limits.allow(peer):
+            return _too_many(f"more than {RATE_PER_S:g} requests a second from {peer}")
         if not hmac.compare_digest(_token_of(request).encode(), token.encode()):
+            if not limits.allow_failure(peer):
+                return _too_many(f"more than {FAILED_PER_S:g} refused tokens a second from "
+                                 f"{peer}")
             return _error(401, "missing or wrong token: open the address printed at start-up")
         if request.method == "POST" and "Origin" in request.headers and \
                 not _same_origin(request):
