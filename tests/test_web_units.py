@@ -244,6 +244,7 @@ def test_rate_limits_per_client_with_a_bounded_table(monkeypatch):
 
 def test_flood_gets_429_and_never_reaches_the_loop(monkeypatch):
     import asyncio
+    import threading
 
     from aiohttp.test_utils import TestClient, TestServer
 
@@ -268,6 +269,12 @@ def test_flood_gets_429_and_never_reaches_the_loop(monkeypatch):
             r = await c.get("/api/state", headers=auth)
             return codes, r.status, r.headers.get("Retry-After"), await r.json()
 
-    codes, status, retry, body = asyncio.run(go())
+    # in a thread of its own: a browser test earlier in the run may have left this
+    # thread with a running event loop (Playwright's sync API)
+    out = []
+    th = threading.Thread(target=lambda: out.append(asyncio.run(go())))
+    th.start()
+    th.join(30)
+    codes, status, retry, body = out[0]
     assert codes == [200, 200, 200, 429, 429] and status == 429 and retry == "1"
     assert body["error"].startswith("too many requests") and asked == ["estop"] * 3

@@ -30,6 +30,7 @@ def wb(tmp_path_factory):
     d = tmp_path_factory.mktemp("session")
     pid = PID(KP, KI, 0.0, dt=0.001, umin=-5, umax=5)
     save_controller(PID(3.0, KI, 0.0, dt=0.001, umin=-5, umax=5), d / "pid2.json")
+    save_controller(PID(KP, KI, 0.0, dt=0.001, umin=-5, umax=5), d / "pid1.json")
     save_controller(PID(1.0, 1.0, 0.0, dt=0.002), d / "slow.json")
     (d / "high.csv").write_text("t,r\n0,5\n1,20\n")
     (d.parent / "outside.json").write_text((d / "pid2.json").read_text())
@@ -339,16 +340,13 @@ def test_estop_drives_the_valve_safe_within_one_period(wb, page):
                            timeout=10000)
 
 
-def test_controller_swap_is_bumpless(wb, page):
-    page.goto(wb.url)
-    page.wait_for_function("document.querySelectorAll('#ctrl-file option').length >= 2",
-                           timeout=10000)
+def _swap_while_moving(wb, page):
+    """Swap to pid2.json from the page while the piston moves; the log around the swap."""
     assert jcall(wb, "/api/reset", {})[0] == 200  # whatever an earlier test left latched
     _record_on(page)
     page.select_option("#ctrl-file", "pid2.json")
     # swap while the piston moves along the speed profile, so the error and u are far from
-    # zero (a swap at rest would be bumpless trivially); polled, not slept, so that a slow
-    # machine cannot let the transient end first
+    # zero (a swap at rest would be bumpless trivially); polled, not slept
     assert jcall(wb, "/api/profile", {"name": "speed", "duration": 6})[0] == 200
     deadline = time.monotonic() + 10
     while abs(state(wb)["u"]) < 0.15:
@@ -363,12 +361,25 @@ def test_controller_swap_is_bumpless(wb, page):
     ev = [e for e in events(wb) if e["command"] == "controller" and e["error"] is None][-1]
     log = read_log(sorted(wb.session_dir.glob("rec-*.csv"))[-1])
     k = np.rint(log["t"] * 1000).astype(int)
-    i = int(np.flatnonzero(k == ev["applied_at"])[0])
+    return log, int(np.flatnonzero(k == ev["applied_at"])[0])
+
+
+def test_controller_swap_is_bumpless(wb, page):
+    page.goto(wb.url)
+    page.wait_for_function("document.querySelectorAll('#ctrl-file option').length >= 2",
+                           timeout=10000)
+    for _attempt in range(3):
+        log, i = _swap_while_moving(wb, page)
+        if abs(log["u"][i - 1]) > 0.05:
+            break
+        # a slow machine let the move end before the click arrived: swap back, try again
+        assert jcall(wb, "/api/controller", {"file": "pid1.json"})[0] == 200
+    else:
+        pytest.fail("three swaps all landed with the piston at rest (u ~ 0): not a test")
     e = log["r"] - log["y"]
     step = abs(log["u"][i] - log["u"][i - 1])
     # no step beyond the new controller's own action on the change of the error
     bound = 3.0 * abs(e[i] - e[i - 1]) + KI * 1e-3 * abs(e[i]) + 1e-9
-    assert abs(log["u"][i - 1]) > 0.05
     assert step <= bound, (step, bound)
 
 
