@@ -318,9 +318,8 @@ def test_run_profile_with_and_without_disturbance_matches_simulation(profile):
 
 
 def test_cascade_and_lti_controllers_run_unchanged_and_match_simulation():
-    """Any Controller runs in the loop as verified off-line: CascadePID (the pneumatic thesis'
-    Table 5.6
-    gains) and an LTIController built from a discretized PI."""
+    """Any Controller runs in the loop as verified off-line: CascadePID (the pneumatic thesis' Table
+    5.6 gains) and an LTIController built from a discretized PI."""
     import control as ct
 
     from servotune.controllers.lti import LTIController

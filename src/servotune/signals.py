@@ -6,11 +6,10 @@ the loop (step, ramp, trapezoidal speed and multi-speed profiles of the pneumati
 5.20-5.27, load disturbances). Every function returns plain float arrays; ``time_vector`` gives
 the matching sample times and :func:`reference` a named profile as ``(t, r)``.
 
-Positions are in cm inside the rig's 10 cm stroke (the pneumatic thesis' section 5.2). The seed
-shows the
-profiles only as figures; the defaults here are documented choices that stay 1 cm away from
-the end stops: a speed profile 1 -> 7 cm at up to 5 cm/s, a multi-speed profile through
-1 -> 4 -> 7 -> 2 cm at 3, 6 and 8 cm/s with 0.5 s dwells, accelerations 50 cm/s^2.
+Positions are in cm inside the rig's 10 cm stroke (the pneumatic thesis' section 5.2). The
+thesis shows the profiles only as figures; the defaults here are documented choices that stay
+1 cm away from the end stops: a speed profile 1 -> 7 cm at up to 5 cm/s, a multi-speed profile
+through 1 -> 4 -> 7 -> 2 cm at 3, 6 and 8 cm/s with 0.5 s dwells, accelerations 50 cm/s^2.
 """
 
 from __future__ import annotations
@@ -395,7 +394,7 @@ def load_step(t: np.ndarray, amplitude: float = 0.5, t0: float = 1.0,
               duration: float | None = None) -> np.ndarray:
     """Load (input) disturbance in volts: ``amplitude`` from ``t0`` (for ``duration`` s).
 
-    Pass it as ``simulate(..., load_disturbance=...)``; the seed's "small disturbance"
+    Pass it as ``simulate(..., load_disturbance=...)``; the thesis' "small disturbance"
     (Figs. 5.22, 5.26) has no given size, 0.5 V (10 % of the valve range) is the default.
     """
     t = np.asarray(t, dtype=float)
@@ -428,7 +427,7 @@ def reference(name: str, duration: float, dt: float,
               **options: Any) -> tuple[np.ndarray, np.ndarray]:
     """A named reference sampled at ``dt`` over ``duration``: ``(t, r)``.
 
-    ``"step"`` (``amplitude=1.0, t0=0.0, initial=0.0``: the seed's unit step),
+    ``"step"`` (``amplitude=1.0, t0=0.0, initial=0.0``: the thesis' unit step),
     ``"ramp"`` (``slope=1.0`` cm/s, ``t0=0.0, initial=0.0``), ``"speed"``
     (:func:`speed_profile` options), ``"multi-speed"`` (:func:`multi_speed_profile`
     options).

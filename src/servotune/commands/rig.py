@@ -9,8 +9,7 @@
   mid-stroke next to the pneumatic thesis' identified model (sec. 5.5).
 
 The excitation of ``rig record`` (the pneumatic thesis' sec. 5.3 ran the rig "open loop"; an
-open-loop
-cylinder is an integrator and drifts into a stop within a second): a low-gain
+open-loop cylinder is an integrator and drifts into a stop within a second): a low-gain
 proportional loop holds the piston around the reference (mid-stroke), and the excitation
 signal ``e`` is added to the valve command::
 

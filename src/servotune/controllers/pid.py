@@ -2,7 +2,7 @@
 
 Both follow the Controller protocol (``controllers/base.py``): ``u = step(r, y)`` once per
 period ``dt``; ``u`` is the valve command as a deviation from the valve's closed centre in
-volts, ``y`` the measured position (cm on the rig; the seed's identified models map volts to
+volts, ``y`` the measured position (cm on the rig; the thesis' identified models map volts to
 sensor units directly).
 
 Discretization (one rule everywhere: :mod:`servotune.controllers.discretization`)

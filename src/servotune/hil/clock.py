@@ -1,8 +1,7 @@
 """Fixed-rate scheduling for the hardware-in-the-loop runner.
 
 The pneumatic thesis runs its HIL loop at Ts = 1 ms under MATLAB Real-Time Windows Target (section
-5.2);
-servotune runs the same loop from Python on an ordinary Linux kernel. Three clocks share one
+5.2); servotune runs the same loop from Python on an ordinary Linux kernel. Three clocks share one
 interface (``start()``, ``wait() -> Tick``, ``period``):
 
 - :class:`Ticker` -- wall-clock ticks on the monotonic clock, *hybrid sleep then spin*:
@@ -124,7 +123,7 @@ class Ticker:
     Parameters
     ----------
     period : float
-        Tick period (s), e.g. 0.001 for the seed's 1 kHz loop.
+        Tick period (s), e.g. 0.001 for the thesis' 1 kHz loop.
     spin : float
         Smallest busy-wait margin (s) before each deadline; 0 with the default ``spin_max``
         means sleep only, no spin and no adaptation (the plain ``time.sleep`` loop the

@@ -1,8 +1,7 @@
 """The hardware-in-the-loop runner: read -> controller.step(r, y) -> limit -> write -> log.
 
 The pneumatic thesis' chapters 3.5-3.6 and 5.7: the controller verified off-line is applied to the
-rig
-through a DAQ card, swapped by replacing one component, while its signals are monitored,
+rig through a DAQ card, swapped by replacing one component, while its signals are monitored,
 logged and fed to identification. :func:`run` does this for any Controller (PID,
 CascadePID, LTIController) against any IOBackend (virtual rig, UDP rig server, NI card).
 
@@ -14,11 +13,10 @@ model around the centre runs unchanged. Each tick the runner writes the absolute
 
     v_k = clip(io.safe_volts + (u_k + d_k), v_min, v_max)
 
-with ``io.safe_volts`` = 5 V for the seed's 5/3 valve, ``[v_min, v_max]`` = 0-10 V
+with ``io.safe_volts`` = 5 V for the thesis' 5/3 valve, ``[v_min, v_max]`` = 0-10 V
 (:class:`~servotune.hil.safety.SafetyConfig`), and ``d_k`` the optional *load disturbance*:
 volts added to the controller's command at the valve, the "small disturbance" of the pneumatic
-thesis
-Figs. 5.22, 5.26, 5.31 and 5.33. ``y`` is the position in engineering units (cm on the
+thesis Figs. 5.22, 5.26, 5.31 and 5.33. ``y`` is the position in engineering units (cm on the
 rig) through the backend's :class:`~servotune.hil.io.base.Calibration`.
 
 Tick order and timing
@@ -621,8 +619,7 @@ def compare(log: str | Path | dict, controller: Any, plant: Any = "virtual", *,
         The controller of the run (e.g. loaded from the same ``pid.json``).
     plant : "virtual", nonlinear plant object, or python-control LTI model
         ``"virtual"`` is the pneumatic thesis' pneumatic rig model with ``seed`` for its sensor
-        noise
-        (the rig of ``--rig virtual``). A nonlinear object takes absolute valve volts and
+        noise (the rig of ``--rig virtual``). A nonlinear object takes absolute valve volts and
         returns sensor volts, calibrated with the rig's ``RIG_CALIBRATION``. A linear model
         maps valve deviation volts to the log's position units around the first logged
         position (deviation variables).
@@ -709,7 +706,7 @@ def read_log_columns(log: str | Path | dict) -> dict[str, np.ndarray]:
 
 
 #: options of ``signals.reference`` per profile for a rig whose piston rests at mid-stroke:
-#: the seed's unit step and a slow ramp start at 5 cm; the speed and multi-speed profiles
+#: the thesis' unit step and a slow ramp start at 5 cm; the speed and multi-speed profiles
 #: use the package defaults (1 -> 7 cm; 1 -> 4 -> 7 -> 2 cm), all inside the 10 cm stroke
 PROFILE_OPTIONS: dict[str, dict[str, float]] = {
     "step": {"initial": 5.0, "amplitude": 1.0, "t0": 0.5},

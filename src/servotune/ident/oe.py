@@ -20,7 +20,7 @@ Stages (each reported in ``OutputErrorPSO.stages_``):
 2. ``swarm``: :func:`servotune.optim.pso.minimize` with all particles simulated in one
    batched, jitted evaluation. Three parametrizations:
 
-   - ``"poly"``: the seed's coding, raw coefficients ``[f_1..f_nf, b_0..b_{nb-1}]`` in the
+   - ``"poly"``: the thesis' coding, raw coefficients ``[f_1..f_nf, b_0..b_{nb-1}]`` in the
      box ``[-5, 10]`` (the pneumatic thesis' section 5.4). Unstable candidates get a graded penalty.
    - ``"ct"``: the denominator by its continuous-time poles, pairs ``(log wn, zeta)`` (and
      ``log a`` for a real pole when ``nf`` is odd), mapped exactly to z through
@@ -31,12 +31,12 @@ Stages (each reported in ``OutputErrorPSO.stages_``):
    - ``"sos"``: the denominator as stable second-order sections in the stability
      triangle (``_sos_to_den``), numerator by variable projection as for ``"ct"``;
      stable by construction and able to hold negative real poles, which ``"ct"`` cannot
-     (the seed's PSO model has one at -0.6041).
+     (the thesis' PSO model has one at -0.6041).
 3. ``polish``: ``scipy.optimize.least_squares`` on the same criterion from the best point.
 
 Why: at 1 kHz the poles sit near z = 1. Raw coefficients are then ill-conditioned
 (a 1e-4 change moves a pole by percent), an ARX start is biased under output noise, and
-both the seed's plain swarm and a local polish from ARX stop in wrong minima. SRIV gives a
+both the thesis' plain swarm and a local polish from ARX stop in wrong minima. SRIV gives a
 consistent start, and the pole parametrization makes the search box and the polish
 well scaled.
 """
@@ -471,14 +471,14 @@ class OutputErrorPSO:
     nb : int
         Number of numerator coefficients.
     nk : int, default 1
-        Input delay in samples (0: direct term, as the seed's printed models).
+        Input delay in samples (0: direct term, as the thesis' printed models).
     parametrization : {"auto", "ct", "sos", "poly"}, default "auto"
         Swarm coordinates (module docstring). ``"auto"``: ``"ct"`` when the starting
         estimate's poles have a continuous-time image, else ``"sos"``; ``"poly"`` when
-        there is no start (``init=None``: the seed's swarm).
+        there is no start (``init=None``: the thesis' swarm).
     init : {"sriv", "arx", None}, default "sriv"
         Starting estimate placed as one particle (and used to centre the ``"ct"`` box).
-        ``None`` with ``"poly"`` is the seed's plain swarm.
+        ``None`` with ``"poly"`` is the thesis' plain swarm.
     polish : bool, default True
         Run the local least-squares stage after the swarm.
     bounds : (lo, hi) or array (n_dims, 2), optional
@@ -493,7 +493,7 @@ class OutputErrorPSO:
         Early stop of the swarm when its best cost improved by less than ``tol``
         (relative) over ``patience`` iterations. ``"auto"``: 10 when the swarm starts from an
         estimate (``init`` not None), where it is a safety net around an already good
-        point, and the full budget (None) for the seed's plain swarm.
+        point, and the full budget (None) for the thesis' plain swarm.
     tol : float, default 1e-6
         Relative improvement for ``patience``.
     dt : float, default 1.0

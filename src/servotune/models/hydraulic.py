@@ -5,7 +5,7 @@ pressure of the position cylinder, of the force cylinder, actuator position, vel
 inputs ``u1, u2`` (servo-valve commands of the position and force systems) and outputs
 ``F2`` (force, kN) and ``y1`` (position, cm).
 
-The seed gives the structure of A, B, C but not the numbers (it cites Zhang 1997). The
+The EHS paper gives the structure of A, B, C but not the numbers (it cites Zhang 1997). The
 default :class:`EHSParameters` is a documented stand-in in SI units (README, "EHS
 stand-in plant"); every parameter can be overridden. The realization spans 1e-2 .. 1e10,
 which is why every routine in :mod:`servotune.robust` balances internally.
@@ -145,7 +145,7 @@ def ehs_weights(k: float = 0.53, z: float = 62.0, p: float = 0.001) -> tuple[ct.
 def perturbed_plants(params: EHSParameters | None = None) -> dict[str, ct.StateSpace]:
     """The perturbed-plant set used by the EHS study (the EHS paper's Figs. 9-10, margin table).
 
-    The seed names mass increase, torque-motor (valve) gain variation and disturbances
+    The EHS paper names mass increase, torque-motor (valve) gain variation and disturbances
     without numbers; this set spans +/-50 % mass, +/-20 % valve gain, +/-30 % bulk modulus,
     x3 leakage, and a combined worst case.
     """

@@ -517,7 +517,7 @@ def sensor_volts_to_cm(volts: ArrayLike) -> np.ndarray | float:
 
 @dataclass(frozen=True)
 class RigLinearization:
-    """Linear model of the rig about a rest point, next to the seed's identified model.
+    """Linear model of the rig about a rest point, next to the thesis' identified model.
 
     Attributes
     ----------

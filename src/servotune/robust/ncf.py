@@ -5,7 +5,7 @@ McFarlane-Glover loop shaping as in the EHS paper's section III.A and Skogestad 
 
 **Feedback convention.** Every controller that goes into or comes out of this package is
 for *negative* feedback, ``u = K (r - y)``, the convention of python-control's ``feedback``
-and of the runtime controllers. The seed (eqs. (4)-(8)) and S&P write positive feedback,
+and of the runtime controllers. The EHS paper (eqs. (4)-(8)) and S&P write positive feedback,
 ``u = K y``; :func:`to_positive_feedback` and :func:`from_positive_feedback` convert
 (``K_pos = -K_neg``), so a user never flips a sign by hand. :data:`FEEDBACK` records it.
 
@@ -197,7 +197,7 @@ def ncf_margin(G: ct.LTI, K: ct.LTI, *, feedback: str = FEEDBACK) -> float:
     """Stability margin ``b(G, K) = 1 / ||[I; K](I + GK)^-1 [I, G]||_inf``; 0 if unstable.
 
     The EHS paper's eqs. (7), (12) with ``Gs, Kinf``. ``feedback="positive"`` reads ``K`` as a
-    positive-feedback controller (the seed's, S&P's).
+    positive-feedback controller (the EHS paper's, S&P's).
     """
     if feedback not in ("negative", "positive"):
         raise ValueError(f"feedback: expected 'negative' or 'positive', got {feedback!r}")
@@ -364,7 +364,7 @@ def ncfsyn(G: ct.LTI | ArrayLike, W1: ct.LTI | ArrayLike | None = None,
         final controller to be ``W1 Kinf W2``.
     factor : float, default 1.1
         ``gamma = factor * gamma_min``; must be > 1 (the central controller at gamma_min
-        itself is singular). The seed designs at margin 0.5217 for eps_max 0.5522, i.e.
+        itself is singular). The EHS paper designs at margin 0.5217 for eps_max 0.5522, i.e.
         ``factor = 0.5522 / 0.5217 = 1.0585``.
 
     Returns

@@ -267,7 +267,7 @@ def simulate(controller: Controller, plant: Any,
         Actuator limits applied after the controller (the controller's own limits, if any,
         act first and drive its anti-windup).
     load_disturbance : scalar, array (n,) or (t, d), optional
-        Added to the command at the plant input (volts): the seed's "small disturbance".
+        Added to the command at the plant input (volts): the thesis' "small disturbance".
     output_disturbance : scalar, array (n,) / (n, ny) or (t, d), optional
         Added to the plant output.
     noise_std : float
@@ -287,13 +287,12 @@ def simulate(controller: Controller, plant: Any,
     Notes
     -----
     Sample ``k`` of an LTI plant ``x+ = A x + B u``, ``y = C x + D u``: the controller sees
-    ``y_k`` and returns ``u_k``, then the state advances. With ``D != 0`` (the seed's RLS
+    ``y_k`` and returns ``u_k``, then the state advances. With ``D != 0`` (the thesis' RLS
     model, ``b0 = 0.0070699``, the pneumatic thesis' section 5.5) ``y_k`` depends on ``u_k`` and
-    ``u_k``
-    on ``y_k``: this algebraic loop is solved exactly at every sample (``_solve_feedthrough``)
-    rather than broken by an extra delay. The root is unique when ``1 + D g > 0`` on every
-    affine piece of the law (``g = -du/dy``): any PID with non-negative gains on a plant with
-    ``D >= 0``.
+    ``u_k`` on ``y_k``: this algebraic loop is solved exactly at every sample
+    (``_solve_feedthrough``) rather than broken by an extra delay. The root is unique when
+    ``1 + D g > 0`` on every affine piece of the law (``g = -du/dy``): any PID with non-negative
+    gains on a plant with ``D >= 0``.
 
     A cascade controller with ``velocity="measured"`` needs a plant with two outputs
     ``[position, velocity]``; with ``velocity="derivative"`` the plant's first output is the

@@ -11,7 +11,7 @@
 4. ``models``: poles and zeros (Table 5.2), root loci and Bode plots with margins
    (Figs. 5.8-5.11), step comparison (Fig. 5.12), next to the printed models.
 5. ``tune_pid``: single PID by PSO on the identified model (sec. 5.6.1, Tables 5.3-5.4,
-   Figs. 5.14-5.15), and the seed's gains evaluated on the same model.
+   Figs. 5.14-5.15), and the thesis' gains evaluated on the same model.
 6. ``tune_cascade``: cascaded PID by PSO, sequential and simultaneous (sec. 5.6.2,
    Tables 5.5-5.6, Figs. 5.17-5.18).
 7. ``zn``: Ziegler-Nichols tuning on the identified model (sec. 5.7.3, Table 5.8) and the

@@ -1,6 +1,6 @@
 """PSO tuning of single and cascaded PID loops, the pneumatic thesis' chapter 4 and section 5.6.
 
-The seed tunes off-line on the identified model with a particle swarm minimizing an error
+The thesis tunes off-line on the identified model with a particle swarm minimizing an error
 criterion (Tables 5.3-5.6). servotune does the same with three differences that matter:
 
 * the whole swarm is simulated at once by the batched kernels of :mod:`servotune.sim.batch`
@@ -553,7 +553,7 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
         ``"itae+1e-4*effort"`` / ``{"ise": 1, "overshoot": 0.01}`` (see
         :func:`~servotune.tune.criteria.parse_criterion`).
     t_end : float
-        Horizon in seconds for a named reference (default 2 s, the seed's case).
+        Horizon in seconds for a named reference (default 2 s, the thesis' case).
     bounds : dict, str or sequence
         Search box of ``(kp, ki, kd)``; default :data:`DEFAULT_PID_BOUNDS`.
     umin, umax : float or None
@@ -567,7 +567,7 @@ def tune_pid(plant: ct.LTI, reference: Any = "step", *, criterion: Any = "itae",
     load_disturbance : scalar or array, optional
         Input disturbance present during the tuning runs.
     n_particles, max_iter : int
-        Swarm budget; default the seed's 200 x 5000 (Table 5.3).
+        Swarm budget; default the thesis' 200 x 5000 (Table 5.3).
     patience, tol : int or None, float
         Early stop when the best cost improved by less than ``tol`` (relative) over
         ``patience`` iterations (default 200); ``patience=None`` runs the full budget.
@@ -629,14 +629,14 @@ def tune_cascade(plant: ct.LTI, reference: Any = "step", *, mode: str = "sequent
                  progress: bool | int = False, robust: Any = None) -> TuningResult:
     """Tune a cascade (outer position PID -> inner velocity PID), the pneumatic thesis' 5.6.2.
 
-    ``mode="sequential"`` is the seed's procedure (and the usual practice, 2.5.2): the inner
+    ``mode="sequential"`` is the thesis' procedure (and the usual practice, 2.5.2): the inner
     loop first, alone, on a velocity step of ``velocity_step`` (plant units/s) through the
     velocity channel (filtered derivative of position, or the plant's second output with
     ``velocity="measured"``); then the outer loop with the inner one fixed.
     ``mode="simultaneous"`` searches all six gains at once on the position reference,
     the tuning the pneumatic thesis' section 2.5.3 calls an open challenge. Both stages use the same
     criterion, Ms constraint (inner stage: on the inner loop; final: at the plant input)
-    and budget. Default budget the seed's Table 5.5, 500 x 6000 with early stop.
+    and budget. Default budget the thesis' Table 5.5, 500 x 6000 with early stop.
 
     ``vmax`` limits the velocity reference (the outer PID's output, with anti-windup).
     ``nv`` is the velocity filter (rad/s, default 100: a pure difference at 1 kHz multiplies

@@ -10,7 +10,7 @@
 * AMIGO (Astrom and Hagglund 2006, PID for FOPDT) and SIMC (Skogestad 2003, PI for FOPDT
   with ``tau_c = L``).
 
-:func:`compare_rules` puts every rule, any extra gains (the seed's Table 5.4 PSO and Table 5.8 ZN
+:func:`compare_rules` puts every rule, any extra gains (the thesis' Table 5.4 PSO and Table 5.8 ZN
 values) and optionally a PSO tuning on the same plant, reference, saturation and criterion,
 with Ms, GM, PM, overshoot and settling time. Unstable rows stay in the table, marked.
 """

@@ -140,7 +140,7 @@ def valve_command(safe_volts: float, u: float, v_min: float, v_max: float) -> fl
     Parameters
     ----------
     safe_volts : float
-        The valve's closed centre (5 V on the seed's 5/3 valve).
+        The valve's closed centre (5 V on the thesis' 5/3 valve).
     u : float
         Deviation from it (V): the controller's output plus any load disturbance.
     v_min, v_max : float

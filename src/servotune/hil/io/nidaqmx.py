@@ -1,10 +1,9 @@
 """NI DAQ card backend through NI's official ``nidaqmx`` package (extra ``daq``).
 
 The pneumatic thesis' section 5.2: the rig's potentiometer goes to an analog input and the servo
-valve
-is driven by an analog output of an NI card (16 AI, 2 AO, +/-10 V), sampled at 1 ms.
+valve is driven by an analog output of an NI card (16 AI, 2 AO, +/-10 V), sampled at 1 ms.
 This backend opens one AI task (position sensor, ``ai_range`` volts) and one AO task (valve,
-``ao_range`` volts, 0-10 V for the seed's valve).
+``ao_range`` volts, 0-10 V for the thesis' valve).
 
 Timing
 ------

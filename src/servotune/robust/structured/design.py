@@ -211,7 +211,7 @@ def loopsyn_structured(
     Notes
     -----
     The EHS paper's eq. (12) maximizes ``eps = 1/||T_zw||``; the swarm minimizes ``-eps`` (stable)
-    or the graded instability penalty. On the EHS stand-in with the seed's weights and
+    or the graded instability penalty. On the EHS stand-in with the EHS paper's weights and
     bounds, 10 seeds give eps best 0.3157, median 0.3144 (README); a 900,000-evaluation
     differential evolution reaches 0.3160.
 

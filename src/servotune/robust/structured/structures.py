@@ -104,7 +104,7 @@ class Structure:
 class MIMOPI(Structure):
     """Full MIMO PI with a common pole: ``K_ij = (a_ij s + b_ij) / (s + pole)`` (EHS eq. (14)).
 
-    Parameters in the seed's order, row by row: ``[a_11, b_11, a_12, b_12, ..., a_mp, b_mp]``
+    Parameters in the EHS paper's order, row by row: ``[a_11, b_11, a_12, b_12, ..., a_mp, b_mp]``
     (for 2 x 2: p1..p8 of eq. (14)). ``pole = 0.001`` as in the seed (a pure integrator
     with ``pole = 0``). ``mask`` (m x p booleans) keeps only some entries (decentralized).
     """
