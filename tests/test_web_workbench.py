@@ -378,8 +378,10 @@ def test_controller_swap_is_bumpless(wb, page):
         pytest.fail("three swaps all landed with the piston at rest (u ~ 0): not a test")
     e = log["r"] - log["y"]
     step = abs(log["u"][i] - log["u"][i - 1])
-    # no step beyond the new controller's own action on the change of the error
-    bound = 3.0 * abs(e[i] - e[i - 1]) + KI * 1e-3 * abs(e[i]) + 1e-9
+    # no step beyond the new controller's own action on the change of the error: bumpless
+    # takeover makes the first step kp de + ki dt de (de is large when a loaded machine
+    # skipped ticks of the moving reference in between)
+    bound = (3.0 + KI * 1e-3) * abs(e[i] - e[i - 1]) + KI * 1e-3 * abs(e[i]) + 1e-9
     assert step <= bound, (step, bound)
 
 
