@@ -248,6 +248,7 @@ def session(tmp: Path, browser, minutes: float) -> dict:
         stderr_lines = drain(proc)
         api = Api(url)
         web_pid = web_child(proc.pid)
+        print(f"  loop process {proc.pid}, web process {web_pid}", flush=True)
         page = browser.new_page()
         page.goto(url)
         cdp = page.context.new_cdp_session(page)
