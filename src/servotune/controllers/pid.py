@@ -83,6 +83,21 @@ def _refuse_misspelt_keys(d: dict, known: tuple[str, ...], where: str) -> None:
             raise ValueError(f"{where}: unknown key {k!r} (did you mean {near[0]!r}?)")
 
 
+class _Discretized:
+    """A PID attribute the cached discretization depends on: setting it recomputes that."""
+
+    def __init__(self, slot: str, doc: str) -> None:
+        self.slot = slot
+        self.__doc__ = doc
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        return self if obj is None else getattr(obj, self.slot)
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        setattr(obj, self.slot, value)
+        obj._discretize()
+
+
 class PID:
     """Discrete parallel-form PID, the pneumatic thesis' eq. (2.6) (discretization: module doc).
 
@@ -163,45 +178,11 @@ class PID:
         self._alpha, self._beta = derivative_coeffs(self._kd, filter_code(self._n), self._dt)
         self._ki_dt = integral_coeff(self._ki, self._dt)
 
-    @property
-    def dt(self) -> float:
-        """Control period (s)."""
-        return self._dt
-
-    @dt.setter
-    def dt(self, value: float) -> None:
-        self._dt = value
-        self._discretize()
-
-    @property
-    def ki(self) -> float:
-        """Integral gain (1/s)."""
-        return self._ki
-
-    @ki.setter
-    def ki(self, value: float) -> None:
-        self._ki = value
-        self._discretize()
-
-    @property
-    def kd(self) -> float:
-        """Derivative gain (s)."""
-        return self._kd
-
-    @kd.setter
-    def kd(self, value: float) -> None:
-        self._kd = value
-        self._discretize()
-
-    @property
-    def n(self) -> float | None:
-        """Derivative filter coefficient (rad/s), None for the pure backward difference."""
-        return self._n
-
-    @n.setter
-    def n(self, value: float | None) -> None:
-        self._n = value
-        self._discretize()
+    dt = _Discretized("_dt", "Control period (s).")
+    ki = _Discretized("_ki", "Integral gain (1/s).")
+    kd = _Discretized("_kd", "Derivative gain (s).")
+    n = _Discretized("_n", "Derivative filter coefficient (rad/s), None for the pure backward "
+                           "difference.")
 
     def _coeffs(self) -> tuple[float, float]:
         """(alpha, beta) of ``D_k = alpha D_{k-1} + beta (ed_k - ed_{k-1})``."""
