@@ -60,7 +60,7 @@ def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_p
         assert len(web) == 1
         os.kill(web[0], signal.SIGKILL)  # the web process dies: the loop goes on
         warning = proc.stderr.readline()
-        assert "web process exited" in warning and "loop goes on" in warning
+        assert "web process was killed by SIGKILL" in warning and "loop goes on" in warning
         assert "back at the same address" in proc.stderr.readline()  # restarted
         req = urllib.request.Request(base + "/api/state",
                                      headers={"Authorization": "Bearer " + token})

@@ -418,3 +418,84 @@ def test_trigger_zoom_and_pause(wb, page):
     span = page.evaluate("window.__wb.plots[0].scales.x.max - window.__wb.plots[0].scales.x.min")
     assert span == pytest.approx(0.3, abs=0.05)
     page.click("#live")
+
+
+def _children_of(pid):
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, ValueError, IndexError):
+                continue
+    return out
+
+
+def test_bridge_restarts_a_web_process_that_died_while_its_socket_stayed_open(
+        monkeypatch, capsys):
+    """A web process that dies while another process holds its end of the socket sends no
+    EOF; the watcher still notices the exit, names the signal and the page comes back."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from servotune.web import session as S
+
+    real_popen = subprocess.Popen
+    keeper = "import os, subprocess, sys; fd = int(sys.argv[1]); " \
+        "subprocess.Popen(['sleep', '60'], pass_fds=(fd,)); " \
+        "os.execv(sys.executable, [sys.executable, '-m', 'servotune.web.server', '--fd', " \
+        "str(fd)])"
+    spawned = []
+
+    def popen(argv, **kw):  # the first web process leaves a sleeper holding its socket
+        if not spawned:
+            argv = [sys.executable, "-c", keeper, argv[-1]]
+        p = real_popen(argv, **kw)
+        spawned.append(p)
+        return p
+
+    monkeypatch.setattr(S.subprocess, "Popen", popen)
+    page = S.LivePage(PID(KP, KI, 0.0, dt=0.001), rate_hz=1000, mode="scope", port=0)
+    sleepers = []
+    try:
+        page.start_web()
+        first = spawned[0]
+        sleepers = [p for p in _children_of(first.pid)
+                    if b"sleep" in open(f"/proc/{p}/cmdline", "rb").read()]
+        assert len(sleepers) == 1
+        os.kill(first.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while (len(spawned) < 2 or page.proc is first) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(spawned) == 2 and page.proc is spawned[1]
+        assert first.wait(5) == -signal.SIGKILL
+        err = capsys.readouterr().err
+        assert "the web process was killed by SIGKILL; the loop goes on" in err
+        deadline = time.monotonic() + 30
+        while "back at the same address" not in err and time.monotonic() < deadline:
+            time.sleep(0.05)
+            err += capsys.readouterr().err
+        assert "back at the same address" in err
+        assert jcall(page, "/api/state")[1]["session"] == "scope"  # the same URL answers
+    finally:
+        page.close()
+        for pid in sleepers:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def test_exit_text_names_codes_and_signals():
+    from servotune.web.session import exit_text
+
+    assert exit_text(0) == "exited (code 0)"
+    assert exit_text(3) == "exited (code 3)"
+    assert exit_text(-9) == "was killed by SIGKILL"
+    assert exit_text(-15) == "was killed by SIGTERM"
+    assert exit_text(None) == "ended"

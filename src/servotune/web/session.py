@@ -26,6 +26,7 @@ import json
 import math
 import os
 import secrets
+import signal
 import socket
 import subprocess
 import sys
@@ -358,6 +359,19 @@ class LivePage:
                 raise ValueError(msg["error"])
             raise RuntimeError(f"the web process did not start within {timeout:g} s")
         self.port = int(msg["ready"])  # a restart listens on the same port, same token
+        # the bridge learns of an exit from its socket's EOF; that EOF never comes while
+        # some other process still holds the web side of the socket, so a watcher waits
+        # on the process itself and closes the bridge's read side when it ends
+        threading.Thread(target=self._watch_web, args=(self.proc, ours), daemon=True,
+                         name="workbench-web-watch").start()
+
+    def _watch_web(self, proc: Any, sock: socket.socket) -> None:
+        proc.wait()
+        if not self._stop.is_set() and self._sock is sock:
+            try:
+                sock.shutdown(socket.SHUT_RD)  # the bridge's readline returns b""
+            except OSError:
+                pass
 
     def _restart_web(self) -> bool:
         """After the web process died: start another (same address), at most a few times."""
@@ -421,7 +435,7 @@ class LivePage:
                 if self._stop.is_set():
                     break
                 code = self.proc.wait() if self.proc is not None else None
-                print(f"servotune: warning: the web process exited (code {code}); the loop "
+                print(f"servotune: warning: the web process {exit_text(code)}; the loop "
                       f"goes on, Ctrl-C stops it", file=sys.stderr, flush=True)
                 if self._restart_web():
                     continue
@@ -659,6 +673,20 @@ class LivePage:
                 fh.write(json.dumps(rec, default=str) + "\n")
         except OSError:
             pass  # the events log is a record, not a safety function
+
+
+def exit_text(code: int | None) -> str:
+    """How a child process ended, for a message: ``exited (code 1)``, ``was killed by
+    SIGKILL``."""
+    if code is None:
+        return "ended"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"was killed by {name}"
+    return f"exited (code {code})"
 
 
 def _reference_csv(path: Path, duration: float | None) -> tuple[np.ndarray, np.ndarray]:
