@@ -234,6 +234,24 @@ def test_page_loads_and_frames_redraw_the_plot(wb, page):
     page.wait_for_function(f"window.__wb.redraws > {r1 + 3}", timeout=10000)
     assert page.locator("canvas").count() >= 3  # uPlot's canvases
     assert page.evaluate("window.__wb.lastFrame.last_k") > 0
+    assert page.evaluate("window.__wb.fps") == 25
+
+
+def test_fps_parameter_caps_the_redraws_not_the_frames(wb, browser):
+    p = browser.new_page()
+    try:
+        p.goto(wb.url + "&fps=4")
+        p.wait_for_function("window.__wb && window.__wb.redraws > 1", timeout=20000)
+        assert p.evaluate("window.__wb.fps") == 4
+        f0, r0 = p.evaluate("[window.__wb.frames, window.__wb.redraws]")
+        time.sleep(2.0)
+        f1, r1 = p.evaluate("[window.__wb.frames, window.__wb.redraws]")
+        # frames keep coming at 25 a second (20 or more in 2 s even on a loaded machine);
+        # the plot is drawn at most 4 times a second, and still at least once
+        assert f1 - f0 >= 20
+        assert 1 <= r1 - r0 <= 9
+    finally:
+        p.close()
 
 
 def _record_on(page):

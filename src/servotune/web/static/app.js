@@ -4,6 +4,7 @@
 (function () {
   const token = new URLSearchParams(location.search).get("token") || "";
   const $ = (id) => document.getElementById(id);
+  const DEFAULT_FPS = 25;
   const KEEP_S = 130;             // seconds of decimated data kept for the largest window
   const wb = window.__wb = {frames: 0, redraws: 0, latencies: [], latOldest: [], lost: 0,
                             state: null,
@@ -75,6 +76,7 @@
     wb.latOldest.push(now - f.wall_first);
     if (wb.latencies.length > 5000) { wb.latencies.splice(0, 1000); wb.latOldest.splice(0, 1000); }
     dirty = true;
+    requestDraw();
   }
 
   // ---------------------------------------------------------------- plots
@@ -109,9 +111,23 @@
     const w = parseFloat($("window").value);
     return isFinite(w) && w > 0 ? Math.min(w, 120) : 10;
   }
+  // redraws per second at most (?fps=N, 1-60): each one costs the machine that shows the
+  // page a few milliseconds of painting; a frame that comes sooner is drawn with the next
+  const FPS = Math.min(60, Math.max(1, Number(new URLSearchParams(location.search).get("fps"))
+                                      || DEFAULT_FPS));
+  wb.fps = FPS;
+  let drawPending = false, lastDraw = -1e9;
+  function requestDraw() {        // one animation frame per change, none while idle
+    if (drawPending) return;
+    drawPending = true;
+    const wait = lastDraw + 1000 / FPS - 2 - performance.now();
+    if (wait > 0) setTimeout(() => requestAnimationFrame(redraw), wait);
+    else requestAnimationFrame(redraw);
+  }
   function redraw() {
-    requestAnimationFrame(redraw);
+    drawPending = false;
     if (!dirty || paused || X.length === 0) return;
+    lastDraw = performance.now();
     dirty = false;
     const W = windowS(), tmax = X[X.length - 1];
     let lo = tmax - W;
@@ -132,13 +148,12 @@
     wb.xrange = [lo, lo + W];
     wb.redraws++;
   }
-  requestAnimationFrame(redraw);
   wb.plots = plots.map((p) => p[0]);
   wb.paused = false;
   function setPaused(on) {
     paused = wb.paused = on;
     $("pause").textContent = on ? "Resume" : "Pause";
-    if (!on) dirty = true;
+    if (!on) { dirty = true; requestDraw(); }
   }
   function checkTrigger(t, rmin, rmax) {
     if (trigger && trigger.t === null && trigger.armedAt !== undefined && lastR !== null &&
@@ -174,7 +189,7 @@
     trigger = {t: null, armedAt: X.length ? X[X.length - 1] : 0}; setPaused(false);
     $("trigstate").textContent = "armed: waiting for a reference change";
   };
-  $("window").onchange = () => { dirty = true; sendBucket(); };
+  $("window").onchange = () => { dirty = true; requestDraw(); sendBucket(); };
 
   // ---------------------------------------------------------------- frames
   let ws = null;
