@@ -462,3 +462,28 @@ def test_recorder_matches_samples_and_runner_numbers():
     res = run(PID(1.0, 2.0, dt=DT), rig(), np.full(300, 5.5), safety=OPEN)
     np.testing.assert_array_equal(res.y, a["y"])
     np.testing.assert_array_equal(res.u, a["u"])
+
+
+class _MyRecorder(ArrayRecorder):
+    pass
+
+
+@pytest.mark.parametrize("cls", [ArrayRecorder, _MyRecorder], ids=["inline", "observer"])
+def test_recorder_columns_equal_the_samples_written_inline_or_as_an_observer(cls):
+    # the engine writes an ArrayRecorder's columns itself (a subclass is called as any
+    # observer): both ways give the samples' own values, and a short recorder keeps the
+    # first n ticks of a longer run
+    n, rec, short, obs = 250, cls(250), cls(40), Samples()
+    eng = Engine(PID(1.0, 2.0, dt=DT), rig(), 5.5 + 0.1 * np.sin(np.arange(n) / 20.0),
+                 safety=OPEN, disturbance=0.01 * np.cos(np.arange(n) / 7.0),
+                 observers=[rec, short, obs])
+    eng.run(ticks=n)
+    ticks = [x for x in obs.s if not x.safe]
+    assert rec.i == n and short.i == 40
+    a = rec.arrays()
+    for col in ("t", "r", "y", "u", "v", "d", "lateness"):
+        np.testing.assert_array_equal(a[col], [getattr(x, col) for x in ticks], err_msg=col)
+    np.testing.assert_array_equal(a["io_time"], [x.t_read + x.t_write for x in ticks])
+    assert np.all(a["work"] >= a["io_time"]) and np.all(a["work"] > 0)
+    np.testing.assert_array_equal(short.arrays()["y"], a["y"][:40])
+    assert rec.safe_sample is obs.s[-1] and short.safe_sample is obs.s[-1]

@@ -510,10 +510,10 @@ def test_bridge_restarts_a_web_process_that_died_while_its_socket_stayed_open(
 
 
 def test_exit_text_names_codes_and_signals():
-    from servotune.web.session import exit_text
+    from servotune.web.session import _exit_text
 
-    assert exit_text(0) == "exited (code 0)"
-    assert exit_text(3) == "exited (code 3)"
-    assert exit_text(-9) == "was killed by SIGKILL"
-    assert exit_text(-15) == "was killed by SIGTERM"
-    assert exit_text(None) == "ended"
+    assert _exit_text(0) == "exited (code 0)"
+    assert _exit_text(3) == "exited (code 3)"
+    assert _exit_text(-9) == "was killed by SIGKILL"
+    assert _exit_text(-15) == "was killed by SIGTERM"
+    assert _exit_text(None) == "ended"

@@ -929,9 +929,18 @@ class _Loop:
         n_ch = eng.caps.n_channels
         no_extra = ()
         held_extra = (math.nan,) * (n_ch - 1)
-        on_tick = [(ob, ob.on_tick) for ob in self.live]
-        on_end = [(ob, ob.on_tick_end) for ob in self.live
-                  if callable(getattr(ob, "on_tick_end", None))]
+        # the run's own ArrayRecorder is written here, not called: two observer calls and
+        # the sample's unpacking cost it about 2 us a tick, the stores themselves 0.3 us
+        # (it still gets on_start, on_stop and the safe-state sample like any observer)
+        rec = next((ob for ob in self.live if type(ob) is ArrayRecorder), None)
+        if rec is not None:
+            rec_t, rec_r, rec_y, rec_u, rec_v, rec_d, rec_lat, rec_io = rec._cols
+            rec_work, rec_n, ri = rec._work, rec.n, rec.i
+        else:
+            rec_n = ri = 0
+        on_tick = [(ob, ob.on_tick) for ob in self.live if ob is not rec]
+        on_end = [(ob, ob.on_tick_end) for ob in self.live if ob is not rec and
+                  callable(getattr(ob, "on_tick_end", None))]
         controller = eng.controller
         step = controller.step
         check_timing = monitor.check_timing
@@ -1062,13 +1071,20 @@ class _Loop:
                         no_extra if meas.size == 1 else tuple(meas[1:n_ch].tolist())))
                     v_prev, u_prev, r_last, y_snap = vk, uk, rk, yk
                 i += 1
+                if ri < rec_n:
+                    rec_t[ri], rec_r[ri], rec_y[ri], rec_u[ri], rec_v[ri], rec_d[ri], \
+                        rec_lat[ri], rec_io[ri] = s[1], s[2], s[3], s[4], s[5], s[6], s[7], \
+                        s[8] + s[10]
                 for ob, fn in on_tick:
                     try:
                         fn(s)
                     except Exception as e:
                         self._observer_failed(ob, e, tk, on_tick, on_end)
-                if on_end:
+                if on_end or ri < rec_n:
                     work = (perf_ns() - wake) * 1e-9
+                    if ri < rec_n:
+                        rec_work[ri] = work
+                        ri += 1
                     for ob, fn in on_end:
                         try:
                             fn(work)
@@ -1078,6 +1094,8 @@ class _Loop:
                 eng._late_n = i
                 eng._snap = (tk, r_last, y_snap, u_prev, s.mode, i, missed)
         finally:
+            if rec is not None:
+                rec.i = ri
             self.i, self.missed = i, missed
             self.v_prev, self.u_prev, self.r_last, self.y_last = v_prev, u_prev, r_last, y_last
             self.mode, self.estop = mode, estop

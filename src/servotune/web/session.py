@@ -435,7 +435,7 @@ class LivePage:
                 if self._stop.is_set():
                     break
                 code = self.proc.wait() if self.proc is not None else None
-                print(f"servotune: warning: the web process {exit_text(code)}; the loop "
+                print(f"servotune: warning: the web process {_exit_text(code)}; the loop "
                       f"goes on, Ctrl-C stops it", file=sys.stderr, flush=True)
                 if self._restart_web():
                     continue
@@ -675,7 +675,7 @@ class LivePage:
             pass  # the events log is a record, not a safety function
 
 
-def exit_text(code: int | None) -> str:
+def _exit_text(code: int | None) -> str:
     """How a child process ended, for a message: ``exited (code 1)``, ``was killed by
     SIGKILL``."""
     if code is None:
