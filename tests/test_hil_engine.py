@@ -487,3 +487,18 @@ def test_recorder_columns_equal_the_samples_written_inline_or_as_an_observer(cls
     assert np.all(a["work"] >= a["io_time"]) and np.all(a["work"] > 0)
     np.testing.assert_array_equal(short.arrays()["y"], a["y"][:40])
     assert rec.safe_sample is obs.s[-1] and short.safe_sample is obs.s[-1]
+
+
+def test_status_observer_reports_every_n_ticks_and_not_the_safe_row():
+    from servotune.hil.engine import StatusObserver
+
+    calls = []
+    st = StatusObserver(lambda *a: calls.append(a), every=0.01)  # 10 ticks at 1 kHz
+    obs = Samples()
+    Engine(PID(1.0, 2.0, dt=DT), rig(), np.full(35, 5.5), safety=OPEN,
+           observers=[st, obs]).run(ticks=35)
+    ticks = [x for x in obs.s if not x.safe]
+    assert [round(c[0] / DT) for c in calls] == [0, 10, 20, 30]
+    for c, k in zip(calls, (0, 10, 20, 30)):
+        s = ticks[k]
+        assert c == (s.t, s.r, s.y, s.u, s.lateness)

@@ -1412,7 +1412,7 @@ class StatusObserver:
         self.status = status
         self.every = float(every)
         self._n = 1
-        self._i = 0
+        self._left = 1
 
     def on_start(self, info: RunInfo) -> None:
         """Before the first tick.
@@ -1422,7 +1422,7 @@ class StatusObserver:
         info : RunInfo
         """
         self._n = max(1, int(round(self.every * info.rate_hz)))
-        self._i = 0
+        self._left = 1  # the first tick reports
 
     def on_tick(self, s: TickSample) -> None:
         """After the write of every executed tick, and once for the safe-state write.
@@ -1431,11 +1431,16 @@ class StatusObserver:
         ----------
         s : TickSample
         """
-        if s.safe:
+        # a countdown, not ``i % n``: the common tick is one subtraction and one test
+        left = self._left - 1
+        if left:
+            self._left = left
             return
-        if self._i % self._n == 0:
-            self.status(s.t, s.r, s.y, s.u, s.lateness)
-        self._i += 1
+        if s[12]:  # the safe-state row is not a status
+            self._left = 1
+            return
+        self._left = self._n
+        self.status(s[1], s[2], s[3], s[4], s[7])
 
     def on_stop(self, end: RunEnd) -> None:
         """After the safe state and the backend's close.
