@@ -362,6 +362,7 @@ def _swap_while_moving(wb, page):
     """Swap to pid2.json from the page while the piston moves; the log around the swap."""
     assert jcall(wb, "/api/reset", {})[0] == 200  # whatever an earlier test left latched
     _record_on(page)
+    name = page.evaluate("window.__wb.state.recording")
     page.select_option("#ctrl-file", "pid2.json")
     # swap while the piston moves along the speed profile, so the error and u are far from
     # zero (a swap at rest would be bumpless trivially); polled, not slept
@@ -370,14 +371,25 @@ def _swap_while_moving(wb, page):
     while abs(state(wb)["u"]) < 0.15:
         assert time.monotonic() < deadline, "the piston never moved under the speed profile"
         time.sleep(0.002)
+    def swaps():
+        return [e for e in events(wb) if e["command"] == "controller" and e["error"] is None]
+
+    n_before = len(swaps())
     page.click("#ctrl-load")
+    # this click's own swap, from the events log (the page's state may still show the kp
+    # of an earlier attempt's swap for one refresh)
+    deadline = time.monotonic() + 20
+    while len(swaps()) == n_before:
+        assert time.monotonic() < deadline, "the swap was not applied"
+        time.sleep(0.02)
+    ev = swaps()[n_before]
+    assert ev["body"]["file"] == "pid2.json", ev
     page.wait_for_function("window.__wb.state && window.__wb.state.controller.kp === 3.0",
                            timeout=10000)
     time.sleep(0.2)
     _record_off(page)
     assert jcall(wb, "/api/stop", {})[0] == 200  # hold: later tests see no profile running
-    ev = [e for e in events(wb) if e["command"] == "controller" and e["error"] is None][-1]
-    log = read_log(sorted(wb.session_dir.glob("rec-*.csv"))[-1])
+    log = read_log(wb.session_dir / name)
     k = np.rint(log["t"] * 1000).astype(int)
     return log, int(np.flatnonzero(k == ev["applied_at"])[0])
 
@@ -405,7 +417,8 @@ def test_controller_swap_is_bumpless(wb, page):
 
 def test_trigger_zoom_and_pause(wb, page):
     page.goto(wb.url)
-    page.wait_for_function("window.__wb.frames > 5 && window.__wb.xrange", timeout=10000)
+    # a loaded machine takes a while to load the page and open its WebSocket
+    page.wait_for_function("window.__wb.frames > 5 && window.__wb.xrange", timeout=30000)
     page.fill("#window", "1")
     page.dispatch_event("#window", "change")
     page.wait_for_function("Math.abs(window.__wb.xrange[1] - window.__wb.xrange[0] - 1) < 1e-9",
