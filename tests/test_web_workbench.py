@@ -227,6 +227,7 @@ def test_page_refuses_without_token(wb, browser):
 
 def test_page_loads_and_frames_redraw_the_plot(wb, page):
     resp = page.goto(wb.url)
+    page.bring_to_front()
     assert resp.status == 200
     page.wait_for_function("window.__wb && window.__wb.frames > 10 && window.__wb.redraws > 3",
                            timeout=20000)
@@ -417,6 +418,9 @@ def test_controller_swap_is_bumpless(wb, page):
 
 def test_trigger_zoom_and_pause(wb, page):
     page.goto(wb.url)
+    # a page behind another tab gets no animation frames, so it draws nothing (a second
+    # page opened and closed by an earlier test can leave this one behind)
+    page.bring_to_front()
     # a loaded machine takes a while to load the page and open its WebSocket
     page.wait_for_function("window.__wb.frames > 5 && window.__wb.xrange", timeout=30000)
     page.fill("#window", "1")
