@@ -371,7 +371,10 @@ def _swap_while_moving(wb, page):
     deadline = time.monotonic() + 10
     while abs(state(wb)["u"]) < 0.15:
         assert time.monotonic() < deadline, "the piston never moved under the speed profile"
-        time.sleep(0.002)
+        # 20 ms: faster polling spends this client's request budget (50 a second, bursts
+        # of 200) and can leave the next test's page load with 429 answers
+        time.sleep(0.02)
+
     def swaps():
         return [e for e in events(wb) if e["command"] == "controller" and e["error"] is None]
 
