@@ -201,3 +201,18 @@ def stop_and_stats(proc: subprocess.Popen) -> dict[str, int]:
     for name, value in re.findall(r"([a-z -]+?) \(?(\d+)", text):
         out[name.strip().split(" (")[0]] = int(value)
     return out
+
+
+def children(pid: int) -> list[int]:
+    """PIDs whose parent is ``pid`` (from /proc)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    stat = fh.read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d))
+    return out

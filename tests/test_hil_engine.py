@@ -499,6 +499,6 @@ def test_status_observer_reports_every_n_ticks_and_not_the_safe_row():
            observers=[st, obs]).run(ticks=35)
     ticks = [x for x in obs.s if not x.safe]
     assert [round(c[0] / DT) for c in calls] == [0, 10, 20, 30]
-    for c, k in zip(calls, (0, 10, 20, 30)):
+    for c, k in zip(calls, (0, 10, 20, 30), strict=True):
         s = ticks[k]
         assert c == (s.t, s.r, s.y, s.u, s.lateness)

@@ -15,24 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rig_helpers import children
 from servotune.hil.log import read_log, read_summary
 
 # a process start and most of a minute of CPU on a loaded machine
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 SRC = Path(__file__).resolve().parents[1] / "src"
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                stat = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d))
-    return out
 
 
 def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_path):  # noqa: E501
@@ -55,7 +43,7 @@ def test_ctrl_c_closes_the_recording_and_the_loop_outlives_the_web_process(tmp_p
         req = urllib.request.Request(base + "/api/record", data=b'{"on": true}',
                                      headers={"Authorization": "Bearer " + token})
         name = json.loads(urllib.request.urlopen(req, timeout=10).read())["recording"]
-        web = [p for p in _children(proc.pid)
+        web = [p for p in children(proc.pid)
                if b"servotune.web.server" in Path(f"/proc/{p}/cmdline").read_bytes()]
         assert len(web) == 1
         os.kill(web[0], signal.SIGKILL)  # the web process dies: the loop goes on

@@ -12,6 +12,7 @@ import urllib.request
 import numpy as np
 import pytest
 
+from rig_helpers import children
 from servotune.controllers.base import save_controller
 from servotune.controllers.pid import PID
 from servotune.hil.io import open_backend
@@ -458,20 +459,6 @@ def test_trigger_zoom_and_pause(wb, page):
     page.click("#live")
 
 
-def _children_of(pid):
-    from pathlib import Path
-
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(d.name))
-            except (OSError, ValueError, IndexError):
-                continue
-    return out
-
-
 def test_bridge_restarts_a_web_process_that_died_while_its_socket_stayed_open(
         monkeypatch, capsys):
     """A web process that dies while another process holds its end of the socket sends no
@@ -503,7 +490,7 @@ def test_bridge_restarts_a_web_process_that_died_while_its_socket_stayed_open(
     try:
         page.start_web()
         first = spawned[0]
-        sleepers = [p for p in _children_of(first.pid)
+        sleepers = [p for p in children(first.pid)
                     if b"sleep" in open(f"/proc/{p}/cmdline", "rb").read()]
         assert len(sleepers) == 1
         os.kill(first.pid, signal.SIGKILL)
