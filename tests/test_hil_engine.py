@@ -18,6 +18,7 @@ from servotune.hil.engine import (
     CommandChannel,
     Engine,
     EStop,
+    LogObserver,
     Reset,
     SetGains,
     SetPoint,
@@ -26,7 +27,7 @@ from servotune.hil.engine import (
     StopProfile,
     SwapController,
 )
-from servotune.hil.io.base import Calibration
+from servotune.hil.io.base import Calibration, LinkLost
 from servotune.hil.io.virtual import VirtualRig
 from servotune.hil.log import read_log
 from servotune.hil.runner import run
@@ -487,6 +488,68 @@ def test_recorder_columns_equal_the_samples_written_inline_or_as_an_observer(cls
     assert np.all(a["work"] >= a["io_time"]) and np.all(a["work"] > 0)
     np.testing.assert_array_equal(short.arrays()["y"], a["y"][:40])
     assert rec.safe_sample is obs.s[-1] and short.safe_sample is obs.s[-1]
+
+
+class _MyLog(LogObserver):
+    pass
+
+
+class _TwoChannelRig:
+    """A lockstep rig with a second channel, losing the link on ticks 30-32 and with a
+    measurement of an exponent's size (the slow path of the row formatting) on tick 40."""
+
+    n_channels = 2
+    lockstep = True
+    safe_volts = 5.0
+    calibration = CAL
+
+    def __init__(self) -> None:
+        self.inner = rig()
+        self.k = 0
+
+    def open(self):
+        self.inner.open()
+
+    def read(self):
+        k, self.k = self.k, self.k + 1
+        if 30 <= k <= 32:
+            raise LinkLost("no reply (injected)")
+        y = self.inner.read()
+        return np.array([y[0], 1.5e-5 if k == 40 else y[0] * 2.0])
+
+    def write(self, v):
+        self.inner.write(v)
+
+    def safe_state(self):
+        self.inner.safe_state()
+
+    def close(self):
+        self.inner.close()
+
+
+class _FirstChannelPID(PID):
+    """A PID on the first channel of a measurement vector."""
+
+    def step(self, r, y):
+        return super().step(r, y if np.isscalar(y) else y[0])
+
+
+@pytest.mark.parametrize("backend", [rig, _TwoChannelRig], ids=["one-channel", "two-channel"])
+def test_log_rows_are_the_same_written_inline_or_by_the_observer(tmp_path, backend):
+    # the engine builds a LogObserver's row itself (a subclass is called as any observer):
+    # both files are byte for byte the same, held ticks and extra channels included
+    n = 120
+    logs = [LogObserver(tmp_path / "inline.csv"), _MyLog(tmp_path / "observer.csv")]
+    end = Engine(_FirstChannelPID(1.0, 2.0, dt=DT), backend(),
+                 5.5 + 0.1 * np.sin(np.arange(n) / 20.0), safety=OPEN,
+                 observers=logs).run(ticks=n)
+    assert end.samples == n
+    inline, called = ((tmp_path / f).read_bytes() for f in ("inline.csv", "observer.csv"))
+    assert inline == called
+    log = read_log(tmp_path / "inline.csv")
+    assert log["t"].size == n + 1 and log["safe"].tolist() == [0.0] * n + [1.0]
+    if backend is _TwoChannelRig:
+        assert np.isnan(log["y"][30:33]).all() and log["y1"][40] == 1.5e-5
 
 
 def test_status_observer_reports_every_n_ticks_and_not_the_safe_row():

@@ -19,6 +19,7 @@ import pytest
 from servotune.hil.log import (
     LogWriteError,
     LogWriter,
+    _csv_row,
     read_log,
     read_summary,
     summary_path_for,
@@ -118,6 +119,44 @@ def test_log_errors(tmp_path):
         read_log(tmp_path / "bad.csv")
     (tmp_path / "hdr.csv").write_text("t,y\n")
     assert read_log(tmp_path / "hdr.csv")["t"].size == 0
+
+
+def _special_values(rng, n):
+    """Doubles of every magnitude and sign, the notation edges of repr, NaN/inf, -0.0."""
+    bits = rng.integers(0, 2**64, size=n, dtype=np.uint64).view(np.float64)
+    edges = [0.0, -0.0, 1.0, 5.0, 0.1, 1e-4, 9.999e-5, 1e-5, 1.5e-5, 1e-7, 1e15, 1e16,
+             9999999999999998.0, 1.2345e17, 10.00001, -0.00012, math.nan, math.inf, -math.inf,
+             2.0**-1074, 1.7976931348623157e308]
+    return np.concatenate([bits, rng.uniform(-20, 20, n), rng.normal(0, 1e-4, n), edges])
+
+
+def test_csv_rows_are_byte_for_byte_pythons_repr(tmp_path):
+    # the fast formatting (orjson) must write exactly what "%s" % float wrote before, for
+    # every kind of value, or the log's text would change
+    rng = np.random.default_rng(7)
+    vals = _special_values(rng, 20000)
+    rng.shuffle(vals)
+    cols = [f"c{j}" for j in range(8)]
+    rows = [tuple(float(v) for v in vals[i:i + 8]) for i in range(0, vals.size - 7, 8)]
+    path = tmp_path / "x.csv"
+    with LogWriter(path, cols, rate_hz=1000) as w:
+        for row in rows:
+            w.append(row)
+    line = ",".join(["%s"] * 8)
+    expected = [",".join(cols)] + [line % row for row in rows]
+    assert path.read_text().splitlines() == expected
+    np.testing.assert_array_equal(read_log(path)["c0"], [r[0] for r in rows])
+    odd = (True, 1, np.float64(0.1), np.float32(0.5), 2, -3, 0.25, None)
+    assert _csv_row(odd, line + "\n") == (line % odd + "\n").encode()
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_a_row_of_the_wrong_length_is_refused(tmp_path, suffix):
+    with LogWriter(tmp_path / f"x{suffix}", ["t", "y", "u"], rate_hz=10) as w:
+        w.append((0.0, 1.0, 2.0))
+        with pytest.raises(ValueError, match=r"row: expected 3 values \(t, y, u\), got 2"):
+            w.append((0.0, 1.0))
+    assert read_log(tmp_path / f"x{suffix}")["t"].tolist() == [0.0]
 
 
 def test_table57_stats_against_numpy():

@@ -938,8 +938,13 @@ class _Loop:
             rec_work, rec_n, ri = rec._work, rec.n, rec.i
         else:
             rec_n = ri = 0
-        on_tick = [(ob, ob.on_tick) for ob in self.live if ob is not rec]
-        on_end = [(ob, ob.on_tick_end) for ob in self.live if ob is not rec and
+        # the run's LogObserver likewise: its row goes to the writer from here (the call and
+        # the unpacking of the sample were about 0.8 us of a logged tick)
+        log = next((ob for ob in self.live if type(ob) is LogObserver and ob.opened), None)
+        log_append = log.writer.append if log is not None else None
+        inline = (rec, log)
+        on_tick = [(ob, ob.on_tick) for ob in self.live if ob not in inline]
+        on_end = [(ob, ob.on_tick_end) for ob in self.live if ob not in inline and
                   callable(getattr(ob, "on_tick_end", None))]
         controller = eng.controller
         step = controller.step
@@ -1075,6 +1080,15 @@ class _Loop:
                     rec_t[ri], rec_r[ri], rec_y[ri], rec_u[ri], rec_v[ri], rec_d[ri], \
                         rec_lat[ri], rec_io[ri] = s[1], s[2], s[3], s[4], s[5], s[6], s[7], \
                         s[8] + s[10]
+                if log_append is not None:  # LogObserver.on_tick's row, built here
+                    try:
+                        extra = s[14]
+                        log_append((s[1], s[2], s[3], s[4], s[5], s[6], s[7] * 1e6, *extra,
+                                    0.0) if extra else
+                                   (s[1], s[2], s[3], s[4], s[5], s[6], s[7] * 1e6, 0.0))
+                    except Exception as e:
+                        log_append = None
+                        self._observer_failed(log, e, tk, on_tick, on_end)
                 for ob, fn in on_tick:
                     try:
                         fn(s)

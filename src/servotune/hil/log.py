@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 from servotune._checks import check_positive_float, check_positive_int, read_json_file
 
@@ -87,6 +88,38 @@ def _reason(e: BaseException) -> str:
 
 #: seconds flush() and close() wait for the Parquet writer thread (a hung disk)
 _FLUSH_TIMEOUT = 30.0
+_ORJSON_OPT = orjson.OPT_SERIALIZE_NUMPY
+_NUMBER_BYTES = b"0123456789.,-[]"  # all that orjson writes for a list of plain numbers
+
+
+def _csv_row(row: Sequence[float], line: str) -> bytes:
+    """One CSV line of ``row``, byte for byte ``(line % tuple(row)).encode()``.
+
+    Python's float repr costs about 0.8 us a value (6-8 us for a log row, the largest part
+    of a logged tick); orjson writes the same shortest round-trip digits in well under a
+    microsecond for the row. Its text differs from repr only in notation: exponents (an
+    ``e``, or a positional ``0.0000x`` where repr writes ``x e-05``), NaN and inf as
+    ``null``, booleans as ``true``/``false``. A row with any letter or ``0.0000`` in it
+    (and anything orjson refuses) takes Python's formatting, so the file is the same.
+
+    Parameters
+    ----------
+    row : sequence of float
+    line : str
+        ``"%s,%s,...\\n"`` with one ``%s`` per value.
+
+    Returns
+    -------
+    bytes
+    """
+    try:
+        text = orjson.dumps(row, option=_ORJSON_OPT)
+    except TypeError:  # orjson.JSONEncodeError: a value it does not know
+        text = b"e"
+    # bytes.translate/find, not `in`: a third of the time on these short strings
+    if text.translate(None, _NUMBER_BYTES) or text.find(b"0.0000") >= 0:
+        return (line % tuple(row)).encode("ascii")
+    return text[1:-1] + b"\n"
 
 
 def summary_path_for(log_path: str | Path) -> Path:
@@ -133,6 +166,7 @@ class LogWriter:
                  queue_chunks: int = 64) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
+        self._ncol = len(self.columns)
         if not self.columns or len(set(self.columns)) != len(self.columns):
             raise ValueError(f"columns: expected distinct names, got {self.columns}")
         rate_hz = check_positive_float("rate_hz", rate_hz)
@@ -156,7 +190,7 @@ class LogWriter:
 
     def _open_csv(self) -> None:
         self._line = ",".join(["%s"] * len(self.columns)) + "\n"  # str(float): exact repr
-        self._pending: list[str] = []
+        self._pending: list[bytes] = []
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self._size = 0  # bytes of whole rows in the file
         try:
@@ -339,8 +373,11 @@ class LogWriter:
         """
         if self._closed:
             return
+        if len(row) != self._ncol:
+            raise ValueError(f"row: expected {self._ncol} values ({', '.join(self.columns)}), "
+                             f"got {len(row)}")
         if self.fmt == "csv":
-            self._pending.append(self._line % tuple(row))
+            self._pending.append(_csv_row(row, self._line))
             self.rows += 1
             if len(self._pending) >= self.chunk_rows:
                 self.flush()
@@ -363,7 +400,7 @@ class LogWriter:
         if self.fmt == "csv":
             if self._pending:
                 n = len(self._pending)
-                data = "".join(self._pending).encode("ascii")
+                data = b"".join(self._pending)
                 self._pending.clear()
                 self._write_csv(data, n)
             return
