@@ -5,6 +5,10 @@ the page and the commands are.
    profile, CSV log), without and with ``--scope`` and one chromium page open on it,
    alternating the order over ``--pairs`` pairs. Compared: lateness p99 and work per tick
    p50 (goal: within +10 %), deadline misses (goal: within +0.1 percentage points).
+   ``--realtime`` repeats the pairs with ``hil run --realtime``; ``--remote`` repeats them
+   with a stand-in for a page on another machine instead of chromium (``_ws_client.py``:
+   the page's WebSocket and polling, no drawing), which separates what serving a page costs
+   the loop machine from what a browser drawing on the same two cores costs it.
 2. A ``servotune workbench`` session (subprocess) with one page open:
    - sample-to-frame latency: the page notes ``Date.now()`` at each frame against the wall
      time the loop wrote the frame's newest (and oldest) sample (goal: p95 <= 100 ms);
@@ -20,6 +24,7 @@ the page and the commands are.
 
     python bench/bench_workbench.py                      # 3 pairs x 20 s, 5 min session
     python bench/bench_workbench.py --minutes 30         # the 30-minute memory run
+    python bench/bench_workbench.py --only-timing --remote --realtime --pairs 5
 Writes bench/results/bench_workbench.json.
 """
 
@@ -45,6 +50,10 @@ PID_JSON = {"type": "pid", "kp": 1.5, "ki": 4.7568, "kd": 0.00062219, "dt": 0.00
             "umin": -5, "umax": 5}
 # overruns and link losses are counted, not stopping the run: a loaded machine is measured
 SAFETY = {"max_missed": 1000000, "frozen_time": 0, "rail_time": 0, "max_reversals": 0}
+#: the loop timing comparisons: result key, what is attached besides --scope
+TIMINGS = (("timing", "a page"), ("timing_realtime", "a page, --realtime"),
+           ("timing_remote", "a remote-page stand-in"),
+           ("timing_remote_realtime", "a remote-page stand-in, --realtime"))
 #: seconds before the memory figures count (the page's 130 s data buffer fills first)
 WARM_S = 150.0
 
@@ -160,7 +169,9 @@ def channel_cost(n: int = 100_000) -> dict:
 # ------------------------------------------------------------------------------- timing
 
 def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser,
-            realtime: bool = False) -> dict:
+            realtime: bool = False, remote: bool = False) -> dict:
+    """One ``hil run``; with ``scope``, a chromium page on it, or with ``remote`` the
+    stand-in for a page on another machine (``_ws_client.py``, its own process)."""
     log = tmp / f"{tag}.csv"
     args = ["hil", "run", "--rig", "virtual", "--controller", str(tmp / "pid.json"),
             "--profile", "speed", "--duration", str(duration), "--log", str(log),
@@ -171,20 +182,34 @@ def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser,
         args += ["--scope", "0"]
     proc = subprocess.Popen(servotune(*args), env=env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    page = None
+    page = client = None
     frames = 0
     try:
         if scope:
             url = wait_line(proc, r"scope: (\S+)")
             drain(proc)
-            page = browser.new_page()
-            page.goto(url)
+            if remote:
+                client = subprocess.Popen(
+                    [sys.executable, str(ROOT / "bench" / "_ws_client.py"), url,
+                     str(duration + 5)], env=env(), stdout=subprocess.PIPE, text=True)
+            else:
+                page = browser.new_page()
+                page.goto(url)
         proc.wait(duration + 120)
         if page is not None:
             frames = page.evaluate("window.__wb.frames")
+        if client is not None:
+            out, _ = client.communicate(timeout=30)
+            if client.returncode != 0:
+                raise RuntimeError(f"the WebSocket client of {tag} exited "
+                                   f"{client.returncode}")
+            frames = json.loads(out)["frames"]
     finally:
         if page is not None:
             page.close()
+        if client is not None and client.poll() is None:
+            client.kill()
+            client.wait()
         if proc.poll() is None:
             proc.kill()
     if proc.returncode != 0:
@@ -196,14 +221,15 @@ def one_run(tmp: Path, tag: str, duration: float, scope: bool, browser,
             "samples": s["samples"], "frames_seen": frames}
 
 
-def timing(tmp: Path, browser, pairs: int, duration: float, realtime: bool = False) -> dict:
+def timing(tmp: Path, browser, pairs: int, duration: float, realtime: bool = False,
+           remote: bool = False) -> dict:
     rows = {"without": [], "with": []}
     for i in range(pairs):
         order = (False, True) if i % 2 == 0 else (True, False)
         for scope in order:
             key = "with" if scope else "without"
-            r = one_run(tmp, f"t{i}-{key}{'-rt' if realtime else ''}", duration, scope,
-                        browser, realtime)
+            tag = f"t{i}-{key}{'-rt' if realtime else ''}{'-remote' if remote else ''}"
+            r = one_run(tmp, tag, duration, scope, browser, realtime, remote)
             rows[key].append(r)
             print(f"  pair {i} {key:7s} scope: late p99 {r['lateness_p99_us']:7.1f} us  work "
                   f"p50 {r['work_p50_us']:6.1f} us  misses {r['miss_pct']:.3f} %"
@@ -363,6 +389,11 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--realtime", action="store_true",
                     help="also the loop timing pairs with hil run --realtime (SCHED_FIFO)")
+    ap.add_argument("--remote", action="store_true",
+                    help="also the loop timing pairs with a stand-in for a page on another "
+                    "machine (a WebSocket client process doing the page's traffic)")
+    ap.add_argument("--only-timing", action="store_true",
+                    help="only the loop timing pairs (no workbench session)")
     ap.add_argument("--skip-timing", action="store_true",
                     help="only the workbench session (latency, commands, memory)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_workbench.json"))
@@ -388,39 +419,25 @@ def main() -> int:
             headless=True)
         try:
             if not args.skip_timing:
-                print(f"loop timing, {args.pairs} pairs x {args.duration:g} s (virtual rig, "
-                      f"1 kHz)")
-                result["timing"] = timing(tmp, browser, args.pairs, args.duration)
-                t = result["timing"]
-                print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
-                      f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp -> "
-                      f"{'PASS' if t['pass'] else 'FAIL'}")
-                if args.realtime:
-                    print(f"loop timing with --realtime, {args.pairs} pairs x "
-                          f"{args.duration:g} s")
-                    result["timing_realtime"] = timing(tmp, browser, args.pairs,
-                                                       args.duration, realtime=True)
-                    t = result["timing_realtime"]
+                for key, what in TIMINGS:
+                    if ("realtime" in key and not args.realtime) or \
+                            ("remote" in key and not args.remote):
+                        continue
+                    print(f"loop timing, {what}: {args.pairs} pairs x {args.duration:g} s "
+                          f"(virtual rig, 1 kHz)")
+                    result[key] = timing(tmp, browser, args.pairs, args.duration,
+                                         realtime="realtime" in key, remote="remote" in key)
+                    t = result[key]
                     print(f"  median: late p99 x{t['lateness_p99_ratio']:.3f}, work p50 "
                           f"x{t['work_p50_ratio']:.3f}, misses {t['miss_pp_delta']:+.3f} pp "
                           f"-> {'PASS' if t['pass'] else 'FAIL'}")
-            print(f"workbench session, {args.minutes:g} min with one page open")
-            result["session"] = session(tmp, browser, args.minutes)
+            if not args.only_timing:
+                print(f"workbench session, {args.minutes:g} min with one page open")
+                result["session"] = session(tmp, browser, args.minutes)
         finally:
             browser.close()
-    s = result["session"]
-    lat = s["latency_ms"]
-    print(f"  sample -> page latency p95 {lat['newest_sample']['p95']:.1f} ms (newest sample "
-          f"of a frame), {lat['oldest_sample']['p95']:.1f} ms (oldest); goal <= 100 ms")
-    for k, v in s["command_effect_periods"].items():
-        print(f"  {k}: applied {v['max']} periods after arrival at most (p95 {v['p95']:.1f}, "
-              f"n {v['n']}); goal <= 2; of which web -> channel max "
-              f"{max(v['to_channel'])}, channel -> effect max {max(v['channel_to_effect'])}; "
-              f"ticks executed in between max {max(v['executed_ticks_between'])}")
-    d = s["memory"]["drift_pct"]
-    print(f"  memory drift over {args.minutes:g} min: loop {d['loop_mb']:+.2f} %, web "
-          f"{d['web_mb']:+.2f} %, JS heap {d['js_heap_mb']:+.2f} %; goal +-5 %")
-    print(f"  Ctrl-C: exit {s['ctrl_c_exit_code']} ({s['ctrl_c_output'].splitlines()[-1:]})")
+    if not args.only_timing:
+        print_session(result["session"], args.minutes)
     result["machine"]["load_avg_end"] = os.getloadavg()
     # the manual's benchmark page reads bench/_results.py's format: figures as rows; the
     # raw runs and samples stay in the same file
@@ -431,15 +448,31 @@ def main() -> int:
     return 0
 
 
+def print_session(s: dict, minutes: float) -> None:
+    """The session's figures, as printed at the end of the run."""
+    lat = s["latency_ms"]
+    print(f"  sample -> page latency p95 {lat['newest_sample']['p95']:.1f} ms (newest sample "
+          f"of a frame), {lat['oldest_sample']['p95']:.1f} ms (oldest); goal <= 100 ms")
+    for k, v in s["command_effect_periods"].items():
+        print(f"  {k}: applied {v['max']} periods after arrival at most (p95 {v['p95']:.1f}, "
+              f"n {v['n']}); goal <= 2; of which web -> channel max "
+              f"{max(v['to_channel'])}, channel -> effect max {max(v['channel_to_effect'])}; "
+              f"ticks executed in between max {max(v['executed_ticks_between'])}")
+    d = s["memory"]["drift_pct"]
+    print(f"  memory drift over {minutes:g} min: loop {d['loop_mb']:+.2f} %, web "
+          f"{d['web_mb']:+.2f} %, JS heap {d['js_heap_mb']:+.2f} %; goal +-5 %")
+    print(f"  Ctrl-C: exit {s['ctrl_c_exit_code']} ({s['ctrl_c_output'].splitlines()[-1:]})")
+
+
 def summary_fields(result: dict, args) -> dict:
     """``script``, ``title``, ``command``, ``date``, ``rows``, ``notes`` for the manual."""
     import datetime as _dt
 
     la = result["machine"]["load_avg_start"][0]
     rows = []
-    for key, label in (("timing", "loop with vs without a page"),
-                       ("timing_realtime", "loop with vs without a page, --realtime")):
+    for key, what in TIMINGS:
         t = result.get(key)
+        label = f"loop with vs without {what}"
         if t:
             a, b = t["median"]["without"], t["median"]["with"]
             rows += [
@@ -450,7 +483,20 @@ def summary_fields(result: dict, args) -> dict:
                  f" / {b['work_p50_us']:.1f}", "goal": "+10 %", "met": t["work_p50_ratio"] <= 1.1},
                 {"figure": f"{label}: deadline misses, %", "value": f"{a['miss_pct']:.3f} / "
                  f"{b['miss_pct']:.3f}", "goal": "+0.1 pp", "met": t["miss_pp_delta"] <= 0.1}]
-    s = result["session"]
+    s = result.get("session")
+    if s is not None:  # not with --only-timing
+        rows += session_rows(s)
+    return {"script": "bench_workbench", "title": "Live workbench",
+            "description": __doc__.split("\n\n")[0].replace("\n", " "),
+            "command": " ".join(["python", "bench/bench_workbench.py", *sys.argv[1:]]),
+            "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+            "rows": rows, "notes": ["values are 'without / with' a page where two are given",
+                                    f"load average {la:.2f} at the start"]}
+
+
+def session_rows(s: dict) -> list[dict]:
+    """The manual's rows of a workbench session: latency, command effect, memory drift."""
+    rows = []
     lat = s["latency_ms"]["newest_sample"]["p95"]
     rows.append({"figure": "sample -> page latency p95, ms", "value": round(lat, 1),
                  "goal": "<= 100", "met": lat <= 100})
@@ -462,12 +508,7 @@ def summary_fields(result: dict, args) -> dict:
         d = s["memory"]["drift_pct"][k]
         rows.append({"figure": f"{name} drift over {s['memory']['minutes']:g} min, %",
                      "value": round(d, 2), "goal": "+-5", "met": abs(d) <= 5})
-    return {"script": "bench_workbench", "title": "Live workbench",
-            "description": __doc__.split("\n\n")[0].replace("\n", " "),
-            "command": " ".join(["python", "bench/bench_workbench.py", *sys.argv[1:]]),
-            "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-            "rows": rows, "notes": ["values are 'without / with' a page where two are given",
-                                    f"load average {la:.2f} at the start"]}
+    return rows
 
 
 if __name__ == "__main__":

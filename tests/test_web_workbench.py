@@ -37,8 +37,12 @@ def wb(tmp_path_factory):
     (d.parent / "outside.json").write_text((d / "pid2.json").read_text())
     io = open_backend("virtual", rate_hz=1000, position=0.05, seed=0)
     # a loaded 2-core machine misses deadlines in runs of more than 10, and a starved loop
-    # may ring against the valve's rails: count, don't stop (the safety layer has its tests)
-    safety = SafetyConfig(max_missed=10**6, rail_time=0, max_reversals=0)
+    # may ring against the valve's rails, or (a stall of a few hundred ms with the valve
+    # open, which the virtual rig integrates) run the piston to an end stop, where the
+    # sensor stands still: count, don't stop (the safety layer has its tests). The soft
+    # limits stay inside what the commands are validated against (set-points, profiles).
+    safety = SafetyConfig(max_missed=10**6, rail_time=0, max_reversals=0, frozen_time=0,
+                          y_min=-1.0, y_max=15.0)
     s = WorkbenchSession(pid, io, reference=5.0, rate_hz=1000, session_dir=d, port=0,
                          safety=safety,
                          engine_kw={"handle_signals": False})
@@ -212,8 +216,31 @@ def test_scope_mode_refuses_workbench_commands_and_other_hosts_warn():
 @pytest.fixture(scope="module")
 def page(wb, browser):
     p = browser.new_page()
+    p.failed = []  # responses >= 400 and failed requests, for wait_page's message
+    p.on("response", lambda r: r.status >= 400 and p.failed.append(f"{r.status} {r.url}"))
+    p.on("requestfailed", lambda r: p.failed.append(f"failed {r.url}: {r.failure}"))
     yield p
     p.close()
+
+
+_PAGE_STATE = """() => ({visibility: document.visibilityState, focus: document.hasFocus(),
+  wb: window.__wb ? {frames: window.__wb.frames, redraws: window.__wb.redraws,
+                     connected: window.__wb.connected, xrange: window.__wb.xrange} : null})"""
+
+
+def wait_page(page, expression: str, timeout: float, wb=None) -> None:
+    """``page.wait_for_function``; on a timeout, fail with what the page was doing (and
+    the session's ``/api/state`` when ``wb`` is given)."""
+    from playwright.sync_api import TimeoutError as PageTimeout
+
+    try:
+        page.wait_for_function(expression, timeout=timeout)
+    except PageTimeout:
+        state = page.evaluate(_PAGE_STATE)
+        failed = getattr(page, "failed", [])[-10:]
+        loop = jcall(wb, "/api/state")[1] if wb is not None else None
+        pytest.fail(f"the page did not reach {expression!r} in {timeout / 1000:g} s: {state}; "
+                    f"failed requests: {failed}; session state: {loop}")
 
 
 def test_page_refuses_without_token(wb, browser):
@@ -230,8 +257,8 @@ def test_page_loads_and_frames_redraw_the_plot(wb, page):
     resp = page.goto(wb.url)
     page.bring_to_front()
     assert resp.status == 200
-    page.wait_for_function("window.__wb && window.__wb.frames > 10 && window.__wb.redraws > 3",
-                           timeout=20000)
+    wait_page(page, "window.__wb && window.__wb.frames > 10 && window.__wb.redraws > 3", 20000,
+              wb)
     r1 = page.evaluate("window.__wb.redraws")
     page.wait_for_function(f"window.__wb.redraws > {r1 + 3}", timeout=10000)
     assert page.locator("canvas").count() >= 3  # uPlot's canvases
@@ -408,7 +435,8 @@ def test_controller_swap_is_bumpless(wb, page):
         if abs(log["u"][i - 1]) > 0.05:
             break
         # a slow machine let the move end before the click arrived: swap back, try again
-        assert jcall(wb, "/api/controller", {"file": "pid1.json"})[0] == 200
+        back = jcall(wb, "/api/controller", {"file": "pid1.json"})
+        assert back[0] == 200, (back, state(wb)["fault"])
     else:
         pytest.fail("three swaps all landed with the piston at rest (u ~ 0): not a test")
     e = log["r"] - log["y"]
@@ -426,7 +454,7 @@ def test_trigger_zoom_and_pause(wb, page):
     # page opened and closed by an earlier test can leave this one behind)
     page.bring_to_front()
     # a loaded machine takes a while to load the page and open its WebSocket
-    page.wait_for_function("window.__wb.frames > 5 && window.__wb.xrange", timeout=30000)
+    wait_page(page, "window.__wb.frames > 5 && window.__wb.xrange", 30000, wb)
     page.fill("#window", "1")
     page.dispatch_event("#window", "change")
     page.wait_for_function("Math.abs(window.__wb.xrange[1] - window.__wb.xrange[0] - 1) < 1e-9",

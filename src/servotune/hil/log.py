@@ -95,10 +95,11 @@ _NUMBER_BYTES = b"0123456789.,-[]"  # all that orjson writes for a list of plain
 def _csv_row(row: Sequence[float], line: str) -> bytes:
     """One CSV line of ``row``, byte for byte ``(line % tuple(row)).encode()``.
 
-    Python's float repr costs about 0.8 us a value (6-8 us for a log row, the largest part
-    of a logged tick); orjson writes the same shortest round-trip digits in well under a
-    microsecond for the row. Its text differs from repr only in notation: exponents (an
-    ``e``, or a positional ``0.0000x`` where repr writes ``x e-05``), NaN and inf as
+    Python's float repr costs about 0.7 us a value (5.7 us for an eight-column row here,
+    the largest part of a logged tick); orjson writes the same shortest round-trip digits
+    for the whole row in 0.4 us, 1.5 us with the checks below. Its text differs from repr
+    only in notation: exponents (an ``e``, or a positional ``0.0000x`` where repr writes
+    ``x e-05``), NaN and inf as
     ``null``, booleans as ``true``/``false``. A row with any letter or ``0.0000`` in it
     (and anything orjson refuses) takes Python's formatting, so the file is the same.
 
