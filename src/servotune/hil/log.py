@@ -99,9 +99,9 @@ def _csv_row(row: Sequence[float], line: str) -> bytes:
     the largest part of a logged tick); orjson writes the same shortest round-trip digits
     for the whole row in 0.4 us, 1.5 us with the checks below. Its text differs from repr
     only in notation: exponents (an ``e``, or a positional ``0.0000x`` where repr writes
-    ``x e-05``), NaN and inf as
-    ``null``, booleans as ``true``/``false``. A row with any letter or ``0.0000`` in it
-    (and anything orjson refuses) takes Python's formatting, so the file is the same.
+    ``x e-05``), NaN and inf as ``null``, booleans as ``true``/``false``. A row with any
+    letter or ``0.0000`` in it (and anything orjson refuses) takes Python's formatting, so
+    the file is the same.
 
     Parameters
     ----------
