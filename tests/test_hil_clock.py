@@ -35,10 +35,13 @@ def test_ticker_skips_missed_deadlines_and_counts_them():
     period = 0.002
     tk = Ticker(period)
     tk.start()
-    assert tk.wait().index == 0
-    time.sleep(3.5 * period)  # the work of tick 0 overran by 2.5 periods
+    # tick 0, or a later one when a loaded machine held this process up after start():
+    # then the ticks it skipped are counted (the relations below hold either way)
+    first = tk.wait()
+    assert first.index == first.missed
+    time.sleep(3.5 * period)  # the work of this tick overran by 2.5 periods
     late = tk.wait()
-    assert late.missed >= 2 and late.index == 1 + late.missed
+    assert late.missed >= 2 and late.index == first.index + 1 + late.missed
     assert late.lateness < period
     nxt = tk.wait()
     assert nxt.index == late.index + 1 + nxt.missed
@@ -64,13 +67,32 @@ def test_simulated_clock_never_waits_nor_lates():
     assert c.now() == pytest.approx(10.0)
 
 
-def test_external_clock_counts_samples_and_skips_when_behind():
+def test_external_clock_counts_samples_and_skips_when_behind(monkeypatch):
+    # the real clock: relations that hold however long a loaded machine holds us up
     c = ExternalClock(0.002)
     c.start()
-    assert c.wait().index == 0
+    first = c.wait()
+    assert first.index == first.missed
     time.sleep(0.0065)
     t = c.wait()
-    assert t.missed >= 2 and t.index == 1 + t.missed
+    assert t.missed >= 2 and t.index == first.index + 1 + t.missed
+    # and the exact books on a clock that only moves when told
+    from servotune.hil import clock as clock_mod
+
+    now = [10**9]
+    monkeypatch.setattr(clock_mod, "time", type("T", (), {
+        "perf_counter_ns": staticmethod(lambda: now[0])}))
+    c = ExternalClock(0.002)
+    c.start()
+    t0 = c.wait()
+    assert (t0.index, t0.t, t0.lateness, t0.missed) == (0, 0.0, 0.0, 0)
+    now[0] += 6_500_000  # 6.5 ms: samples 1 and 2 were dropped, sample 3 is 0.5 ms old
+    t = c.wait()
+    assert (t.index, t.missed) == (3, 2) and t.t == pytest.approx(0.006)
+    assert t.lateness == pytest.approx(0.0005)
+    now[0] += 1_000_000  # 7.5 ms: sample 4 not due yet (due at 8 ms): not late
+    t = c.wait()
+    assert (t.index, t.missed, t.lateness) == (4, 0, 0.0) and c.now() == pytest.approx(0.0075)
 
 
 def test_realtime_disabled_is_a_no_op():
