@@ -398,6 +398,8 @@ def main() -> int:
                     help="only the workbench session (latency, commands, memory)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "bench_workbench.json"))
     args = ap.parse_args()
+    if args.only_timing and args.skip_timing:
+        ap.error("--only-timing and --skip-timing leave nothing to run")
     sys.path.insert(0, str(ROOT / "tests"))
     from playwright.sync_api import sync_playwright
 
