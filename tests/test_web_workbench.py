@@ -371,8 +371,17 @@ def test_estop_drives_the_valve_safe_within_one_period(wb, page):
                            timeout=10000)
     # latched: a set-point does not release it
     assert jcall(wb, "/api/setpoint", {"r": 6.0})[0] == 200
-    time.sleep(0.3)
-    assert state(wb)["mode"] == "estop"
+    # at least 150 executed ticks after the E-stop before the recording stops (a loaded
+    # machine executes far fewer than a thousand a second, so a fixed sleep is not enough)
+    st = state(wb)
+    done0, deadline = st["ticks"] - st["missed"], time.monotonic() + 20
+    while True:
+        st = state(wb)
+        assert st["mode"] == "estop"
+        if st["ticks"] - st["missed"] >= done0 + 150:
+            break
+        assert time.monotonic() < deadline, "the loop executed under 150 ticks in 20 s"
+        time.sleep(0.05)
     _record_off(page)
     ev = [e for e in events(wb) if e["command"] == "estop" and e["error"] is None][-1]
     assert ev["ticks_between_queued"] <= 1 and ev["applied_at"] - ev["arrived_tick"] <= 1000
@@ -396,9 +405,13 @@ def _swap_while_moving(wb, page):
     # swap while the piston moves along the speed profile, so the error and u are far from
     # zero (a swap at rest would be bumpless trivially); polled, not slept
     assert jcall(wb, "/api/profile", {"name": "speed", "duration": 6})[0] == 200
-    deadline = time.monotonic() + 10
-    while abs(state(wb)["u"]) < 0.15:
+    # past the start of the profile (a loop starved by a loaded machine saturates there for
+    # a moment and settles again), then a steady |u|: three polls in a row
+    time.sleep(0.5)
+    deadline, steady = time.monotonic() + 10, 0
+    while steady < 3:
         assert time.monotonic() < deadline, "the piston never moved under the speed profile"
+        steady = steady + 1 if abs(state(wb)["u"]) >= 0.15 else 0
         # 20 ms: faster polling spends this client's request budget (50 a second, bursts
         # of 200) and can leave the next test's page load with 429 answers
         time.sleep(0.02)
