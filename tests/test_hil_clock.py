@@ -9,7 +9,7 @@ import warnings
 
 import pytest
 
-from servotune.hil.clock import ExternalClock, SimulatedClock, Ticker, realtime
+from servotune.hil.clock import ExternalClock, SimulatedClock, Ticker, heap_frozen, realtime
 
 
 @pytest.mark.realtime
@@ -93,6 +93,30 @@ def test_external_clock_counts_samples_and_skips_when_behind(monkeypatch):
     now[0] += 1_000_000  # 7.5 ms: sample 4 not due yet (due at 8 ms): not late
     t = c.wait()
     assert (t.index, t.missed, t.lateness) == (4, 0, 0.0) and c.now() == pytest.approx(0.0075)
+
+
+def test_heap_frozen_keeps_the_live_objects_out_of_full_collections_for_the_block():
+    assert gc.get_freeze_count() == 0
+    before = [object() for _ in range(3)]
+    with heap_frozen() as froze:
+        assert froze and gc.get_freeze_count() >= len(before) and gc.isenabled()
+        # a cycle made inside the block is still collected
+        cycle = []
+        cycle.append(cycle)
+        del cycle
+        assert gc.collect() >= 1
+    assert gc.get_freeze_count() == 0
+
+
+def test_heap_frozen_leaves_a_heap_frozen_by_someone_else_alone():
+    gc.freeze()
+    try:
+        n = gc.get_freeze_count()
+        with heap_frozen() as froze:
+            assert not froze and gc.get_freeze_count() == n
+        assert gc.get_freeze_count() == n  # not unfrozen: it was not ours
+    finally:
+        gc.unfreeze()
 
 
 def test_realtime_disabled_is_a_no_op():

@@ -328,6 +328,23 @@ def test_state_is_a_snapshot_during_the_run():
     assert st["lateness_p99"] == 0.0  # simulated clock
 
 
+def test_the_heap_is_frozen_while_the_loop_runs_and_handed_back_after():
+    import gc
+
+    counts = []
+
+    class FreezeCount:
+        def on_tick(self, s):
+            if not s.safe:  # the safe-state row is reported after the loop
+                counts.append(gc.get_freeze_count())
+
+    assert gc.get_freeze_count() == 0
+    Engine(PID(1.0, dt=DT), rig(), np.full(20, 5.5), safety=OPEN,
+           observers=[FreezeCount()]).run(ticks=20)
+    assert len(counts) == 20 and min(counts) > 1000  # the test process's objects
+    assert gc.get_freeze_count() == 0
+
+
 def test_pending_commands_are_refused_when_the_run_ends():
     ch = CommandChannel()
     eng = Engine(PID(1.0, dt=DT), rig(), np.full(10, 5.5), safety=OPEN, commands=ch)

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from rig_helpers import start_server, stop
+from rig_helpers import LAST_LOG, start_server, stop, stop_and_stats
 from servotune.controllers.pid import PID
 from servotune.hil.rig.client import RigClient
 from servotune.hil.runner import run, run_profile
@@ -43,13 +43,13 @@ def busy_loops():
             p.wait(10)
 
 
-@pytest.mark.slow
-def test_twenty_push_and_five_request_runs_complete_next_to_two_busy_loops(busy_loops):
-    proc, port = start_server("--seed", "0")
-    held, gaps, late = [], [], []
+def _consecutive_runs(mode: str, n: int) -> None:
+    """``n`` consecutive 3 s step runs against one ``rig serve`` process in ``mode``, all
+    completed; the held-sample counts are printed."""
+    proc, port = start_server("--seed", "0", quiet=False)
+    held, gaps, late, taken = [], [], [], []
     try:
-        for i in range(25):
-            mode = "push" if i < 20 else "request"
+        for i in range(n):
             # the link policy is the default (link_timeout 50 ms); the overrun limit is
             # wide because on a shared two-core machine the busy loops (and whatever else
             # runs) starve this process for tens of ms: that is the clock's fault path,
@@ -57,16 +57,38 @@ def test_twenty_push_and_five_request_runs_complete_next_to_two_busy_loops(busy_
             res = run_profile(_pid(), "step", duration=3.0, fast=False,
                               rig=f"udp://127.0.0.1:{port}?mode={mode}",
                               safety=SafetyConfig(max_missed=500))
-            assert res.exit_reason == "completed", (i, mode, res.fault, res.info.get("link"))
             link = res.info["link"]
+            if res.exit_reason != "completed":
+                # the server's own account (its tick lateness) tells a stalled server
+                # from a lost link
+                stop_and_stats(proc)
+                server = [x for x in LAST_LOG if "stopped:" in x]
+                pytest.fail(f"run {i} ({mode}): {res.exit_reason} {res.fault}; link "
+                            f"{link}; {server}")
             assert link["mode"] == mode and "samples held" in link["text"]
             held.append(link["held"] + link["late"])
             gaps.append(link["longest_gap"])
             late.append(link["server_late_max"])
+            taken.append(link["late_taken"])
     finally:
         stop(proc)
-    print(f"\nheld per run {held}\nlongest gap ms {np.round(1e3 * np.array(gaps), 1)}"
-          f"\nserver tick late max ms {np.round(1e3 * np.array(late), 1)}")
+    print(f"\n{mode}: held per run {held}\nlongest gap ms {np.round(1e3 * np.array(gaps), 1)}"
+          f"\nserver tick late max ms {np.round(1e3 * np.array(late), 1)}"
+          f"\nlate answers taken {taken}")
+
+
+# two tests, not one of 25 runs: a wall-clock test retried once (the realtime marker)
+# repeats only its own mode's runs
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_twenty_push_mode_runs_complete_next_to_two_busy_loops(busy_loops):
+    _consecutive_runs("push", 20)
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_five_request_mode_runs_complete_next_to_two_busy_loops(busy_loops):
+    _consecutive_runs("request", 5)
 
 
 def _run_until_server_dies(port: int, mode: str, kill) -> tuple:

@@ -203,6 +203,22 @@ def test_cli_serve_runs_for_duration_and_exits():
         stop(proc)
 
 
+def test_the_server_serves_with_its_heap_frozen(monkeypatch):
+    import gc
+
+    from servotune.hil.rig import server as server_mod
+
+    seen = {}
+
+    def serve_forever(self, *, duration=None, log=None):
+        seen["frozen"] = gc.get_freeze_count()
+        return self.stats
+
+    monkeypatch.setattr(server_mod.RigServer, "serve_forever", serve_forever)
+    server_mod.serve(port=0, quiet=True, duration=0.01)
+    assert seen["frozen"] > 1000 and gc.get_freeze_count() == 0
+
+
 def test_server_in_process_and_argument_errors():
     srv = RigServer(port=0, seed=0)
     host, port = srv.bind()
@@ -365,6 +381,61 @@ def test_latest_takes_newest_and_counts_gaps_reorders_and_garbage():
         assert fake.recv()[2] == SUBSCRIBE
         c.close()  # ends the push
         assert fake.recv()[2] == 11  # BYE: the session ends, and its push
+    finally:
+        fake.sock.close()
+
+
+def test_a_timed_out_read_returns_a_newer_state_that_came_late_and_never_an_older_one():
+    """Request mode on a loaded machine: answers come after their READ gave up. Such an
+    answer (or a command's acknowledgement) still carries the server's latest sample, so
+    the next READ that times out returns it when it is newer than anything returned;
+    older ones, and anything from before a RESET, never."""
+    import threading
+
+    from servotune.hil.rig.protocol import RESET, STATE
+
+    fake = FakeServer()
+    c = RigClient("127.0.0.1", fake.port, timeout=0.02)
+    first = {}
+    try:
+        th = threading.Thread(target=lambda: first.update(hdr=fake.recv()))
+        th.start()
+        c.hello(timeout=5.0)
+        with pytest.raises(LinkLost, match="no answer within 20.0 ms"):
+            c.read()  # unanswered, nothing came late either
+        th.join(5)
+        s1 = first["hdr"][3]
+        assert c.stats.lost == 1 and c.stats.late_taken == 0
+        fake.send(STATE, s1, 10, 1.0)  # the answer to that READ, late
+        r = c.read()  # unanswered too: the late answer is the newest state
+        assert (r.seq, r.sample, r.sensor_volts) == (s1, 10, 1.0)
+        st = c.stats
+        assert (st.lost, st.stale, st.late_taken) == (2, 1, 1)
+        fake.send(STATE, s1 + 1, 9, 0.9)  # the last READ's answer, older than sample 10
+        with pytest.raises(LinkLost):
+            c.read()
+        # a late answer and, after it, this READ's own answer in time: the own one wins
+        fake.send(STATE, s1 + 2, 13, 1.3)
+        fake.send(STATE, c._seq + 1, 14, 1.4)
+        r = c.read()
+        assert (r.seq, r.sample) == (c._seq, 14) and c.stats.late_taken == 1
+        # a command's acknowledgement is a state too
+        seq = c.command(5.0)
+        fake.send(STATE, seq, 20, 2.0)
+        r = c.read()
+        assert (r.seq, r.sample) == (seq, 20) and c.stats.acks == 1
+        assert c.stats.late_taken == 2
+        # a READ times out, its answer comes late, a RESET is asked: that answer shows
+        # the rig before the reset and must not be returned after it
+        with pytest.raises(LinkLost):
+            c.read()
+        fake.send(STATE, c._seq, 30, 3.0)
+        fake.send(STATE, c._seq + 1, 25, 5.0)  # the RESET's answer, in time
+        assert c.reset().sample == 25
+        with pytest.raises(LinkLost):
+            c.read()
+        assert c.stats.late_taken == 2
+        c.close()
     finally:
         fake.sock.close()
 

@@ -65,7 +65,7 @@ from dataclasses import dataclass, field
 from servotune._checks import check_nonneg_float, check_positive_float
 
 __all__ = ["Tick", "Ticker", "SimulatedClock", "ExternalClock", "RealtimeStatus", "realtime",
-           "DEFAULT_SPIN", "SPIN_MAX_FRACTION"]
+           "heap_frozen", "DEFAULT_SPIN", "SPIN_MAX_FRACTION"]
 
 #: default busy-wait margin before each deadline (s); Linux wakes ``time.sleep`` 50-100 us
 #: late on an idle, non-real-time kernel, so 200 us covers the common case with margin
@@ -297,6 +297,35 @@ class RealtimeStatus:
         return {"requested": self.requested, "sched_fifo": self.sched_fifo,
                 "priority": self.priority, "cpu": self.cpu, "gc_disabled": self.gc_disabled,
                 "warnings": list(self.warnings)}
+
+
+@contextmanager
+def heap_frozen() -> Iterator[bool]:
+    """Keep the objects alive at the start of the block out of the garbage collector's
+    full collections while the block runs (``gc.freeze``), then hand them back.
+
+    A full (generation-2) collection walks every tracked object of the process: about
+    15 ms in a bare rig server and about 90 ms in a process that has imported
+    python-control, scipy and matplotlib (measured on the two-core test machine, idle;
+    two to three times that with the cores shared). At 1 kHz that is tens of missed
+    deadlines, or a rig server silent for longer than the link timeout. With the heap
+    frozen, a collection walks only what the block itself created. The collector stays
+    on: reference cycles made in the block are still freed.
+
+    Yields
+    ------
+    bool
+        True when this block froze the heap; False when something else had frozen
+        objects already (then it is left as it is, and nothing is unfrozen on exit).
+    """
+    if gc.get_freeze_count():
+        yield False
+        return
+    gc.freeze()
+    try:
+        yield True
+    finally:
+        gc.unfreeze()
 
 
 @contextmanager

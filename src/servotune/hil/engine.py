@@ -60,6 +60,7 @@ from servotune.hil.clock import (
     RealtimeStatus,
     SimulatedClock,
     Ticker,
+    heap_frozen,
     realtime,
 )
 from servotune.hil.io.base import IOBackend, LinkLost, capabilities, valve_command
@@ -717,7 +718,9 @@ class Engine:
             loop.sigs = sigs
             try:
                 if fault is None:
-                    with realtime(self.realtime_mode) as rt_status:
+                    # the heap frozen for the run: a full collection of a process that has
+                    # matplotlib and python-control loaded costs 90 ms (clock.heap_frozen)
+                    with heap_frozen(), realtime(self.realtime_mode) as rt_status:
                         loop.ticks()
             except _StopTicks:  # an observer's fault (the log): loop.fault is set
                 pass

@@ -139,6 +139,10 @@ class UDPRigStats:
         Samples flagged with a late server tick.
     authenticated : bool
         The session is authenticated with a key.
+    late_taken : int
+        Request mode: reads whose own answer was late that took the late answer to an
+        earlier request (or a command's acknowledgement) instead, a newer sample than the
+        one before (counted in ``answered``, not ``held``).
     """
 
     sent: int
@@ -157,6 +161,7 @@ class UDPRigStats:
     server_late_max: float = 0.0
     server_overruns: int = 0
     authenticated: bool = False
+    late_taken: int = 0
 
     def summary(self) -> str:
         n = self.answered + self.lost
@@ -168,8 +173,8 @@ class UDPRigStats:
                 f"{1e3 * self.server_late_max:.1f} ms ({self.server_overruns} overruns)")
         if self.mode == "push":
             return f"{text}, {self.superseded} superseded"
-        return (f"{text}, rtt mean {1e6 * self.rtt_mean:.0f} us, "
-                f"max {1e6 * self.rtt_max:.0f} us")
+        return (f"{text}, {self.late_taken} late answers taken, rtt mean "
+                f"{1e6 * self.rtt_mean:.0f} us, max {1e6 * self.rtt_max:.0f} us")
 
 
 class UDPRig:
@@ -409,7 +414,8 @@ class UDPRig:
                            s.rtt_mean, s.rtt_max,
                            self.last_reply.sample if self.last_reply else -1,
                            self.mode, s.superseded, self._late, self._longest_gap,
-                           s.server_late_max, s.server_overruns, self._authenticated)
+                           s.server_late_max, s.server_overruns, self._authenticated,
+                           s.late_taken)
 
     def __enter__(self) -> UDPRig:
         self.open()

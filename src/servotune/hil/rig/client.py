@@ -92,6 +92,9 @@ class LinkStats:
     is the largest lateness the server reported for the tick of a received sample and
     ``server_overruns`` the samples flagged with a late server tick: a slow server, as
     opposed to a lost link. ``auth_failed`` counts datagrams whose tag did not verify.
+    ``late_taken`` counts READs whose own answer did not come in time but that returned
+    the late answer to an earlier request instead (a newer sample than any returned
+    before: late is not lost).
 
     Attributes
     ----------
@@ -119,6 +122,8 @@ class LinkStats:
         Received samples flagged with a late server tick.
     auth_failed : int
         Datagrams whose tag did not verify.
+    late_taken : int
+        Timed-out READs that returned a late answer to an earlier request.
     """
 
     sent: int = 0
@@ -134,6 +139,7 @@ class LinkStats:
     server_late_max: float = 0.0
     server_overruns: int = 0
     auth_failed: int = 0
+    late_taken: int = 0
 
     @property
     def rtt_mean(self) -> float:
@@ -149,7 +155,8 @@ class LinkStats:
     def summary(self) -> str:
         return (f"sent {self.sent}, received {self.received}, lost {self.lost} "
                 f"({100 * self.loss_rate:.3f} %), command acks {self.acks}, "
-                f"stale {self.stale}, superseded {self.superseded}, malformed {self.bad}, "
+                f"stale {self.stale} (late answers taken {self.late_taken}), "
+                f"superseded {self.superseded}, malformed {self.bad}, "
                 f"rtt mean {1e6 * self.rtt_mean:.0f} us max {1e6 * self.rtt_max:.0f} us, "
                 f"server tick late max {1e3 * self.server_late_max:.2f} ms")
 
@@ -210,6 +217,14 @@ class RigClient:
         self._last_sample = -1  # highest sample index seen (pushed or answered)
         self._last_server_time = -math.inf
         self._unread: RigReply | None = None  # newest push taken while awaiting a request
+        # request mode under load: an answer may come after its request timed out. It
+        # still carries the server's latest sample, so it is kept (the newest one, as the
+        # fields of a RigReply) and a READ that times out returns it when it is newer than
+        # any sample a request has returned (_floor); a RESET in flight suspends this
+        self._timed_out: dict[int, int] = {}  # awaited requests that timed out: seq -> type
+        self._late: tuple | None = None
+        self._floor = -1
+        self._reset_open = False
         self._t_sent = -math.inf
         self._t_nudged = -math.inf
         self._refusal: LinkLost | None = None  # raised by the next latest()/request
@@ -325,6 +340,10 @@ class RigClient:
                           "time); try again when its run has ended")
         self.session = sid
         self._skey = skey
+        self._timed_out.clear()  # a new session: nothing of the last one is an answer
+        self._late = None
+        self._floor = -1
+        self._reset_open = False
         self._tx = 0
         self._rx = 0
         self._session_lost = False
@@ -425,13 +444,18 @@ class RigClient:
         Returns
         -------
         RigReply
+            The answer. A READ whose answer does not come in time returns instead the
+            newest state that arrived late (the answer to an earlier request that timed
+            out, or a command's acknowledgement) when it is newer than any sample returned
+            before; its ``seq`` is that earlier request's (counted in
+            ``stats.late_taken``).
 
         Raises
         ------
         NotOwner
             The server refused a CMD or RESET.
         LinkLost
-            No answer in time.
+            No answer in time (and, for a READ, no newer state came late either).
         """
         if kind == CMD and self.subscribed:
             raise RuntimeError("exchange: the server does not answer a subscriber's "
@@ -443,9 +467,13 @@ class RigClient:
             err, self._refusal = self._refusal, None
             raise err
         seq = self._next_seq()
+        if kind == RESET:  # every earlier answer shows the state before the reset
+            self._timed_out.clear()
+            self._late = None
+            self._reset_open = True
         t0 = time.perf_counter()
         self._send(self._message(kind, seq, self._payload(kind, volts)))
-        reply = self._await(seq, t0, self.timeout if timeout is None else timeout)
+        reply = self._await(seq, t0, self.timeout if timeout is None else timeout, kind)
         if kind in (CMD, RESET) and reply.flags & FLAG_NOT_OWNER:
             raise NotOwner(self._not_owner_text())
         return reply
@@ -657,12 +685,22 @@ class RigClient:
             return _new_reply(RigReply, (rseq, sample, t_srv, yv, vv, flags, bad, late_s))
         sent = self._pending.pop(rseq, None)
         if sent is None:
-            st.stale += 1  # a late answer to a request that already timed out
+            st.stale += 1  # a late answer to a request that already timed out, or noise
+            late_kind = self._timed_out.pop(rseq, None)
+            if late_kind == RESET:
+                self._reset_open = False
+                if sample > self._floor:
+                    self._floor = sample
+            elif late_kind == READ or late_kind == CMD:
+                self._keep_late((rseq, sample, t_srv, yv, vv, flags, bad, late_s))
             return None
         st.acks += 1  # the answer to a fire-and-forget message
         if sent == CMD and flags & FLAG_NOT_OWNER:
             self._refusal = NotOwner(self._not_owner_text())
             return None
+        if sent == CMD and not self.subscribed:
+            # a command's acknowledgement carries the latest sample too
+            self._keep_late((rseq, sample, t_srv, yv, vv, flags, bad, late_s))
         if self.subscribed:
             if sent == SUBSCRIBE:
                 if flags & FLAG_REFUSED:
@@ -678,6 +716,14 @@ class RigClient:
                 self._nudge(SUBSCRIBE)
         return None
 
+    def _keep_late(self, fields: tuple) -> None:
+        """Keep a state answered after its request gave up (or a command's ack) when it is
+        newer than any returned and than the one kept; not while a RESET is in flight."""
+        sample = fields[1]
+        if sample > self._floor and not self._reset_open and \
+                (self._late is None or sample > self._late[1]):
+            self._late = fields
+
     def _server_timing(self, flags: int, late: float) -> None:
         st = self.stats
         if late > st.server_late_max:
@@ -685,7 +731,7 @@ class RigClient:
         if flags & FLAG_OVERRUN:
             st.server_overruns += 1
 
-    def _await(self, seq: int, t0: float, timeout: float) -> RigReply:
+    def _await(self, seq: int, t0: float, timeout: float, kind: int = READ) -> RigReply:
         deadline = t0 + timeout
         st = self.stats
         perf = time.perf_counter
@@ -695,6 +741,20 @@ class RigClient:
             remaining = deadline - perf()
             if remaining <= 0:
                 st.lost += 1
+                timed_out = self._timed_out
+                if len(timed_out) > 1024:
+                    timed_out.clear()
+                timed_out[seq] = kind
+                late = self._late
+                if kind == READ and late is not None:
+                    # no answer in time, but a newer sample than any returned came late:
+                    # the present state as well as this READ's answer would have told it
+                    self._late = None
+                    self._floor = late[1]
+                    st.received += 1
+                    st.late_taken += 1
+                    self._server_timing(late[5], late[7])
+                    return _new_reply(RigReply, late)
                 raise LinkLost(f"{self._name}: no answer within {1e3 * timeout:.1f} ms "
                                f"(request {seq})")
             # select, not poll/epoll: their millisecond timeouts would round a 0.5 ms
@@ -728,6 +788,13 @@ class RigClient:
                 st.superseded += 1
             if self.subscribed:
                 self._last_sample = max(self._last_sample, reply.sample)
+            if reply.sample > self._floor:
+                self._floor = reply.sample
+            if kind == RESET:
+                self._reset_open = False
+            late = self._late
+            if late is not None and late[1] <= self._floor:
+                self._late = None
             rtt = perf() - t0
             st.received += 1
             st.answers += 1

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from hmac import compare_digest
 
 from servotune._checks import check_positive_float
+from servotune.hil.clock import heap_frozen
 from servotune.hil.clock import realtime as realtime_block
 from servotune.hil.rig.protocol import (
     BYE,
@@ -945,7 +946,10 @@ def serve(*, host: str = "127.0.0.1", port: int = 5555, params=None, seed: int |
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with realtime_block(realtime, cpu=cpu) as status:
+        # the heap frozen while serving: a full collection of the imported modules stops
+        # the server for 15 ms idle, 30-50 ms on a shared two-core machine, which a
+        # client in request mode sees as a link silent for its whole timeout
+        with heap_frozen(), realtime_block(realtime, cpu=cpu) as status:
             if realtime:
                 log(f"realtime: SCHED_FIFO {status.sched_fifo}, cpu {status.cpu}")
             stats = server.serve_forever(duration=duration, log=log)
