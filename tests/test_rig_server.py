@@ -435,6 +435,20 @@ def test_a_timed_out_read_returns_a_newer_state_that_came_late_and_never_an_olde
         with pytest.raises(LinkLost):
             c.read()
         assert c.stats.late_taken == 2
+        # a RESET that times out: until its answer comes, nothing late is taken (a
+        # command's ack sent before it shows the rig before the reset) ...
+        ack = c.command(5.0)
+        with pytest.raises(LinkLost):
+            c.reset()
+        reset_seq = c._seq
+        fake.send(STATE, ack, 40, 4.0)
+        with pytest.raises(LinkLost):
+            c.read()
+        # ... then the reset's late answer, and a late answer after it, which is taken
+        fake.send(STATE, reset_seq, 41, 5.0)
+        fake.send(STATE, c._seq, 42, 4.2)
+        r = c.read()
+        assert (r.seq, r.sample) == (reset_seq + 1, 42) and c.stats.late_taken == 3
         c.close()
     finally:
         fake.sock.close()
