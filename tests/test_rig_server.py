@@ -449,6 +449,15 @@ def test_a_timed_out_read_returns_a_newer_state_that_came_late_and_never_an_olde
         fake.send(STATE, c._seq, 42, 4.2)
         r = c.read()
         assert (r.seq, r.sample) == (reset_seq + 1, 42) and c.stats.late_taken == 3
+        # a RESET whose answer never comes: the next answer in time ends the wait
+        with pytest.raises(LinkLost):
+            c.reset()
+        fake.send(STATE, c._seq + 1, 50, 5.0)
+        assert c.read().sample == 50
+        with pytest.raises(LinkLost):
+            c.read()
+        fake.send(STATE, c._seq, 51, 5.1)
+        assert c.read().sample == 51 and c.stats.late_taken == 4
         c.close()
     finally:
         fake.sock.close()

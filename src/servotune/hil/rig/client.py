@@ -790,8 +790,9 @@ class RigClient:
                 self._last_sample = max(self._last_sample, reply.sample)
             if reply.sample > self._floor:
                 self._floor = reply.sample
-            if kind == RESET:
-                self._reset_open = False
+            # an answer in time to a request sent after a RESET shows the state after it
+            # (the server takes datagrams in order): late answers count again
+            self._reset_open = False
             late = self._late
             if late is not None and late[1] <= self._floor:
                 self._late = None
