@@ -525,20 +525,29 @@ def test_requests_stay_prompt_next_to_a_subscriber_and_watchdog_still_trips(serv
     from servotune.hil.rig.protocol import FLAG_WATCHDOG
 
     _, port = server
+
+    def median_rtt(c) -> float:
+        rtt = []
+        for _ in range(60):
+            t0 = time.perf_counter()
+            c.read(timeout=0.05)
+            rtt.append(time.perf_counter() - t0)
+            time.sleep(0.0013)
+        return float(np.median(rtt))
+
     raw = RawSession(port)
     try:
-        raw.send(SUBSCRIBE, bytes(1024))
-        raw.cmd(6.5)
         with RigClient("127.0.0.1", port, timeout=0.5, role="observe") as c:
             c.read()  # the first may wait for the tick; from then on the server answers now
-            rtt = []
-            for _ in range(60):
-                t0 = time.perf_counter()
-                c.read(timeout=0.05)
-                rtt.append(time.perf_counter() - t0)
-                time.sleep(0.0013)
-            # answered at the tick, the round trip would be uniform on 0-1 ms (median 0.5)
-            assert np.median(rtt) < 0.35e-3, np.median(rtt)
+            # the same reads with nobody subscribed: this machine's round trip right now
+            # (0.1-0.2 ms idle, more on a loaded or slow host)
+            base = median_rtt(c)
+            raw.send(SUBSCRIBE, bytes(1024))
+            raw.cmd(6.5)
+            with_sub = median_rtt(c)
+            # answered at the tick, the round trip would be that plus a uniform 0-1 ms
+            # (median 0.5 ms more); answered at once, it stays where it was
+            assert with_sub < max(0.35e-3, base + 0.25e-3), (with_sub, base)
             # the subscriber fell silent after its one CMD: the watchdog puts the valve
             # safe (its pushes stopped earlier: no credit without datagrams from it)
             time.sleep(0.15)

@@ -506,7 +506,7 @@ def test_ctrl_c_keeps_partitions_and_resume_finishes(tmp_path):
     ctrl.write_text(json.dumps(PID))
     out = tmp_path / "o"
     args = [sys.executable, "-m", "servotune.cli", "study", "robustness", "--controller",
-            str(ctrl), "--plant", "virtual", "--samples", "40", "--duration", "0.6",
+            str(ctrl), "--plant", "virtual", "--samples", "80", "--duration", "0.6",
             "--scheduler", "synchronous", "--no-figures", "--quiet", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
     p = subprocess.Popen(args, env=env, stderr=subprocess.PIPE, text=True)
@@ -518,11 +518,11 @@ def test_ctrl_c_keeps_partitions_and_resume_finishes(tmp_path):
         time.sleep(0.02)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 130 and "--resume" in err
+    assert p.returncode == 130 and "--resume" in err, (p.returncode, err[-3000:])
     kept = read_samples(out)
-    # forty samples: the first partition comes long before the last, so the signal lands
-    # mid-study even when a loaded machine is slow to deliver it
-    assert 0 < kept["index"].size < 40 and all(f == "" for f in kept["fault"])
+    # eighty samples in chunks of twenty: the first partition comes long before the last,
+    # so the signal lands mid-study even when a loaded machine is slow to deliver it
+    assert 0 < kept["index"].size < 80 and all(f == "" for f in kept["fault"])
     assert subprocess.run(args + ["--resume"], env=env, timeout=120).returncode == 0
     ref = tmp_path / "ref"
     assert subprocess.run(args[:-1] + [str(ref)], env=env, timeout=120).returncode == 0
