@@ -509,7 +509,10 @@ def test_ctrl_c_keeps_partitions_and_resume_finishes(tmp_path):
             str(ctrl), "--plant", "virtual", "--samples", "80", "--duration", "0.6",
             "--scheduler", "synchronous", "--no-figures", "--quiet", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    p = subprocess.Popen(args, env=env, stderr=subprocess.PIPE, text=True)
+    # Ctrl-C as at a terminal: a test run started in the background by a non-interactive
+    # shell inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
+    p = subprocess.Popen(args, env=env, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     parts = out / "samples.parquet"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and p.poll() is None:
