@@ -306,8 +306,8 @@ def test_udp_rig_in_the_loop_and_link_lost_when_server_dies(rig_server, tmp_path
     link = res.info["link"]  # the link figures reach the result, its summary and the JSON
     assert link["mode"] == mode and f"udp link ({mode})" in res.summary()
     # the link works: most ticks got a sample. In request mode a READ's answer comes after
-    # its half-period wait now and then (on a loaded two-core machine: 15-45 % of them,
-    # most taken late by the next READ), so the bound on the late ones is loose
+    # its half-period wait now and then (beside two busy loops on two cores: 12-32 % of them,
+    # a few of them taken late by the next READ), so the bound on the late ones is loose
     assert link["answered"] >= res.samples // 2 and link["lost"] <= link["answered"]
     import json
 

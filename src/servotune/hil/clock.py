@@ -307,7 +307,7 @@ def heap_frozen() -> Iterator[bool]:
     A full (generation-2) collection walks every tracked object of the process: about
     15 ms in a bare rig server and about 90 ms in a process that has imported
     python-control, scipy and matplotlib (measured on the two-core test machine, idle;
-    two to three times that with the cores shared). At 1 kHz that is tens of missed
+    two to four times that with the cores shared). At 1 kHz that is tens of missed
     deadlines, or a rig server silent for longer than the link timeout. With the heap
     frozen, a collection walks only what the block itself created. The collector stays
     on: reference cycles made in the block are still freed.
